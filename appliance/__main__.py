@@ -1,0 +1,7 @@
+"""`python -m appliance` is `nocturne`."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())
