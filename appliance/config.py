@@ -1,0 +1,263 @@
+"""Typed settings loaded from TOML; every error names the file, the `table.key`, the value and what is allowed.
+
+Each table is a frozen dataclass whose fields carry their default, unit, bounds and documentation together
+(``opt(...)``). `config/nocturne.toml` documents the same options for technicians; a test keeps the two in
+step. Unknown tables and keys are rejected with a "did you mean" suggestion, because a typo in a monitor's
+configuration silently falling back to a default is how an alarm goes missing.
+"""
+
+import dataclasses
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import ConfigError
+
+
+def opt(default, *, doc, unit="", ge=None, le=None, gt=None, choices=None):
+    """Declare one option: default, unit, documentation and constraints in one place."""
+    meta = {"doc": doc, "unit": unit, "ge": ge, "le": le, "gt": gt, "choices": choices}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    source: str = opt("sim", doc="Frame source.", choices=("sim", "v4l2", "file", "rtsp", "recording"))
+    device: str = opt("/dev/video0", doc="V4L2 device path (source = v4l2); a /dev/v4l/by-id/ path is stable.")
+    url: str = opt("", doc="Video file path or rtsp:// URL (source = file | rtsp), or recording directory.")
+    width: int = opt(640, unit="px", ge=64, le=4096, doc="Requested capture width; the real one is reported.")
+    height: int = opt(480, unit="px", ge=48, le=4096, doc="Requested capture height.")
+    fps: float = opt(15.0, unit="frames/s", ge=1.0, le=60.0, doc="Requested capture rate.")
+    fourcc: str = opt("", doc="Force a pixel format such as MJPG (empty: camera default).")
+    hfov_deg: float = opt(70.0, unit="deg", gt=10.0, le=170.0,
+                          doc="Horizontal field of view, used to derive fx/fy/cx/cy when they are 0.")
+    fx: float = opt(0.0, unit="px", ge=0.0, doc="Focal length x at the capture size (0: from hfov_deg).")
+    fy: float = opt(0.0, unit="px", ge=0.0, doc="Focal length y (0: equal to fx).")
+    cx: float = opt(0.0, unit="px", ge=0.0, doc="Principal point x (0: image centre).")
+    cy: float = opt(0.0, unit="px", ge=0.0, doc="Principal point y (0: image centre).")
+    stall_timeout_s: float = opt(2.0, unit="s", gt=0.0, le=30.0,
+                                 doc="No new frame for this long is a 'camera-lost' fault.")
+
+
+@dataclass(frozen=True)
+class DepthSettings:
+    model: str = opt("", doc="Path to the depth model .onnx (its manifest .json lies beside it). "
+                             "Empty: the simulated source delivers depth directly.")
+    threads: int = opt(2, ge=1, le=64, doc="onnxruntime intra-op threads.")
+    provider: str = opt("cpu", doc="Execution provider.", choices=("cpu", "openvino", "auto"))
+    keyframe_fps: float = opt(3.0, unit="frames/s", gt=0.0, le=60.0,
+                              doc="Most depth frames per second; the camera-rate motion channel fills in.")
+    crop_to_bed: bool = opt(True, doc="Once calibrated, run the model on the bed region only (fewer tokens).")
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    camera_to_mattress_m: float = opt(
+        0.0, unit="m", ge=0.0, le=10.0,
+        doc="Technician-measured distance from the camera to the mattress centre along the optical axis. "
+            "Needed for relative (disparity) depth models; 0 with a metric model.")
+    plane_threshold_m: float = opt(0.02, unit="m", gt=0.0, le=0.2, doc="RANSAC inlier distance to the bed plane.")
+    min_inlier_ratio: float = opt(0.15, ge=0.01, le=1.0,
+                                  doc="Least fraction of valid pixels on the bed plane for a calibration.")
+    recheck_s: float = opt(5.0, unit="s", gt=0.0, le=600.0, doc="How often the bed plane is re-verified.")
+    moved_angle_deg: float = opt(2.0, unit="deg", gt=0.0, le=45.0,
+                                 doc="Bed normal change that means the camera was moved.")
+    moved_offset_m: float = opt(0.05, unit="m", gt=0.0, le=1.0,
+                                doc="Bed plane offset change that means the camera was moved.")
+
+
+@dataclass(frozen=True)
+class DetectorSettings:
+    min_body_height_m: float = opt(0.04, unit="m", gt=0.0, le=0.5,
+                                   doc="Height above the mattress from which a pixel belongs to the body.")
+    bed_empty_after_s: float = opt(120.0, unit="s", gt=0.0, le=86400.0,
+                                   doc="Bed empty this long raises a 'bed-empty' fault.")
+
+
+@dataclass(frozen=True)
+class AlarmSettings:
+    auto_clear_s: float = opt(120.0, unit="s", ge=10.0, le=3600.0,
+                              doc="An unacknowledged alarm clears by itself after this long without movement.")
+    mute_max_s: float = opt(3600.0, unit="s", gt=0.0, le=86400.0, doc="Longest mute a caregiver may ask for.")
+
+
+@dataclass(frozen=True)
+class MqttSettings:
+    enabled: bool = opt(False, doc="Publish alarms to an MQTT broker.")
+    host: str = opt("localhost", doc="Broker host name or address.")
+    port: int = opt(1883, ge=1, le=65535, doc="Broker port (8883 is customary with TLS).")
+    topic_prefix: str = opt("nocturne/bedroom", doc="Topic prefix: <prefix>/state, /event, /availability ...")
+    username: str = opt("", doc="Broker user name (empty: anonymous).")
+    password_file: str = opt("", doc="File holding the broker password (kept out of this file).")
+    tls_ca_file: str = opt("", doc="CA certificate file; set to use TLS.")
+    tls_cert_file: str = opt("", doc="Client certificate file for mutual TLS.")
+    tls_key_file: str = opt("", doc="Client key file for mutual TLS.")
+    client_id: str = opt("", doc="MQTT client id (empty: nocturne-<hostname>).")
+    keepalive_s: int = opt(30, unit="s", ge=5, le=600, doc="MQTT keepalive interval.")
+    heartbeat_s: float = opt(30.0, unit="s", gt=0.0, le=3600.0, doc="Heartbeat publish interval.")
+    discovery: bool = opt(True, doc="Publish Home Assistant MQTT discovery configs.")
+    discovery_prefix: str = opt("homeassistant", doc="Home Assistant discovery prefix.")
+    outbox_dir: str = opt("", doc="Persistent outbox directory (empty: <state_dir>/mqtt-outbox).")
+
+
+@dataclass(frozen=True)
+class HttpSettings:
+    enabled: bool = opt(True, doc="Serve the local status endpoint.")
+    bind: str = opt("127.0.0.1", doc="Address to bind; 0.0.0.0 exposes it to the home network.")
+    port: int = opt(8080, ge=1, le=65535,
+                    doc="Port of /status, /metrics and the OpenSeizureDetector-compatible /data.")
+    token_file: str = opt("", doc="If set, requests must carry this token (?token= or Authorization: Bearer).")
+
+
+@dataclass(frozen=True)
+class BedsideSettings:
+    enabled: bool = opt(False, doc="Drive a bedside alarm unit over USB serial.")
+    port: str = opt("/dev/nocturne-bedside", doc="Serial device (stable udev name).")
+    baud: int = opt(115200, unit="baud", ge=9600, le=3000000, doc="Serial speed.")
+    heartbeat_s: float = opt(1.0, unit="s", gt=0.0, le=10.0, doc="Host heartbeat interval.")
+    link_lost_s: float = opt(5.0, unit="s", gt=0.0, le=60.0, doc="Unit silence that raises 'bedside-lost'.")
+    volume: int = opt(80, unit="%", ge=0, le=100, doc="Buzzer volume sent to the unit.")
+
+
+@dataclass(frozen=True)
+class ClipsSettings:
+    enabled: bool = opt(True, doc="Write a depth clip around every warning and alarm.")
+    dir: str = opt("", doc="Clip directory (empty: <state_dir>/clips).")
+    pre_s: float = opt(30.0, unit="s", ge=0.0, le=600.0, doc="Seconds of depth kept before an event.")
+    post_s: float = opt(60.0, unit="s", ge=0.0, le=600.0, doc="Seconds of depth kept after an event.")
+    max_age_days: float = opt(30.0, unit="days", gt=0.0, le=3650.0, doc="Older clips are deleted.")
+    max_total_mb: float = opt(2000.0, unit="MB", gt=0.0, doc="Oldest clips are deleted beyond this total.")
+
+
+@dataclass(frozen=True)
+class GeneralSettings:
+    state_dir: str = opt("/var/lib/nocturne", doc="Where the daemon keeps its state (sequence, outbox, clips).")
+    log_level: str = opt("info", doc="Log level.", choices=("debug", "info", "warning", "error"))
+    room: str = opt("Bedroom", doc="Human name of the room, shown in alarms and Home Assistant.")
+
+
+@dataclass(frozen=True)
+class Settings:
+    general: GeneralSettings = field(default_factory=GeneralSettings)
+    camera: CameraSettings = field(default_factory=CameraSettings)
+    depth: DepthSettings = field(default_factory=DepthSettings)
+    calibration: CalibrationSettings = field(default_factory=CalibrationSettings)
+    detector: DetectorSettings = field(default_factory=DetectorSettings)
+    alarm: AlarmSettings = field(default_factory=AlarmSettings)
+    mqtt: MqttSettings = field(default_factory=MqttSettings)
+    http: HttpSettings = field(default_factory=HttpSettings)
+    bedside: BedsideSettings = field(default_factory=BedsideSettings)
+    clips: ClipsSettings = field(default_factory=ClipsSettings)
+    source: str = "<defaults>"
+
+
+def tables():
+    """(table name, dataclass) for every table, in file order."""
+    return [(f.name, f.default_factory) for f in dataclasses.fields(Settings) if f.name != "source"]
+
+
+def _did_you_mean(name, candidates):
+    close = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def _describe(meta, ftype):
+    parts = [ftype.__name__]
+    if meta["choices"]:
+        parts = ["one of " + ", ".join(repr(c) for c in meta["choices"])]
+    for key, sym in (("gt", ">"), ("ge", ">="), ("le", "<=")):
+        if meta[key] is not None:
+            parts.append(f"{sym} {meta[key]}")
+    if meta["unit"]:
+        parts.append(f"in {meta['unit']}")
+    return " ".join(parts)
+
+
+def _check_value(where, value, f):
+    meta, ftype = f.metadata, f.type if isinstance(f.type, type) else eval(f.type)  # noqa: S307 (own types)
+    allowed = _describe(meta, ftype)
+    if ftype is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if ftype is bool and not isinstance(value, bool) or ftype is not bool and isinstance(value, bool) \
+            or not isinstance(value, ftype):
+        raise ConfigError(f"{where}: {value!r} is a {type(value).__name__}; allowed: {allowed}")
+    if ftype is float and not math.isfinite(value):
+        raise ConfigError(f"{where}: {value!r} is not finite; allowed: {allowed}")
+    bad = (meta["choices"] is not None and value not in meta["choices"]) \
+        or (meta["gt"] is not None and not value > meta["gt"]) \
+        or (meta["ge"] is not None and not value >= meta["ge"]) \
+        or (meta["le"] is not None and not value <= meta["le"])
+    if bad:
+        hint = _did_you_mean(value, meta["choices"]) if meta["choices"] and isinstance(value, str) else ""
+        raise ConfigError(f"{where}: {value!r} is not allowed{hint}; allowed: {allowed}")
+    return value
+
+
+def from_dict(data, source="<dict>"):
+    """Validate a parsed TOML document into `Settings`; raise `ConfigError` naming `source` and `table.key`."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: the document must be a table of tables")
+    known = dict(tables())
+    built = {}
+    for tname, tvalue in data.items():
+        if tname not in known:
+            raise ConfigError(f"{source}: unknown table [{tname}]{_did_you_mean(tname, known)}; "
+                              f"known tables: {', '.join(known)}")
+        if not isinstance(tvalue, dict):
+            raise ConfigError(f"{source}: '{tname}' must be a table [{tname}], got {tvalue!r}")
+        cls = known[tname]
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        values = {}
+        for key, value in tvalue.items():
+            where = f"{source}: {tname}.{key}"
+            if key not in fields:
+                raise ConfigError(f"{where}: unknown key{_did_you_mean(key, fields)}; "
+                                  f"keys of [{tname}]: {', '.join(fields)}")
+            values[key] = _check_value(where, value, fields[key])
+        built[tname] = cls(**values)
+    settings = Settings(**built, source=source)
+    _check_cross(settings)
+    return settings
+
+
+def _check_cross(s):
+    """Rules that involve more than one key."""
+    src = s.source
+    if s.camera.source in ("file", "rtsp", "recording") and not s.camera.url:
+        raise ConfigError(f"{src}: camera.url: must be set when camera.source = {s.camera.source!r}")
+    if s.depth.model and s.camera.source == "sim":
+        pass  # the simulated source can still be pushed through a model (grey frames) — allowed
+    if s.mqtt.tls_cert_file and not s.mqtt.tls_key_file:
+        raise ConfigError(f"{src}: mqtt.tls_key_file: must be set when mqtt.tls_cert_file is set")
+
+
+def load(path):
+    """Load and validate a TOML file; `ConfigError` on any problem, naming the file (and line for syntax)."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+    return from_dict(data, source=str(path))
+
+
+def load_or_default(path=None):
+    """`load(path)` when a path is given, else the built-in defaults."""
+    return load(path) if path else Settings()
+
+
+def resolve_path(settings, value, default_name):
+    """A path option: `value` if set, else `<general.state_dir>/<default_name>`."""
+    return Path(value) if value else Path(settings.general.state_dir) / default_name
