@@ -1,0 +1,89 @@
+"""Home Assistant MQTT discovery: the retained config messages that make a Nocturne appear in HA and its phone app.
+
+Pure: topics and settings in, a list of (topic, JSON dict) out. Keys follow the HA MQTT integration's
+documented schemas (binary_sensor.mqtt, sensor.mqtt, event.mqtt, button.mqtt and the shared entity and
+availability options): `unique_id`, `default_entity_id` (which replaced `object_id` in HA 2025.10),
+`state_topic`, `value_template`, `payload_on`/`payload_off`, `availability`, `device`, `command_topic`,
+`payload_press`, `event_types`. Discovery topic: `<discovery_prefix>/<component>/<node_id>/<object_id>/config`.
+"""
+
+import re
+
+from .base import EVENTS, STATES
+
+# Mute length of the HA "mute" button; the pipeline clamps it to alarm.mute_max_s.
+BUTTON_MUTE_S = 900
+
+_AVAILABILITY_TEMPLATE = "{{ 'online' if value == 'online' else 'offline' }}"
+
+
+def node_id(topic_prefix):
+    """A discovery node id from the topic prefix: only [A-Za-z0-9_-] are allowed there."""
+    node = re.sub(r"[^A-Za-z0-9_-]+", "_", topic_prefix).strip("_")
+    return node or "nocturne"
+
+
+def device_block(node, room, sw_version):
+    """The `device` block every entity shares, so HA groups them into one device."""
+    return {"identifiers": [f"nocturne_{node}"], "name": f"Nocturne {room}".strip(),
+            "manufacturer": "Nocturne project", "model": "Nocturne depth-camera seizure monitor",
+            "sw_version": sw_version}
+
+
+def discovery_messages(topic_prefix, *, discovery_prefix="homeassistant", room="Bedroom", sw_version="0"):
+    """[(config topic, payload dict)] for every Nocturne entity; publish each retained, QoS 1.
+
+    Availability: `<prefix>/availability` carries `online`, `offline` (the broker's last will) or
+    `stopped` (clean stop). HA only knows two values, so a template maps everything but `online` to
+    `offline`: a monitor that stopped cleanly must not look available.
+    """
+    node = node_id(topic_prefix)
+    state_topic = f"{topic_prefix}/state"
+    common = {
+        "device": device_block(node, room, sw_version),
+        "origin": {"name": "nocturne", "sw_version": sw_version},
+        "availability": [{"topic": f"{topic_prefix}/availability", "value_template": _AVAILABILITY_TEMPLATE,
+                          "payload_available": "online", "payload_not_available": "offline"}],
+        "qos": 1,
+    }
+
+    def entity(component, object_id, name, **options):
+        uid = f"nocturne_{node}_{object_id}"
+        payload = {"name": name, "unique_id": uid, "default_entity_id": f"{component}.{uid}", **common,
+                   **options}
+        return f"{discovery_prefix}/{component}/{node}/{object_id}/config", payload
+
+    attributes = {"json_attributes_topic": state_topic,
+                  "json_attributes_template": "{{ {'kind': value_json.kind, 'seq': value_json.seq, "
+                                              "'since': value_json.since, 'confidence': value_json.confidence}"
+                                              " | tojson }}"}
+    return [
+        entity("binary_sensor", "seizure_alarm", "Seizure alarm", device_class="safety",
+               state_topic=state_topic,
+               value_template="{{ 'ON' if value_json.state == 'ALARM' else 'OFF' }}",
+               payload_on="ON", payload_off="OFF", icon="mdi:alarm-light", **attributes),
+        entity("binary_sensor", "monitoring_problem", "Monitoring problem", device_class="problem",
+               state_topic=state_topic, entity_category="diagnostic",
+               value_template="{{ 'ON' if value_json.state == 'FAULT' or not value_json.health.ok "
+                              "else 'OFF' }}",
+               payload_on="ON", payload_off="OFF",
+               json_attributes_topic=state_topic,
+               json_attributes_template="{{ value_json.health | tojson }}"),
+        entity("sensor", "state", "Monitor state", device_class="enum", options=list(STATES),
+               state_topic=state_topic, value_template="{{ value_json.state }}", icon="mdi:bed",
+               **attributes),
+        entity("event", "alarm_event", "Alarm event", state_topic=f"{topic_prefix}/event",
+               event_types=list(EVENTS),
+               value_template="{{ {'event_type': value_json.event, 'kind': value_json.kind, "
+                              "'seq': value_json.seq, 'state': value_json.state, "
+                              "'confidence': value_json.confidence} | tojson }}",
+               icon="mdi:alert"),
+        entity("button", "acknowledge", "Acknowledge alarm", command_topic=f"{topic_prefix}/cmd/ack",
+               payload_press='{"by":"home-assistant"}', retain=False, icon="mdi:check-circle"),
+        entity("button", "mute", f"Mute {BUTTON_MUTE_S // 60} min", command_topic=f"{topic_prefix}/cmd/mute",
+               payload_press=f'{{"duration_s":{BUTTON_MUTE_S},"by":"home-assistant"}}', retain=False,
+               icon="mdi:volume-off"),
+        entity("button", "test_alarm", "Test alarm path", command_topic=f"{topic_prefix}/cmd/test",
+               payload_press='{"by":"home-assistant"}', retain=False, entity_category="diagnostic",
+               icon="mdi:bell-check"),
+    ]

@@ -1,0 +1,488 @@
+"""MQTT alarm output on paho-mqtt 2.x: durable QoS 1 events, retained state and availability, HA discovery, commands.
+
+Topics under `<prefix>` (`mqtt.topic_prefix`):
+  availability  retained  `online`; `offline` is the broker's last will; `stopped` after a clean stop
+  state         retained  JSON: state, kind, confidence, since, seq, event, t, wall, health {ok, detail}
+  event         QoS 1     JSON: the alarm-bus event dict (event, kind, seq, t, wall, state, confidence, ...)
+  heartbeat     QoS 0     JSON: wall, seq, state, pending, uptime_s (every `mqtt.heartbeat_s`)
+  cmd/ack, cmd/mute, cmd/unmute, cmd/test   commands in (see `parse_command`)
+  cmd_result    QoS 1     JSON: the verdict on each command message (`command_rejected` / `command_accepted`)
+
+Delivery: `publish()` writes the event and the resulting state to the on-disk outbox (fsync) before it
+returns, so an accepted event survives SIGKILL and power cuts. One delivery thread sends the outbox in
+order, at most `WINDOW` unacknowledged at a time, and deletes an entry only when its PUBACK arrives. On every
+(re)connect the client's own retransmission queue is dropped and the whole outbox is re-sent from the
+oldest entry: the thread owns ordering, paho only carries packets. Delivery is at-least-once; a message
+whose PUBACK was lost in a broker crash can arrive twice and consumers de-duplicate by `seq`.
+
+Commands are accepted only from clients the broker lets publish on `<prefix>/cmd/#`: MQTT carries no
+sender identity, so "from the configured credentials" means the broker's ACL (docs/home-assistant.md shows
+one). Each payload is then validated here: size, encoding, keys, value ranges, no retained commands.
+"""
+
+import collections
+import hashlib
+import json
+import logging
+import math
+import re
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import paho.mqtt.client as mqtt
+
+from ..errors import OutputError
+from .base import Output, OutputHealth, wall_clock_iso
+from .discovery import discovery_messages
+from .outbox import Outbox
+
+logger = logging.getLogger(__name__)
+
+MAX_COMMAND_BYTES = 512
+COMMANDS = ("ack", "mute", "unmute", "test")
+MUTE_MAX_S = 86400.0          # hard ceiling; the pipeline clamps further to alarm.mute_max_s
+WINDOW = 32                   # unacknowledged messages on the wire at once
+ACK_STALL_S = 10.0            # connected but no PUBACK this long: the broker is not taking our messages
+_ID_RE = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
+_BY_RE = re.compile(r"^[\w .@:-]{1,64}$")
+_SEEN_IDS = 1024
+
+
+class CommandRejected(ValueError):
+    """A command message that is not applied; the message says why."""
+
+
+def parse_command(name, payload, retained=False):
+    """Validate one command message; return the command dict for `on_command` or raise `CommandRejected`.
+
+    name: last topic level (`ack`, `mute`, `unmute`, `test`). payload: bytes, at most MAX_COMMAND_BYTES:
+    empty, `PRESS` (HA's default button payload), a bare number (mute: seconds), or a JSON object with only
+    `id` (str, [A-Za-z0-9._:-]{1,64}: de-duplication key), `by` (who, shown in logs) and, for mute,
+    `duration_s` (number, 0 < d <= 86400, required).
+    """
+    if name not in COMMANDS:
+        raise CommandRejected(f"unknown command '{name[:32]}'; known: {', '.join(COMMANDS)}")
+    if retained:
+        # A retained command would be replayed on every reconnect: an old "mute" must never come back.
+        raise CommandRejected("retained command refused (publish commands without the retain flag)")
+    if len(payload) > MAX_COMMAND_BYTES:
+        raise CommandRejected(f"payload is {len(payload)} bytes; at most {MAX_COMMAND_BYTES} allowed")
+    try:
+        text = payload.decode("utf-8").strip()
+    except UnicodeDecodeError as exc:
+        raise CommandRejected(f"payload is not UTF-8 (byte {exc.start})") from None
+    body = {}
+    if text and text != "PRESS":
+        try:
+            body = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise CommandRejected(f"payload is not JSON: {exc.msg} at char {exc.pos}") from None
+        if isinstance(body, (int, float)) and not isinstance(body, bool) and name == "mute":
+            body = {"duration_s": body}
+        if not isinstance(body, dict):
+            raise CommandRejected(f"payload must be a JSON object, got {type(body).__name__}")
+    allowed = {"id", "by"} | ({"duration_s"} if name == "mute" else set())
+    unknown = sorted(set(body) - allowed)
+    if unknown:
+        raise CommandRejected(f"unknown key(s) {', '.join(k[:32] for k in unknown)}; "
+                              f"allowed for {name}: {', '.join(sorted(allowed))}")
+    cmd = {"cmd": name, "source": "mqtt"}
+    if "id" in body:
+        if not isinstance(body["id"], str) or not _ID_RE.match(body["id"]):
+            raise CommandRejected("`id` must be 1-64 characters of A-Z a-z 0-9 . _ : -")
+        cmd["id"] = body["id"]
+    if "by" in body:
+        if not isinstance(body["by"], str) or not _BY_RE.match(body["by"]):
+            raise CommandRejected("`by` must be 1-64 letters, digits, spaces or . @ : - _")
+        cmd["by"] = body["by"]
+    if name == "mute":
+        d = body.get("duration_s")
+        if d is None:
+            raise CommandRejected("mute needs `duration_s` (seconds)")
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) \
+                or not 0 < d <= MUTE_MAX_S:
+            raise CommandRejected(f"`duration_s` must be a number > 0 and <= {MUTE_MAX_S:g}, got {d!r}")
+        cmd["duration_s"] = float(d)
+    return cmd
+
+
+def _json(obj):
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=str)
+
+
+def _finite(obj):
+    """NaN/inf are not JSON: replace them by null so one odd feature value cannot block an alarm."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {str(k): _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def _read_secret(path, key):
+    try:
+        return Path(path).read_text(encoding="utf-8").strip("\r\n")
+    except OSError as exc:
+        raise OutputError(f"{key}: cannot read {path}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise OutputError(f"{key}: {path} is not UTF-8 text") from None
+
+
+class MqttOutput(Output):
+    """The MQTT output. `settings` is `MqttSettings`; the outbox lives in `mqtt.outbox_dir` or
+    `<state_dir>/mqtt-outbox`."""
+
+    name = "mqtt"
+
+    def __init__(self, settings, on_command=None, state_dir=None, *, room="Bedroom", sw_version=None,
+                 outbox_dir=None, fsync=True):
+        super().__init__(on_command)
+        self.settings = settings
+        prefix = settings.topic_prefix.strip("/")
+        if not prefix or any(c in prefix for c in "+#\0"):
+            raise OutputError(f"mqtt.topic_prefix: {settings.topic_prefix!r} is not allowed; a topic path "
+                              "without the wildcards + and #")
+        self.prefix = prefix
+        self.topics = {k: f"{prefix}/{k}" for k in ("availability", "state", "event", "heartbeat",
+                                                     "cmd_result")}
+        directory = outbox_dir or settings.outbox_dir or (Path(state_dir) / "mqtt-outbox" if state_dir else None)
+        if not directory:
+            raise OutputError("mqtt.outbox_dir: not set and no state directory given; the outbox must be "
+                              "on disk")
+        self.room = room
+        if sw_version is None:
+            from .. import __version__ as sw_version  # only for the device block
+        self.sw_version = str(sw_version)
+        self.outbox = Outbox(directory, fsync=fsync)
+        self.client_id = settings.client_id or \
+            f"nocturne-{socket.gethostname()}-{hashlib.sha1(prefix.encode()).hexdigest()[:6]}"
+
+        self._plock = threading.Lock()   # connected/gen/inflight and every client.publish from our thread
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._acks = collections.deque()  # (connection generation, mid) from on_publish
+        self._inflight = {}               # (gen, mid) -> outbox entry n
+        self._sent_at = {}                # n -> monotonic time it went on the wire
+        self._gen = 0
+        self._connected = False
+        self._stopping = False
+        self._detail = f"connecting to {settings.host}:{settings.port}"
+        self._accepted_at = {}            # n -> monotonic time publish() accepted it
+        self._seen_ids = collections.OrderedDict()
+        self._last_state = None
+        self._client = None
+        self._thread = None
+        self._started = time.monotonic()
+        self.latencies = collections.deque(maxlen=100000)   # accepted -> PUBACK, seconds (bench/health)
+        self.delivered = 0
+        self.commands_accepted = 0
+        self.commands_rejected = 0
+        self.last_delivery_wall = ""
+        self._restore_last_state()
+
+    # ----------------------------------------------------------------- set-up
+    def _restore_last_state(self):
+        for entry in reversed(self.outbox.entries()):
+            if entry.key == "state":
+                try:
+                    self._last_state = json.loads(entry.payload)
+                except ValueError:
+                    pass
+                return
+
+    def _make_client(self):
+        s = self.settings
+        client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=self.client_id,
+                             protocol=mqtt.MQTTv311, clean_session=True)
+        if s.username:
+            password = _read_secret(s.password_file, "mqtt.password_file") if s.password_file else None
+            client.username_pw_set(s.username, password)
+        elif s.password_file:
+            raise OutputError("mqtt.password_file: set but mqtt.username is empty; set both or neither")
+        if s.tls_ca_file or s.tls_cert_file:
+            for key in ("tls_ca_file", "tls_cert_file", "tls_key_file"):
+                path = getattr(s, key)
+                if path and not Path(path).is_file():
+                    raise OutputError(f"mqtt.{key}: {path} does not exist or is not a file")
+            try:
+                client.tls_set(ca_certs=s.tls_ca_file or None, certfile=s.tls_cert_file or None,
+                               keyfile=s.tls_key_file or None)
+            except (OSError, ValueError) as exc:
+                raise OutputError(f"mqtt.tls_ca_file/tls_cert_file/tls_key_file: cannot load: {exc}") from None
+        client.will_set(self.topics["availability"], "offline", qos=1, retain=True)
+        client.reconnect_delay_set(min_delay=s.reconnect_min_s, max_delay=max(s.reconnect_max_s,
+                                                                               s.reconnect_min_s))
+        client.max_inflight_messages_set(0)   # our WINDOW governs; paho must never queue behind our back
+        client.max_queued_messages_set(0)
+        client.connect_timeout = 5.0
+        client.on_connect = self._on_connect
+        client.on_connect_fail = self._on_connect_fail
+        client.on_disconnect = self._on_disconnect
+        client.on_publish = self._on_publish
+        client.on_message = self._on_message
+        return client
+
+    def start(self):
+        """Connect in the background and start the delivery thread (returns at once)."""
+        if self._thread is not None:
+            return
+        self._client = self._make_client()
+        self._client.connect_async(self.settings.host, self.settings.port, keepalive=self.settings.keepalive_s)
+        self._client.loop_start()
+        self._thread = threading.Thread(target=self._run, name="mqtt-delivery", daemon=True)
+        self._thread.start()
+
+    # ----------------------------------------------------------------- API
+    def publish(self, event):
+        """Accept one alarm-bus event: durable in the outbox when this returns; delivered in order."""
+        if not isinstance(event, dict) or not isinstance(event.get("seq"), int) \
+                or not isinstance(event.get("event"), str):
+            raise OutputError(f"mqtt: an event needs an int 'seq' and a str 'event', got {event!r:.200}")
+        ev = _finite(dict(event))
+        ev.setdefault("wall", wall_clock_iso())
+        ev.setdefault("kind", "")
+        ev.setdefault("t", None)
+        state = self._state_payload(ev)
+        now = time.monotonic()
+        e1 = self.outbox.append(self.topics["event"], _json(ev), qos=1, retain=False)
+        e2 = self.outbox.append(self.topics["state"], _json(state), qos=1, retain=True, key="state")
+        self._accepted_at[e1.n] = now
+        self._accepted_at[e2.n] = now
+        self._wake.set()
+
+    def _state_payload(self, ev):
+        prev = self._last_state
+        state = ev.get("state") or (prev or {}).get("state") or "OK"
+        since = ev["wall"] if prev is None or prev.get("state") != state else prev.get("since", ev["wall"])
+        health = ev.get("health")
+        if not isinstance(health, dict):
+            health = {"ok": state != "FAULT", "detail": ev.get("kind", "") if state == "FAULT" else ""}
+        payload = {"state": state, "kind": ev.get("kind", ""), "confidence": ev.get("confidence"),
+                   "since": since, "seq": ev["seq"], "event": ev["event"], "t": ev.get("t"),
+                   "wall": ev["wall"], "health": health}
+        self._last_state = payload
+        return payload
+
+    def health(self):
+        pending = len(self.outbox)
+        with self._plock:
+            connected = self._connected
+            oldest = min(self._sent_at.values(), default=None)
+        ok, detail = connected, self._detail
+        if connected and oldest is not None and time.monotonic() - oldest > ACK_STALL_S:
+            ok, detail = False, f"broker unreachable: no PUBACK for {ACK_STALL_S:g} s"
+        if self.outbox.error:
+            ok, detail = False, self.outbox.error
+        return OutputHealth(self.name, ok, detail, pending, self.last_delivery_wall)
+
+    def stop(self, timeout=5.0):
+        """Deliver what can be delivered within `timeout`, publish `stopped`, disconnect. Undelivered
+        messages stay in the outbox for the next start."""
+        if self._thread is None:
+            return
+        deadline = time.monotonic() + timeout
+        while len(self.outbox) and self._connected and time.monotonic() < deadline - 0.5:
+            self._wake.set()
+            time.sleep(0.02)
+        self._stopping = True
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=max(0.1, deadline - time.monotonic()))
+        with self._plock:
+            connected = self._connected
+            info = self._client.publish(self.topics["availability"], "stopped", qos=1, retain=True) \
+                if connected else None
+        if info is not None:
+            try:
+                info.wait_for_publish(timeout=max(0.1, min(2.0, deadline - time.monotonic())))
+            except (RuntimeError, ValueError):
+                pass
+        self._client.disconnect()
+        self._client.loop_stop()
+        self._thread = None
+
+    # ----------------------------------------------------------------- delivery thread
+    def _run(self):
+        next_heartbeat = time.monotonic()
+        while not self._stop.is_set():
+            self._wake.wait(timeout=0.25)
+            self._wake.clear()
+            try:
+                self._process_acks()
+                self._send_pending()
+                if time.monotonic() >= next_heartbeat:
+                    next_heartbeat = time.monotonic() + self.settings.heartbeat_s
+                    self._heartbeat()
+            except Exception:  # the delivery thread must outlive any one bad message
+                logger.exception("mqtt delivery loop error; continuing")
+                time.sleep(0.2)
+        self._process_acks()
+
+    def _process_acks(self):
+        done = []
+        while self._acks:
+            key = self._acks.popleft()
+            with self._plock:
+                n = self._inflight.pop(key, None)
+                if n is not None:
+                    self._sent_at.pop(n, None)
+            if n is not None:
+                done.append(n)
+        if not done:
+            return
+        now = time.monotonic()
+        for n in done:
+            self.outbox.remove(n, sync=False)
+            t0 = self._accepted_at.pop(n, None)
+            if t0 is not None:
+                self.latencies.append(now - t0)
+        self.outbox.sync()
+        self.delivered += len(done)
+        self.last_delivery_wall = wall_clock_iso()
+
+    def _send_pending(self):
+        entries = self.outbox.entries()
+        if not entries:
+            return
+        with self._plock:
+            if not self._connected:
+                return
+            busy = set(self._inflight.values())
+        # Only the newest retained state matters: drop older state messages not yet on the wire.
+        newest = {}
+        for e in entries:
+            if e.key:
+                newest[e.key] = e.n
+        keep = []
+        for e in entries:
+            if e.key and newest[e.key] != e.n and e.n not in busy:
+                self.outbox.remove(e.n, sync=False)
+                self._accepted_at.pop(e.n, None)
+            else:
+                keep.append(e)
+        with self._plock:
+            if not self._connected:
+                return
+            now = time.monotonic()
+            for e in keep:
+                if len(self._inflight) >= WINDOW:
+                    break
+                if e.n in busy:
+                    continue
+                info = self._client.publish(e.topic, e.payload, qos=e.qos, retain=e.retain)
+                if info.rc != mqtt.MQTT_ERR_SUCCESS:
+                    break   # not connected after all; on_connect drops paho's copy and we resend
+                self._inflight[(self._gen, info.mid)] = e.n
+                self._sent_at[e.n] = now
+
+    def _heartbeat(self):
+        last = self._last_state or {}
+        body = {"wall": wall_clock_iso(), "seq": last.get("seq"), "state": last.get("state"),
+                "pending": len(self.outbox), "uptime_s": round(time.monotonic() - self._started, 1)}
+        with self._plock:
+            if self._connected:
+                self._client.publish(self.topics["heartbeat"], _json(body), qos=0, retain=False)
+
+    # ----------------------------------------------------------------- paho callbacks (network thread)
+    def _on_connect(self, client, userdata, flags, reason_code, properties):
+        if reason_code.is_failure:
+            name = str(reason_code)
+            if reason_code.value in (4, 5, 134, 135, 138):
+                self._detail = f"not authorised: broker {self.settings.host}:{self.settings.port} said '{name}'"
+            else:
+                self._detail = f"broker unreachable: connection refused ('{name}')"
+            logger.error("mqtt: %s", self._detail)
+            return
+        with self._plock:
+            # Drop paho's own copies before its CONNACK handler re-sends them: we re-send from the outbox,
+            # in order, and a second copy from paho could overtake or duplicate ours.
+            drop = getattr(client, "drop_out_messages", None)
+            if drop is not None:
+                dropped = drop()
+            else:   # paho < 2.2 has no public call for it
+                with client._out_message_mutex:
+                    dropped = list(client._out_messages.values())
+                    client._out_messages.clear()
+            self._gen += 1
+            self._inflight.clear()
+            self._sent_at.clear()
+            self._connected = True
+            client.publish(self.topics["availability"], "online", qos=1, retain=True)
+            client.subscribe([(f"{self.prefix}/cmd/+", 1), (f"{self.settings.discovery_prefix}/status", 1)])
+            if self.settings.discovery:
+                self._publish_discovery(client)
+        self._detail = f"connected to {self.settings.host}:{self.settings.port}"
+        logger.info("mqtt: %s (%d unacknowledged message(s) will be re-sent, %d queued)", self._detail,
+                    len(dropped), len(self.outbox))
+        self._wake.set()
+
+    def _publish_discovery(self, client):
+        for topic, payload in discovery_messages(self.prefix, discovery_prefix=self.settings.discovery_prefix,
+                                                 room=self.room, sw_version=self.sw_version):
+            client.publish(topic, _json(payload), qos=1, retain=True)
+
+    def _on_connect_fail(self, client, userdata):
+        exc = sys.exc_info()[1]   # paho calls us from inside its `except OSError`
+        why = f"{type(exc).__name__}: {exc}" if exc else "connection failed"
+        self._detail = f"broker unreachable: {self.settings.host}:{self.settings.port}: {why}"
+        logger.warning("mqtt: %s", self._detail)
+
+    def _on_disconnect(self, client, userdata, flags, reason_code, properties):
+        with self._plock:
+            self._connected = False
+        if not self._stopping:
+            self._detail = f"broker unreachable: connection lost ({reason_code})"
+            logger.warning("mqtt: %s", self._detail)
+
+    def _on_publish(self, client, userdata, mid, reason_code, properties):
+        # Called with paho's message lock held: never take self._plock here (publish() holds it while it
+        # waits for paho's lock). The generation is only changed in on_connect, on this same thread.
+        self._acks.append((self._gen, mid))
+        self._wake.set()
+
+    def _on_message(self, client, userdata, msg):
+        try:
+            if msg.topic == f"{self.settings.discovery_prefix}/status":
+                if msg.payload.strip() == b"online" and self.settings.discovery:
+                    with self._plock:
+                        self._publish_discovery(client)
+                return
+            self._handle_command(client, msg)
+        except Exception:  # a command must never take the network thread down
+            logger.exception("mqtt: error handling a message on %s", msg.topic)
+
+    def _handle_command(self, client, msg):
+        name = msg.topic[len(self.prefix) + len("/cmd/"):]
+        try:
+            cmd = parse_command(name, msg.payload, bool(msg.retain))
+        except CommandRejected as exc:
+            self.commands_rejected += 1
+            logger.warning("mqtt: command on %s rejected: %s", msg.topic, exc)
+            client.publish(self.topics["cmd_result"], _json({
+                "event": "command_rejected", "topic": msg.topic[:200], "error": str(exc),
+                "wall": wall_clock_iso()}), qos=1)
+            return
+        cid = cmd.get("id")
+        if cid is not None:
+            if cid in self._seen_ids:
+                logger.info("mqtt: duplicate command id %s ignored", cid)
+                return
+            self._seen_ids[cid] = True
+            while len(self._seen_ids) > _SEEN_IDS:
+                self._seen_ids.popitem(last=False)
+        try:
+            self.on_command(cmd)
+        except Exception as exc:  # report to the sender, keep running
+            logger.exception("mqtt: on_command failed for %s", cmd)
+            client.publish(self.topics["cmd_result"], _json({
+                "event": "command_rejected", "topic": msg.topic, "error": f"not applied: {exc}",
+                "wall": wall_clock_iso()}), qos=1)
+            return
+        self.commands_accepted += 1
+        client.publish(self.topics["cmd_result"], _json({
+            "event": "command_accepted", "cmd": cmd["cmd"], "id": cid, "wall": wall_clock_iso()}), qos=1)
