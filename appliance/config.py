@@ -102,6 +102,11 @@ class MqttSettings:
     discovery: bool = opt(True, doc="Publish Home Assistant MQTT discovery configs.")
     discovery_prefix: str = opt("homeassistant", doc="Home Assistant discovery prefix.")
     outbox_dir: str = opt("", doc="Persistent outbox directory (empty: <state_dir>/mqtt-outbox).")
+    reconnect_min_s: float = opt(0.5, unit="s", gt=0.0, le=60.0,
+                                 doc="First reconnect delay; doubles per failure.")
+    reconnect_max_s: float = opt(5.0, unit="s", gt=0.0, le=300.0,
+                                 doc="Longest reconnect delay: bounds how late a queued alarm can be after "
+                                     "the broker comes back.")
 
 
 @dataclass(frozen=True)
