@@ -1,0 +1,310 @@
+"""Workstation only: Depth-Anything-V2 (transformers checkpoint, official .pth, or random weights) -> ONNX + manifest.
+
+torch and transformers are imported inside the functions: the appliance never installs them (the `export`
+extra does). Nothing here touches the network: HF_HUB_OFFLINE is forced and models are built from config
+objects or read from local files only.
+"""
+
+import logging
+import os
+import tempfile
+
+from ..errors import ModelError, UsageError
+from . import manifest as manifest_mod
+
+logger = logging.getLogger(__name__)
+
+OPSET = 18
+
+# The DAV2 encoders. `out_indices` are the 1-based transformer blocks the DPT neck taps (DAV2 takes them spread
+# through the depth; DAV1 took the last four). "tiny" exists for unit tests only: same graph, minimal widths.
+ARCHITECTURES = {
+    "small": dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, intermediate_size=1536,
+                  out_indices=[3, 6, 9, 12], neck_hidden_sizes=[48, 96, 192, 384], fusion_hidden_size=64,
+                  head_hidden_size=32),
+    "base": dict(hidden_size=768, num_hidden_layers=12, num_attention_heads=12, intermediate_size=3072,
+                 out_indices=[3, 6, 9, 12], neck_hidden_sizes=[96, 192, 384, 768], fusion_hidden_size=128,
+                 head_hidden_size=32),
+    "large": dict(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, intermediate_size=4096,
+                  out_indices=[5, 12, 18, 24], neck_hidden_sizes=[256, 512, 1024, 1024], fusion_hidden_size=256,
+                  head_hidden_size=32),
+    "tiny": dict(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, intermediate_size=64,
+                 out_indices=[1, 2, 3, 4], neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16,
+                 head_hidden_size=8),
+}
+RANDOM_CONFIGS = ("small", "tiny")
+DEFAULT_METRIC_MAX_DEPTH = 20.0  # metres: DAV2 metric-indoor (Hypersim) head; outdoor (VKITTI) uses 80
+
+
+def _torch():
+    os.environ["HF_HUB_OFFLINE"] = "1"
+    os.environ["TRANSFORMERS_OFFLINE"] = "1"
+    try:
+        import torch
+        import transformers
+    except ImportError as exc:
+        raise ModelError(f"model export needs the workstation extra: pip install 'nocturne[export]' ({exc})") from None
+    return torch, transformers
+
+
+def make_config(arch, kind="relative", max_depth=DEFAULT_METRIC_MAX_DEPTH):
+    """DepthAnythingConfig for `arch` (small|base|large|tiny), built from objects only (never from the hub)."""
+    _, tf = _torch()
+    if arch not in ARCHITECTURES:
+        raise UsageError(f"unknown architecture {arch!r}; allowed: {', '.join(ARCHITECTURES)}")
+    if kind not in manifest_mod.KINDS:
+        raise UsageError(f"unknown model kind {kind!r}; allowed: relative, metric")
+    a = ARCHITECTURES[arch]
+    backbone = tf.Dinov2Config(
+        hidden_size=a["hidden_size"], num_hidden_layers=a["num_hidden_layers"],
+        num_attention_heads=a["num_attention_heads"], intermediate_size=a["intermediate_size"],
+        image_size=518, patch_size=14, out_indices=a["out_indices"], apply_layernorm=True,
+        reshape_hidden_states=False)
+    # depth_estimation_type is set explicitly: the transformers default ("relative", max_depth=1) would
+    # silently give a metric checkpoint a ReLU head.
+    return tf.DepthAnythingConfig(
+        backbone_config=backbone, patch_size=14, reassemble_hidden_size=a["hidden_size"],
+        neck_hidden_sizes=a["neck_hidden_sizes"], fusion_hidden_size=a["fusion_hidden_size"],
+        head_hidden_size=a["head_hidden_size"], depth_estimation_type=kind,
+        # transformers 5 types max_depth as int (strict config); 20 and 80 are whole numbers anyway.
+        max_depth=_whole(max_depth) if kind == "metric" else 1)
+
+
+def _whole(x):
+    return int(x) if float(x).is_integer() else float(x)
+
+
+def build_random_model(arch="small", kind="relative", seed=0, max_depth=DEFAULT_METRIC_MAX_DEPTH):
+    """DAV2 of the exact architecture with random weights, for tests and speed figures (depth quality: none)."""
+    torch, tf = _torch()
+    if arch not in RANDOM_CONFIGS:
+        raise UsageError(f"--random-weights builds {' or '.join(RANDOM_CONFIGS)}, not {arch!r}")
+    torch.manual_seed(seed)
+    model = tf.DepthAnythingForDepthEstimation(make_config(arch, kind, max_depth)).eval()
+    if kind == "relative":
+        # A random relative head ends in ReLU around 0, i.e. an all-zero "disparity" that no calibration can
+        # scale. A positive final bias gives a positive map; speed and graph are unchanged.
+        with torch.no_grad():
+            model.head.conv3.bias.fill_(1.0)
+    return model
+
+
+# ------------------------------------------------------------------------------------- official .pth files
+
+
+def _official_key_map(arch_cfg):
+    """(official name, transformers name) pairs for the DAV2 repository's state dict (qkv handled apart)."""
+    pairs = [("pretrained.cls_token", "backbone.embeddings.cls_token"),
+             ("pretrained.mask_token", "backbone.embeddings.mask_token"),
+             ("pretrained.pos_embed", "backbone.embeddings.position_embeddings"),
+             ("pretrained.norm.weight", "backbone.layernorm.weight"),
+             ("pretrained.norm.bias", "backbone.layernorm.bias")]
+    for p in ("weight", "bias"):
+        pairs.append((f"pretrained.patch_embed.proj.{p}", f"backbone.embeddings.patch_embeddings.projection.{p}"))
+    for i in range(arch_cfg["num_hidden_layers"]):
+        src, dst = f"pretrained.blocks.{i}", f"backbone.encoder.layer.{i}"
+        pairs += [(f"{src}.ls1.gamma", f"{dst}.layer_scale1.lambda1"), (f"{src}.ls2.gamma", f"{dst}.layer_scale2.lambda1")]
+        for p in ("weight", "bias"):
+            pairs += [(f"{src}.norm1.{p}", f"{dst}.norm1.{p}"), (f"{src}.norm2.{p}", f"{dst}.norm2.{p}"),
+                      (f"{src}.mlp.fc1.{p}", f"{dst}.mlp.fc1.{p}"), (f"{src}.mlp.fc2.{p}", f"{dst}.mlp.fc2.{p}"),
+                      (f"{src}.attn.proj.{p}", f"{dst}.attention.output.dense.{p}")]
+    for i in range(4):
+        for p in ("weight", "bias"):
+            pairs.append((f"depth_head.projects.{i}.{p}", f"neck.reassemble_stage.layers.{i}.projection.{p}"))
+            if i != 2:  # the third reassemble stage keeps the patch resolution: no resize layer
+                pairs.append((f"depth_head.resize_layers.{i}.{p}", f"neck.reassemble_stage.layers.{i}.resize.{p}"))
+        pairs.append((f"depth_head.scratch.layer{i + 1}_rn.weight", f"neck.convs.{i}.weight"))
+    # The official refinenet4 is the first fusion layer (coarsest features), refinenet1 the last.
+    for i in range(1, 5):
+        src, dst = f"depth_head.scratch.refinenet{i}", f"neck.fusion_stage.layers.{4 - i}"
+        for p in ("weight", "bias"):
+            pairs.append((f"{src}.out_conv.{p}", f"{dst}.projection.{p}"))
+            for unit in (1, 2):
+                for conv in (1, 2):
+                    pairs.append((f"{src}.resConfUnit{unit}.conv{conv}.{p}",
+                                  f"{dst}.residual_layer{unit}.convolution{conv}.{p}"))
+    for p in ("weight", "bias"):
+        pairs += [(f"depth_head.scratch.output_conv1.{p}", f"head.conv1.{p}"),
+                  (f"depth_head.scratch.output_conv2.0.{p}", f"head.conv2.{p}"),
+                  (f"depth_head.scratch.output_conv2.2.{p}", f"head.conv3.{p}")]
+    return pairs
+
+
+def official_to_transformers(state_dict, arch):
+    """Rename an official DAV2 state dict to transformers names; the fused qkv projection is split in three."""
+    a = ARCHITECTURES[arch]
+    sd = dict(state_dict)
+    out = {}
+    for src, dst in _official_key_map(a):
+        if src in sd:
+            out[dst] = sd.pop(src)
+    c = a["hidden_size"]
+    for i in range(a["num_hidden_layers"]):
+        for p in ("weight", "bias"):
+            qkv = sd.pop(f"pretrained.blocks.{i}.attn.qkv.{p}", None)
+            if qkv is None:
+                continue
+            for j, name in enumerate(("query", "key", "value")):
+                out[f"backbone.encoder.layer.{i}.attention.attention.{name}.{p}"] = qkv[j * c:(j + 1) * c]
+    return out, sorted(sd)
+
+
+def transformers_to_official(state_dict, arch):
+    """Inverse of official_to_transformers (used by the tests to prove the mapping is one-to-one)."""
+    import torch
+
+    a = ARCHITECTURES[arch]
+    back = {dst: src for src, dst in _official_key_map(a)}
+    out = {}
+    for k, v in state_dict.items():
+        if k in back:
+            out[back[k]] = v
+    for i in range(a["num_hidden_layers"]):
+        for p in ("weight", "bias"):
+            parts = [state_dict[f"backbone.encoder.layer.{i}.attention.attention.{n}.{p}"]
+                     for n in ("query", "key", "value")]
+            out[f"pretrained.blocks.{i}.attn.qkv.{p}"] = torch.cat(parts, 0)
+    return out
+
+
+def _arch_of_state_dict(sd, path):
+    pos = sd.get("pretrained.pos_embed")
+    if pos is None:
+        raise ModelError(f"{path}: not a Depth-Anything-V2 checkpoint (no `pretrained.pos_embed`)")
+    hidden = int(pos.shape[-1])
+    layers = len({k.split(".")[2] for k in sd if k.startswith("pretrained.blocks.")})
+    for name, a in ARCHITECTURES.items():
+        if a["hidden_size"] == hidden and a["num_hidden_layers"] == layers:
+            return name
+    raise ModelError(f"{path}: encoder width {hidden} with {layers} blocks matches no DAV2 size "
+                     f"(small 384/12, base 768/12, large 1024/24)")
+
+
+def load_checkpoint(path, kind=None, max_depth=None):
+    """Model from a local transformers directory or an official DAV2 `.pth`; returns (model, kind, max_depth, arch).
+
+    A transformers directory carries its kind in config.json. An official .pth does not say whether it is the
+    relative or a metric model (same tensors, different head activation), so `kind` must be given for it
+    (default "relative"; metric .pth files are named *metric_hypersim* / *metric_vkitti*).
+    """
+    torch, tf = _torch()
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        if not os.path.isfile(os.path.join(path, "config.json")):
+            raise ModelError(f"{path}: no config.json: not a transformers checkpoint directory")
+        try:
+            model = tf.DepthAnythingForDepthEstimation.from_pretrained(path, local_files_only=True).eval()
+        except Exception as exc:
+            raise ModelError(f"{path}: cannot load transformers checkpoint: {exc}") from None
+        cfg = model.config
+        if kind and kind != cfg.depth_estimation_type:
+            raise UsageError(f"{path}: --kind {kind} but the checkpoint's config says {cfg.depth_estimation_type}")
+        hidden = cfg.backbone_config.hidden_size
+        arch = {384: "small", 768: "base", 1024: "large"}.get(hidden, f"hidden{hidden}")
+        return model, cfg.depth_estimation_type, float(cfg.max_depth or 0.0), arch
+    if not os.path.isfile(path):
+        raise ModelError(f"{path}: checkpoint not found")
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ModelError(f"{path}: cannot read as a PyTorch state dict: {exc}") from None
+    if isinstance(sd, dict) and "model" in sd and isinstance(sd["model"], dict):
+        sd = sd["model"]
+    arch = _arch_of_state_dict(sd, path)
+    kind = kind or "relative"
+    if max_depth is None:
+        max_depth = DEFAULT_METRIC_MAX_DEPTH
+    model = tf.DepthAnythingForDepthEstimation(make_config(arch, kind, max_depth)).eval()
+    converted, leftover = official_to_transformers(sd, arch)
+    missing, unexpected = model.load_state_dict(converted, strict=False)
+    if missing or leftover or unexpected:
+        raise ModelError(f"{path}: checkpoint does not fit DAV2-{arch}: missing {missing[:5]}, "
+                         f"unrecognised {leftover[:5] + list(unexpected)[:5]}")
+    return model, kind, float(max_depth if kind == "metric" else 0.0), arch
+
+
+# ------------------------------------------------------------------------------------------------- export
+
+
+def export_onnx(model, out_path, height, width, opset=OPSET):
+    """Trace `model` to a single-file ONNX graph fixed at (1, 3, height, width) -> (1, height, width).
+
+    One fixed size per file: a dynamic-size export of DAV2 comes out fixed anyway (the position-embedding
+    interpolation is traced with constant sizes), and fixed shapes let onnxruntime plan memory once.
+    """
+    torch, _ = _torch()
+    if height % 14 or width % 14:
+        raise UsageError(f"--size {height}x{width}: both sides must be multiples of 14 (ViT patch)")
+
+    class _Wrapper(torch.nn.Module):
+        def __init__(self, m):
+            super().__init__()
+            self.m = m
+
+        def forward(self, pixel_values):
+            return self.m(pixel_values=pixel_values).predicted_depth
+
+    wrapper = _Wrapper(model).eval()
+    x = torch.zeros(1, 3, height, width)
+    with torch.no_grad():
+        torch.onnx.export(wrapper, (x,), os.fspath(out_path), opset_version=opset, dynamo=True,
+                          external_data=False, input_names=["pixel_values"], output_names=["predicted_depth"],
+                          verbose=False)
+
+
+def optimize_offline(in_path, out_path):
+    """onnxruntime offline graph fusion (LayerNorm, GELU, attention, bias fusions) saved to `out_path`.
+
+    Extended level, not "all": the all level bakes in layout transforms for the exporting machine's CPU.
+    """
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
+    so.optimized_model_filepath = os.fspath(out_path)
+    ort.InferenceSession(os.fspath(in_path), sess_options=so, providers=["CPUExecutionProvider"])
+
+
+def export_model(out_path, height, width, *, checkpoint=None, random_arch=None, kind=None, quantize="none",
+                 optimize=False, calibration_frames=8, seed=0, opset=OPSET):
+    """The whole `nocturne model export`: model -> ONNX [-> fused] [-> int8] -> manifest. Returns the Manifest."""
+    from . import quantize as quant
+
+    if (checkpoint is None) == (random_arch is None):
+        raise UsageError("give exactly one of --checkpoint PATH or --random-weights small|tiny")
+    if quantize not in ("none", "dynamic", "static"):
+        raise UsageError(f"--quantize {quantize!r}; allowed: none, dynamic, static")
+    out_path = os.fspath(out_path)
+    if random_arch is not None:
+        kind = kind or "relative"
+        model = build_random_model(random_arch, kind, seed)
+        max_depth = DEFAULT_METRIC_MAX_DEPTH if kind == "metric" else 0.0
+        source = f"random-weights:{random_arch}:seed={seed} (no trained weights: depth quality none)"
+    else:
+        model, kind, max_depth, arch = load_checkpoint(checkpoint, kind)
+        source = f"checkpoint:{os.path.basename(os.path.normpath(checkpoint))} (DAV2-{arch})"
+    out_dir = os.path.dirname(os.path.abspath(out_path))
+    os.makedirs(out_dir, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out_dir, prefix=".export-") as tmp:
+        current = os.path.join(tmp, "fp32.onnx")
+        export_onnx(model, current, height, width, opset)
+        del model
+        if optimize:
+            fused = os.path.join(tmp, "fused.onnx")
+            optimize_offline(current, fused)
+            current = fused
+        precision = "fp32"
+        if quantize == "dynamic":
+            q = os.path.join(tmp, "int8.onnx")
+            quant.quantize_dynamic_model(current, q)
+            current, precision = q, "int8-dynamic"
+        elif quantize == "static":
+            q = os.path.join(tmp, "int8.onnx")
+            frames = quant.calibration_frames(calibration_frames, seed=seed)
+            quant.quantize_static_model(current, q, frames, height, width, tmp)
+            current, precision = q, "int8-static"
+        os.replace(current, out_path)
+    m = manifest_mod.write_manifest(out_path, kind=kind, input_height=height, input_width=width,
+                                    precision=precision, source=source, opset=opset, max_depth_m=max_depth)
+    logger.info("exported %s (%s, %dx%d, %s)", out_path, kind, width, height, precision)
+    return m

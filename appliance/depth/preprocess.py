@@ -1,0 +1,172 @@
+"""Camera frame -> model input: dark-border crop, region of interest, resize to multiples of 14, ImageNet normalisation.
+
+Pure functions (arrays in, arrays out). The intrinsics of the model-resolution depth map follow from the crop
+rectangle and the resize factors; they are computed here so that the depth map and its intrinsics can never
+disagree.
+"""
+
+import dataclasses
+
+import numpy as np
+
+from ..recording import Intrinsics
+
+PATCH = 14
+
+
+@dataclasses.dataclass(frozen=True)
+class Rect:
+    """Axis-aligned rectangle in image pixels; `x1`, `y1` exclusive."""
+
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+
+    @property
+    def width(self):
+        return self.x1 - self.x0
+
+    @property
+    def height(self):
+        return self.y1 - self.y0
+
+    def intersect(self, other):
+        r = Rect(max(self.x0, other.x0), max(self.y0, other.y0), min(self.x1, other.x1), min(self.y1, other.y1))
+        if r.width <= 0 or r.height <= 0:
+            raise ValueError(f"rectangles {self} and {other} do not overlap")
+        return r
+
+
+def snap_to_patch(n, patch=PATCH):
+    """Nearest multiple of `patch` to `n` (at least one patch): the ViT tokenises 14×14 patches."""
+    if n <= 0:
+        raise ValueError(f"`n` must be > 0, got {n}")
+    return max(patch, int(round(n / patch)) * patch)
+
+
+def luminance(frame):
+    """Grey level (H, W) uint8 of an RGB (H, W, 3) or grey (H, W) uint8 frame (Rec. 601 weights)."""
+    frame = np.asarray(frame)
+    if frame.ndim == 2:
+        return frame
+    if frame.ndim != 3 or frame.shape[2] != 3:
+        raise ValueError(f"`frame` must be (H, W) or (H, W, 3), got shape {frame.shape}")
+    import cv2
+
+    return cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
+
+
+def dark_border_bbox(gray, threshold=16, min_fraction=0.02, min_keep=0.25):
+    """Bounding box of the frame without its dark peripheral padding (letterbox / pillarbox bars, vignette).
+
+    A row or column is content when more than `min_fraction` of its pixels are brighter than `threshold`;
+    counting a fraction (not the maximum) keeps a few hot pixels in a black bar from defeating the crop.
+    A scene that is dark as a whole (a bedroom at night on a weak IR lamp) must not be cropped to a sliver:
+    when the content box would keep less than `min_keep` of either side, the whole frame is returned.
+
+    Parameters
+    ----------
+    gray : ndarray (H, W) uint8
+    threshold : int, grey level 0..255
+    min_fraction : float in (0, 1)
+    min_keep : float in (0, 1]
+
+    Returns
+    -------
+    Rect in pixels of `gray`.
+    """
+    gray = np.asarray(gray)
+    if gray.ndim != 2:
+        raise ValueError(f"`gray` must be (H, W), got shape {gray.shape}")
+    h, w = gray.shape
+    full = Rect(0, 0, w, h)
+    bright = gray > threshold
+    rows = np.flatnonzero(bright.mean(axis=1) > min_fraction)
+    cols = np.flatnonzero(bright.mean(axis=0) > min_fraction)
+    if rows.size == 0 or cols.size == 0:
+        return full
+    r = Rect(int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1)
+    if r.width < min_keep * w or r.height < min_keep * h:
+        return full
+    return r
+
+
+def fit_rect_to_aspect(rect, aspect, bounds):
+    """Grow (or, at the image edge, shrink) `rect` about its centre to width/height = `aspect`, inside `bounds`.
+
+    The model has one fixed input size; resizing a crop of another shape would stretch the scene, and a ViT
+    trained on undistorted photographs sees stretched beds and bodies worse. Growing keeps every pixel the
+    caller asked for whenever the image allows it.
+    """
+    if aspect <= 0:
+        raise ValueError(f"`aspect` must be > 0, got {aspect}")
+    w, h = rect.width, rect.height
+    if w / h < aspect:
+        w = h * aspect
+    else:
+        h = w / aspect
+    if w > bounds.width:
+        w, h = bounds.width, bounds.width / aspect
+    if h > bounds.height:
+        h, w = bounds.height, bounds.height * aspect
+    w, h = max(1, int(round(w))), max(1, int(round(h)))
+    cx = (rect.x0 + rect.x1) / 2.0
+    cy = (rect.y0 + rect.y1) / 2.0
+    x0 = int(round(cx - w / 2.0))
+    y0 = int(round(cy - h / 2.0))
+    x0 = min(max(x0, bounds.x0), bounds.x1 - w)
+    y0 = min(max(y0, bounds.y0), bounds.y1 - h)
+    return Rect(x0, y0, x0 + w, y0 + h)
+
+
+def crop_intrinsics(intrinsics, rect, out_height, out_width):
+    """Intrinsics of the (`out_height`, `out_width`) image made by cropping `rect` and resizing it.
+
+    Pixel centres are at integer coordinates (OpenCV convention), so a resize by s maps u to (u + 0.5)·s − 0.5.
+    """
+    sx = out_width / rect.width
+    sy = out_height / rect.height
+    return Intrinsics(fx=intrinsics.fx * sx, fy=intrinsics.fy * sy,
+                      cx=(intrinsics.cx - rect.x0 + 0.5) * sx - 0.5,
+                      cy=(intrinsics.cy - rect.y0 + 0.5) * sy - 0.5,
+                      width=int(out_width), height=int(out_height))
+
+
+def make_input(frame, rect, out_height, out_width, mean, std):
+    """Crop `rect`, resize to (`out_height`, `out_width`), normalise, and lay out as NCHW float32.
+
+    Parameters
+    ----------
+    frame : ndarray (H, W, 3) RGB or (H, W) grey, uint8
+    rect : Rect in pixels of `frame`
+    out_height, out_width : int, multiples of 14 (the model's fixed input)
+    mean, std : 3 floats, per RGB channel, for values scaled to 0..1
+
+    Returns
+    -------
+    ndarray (1, 3, out_height, out_width) float32. A new array: nothing refers to `frame` afterwards.
+    """
+    import cv2
+
+    frame = np.asarray(frame)
+    if frame.dtype != np.uint8:
+        raise ValueError(f"`frame` must be uint8, got {frame.dtype}")
+    if out_height % PATCH or out_width % PATCH:
+        raise ValueError(f"model input {out_height}x{out_width} is not a multiple of {PATCH}")
+    crop = frame[rect.y0:rect.y1, rect.x0:rect.x1]
+    # INTER_AREA averages when shrinking (no aliasing of fine blanket texture); cubic when enlarging, as
+    # the DAV2 reference pre-processing does.
+    shrink = out_width < crop.shape[1] and out_height < crop.shape[0]
+    interp = cv2.INTER_AREA if shrink else cv2.INTER_CUBIC
+    small = cv2.resize(crop, (out_width, out_height), interpolation=interp)
+    if small.ndim == 2:
+        # IR / grey camera: the model expects three channels; replicate grey into R, G and B.
+        small = np.repeat(small[:, :, None], 3, axis=2)
+    # (x/255 - mean)/std folded into one multiply-add per channel; work in HWC then one transpose copy.
+    a = (1.0 / (255.0 * np.asarray(std, dtype=np.float32))).astype(np.float32)
+    b = (-np.asarray(mean, dtype=np.float32) / np.asarray(std, dtype=np.float32)).astype(np.float32)
+    x = small.astype(np.float32)
+    x *= a
+    x += b
+    return np.ascontiguousarray(x.transpose(2, 0, 1)[None])

@@ -1,0 +1,241 @@
+"""The depth stage: verified onnxruntime session + pre-processing + calibrated metric conversion.
+
+The camera image stops here. `DepthStage.process(frame, intrinsics)` returns a `DepthFrame` holding only the
+metric depth map and its intrinsics; neither this class nor the estimator keeps the frame, its crop or the
+normalised input tensor in any attribute (a new input array is made per call and dropped on return; the cost,
+about 1 ms at 266², is far below the model's 300 ms and buys the guarantee that no image outlives the call).
+"""
+
+import dataclasses
+import logging
+import os
+
+import numpy as np
+
+from ..errors import ModelError
+from . import manifest as manifest_mod
+from . import metric, preprocess
+from .preprocess import Rect
+
+logger = logging.getLogger(__name__)
+
+PROVIDERS = {"cpu": "CPUExecutionProvider", "openvino": "OpenVINOExecutionProvider"}
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelOutput:
+    """Raw model output at model resolution: disparity (relative) or metres (metric), with its intrinsics."""
+
+    values: np.ndarray
+    intrinsics: object
+    kind: str
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthFrame:
+    """What leaves the depth stage: z in metres (H, W) float32, 0 = invalid, and the pinhole it belongs to."""
+
+    depth: np.ndarray
+    intrinsics: object
+
+
+def choose_providers(provider, available=None):
+    """onnxruntime provider list for the config value `cpu` | `openvino` | `auto` (CPU always last, as fallback)."""
+    import onnxruntime as ort
+
+    available = list(ort.get_available_providers() if available is None else available)
+    if provider == "cpu":
+        return ["CPUExecutionProvider"]
+    if provider == "openvino":
+        if PROVIDERS["openvino"] not in available:
+            raise ModelError(f"[depth] provider = \"openvino\" but onnxruntime has no OpenVINOExecutionProvider "
+                             f"(available: {', '.join(available)}); install onnxruntime-openvino or use \"cpu\"")
+        return [PROVIDERS["openvino"], "CPUExecutionProvider"]
+    if provider == "auto":
+        # Prefer an accelerator the runtime was built with; the generic Azure provider is not one.
+        preferred = [p for p in ("OpenVINOExecutionProvider", "CoreMLExecutionProvider", "ArmNNExecutionProvider",
+                                 "ACLExecutionProvider", "XnnpackExecutionProvider") if p in available]
+        return preferred[:1] + ["CPUExecutionProvider"]
+    raise ModelError(f"[depth] provider = {provider!r} is invalid; allowed: cpu, openvino, auto")
+
+
+def session_options(threads):
+    """Options shared by the stage and the bench's bare session, so the overhead comparison is fair."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(threads)
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 3
+    return so
+
+
+class DepthEstimator:
+    """A verified model file and its onnxruntime session.
+
+    Start-up checks, each a ModelError naming the file: manifest present and valid; .onnx present, of the
+    manifest's size (truncation) and SHA-256 (corruption, replacement); onnxruntime can load it; its input is
+    (1, 3, H, W) with the manifest's H, W and its output (1, H, W); one inference on a mid-grey frame is finite.
+    """
+
+    def __init__(self, model_path, threads=2, provider="cpu", verify=True):
+        import onnxruntime as ort
+
+        self.path = os.fspath(model_path)
+        self.manifest = manifest_mod.read_manifest(self.path)
+        manifest_mod.verify_model_file(self.path, self.manifest)
+        self.providers = choose_providers(provider)
+        try:
+            self._session = ort.InferenceSession(self.path, sess_options=session_options(threads),
+                                                 providers=self.providers)
+        except Exception as exc:  # onnxruntime raises several unrelated types for a bad graph
+            raise ModelError(f"{self.path}: onnxruntime cannot load the model: {exc}") from None
+        m = self.manifest
+        self.input_hw = (m.input_height, m.input_width)
+        inputs, outputs = self._session.get_inputs(), self._session.get_outputs()
+        want_in = [1, 3, m.input_height, m.input_width]
+        if len(inputs) != 1 or inputs[0].name != m.input_name or list(inputs[0].shape) != want_in:
+            got = [(i.name, i.shape) for i in inputs]
+            raise ModelError(f"{self.path}: model input {got} does not match the manifest "
+                             f"({m.input_name!r}, {want_in})")
+        out_shape = list(outputs[0].shape)
+        if outputs[0].name != m.output_name or out_shape not in ([1, m.input_height, m.input_width],
+                                                                  [1, 1, m.input_height, m.input_width]):
+            raise ModelError(f"{self.path}: model output ({outputs[0].name!r}, {out_shape}) does not match the "
+                             f"manifest ({m.output_name!r}, [1, {m.input_height}, {m.input_width}])")
+        self._input_name, self._output_name = m.input_name, m.output_name
+        if verify:
+            grey = np.full((m.input_height, m.input_width, 3), 128, dtype=np.uint8)
+            self.run_tensor(self._tensor(grey, Rect(0, 0, m.input_width, m.input_height)))
+        logger.info("depth model %s: %s %dx%d %s on %s", self.path, m.kind, m.input_width, m.input_height,
+                    m.precision, self.providers[0])
+
+    @property
+    def kind(self):
+        return self.manifest.kind
+
+    def _tensor(self, frame, rect):
+        m = self.manifest
+        return preprocess.make_input(frame, rect, m.input_height, m.input_width, m.mean, m.std)
+
+    def run_tensor(self, tensor):
+        """Run the model on a prepared (1, 3, H, W) float32 input; (H, W) float32 output, or ModelError if not finite."""
+        try:
+            out = self._session.run([self._output_name], {self._input_name: tensor})[0]
+        except Exception as exc:
+            raise ModelError(f"{self.path}: inference failed: {exc}") from None
+        out = out.reshape(self.input_hw)
+        if not np.isfinite(out).all():
+            bad = int(np.count_nonzero(~np.isfinite(out)))
+            raise ModelError(f"{self.path}: model output has {bad} non-finite (NaN/inf) values of {out.size}")
+        return out
+
+    def input_rect(self, frame_shape, roi=None):
+        """The crop the model will see: `roi` (or the whole frame), grown to the model's aspect ratio."""
+        h, w = frame_shape[:2]
+        bounds = Rect(0, 0, w, h)
+        rect = bounds if roi is None else bounds.intersect(roi)
+        return preprocess.fit_rect_to_aspect(rect, self.input_hw[1] / self.input_hw[0], bounds)
+
+    def infer(self, frame, intrinsics, roi=None):
+        """Model output for one frame, on `roi` (image pixels) or the whole frame.
+
+        Parameters
+        ----------
+        frame : ndarray (H, W, 3) RGB or (H, W) grey, uint8
+        intrinsics : Intrinsics of `frame`
+        roi : Rect or None
+
+        Returns
+        -------
+        ModelOutput with values (h, w) float32 at the model's input size and their intrinsics.
+        """
+        if (intrinsics.height, intrinsics.width) != tuple(np.shape(frame)[:2]):
+            raise ValueError(f"intrinsics are for {intrinsics.width}x{intrinsics.height}, frame is "
+                             f"{np.shape(frame)[1]}x{np.shape(frame)[0]}")
+        rect = self.input_rect(np.shape(frame), roi)
+        values = self.run_tensor(self._tensor(frame, rect))
+        return ModelOutput(values, preprocess.crop_intrinsics(intrinsics, rect, *self.input_hw), self.kind)
+
+
+class DepthStage:
+    """Camera frame -> DepthFrame (metres). Owns the crop policy and the calibrated scale; keeps no image.
+
+    The dark-border crop is found on the first frame and then held fixed, so that the output intrinsics do
+    not jitter from frame to frame (the core compares frames pixel by pixel). Once calibrated, `set_roi`
+    narrows inference to the bed (fewer tokens, more pixels on the bed per model pixel).
+    """
+
+    def __init__(self, estimator, scale=None, border_threshold=16):
+        self.estimator = estimator
+        self.scale = scale
+        self.border_threshold = int(border_threshold)
+        self._border = None
+        self._roi = None
+
+    @classmethod
+    def from_settings(cls, depth_settings):
+        """Open the model named by a DepthSettings ([depth] table)."""
+        if not depth_settings.model:
+            raise ModelError("[depth] model is empty: no depth model configured")
+        return cls(DepthEstimator(depth_settings.model, depth_settings.threads, depth_settings.provider))
+
+    @property
+    def ready(self):
+        """True when process() can produce metres (metric model, or relative model with a scale)."""
+        return self.estimator.kind == "metric" or self.scale is not None
+
+    def set_roi(self, roi):
+        """Run the model on `roi` (Rect in camera pixels, e.g. the calibrated bed plus a margin); None: whole frame."""
+        self._roi = roi
+
+    def reset_border(self):
+        self._border = None
+
+    def _crop(self, frame):
+        if self._border is None:
+            self._border = preprocess.dark_border_bbox(preprocess.luminance(frame), self.border_threshold)
+        return self._border if self._roi is None else self._border.intersect(self._roi)
+
+    def calibrate(self, frame, intrinsics, distance_m, bed_mask=None, camera_height_m=None, pixel=None):
+        """Find and keep the disparity scale of a relative model from the technician's distance(s).
+
+        Parameters
+        ----------
+        frame, intrinsics : one camera frame of the empty or occupied bed
+        distance_m : float > 0, camera-to-mattress distance along the optical axis (z at the principal point)
+        bed_mask : ndarray (h, w) bool at model output resolution, or None (robust fit over the whole crop)
+        camera_height_m : optional perpendicular camera height above the mattress; fixes the shift too
+        pixel : (u, v) in the model-resolution map where `distance_m` was measured (default principal point)
+
+        Returns
+        -------
+        (DisparityScale | FailedFit, ModelOutput). For a metric model a DisparityScale with source "metric".
+        """
+        out = self.estimator.infer(frame, intrinsics, self._crop(frame))
+        if self.estimator.kind == "metric":
+            return metric.DisparityScale(1.0, 0.0, "metric"), out
+        plane = metric.fit_disparity_plane(out.values, out.intrinsics, bed_mask)
+        if not plane:
+            return plane, out
+        if camera_height_m:
+            fit = metric.scale_from_distance_and_height(plane, out.intrinsics, distance_m, camera_height_m, pixel)
+        else:
+            fit = metric.scale_from_distance(plane, out.intrinsics, distance_m, pixel)
+        if fit:
+            self.scale = fit
+        return fit, out
+
+    def process(self, frame, intrinsics):
+        """One camera frame -> DepthFrame. Raises ModelError on non-finite output or an uncalibrated relative model."""
+        if not self.ready:
+            raise ModelError(f"{self.estimator.path}: relative depth model is not calibrated yet "
+                             f"(needs [calibration] camera_to_mattress_m or a metric model)")
+        out = self.estimator.infer(frame, intrinsics, self._crop(frame))
+        if self.estimator.kind == "metric":
+            depth = metric.metric_output_to_depth(out.values, self.estimator.manifest.max_depth_m)
+        else:
+            depth = metric.disparity_to_depth(out.values, self.scale.scale, self.scale.shift)
+        return DepthFrame(depth, out.intrinsics)
