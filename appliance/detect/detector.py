@@ -1,0 +1,312 @@
+"""Detector front end: per-frame signals -> uniform-grid ring buffer -> windowed features -> rules.
+
+`Detector.update(signals)` takes one `FrameSignals`-like object per depth frame (duck-typed: ``t``,
+``valid``, ``occupied``, ``body_height_m``, ``motion_mps``, ``region_vz`` (6,), ``region_height`` (6,))
+at any rate from 5 to 30 frames/s with irregular timestamps and dropped frames. It linearly interpolates
+onto a fixed ``analysis_fs`` grid (gaps longer than ``max_gap_s`` break the window: the buffer restarts),
+and every ``hop_s`` computes the features of the last ``window_s`` and returns an `Observation`; between
+analysis steps it returns None. Cost per frame: O(1) interpolation, plus O(window) every hop.
+
+State lives in the object (no I/O, no clock): replaying the same signals gives the same observations.
+"""
+
+import math
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from .classifier import ClassifierConfig, conditions, decide
+from .features import N_REGIONS, resolvable_band, window_features
+
+# Grid channels: 6 region speeds, 6 region heights, motion, body height.
+_VZ = slice(0, 6)
+_H = slice(6, 12)
+_MOTION = 12
+_BODY_H = 13
+_NCH = 14
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Front-end parameters plus the rule thresholds (`ClassifierConfig`)."""
+
+    analysis_fs: float = 16.0      # grid rate, Hz: Nyquist 8 Hz = top of the clonic band
+    window_s: float = 4.0          # analysis window: >= 4 cycles at 1 Hz, short enough for latency
+    hop_s: float = 0.5             # analysis cadence (2 Hz)
+    max_gap_s: float = 1.0         # a longer hole in the frame stream restarts the window
+    band_lo_hz: float = 1.0
+    band_hi_hz: float = 8.0
+    hold_s: float = 1.5            # a condition may lapse this long without ending its duration
+    baseline_tau_s: float = 20.0   # region-height baseline time constant (quiet windows only)
+    bed_empty_after_s: float = 120.0
+    rules: ClassifierConfig = field(default_factory=ClassifierConfig)
+
+    @classmethod
+    def from_settings(cls, detector_settings):
+        """Build from a `DetectorSettings` table: same-named fields go to the front end or the rules."""
+        front = {f.name for f in fields(cls)} - {"rules"}
+        rule_names = {f.name for f in fields(ClassifierConfig)}
+        kw, rk = {}, {}
+        for f in fields(detector_settings):
+            v = getattr(detector_settings, f.name)
+            if f.name in front:
+                kw[f.name] = v
+            elif f.name in rule_names:
+                rk[f.name] = v
+        return cls(**kw, rules=ClassifierConfig(**rk).validate())
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One analysis step's verdict (the alarm machine's input)."""
+
+    t: float
+    level: str                      # none | warning | alarm
+    kind: str = None                # tonic-clonic | clonic | hypermotor | None
+    confidence: float = 0.0
+    features: dict = field(default_factory=dict)
+    fired: tuple = ()
+    moving: bool = False
+    resolvable_band_hz: tuple = (1.0, 8.0)
+    input_fps: float = float("nan")
+
+
+class Detector:
+    """Stateful windowed detector; feed it every frame's signals in time order."""
+
+    def __init__(self, config=None):
+        self.cfg = config or DetectorConfig()
+        c = self.cfg
+        if not 4.0 <= c.analysis_fs <= 64.0:
+            raise ValueError(f"`analysis_fs` must be in [4, 64] Hz, got {c.analysis_fs}")
+        self._dt = 1.0 / c.analysis_fs
+        self._n = int(round(c.window_s * c.analysis_fs))
+        self._hop = max(1, int(round(c.hop_s * c.analysis_fs)))
+        if self._n < 16:
+            raise ValueError(f"`window_s` * `analysis_fs` must give >= 16 samples, got {self._n}")
+        self._buf = np.zeros((2 * self._n, _NCH))
+        self._pos = 0
+        self._count = 0                  # grid samples since the last restart
+        self._since_hop = 0
+        self._prev = None                # (t, values) of the last valid frame
+        self._next_g = None              # next grid time to fill
+        self._dts = []                   # recent frame intervals, for the input rate
+        self._baseline = None            # (6,) region heights of quiet windows
+        self._since = {}                 # condition -> start time
+        self._lapse = {}                 # condition -> time it last held
+        self._last_tonic = -math.inf
+        self._last_occupied = None
+        self._first_t = None
+        self._t_latest = None
+        self.last = None                 # the latest Observation
+
+    # ----- per frame -------------------------------------------------------------------------------
+
+    def update(self, s):
+        """Feed one frame's signals; return an `Observation` on analysis steps, else None."""
+        t = float(s.t)
+        if self._first_t is None:
+            self._first_t = t
+        occupied = bool(getattr(s, "occupied", True))
+        if occupied and bool(getattr(s, "valid", True)):
+            self._last_occupied = t
+        self._t_latest = t
+        if not bool(getattr(s, "valid", True)) or not occupied:
+            # No body or no trustworthy signals: nothing to analyse, and not evidence of stillness
+            # either, so no Observation (the alarm machine must not auto-clear on it).
+            self._restart()
+            self._since.clear()
+            return None
+        vals = np.empty(_NCH)
+        vals[_VZ] = np.nan_to_num(np.asarray(s.region_vz, dtype=np.float64), nan=0.0)
+        vals[_H] = np.asarray(s.region_height, dtype=np.float64)
+        vals[_MOTION] = _num(s.motion_mps)
+        vals[_BODY_H] = _num(s.body_height_m, math.nan)
+        if self._prev is not None:
+            dt = t - self._prev[0]
+            if dt <= 0:
+                return None              # duplicate or out-of-order frame: ignore
+            if dt > self.cfg.max_gap_s:
+                self._restart()
+            else:
+                self._dts.append(dt)
+                if len(self._dts) > 64:
+                    del self._dts[:32]
+        if self._prev is None:
+            self._prev = (t, vals)
+            self._next_g = t
+        t0, v0 = self._prev
+        obs = None
+        while self._next_g <= t:
+            a = (self._next_g - t0) / (t - t0) if t > t0 else 1.0
+            self._push(v0 + (vals - v0) * a)
+            self._next_g += self._dt
+            if self._count >= self._n and self._since_hop >= self._hop:
+                self._since_hop = 0
+                obs = self._analyse(self._next_g - self._dt)
+        self._prev = (t, vals)
+        return obs
+
+    def _restart(self):
+        self._count = 0
+        self._since_hop = 0
+        self._prev = None
+        self._next_g = None
+
+    def _push(self, v):
+        i = self._pos
+        self._buf[i] = v
+        self._buf[i + self._n] = v
+        self._pos = (i + 1) % self._n
+        self._count += 1
+        self._since_hop += 1
+
+    def _window(self):
+        # Double-written ring: the last n samples, oldest first, are one contiguous slice.
+        return self._buf[self._pos:self._pos + self._n]
+
+    def input_fps(self):
+        """Median input frame rate over the recent frames (frames/s); NaN before two frames."""
+        return 1.0 / float(np.median(self._dts)) if self._dts else math.nan
+
+    def _band(self):
+        fps = self.input_fps()
+        fps = self.cfg.analysis_fs if not fps == fps else fps
+        return resolvable_band(fps, self.cfg.band_lo_hz, self.cfg.band_hi_hz, self.cfg.analysis_fs)
+
+    @property
+    def bed_empty(self):
+        """True once no body has been seen for `bed_empty_after_s` (checked at the latest frame)."""
+        if self._t_latest is None:
+            return False
+        ref = self._last_occupied if self._last_occupied is not None else self._first_t
+        return self._t_latest - ref >= self.cfg.bed_empty_after_s
+
+    # ----- per analysis step -----------------------------------------------------------------------
+
+    def _analyse(self, t):
+        c, r = self.cfg, self.cfg.rules
+        w = self._window()
+        band = self._band()
+        f = window_features(w[:, _VZ], w[:, _H], w[:, _MOTION], c.analysis_fs, band,
+                            height_baseline=self._baseline, min_active_mps=r.min_active_mps)
+        body_h = w[-int(c.analysis_fs):, _BODY_H]
+        body_h = body_h[np.isfinite(body_h)]
+        top = float(body_h.max()) if body_h.size else 0.0
+        f["body_height_m"] = top
+        cond = conditions(f, r, upright=top > r.upright_m)
+
+        # Region-height baseline: only quiet windows teach it, so a seizure cannot become "normal".
+        if not cond["moving"]:
+            with np.errstate(all="ignore"):
+                cur = np.nanmedian(w[:, _H], axis=0) if np.isfinite(w[:, _H]).any() else None
+            if cur is not None:
+                if self._baseline is None:
+                    self._baseline = cur
+                else:
+                    a = 1.0 - math.exp(-c.hop_s / c.baseline_tau_s)
+                    base = np.where(np.isfinite(self._baseline), self._baseline, cur)
+                    self._baseline = np.where(np.isfinite(cur), base + a * (cur - base), base)
+
+        sustained = {}
+        for name, on in cond.items():
+            # A condition may lapse for up to hold_s (one noisy window) without ending its duration.
+            if on:
+                self._since.setdefault(name, t)
+                self._lapse[name] = t
+            elif name in self._since and t - self._lapse[name] > c.hold_s:
+                del self._since[name]
+            sustained[name] = t - self._since[name] if name in self._since else 0.0
+        if cond["tonic"]:
+            self._last_tonic = t
+        level, kind, conf, fired = decide(f, sustained, r, since_tonic_s=t - self._last_tonic)
+        f["duration_s"] = max(sustained["clonic"], sustained["hyper"])
+        f["clonic_s"] = sustained["clonic"]
+        f["hyper_s"] = sustained["hyper"]
+        f["tonic_s"] = sustained["tonic"]
+        obs = Observation(t=t, level=level, kind=kind, confidence=conf,
+                          features={k: (round(v, 4) if isinstance(v, float) and v == v else v)
+                                    for k, v in f.items()},
+                          fired=fired, moving=cond["moving"], resolvable_band_hz=band,
+                          input_fps=self.input_fps())
+        self.last = obs
+        return obs
+
+
+def _num(x, default=0.0):
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return default
+    return v if math.isfinite(v) else default
+
+
+def region_count():
+    """Number of regions the detector expects in ``region_vz`` / ``region_height``."""
+    return N_REGIONS
+
+
+class Monitor:
+    """Detector + alarm machine, per frame: what replay and the pipeline call.
+
+    ``frame(signals)`` feeds the detector, steps the machine with its observation (or a clock tick),
+    raises / clears the ``bed-empty`` fault, and returns the events to publish. ``fault(...)`` and
+    ``command(...)`` pass the supervisor's faults (``camera-moved`` ...) and caregiver commands through.
+    ``state`` is the displayed state for the trace's ``state`` column.
+    """
+
+    def __init__(self, detector_config=None, alarm_config=None):
+        from . import alarm
+        self._alarm = alarm
+        self.detector = Detector(detector_config)
+        self.alarm_state = alarm.initial_state(alarm_config)
+        self.observation = None
+        self._bed_empty = False
+
+    @classmethod
+    def from_settings(cls, settings):
+        """Build from a full `appliance.config.Settings` (its `[detector]` and `[alarm]` tables)."""
+        from .alarm import AlarmConfig
+        return cls(DetectorConfig.from_settings(settings.detector), AlarmConfig.from_settings(settings.alarm))
+
+    @property
+    def state(self):
+        """Displayed alarm state: OK, WARNING, ALARM, FAULT or MUTED."""
+        return self.alarm_state.state
+
+    def _step(self, inp, now):
+        self.alarm_state, actions = self._alarm.step(self.alarm_state, inp, now)
+        return actions
+
+    def frame(self, signals):
+        """Process one frame's signals; return the list of event dicts it caused (often empty)."""
+        t = float(signals.t)
+        obs = self.detector.update(signals)
+        events = []
+        if obs is not None:
+            self.observation = obs
+            events += self._step(obs, t)
+        else:
+            events += self._step(None, t)
+        empty = self.detector.bed_empty
+        if empty != self._bed_empty:
+            self._bed_empty = empty
+            events += self._step(self._alarm.Fault("bed-empty", empty, source="detector"), t)
+        return events
+
+    def fault(self, kind, active, t, source="supervisor"):
+        """A fault raised (``active=True``) or cleared by someone else; returns the events."""
+        return self._step(self._alarm.Fault(kind, bool(active), source=source), float(t))
+
+    def command(self, name, t, duration_s=None, source="cli"):
+        """A caregiver command (ack, mute, unmute, test); returns the events."""
+        return self._step(self._alarm.Command(name, duration_s, source=source), float(t))
+
+    def trace_fields(self):
+        """Extra per-frame trace columns: state, the detector's level/kind and the resolvable band."""
+        o = self.observation
+        band = o.resolvable_band_hz if o is not None else self.detector._band()
+        f = o.features if o is not None else {}
+        return {"state": self.state, "det_level": o.level if o else "", "det_kind": (o.kind or "") if o else "",
+                "rhythmicity": f.get("rhythmicity", ""), "freq_hz": f.get("freq_hz", ""),
+                "band_lo_hz": round(band[0], 2), "band_hi_hz": round(band[1], 2)}

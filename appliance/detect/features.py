@@ -1,0 +1,204 @@
+"""Windowed motion features over the gravity-aligned per-region signals (pure numpy, no state).
+
+The detector front end (`appliance.detect.detector`) resamples every frame's signals onto a uniform grid
+(``fs`` Hz) and calls `window_features` every hop on the last window. Everything here is O(window):
+one real FFT of ``2N`` points per region.
+
+Regions follow `appliance.core.FrameSignals`: a 3x2 grid over the bed, index ``2*i_len + i_side``, so
+``i % 2`` is the side (left/right of the bed's long axis) and ``i // 2`` the row along the bed.
+"""
+
+import math
+
+import numpy as np
+
+N_REGIONS = 6
+SIDE = np.arange(N_REGIONS) % 2
+ROW = np.arange(N_REGIONS) // 2
+
+
+def resolvable_band(input_fps, f_lo=1.0, f_hi=8.0, analysis_fs=16.0):
+    """The part of the clonic band the input frame rate can resolve.
+
+    Sampling at ``input_fps`` can represent frequencies below its Nyquist limit ``input_fps / 2``; we keep
+    a 10 % margin because the simulated and real frame clocks jitter and interpolation attenuates the top
+    of the band. Faster motion still shows as rhythm (aliased to a lower frequency), so detection keeps
+    working above the band, but the reported frequency is then wrong -- the trace says which band holds.
+
+    Parameters
+    ----------
+    input_fps : float
+        Measured input frame rate, frames/s.
+    f_lo, f_hi : float
+        Clonic band of interest, Hz.
+    analysis_fs : float
+        Rate of the uniform analysis grid, Hz.
+
+    Returns
+    -------
+    (float, float)
+        ``(lo, hi)`` Hz with ``hi <= 0.45 * min(input_fps, analysis_fs)``; ``hi < lo`` never happens: the
+        band is clipped to at least ``(lo, lo + 0.25)``.
+    """
+    if not input_fps > 0:
+        raise ValueError(f"`input_fps` must be > 0, got {input_fps!r}")
+    hi = min(f_hi, 0.45 * min(input_fps, analysis_fs))
+    return (float(f_lo), float(max(hi, f_lo + 0.25)))
+
+
+def _band_mask(nfft, fs, lo, hi):
+    f = np.fft.rfftfreq(nfft, 1.0 / fs)
+    return (f >= lo) & (f <= hi), f
+
+
+def window_features(vz, height, motion, fs, band, height_baseline=None, min_active_mps=0.03):
+    """Features of one analysis window.
+
+    Parameters
+    ----------
+    vz : ndarray (N, 6) float
+        Signed mean vertical speed per region, m/s, on a uniform grid at ``fs``.
+    height : ndarray (N, 6) float
+        Mean height per region above the mattress, m (NaN where the region holds no body).
+    motion : ndarray (N,) float
+        Mean absolute vertical speed of the body surface, m/s.
+    fs : float
+        Grid rate, Hz.
+    band : (float, float)
+        Resolvable clonic band ``(lo, hi)`` Hz (see `resolvable_band`).
+    height_baseline : ndarray (6,) float, optional
+        Pre-event region heights, m; gives the tonic ``elevation_m`` features (NaN without).
+    min_active_mps : float
+        Band-limited RMS speed from which a region counts as moving in the band, m/s.
+
+    Returns
+    -------
+    dict of str -> float
+        ``rhythmicity`` (0..1, autocorrelation peak of the band-passed motion, all regions pooled),
+        ``freq_hz`` (dominant rhythm), ``band_ratio`` (share of motion power inside the band),
+        ``band_rms_mps`` (pooled band-limited RMS speed), ``rms_mps`` (pooled RMS speed, all
+        frequencies), ``motion_mps`` (window mean of the core's motion signal), ``n_active``,
+        ``n_rhythmic``, ``n_rows`` (rows along the bed with rhythmic motion), ``sides`` (0, 1 or 2 sides
+        with rhythmic motion), ``bilateral`` (0/1), ``side_coherence`` (0..1, |cross-correlation| of the
+        two sides' band-passed motion within half a period), ``top_share`` (share of band power in the
+        single strongest region: 1 = one limb), ``elevation_m`` (largest region rise over baseline),
+        ``torso_elevation_m`` (middle row), ``reversals_hz`` (sign changes per second of the pooled
+        low-passed motion: repeated thrashing vs one roll).
+    """
+    vz = np.asarray(vz, dtype=np.float64)
+    n = vz.shape[0]
+    if vz.ndim != 2 or vz.shape[1] != N_REGIONS or n < 8:
+        raise ValueError(f"`vz` must have shape (N >= 8, {N_REGIONS}), got {vz.shape}")
+    lo, hi = band
+    x = vz - vz.mean(axis=0)
+    nfft = 2 * n   # zero padding: linear (not circular) autocorrelation
+    spec = np.fft.rfft(x, n=nfft, axis=0)
+    power = spec.real ** 2 + spec.imag ** 2                       # (nfft/2+1, 6)
+    inband, freqs = _band_mask(nfft, fs, lo, hi)
+    above_breath = freqs >= 0.5                                   # breathing lives below 0.5 Hz
+    # Parseval on the zero-padded FFT: sum |X|^2 over the full spectrum = nfft * sum x^2.
+    full = 2.0 * power.sum(axis=0) - power[0] - power[-1]
+    band_pow = 2.0 * power[inband].sum(axis=0)                     # (6,)
+    scale = 1.0 / (nfft * n)
+    band_rms = np.sqrt(np.maximum(band_pow * scale, 0.0))          # per region, m/s
+    rms = np.sqrt(np.maximum(full * scale, 0.0))
+    moving_pow = 2.0 * power[above_breath].sum(axis=0)
+    pooled_band = float(band_pow.sum())
+    band_ratio = pooled_band / float(moving_pow.sum()) if moving_pow.sum() > 0 else 0.0
+
+    # Autocorrelation of the band-passed motion (Wiener-Khinchin), pooled over regions by power, so
+    # regions jerking in anti-phase (left vs right) add up instead of cancelling.
+    bp = np.where(inband[:, None], power, 0.0)
+    ac = np.fft.irfft(bp, n=nfft, axis=0)[:n]                      # (n, 6)
+    unbias = n / (n - np.arange(n, dtype=np.float64))              # lag-length correction
+    ac = ac * unbias[:, None]
+    lag_min = max(2, int(math.floor(fs / hi)))
+    lag_max = min(n // 2, int(math.ceil(fs / lo)) + 1)
+    pooled = ac.sum(axis=1)
+    rhythm, lag = 0.0, 0
+    if pooled[0] > 0 and lag_max > lag_min:
+        r = pooled / pooled[0]
+        seg = r[lag_min - 1:lag_max + 2]
+        peaks = np.flatnonzero((seg[1:-1] >= seg[:-2]) & (seg[1:-1] >= seg[2:]) & (seg[1:-1] > 0)) + lag_min
+        if peaks.size:
+            best = r[peaks].max()
+            # The first peak near the best one is the period; later ones are its multiples.
+            lag = int(peaks[np.flatnonzero(r[peaks] >= 0.85 * best)[0]])
+            rhythm = float(min(1.0, r[lag]))
+    freq = 0.0
+    if lag:
+        # Parabolic refinement of the autocorrelation peak gives a sub-sample period.
+        a, b, c = pooled[lag - 1], pooled[lag], pooled[lag + 1] if lag + 1 < n else pooled[lag]
+        den = a - 2 * b + c
+        off = 0.5 * (a - c) / den if den < 0 else 0.0
+        freq = float(fs / (lag + max(-0.5, min(0.5, off))))
+
+    # Per-region participation: moving in the band, and sharing the pooled rhythm.
+    active = band_rms >= min_active_mps
+    rhythmic = np.zeros(N_REGIONS, dtype=bool)
+    if lag:
+        ac0 = np.where(ac[0] > 0, ac[0], np.inf)
+        near = ac[max(1, lag - 1):min(n, lag + 2)].max(axis=0) / ac0
+        rhythmic = active & (near >= 0.35)
+    sides = len(set(SIDE[rhythmic].tolist()))
+    rows = len(set(ROW[rhythmic].tolist()))
+    top_share = float(band_pow.max() / pooled_band) if pooled_band > 0 else 1.0
+
+    # Side coherence: normalised cross-correlation of the two sides' band-passed sums near lag 0.
+    coh = 0.0
+    bpx = np.fft.irfft(np.where(inband[:, None], spec, 0.0), n=nfft, axis=0)[:n]
+    left, right = bpx[:, SIDE == 0].sum(axis=1), bpx[:, SIDE == 1].sum(axis=1)
+    norm = math.sqrt(float(left @ left) * float(right @ right))
+    if norm > 0:
+        w = max(1, int(fs / (2.0 * max(freq, lo))))
+        best_xc = abs(float(left @ right))
+        for k in range(1, min(w, n - 1) + 1):
+            best_xc = max(best_xc, abs(float(left[k:] @ right[:-k])), abs(float(left[:-k] @ right[k:])))
+        coh = float(min(1.0, best_xc / norm))
+
+    # Sign reversals of the pooled low-passed motion (< 3 Hz): one roll-over reverses once or twice;
+    # thrashing keeps reversing. Counted on the sum with the sign of each region's dominant direction.
+    reversals = 0.0
+    lp = freqs <= 3.0
+    low = np.fft.irfft(np.where(lp[:, None], spec, 0.0), n=nfft, axis=0)[:n]
+    strongest = int(np.argmax(rms))
+    sig = low[:, strongest]
+    thr = 0.25 * (np.abs(sig).max() if sig.size else 0.0)
+    if thr > 0:
+        s = np.sign(np.where(np.abs(sig) >= thr, sig, 0.0))
+        s = s[s != 0]
+        reversals = float(np.count_nonzero(s[1:] != s[:-1]) * fs / n)
+
+    elev = torso = float("nan")
+    if height_baseline is not None:
+        h = np.asarray(height, dtype=np.float64)
+        last = h[-max(1, int(fs)):]                                # the last second
+        with np.errstate(all="ignore"):
+            cur = np.nanmean(last, axis=0) if np.isfinite(last).any() else np.full(N_REGIONS, np.nan)
+            rise = cur - np.asarray(height_baseline, dtype=np.float64)
+        if np.isfinite(rise).any():
+            elev = float(np.nanmax(rise))
+        mid = rise[ROW == 1]
+        if np.isfinite(mid).any():
+            torso = float(np.nanmax(mid))
+
+    m = np.asarray(motion, dtype=np.float64)
+    m = m[np.isfinite(m)]
+    return {
+        "rhythmicity": rhythm,
+        "freq_hz": freq,
+        "band_ratio": float(band_ratio),
+        "band_rms_mps": float(math.sqrt(pooled_band * scale)),
+        "rms_mps": float(math.sqrt(max(float(full.sum()) * scale, 0.0))),
+        "motion_mps": float(m.mean()) if m.size else 0.0,
+        "n_active": int(np.count_nonzero(active)),
+        "n_rhythmic": int(np.count_nonzero(rhythmic)),
+        "n_rows": rows,
+        "sides": sides,
+        "bilateral": int(sides == 2),
+        "side_coherence": coh,
+        "top_share": top_share,
+        "elevation_m": elev,
+        "torso_elevation_m": torso,
+        "reversals_hz": reversals,
+    }
