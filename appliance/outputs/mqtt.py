@@ -58,8 +58,9 @@ class CommandRejected(ValueError):
 def parse_command(name, payload, retained=False):
     """Validate one command message; return the command dict for `on_command` or raise `CommandRejected`.
 
-    name: last topic level (`ack`, `mute`, `unmute`, `test`). payload: bytes, at most MAX_COMMAND_BYTES:
-    empty, `PRESS` (HA's default button payload), a bare number (mute: seconds), or a JSON object with only
+    name: last topic level (`ack`, `mute`, `unmute`, `test`). payload: bytes, 1..MAX_COMMAND_BYTES (an
+    empty message only deletes a retained one, it is never a command): `PRESS` (HA's default button
+    payload), a bare number (mute: seconds), or a JSON object with only
     `id` (str, [A-Za-z0-9._:-]{1,64}: de-duplication key), `by` (who, shown in logs) and, for mute,
     `duration_s` (number, 0 < d <= 86400, required).
     """
@@ -68,6 +69,8 @@ def parse_command(name, payload, retained=False):
     if retained:
         # A retained command would be replayed on every reconnect: an old "mute" must never come back.
         raise CommandRejected("retained command refused (publish commands without the retain flag)")
+    if not payload:
+        raise CommandRejected("empty payload (an empty message only deletes a retained one); send {} or PRESS")
     if len(payload) > MAX_COMMAND_BYTES:
         raise CommandRejected(f"payload is {len(payload)} bytes; at most {MAX_COMMAND_BYTES} allowed")
     try:
@@ -75,7 +78,7 @@ def parse_command(name, payload, retained=False):
     except UnicodeDecodeError as exc:
         raise CommandRejected(f"payload is not UTF-8 (byte {exc.start})") from None
     body = {}
-    if text and text != "PRESS":
+    if text != "PRESS":
         try:
             body = json.loads(text)
         except json.JSONDecodeError as exc:
@@ -172,6 +175,7 @@ class MqttOutput(Output):
         self._connected = False
         self._stopping = False
         self._detail = f"connecting to {settings.host}:{settings.port}"
+        self._logged_detail = ""
         self._accepted_at = {}            # n -> monotonic time publish() accepted it
         self._seen_ids = collections.OrderedDict()
         self._last_state = None
@@ -393,10 +397,10 @@ class MqttOutput(Output):
         if reason_code.is_failure:
             name = str(reason_code)
             if reason_code.value in (4, 5, 134, 135, 138):
-                self._detail = f"not authorised: broker {self.settings.host}:{self.settings.port} said '{name}'"
+                self._set_detail(f"not authorised: broker {self.settings.host}:{self.settings.port} said "
+                                 f"'{name}'", logging.ERROR)
             else:
-                self._detail = f"broker unreachable: connection refused ('{name}')"
-            logger.error("mqtt: %s", self._detail)
+                self._set_detail(f"broker unreachable: connection refused ('{name}')", logging.ERROR)
             return
         with self._plock:
             # Drop paho's own copies before its CONNACK handler re-sends them: we re-send from the outbox,
@@ -419,6 +423,7 @@ class MqttOutput(Output):
         self._detail = f"connected to {self.settings.host}:{self.settings.port}"
         logger.info("mqtt: %s (%d unacknowledged message(s) will be re-sent, %d queued)", self._detail,
                     len(dropped), len(self.outbox))
+        self._logged_detail = self._detail
         self._wake.set()
 
     def _publish_discovery(self, client):
@@ -429,15 +434,26 @@ class MqttOutput(Output):
     def _on_connect_fail(self, client, userdata):
         exc = sys.exc_info()[1]   # paho calls us from inside its `except OSError`
         why = f"{type(exc).__name__}: {exc}" if exc else "connection failed"
-        self._detail = f"broker unreachable: {self.settings.host}:{self.settings.port}: {why}"
-        logger.warning("mqtt: %s", self._detail)
+        self._set_detail(f"broker unreachable: {self.settings.host}:{self.settings.port}: {why}")
 
     def _on_disconnect(self, client, userdata, flags, reason_code, properties):
         with self._plock:
-            self._connected = False
-        if not self._stopping:
-            self._detail = f"broker unreachable: connection lost ({reason_code})"
-            logger.warning("mqtt: %s", self._detail)
+            was_connected, self._connected = self._connected, False
+        # After a refused CONNACK paho disconnects too; keep the refusal as the reason.
+        if self._stopping:
+            return
+        if was_connected:
+            self._set_detail(f"broker unreachable: connection lost ({reason_code})")
+        elif not self._detail.startswith("not authorised"):
+            # Closed before any CONNACK: typically a TLS client certificate the broker refused.
+            self._set_detail(f"broker unreachable: {self.settings.host}:{self.settings.port} closed the "
+                             f"connection before accepting it ({reason_code})")
+
+    def _set_detail(self, detail, level=logging.WARNING):
+        self._detail = detail
+        if detail != self._logged_detail:   # a broker down all night must not fill the log
+            self._logged_detail = detail
+            logger.log(level, "mqtt: %s", detail)
 
     def _on_publish(self, client, userdata, mid, reason_code, properties):
         # Called with paho's message lock held: never take self._plock here (publish() holds it while it
@@ -458,6 +474,9 @@ class MqttOutput(Output):
 
     def _handle_command(self, client, msg):
         name = msg.topic[len(self.prefix) + len("/cmd/"):]
+        if not msg.payload:
+            # An empty message deletes a retained one (ours, when we clear a retained command): no command.
+            return
         try:
             cmd = parse_command(name, msg.payload, bool(msg.retain))
         except CommandRejected as exc:
@@ -466,6 +485,8 @@ class MqttOutput(Output):
             client.publish(self.topics["cmd_result"], _json({
                 "event": "command_rejected", "topic": msg.topic[:200], "error": str(exc),
                 "wall": wall_clock_iso()}), qos=1)
+            if msg.retain and name in COMMANDS:
+                client.publish(msg.topic, b"", qos=1, retain=True)   # clear it so it stops replaying
             return
         cid = cmd.get("id")
         if cid is not None:
