@@ -80,7 +80,8 @@ def conditions(f, cfg, upright=False):
     -------
     dict of str -> bool
         ``clonic`` (rhythmic, multi-region, in band, intense enough), ``strong`` (clonic and whole-body,
-        bilateral and fast), ``hyper`` (violent irregular multi-region thrashing), ``tonic`` (torso held
+        bilateral and fast), ``hyper`` (violent irregular multi-region thrashing), ``convulsive`` (clonic
+        or hyper: carries the seizure's duration), ``tonic`` (torso held
         risen, slow), ``moving``.
     """
     rhythmic = f["rhythmicity"] >= cfg.rhythm_min
@@ -94,7 +95,8 @@ def conditions(f, cfg, upright=False):
     tonic = (cfg.tonic_min_m <= torso <= cfg.tonic_max_m and f["motion_mps"] <= cfg.tonic_max_mps
              and not upright)
     moving = f["motion_mps"] >= cfg.move_mps or f["band_rms_mps"] >= cfg.min_active_mps
-    return {"clonic": clonic, "strong": strong, "hyper": hyper, "tonic": tonic, "moving": moving}
+    return {"clonic": clonic, "strong": strong, "hyper": hyper, "convulsive": clonic or hyper,
+            "tonic": tonic, "moving": moving}
 
 
 def decide(f, sustained, cfg, since_tonic_s=float("inf")):
@@ -117,25 +119,25 @@ def decide(f, sustained, cfg, since_tonic_s=float("inf")):
         level is none); ``fired``: the names of the conditions and features behind the decision.
     """
     clon, strong, hyp = sustained.get("clonic", 0.0), sustained.get("strong", 0.0), sustained.get("hyper", 0.0)
+    conv = sustained.get("convulsive", max(clon, hyp))
     boost = cfg.tonic_boost_factor if since_tonic_s <= cfg.tonic_boost_window_s else 1.0
     a_strong, a_weak = cfg.alarm_strong_s * boost, cfg.alarm_weak_s * boost
 
+    # The convulsive condition (clonic OR hypermotor) carries the duration: a seizure whose rhythm
+    # aliases or breaks up for a few windows keeps counting instead of starting over.
     level, kind, fired = "none", None, []
-    if clon > 0:
-        kind = "tonic-clonic" if boost < 1.0 else "clonic"
-        if strong >= a_strong or clon >= a_weak:
-            level = "alarm"
-        elif clon >= cfg.warn_s:
-            level = "warning"
-        fired = ["rhythmicity", "n_rhythmic", "band_rms_mps"]
-        if strong > 0:
-            fired += ["bilateral", "freq_hz"]
+    if conv > 0:
+        alarm = strong >= a_strong or hyp >= cfg.hyper_alarm_s or conv >= a_weak
+        level = "alarm" if alarm else "warning" if conv >= cfg.warn_s else "none"
+        if hyp > 0 and (strong < a_strong or hyp > clon):
+            kind, fired = "hypermotor", ["motion_mps", "n_active", "reversals_hz"]
+        else:
+            kind = "tonic-clonic" if boost < 1.0 else "clonic"
+            fired = ["rhythmicity", "n_rhythmic", "band_rms_mps"]
+            if strong > 0:
+                fired += ["bilateral", "freq_hz"]
         if boost < 1.0:
             fired.append("tonic_phase")
-    if hyp > 0 and (level == "none" or (level == "warning" and hyp >= cfg.hyper_alarm_s)):
-        lvl = "alarm" if hyp >= cfg.hyper_alarm_s else "warning" if hyp >= cfg.hyper_warn_s else "none"
-        if lvl != "none":
-            level, kind, fired = lvl, "hypermotor", ["motion_mps", "n_active", "reversals_hz"]
     if level == "none":
         return "none", None, 0.0, ()
     fired.append("duration_s")
@@ -143,10 +145,10 @@ def decide(f, sustained, cfg, since_tonic_s=float("inf")):
     # Confidence: the mean of sub-scores in 0..1, each saying how far past its threshold a feature is.
     if kind == "hypermotor":
         parts = [min(1.0, f["motion_mps"] / (2 * cfg.hyper_min_mps)), min(1.0, f["n_active"] / 6.0),
-                 min(1.0, hyp / (2 * cfg.hyper_alarm_s))]
+                 min(1.0, conv / (2 * cfg.hyper_alarm_s))]
     else:
         parts = [min(1.0, f["rhythmicity"]), min(1.0, f["n_rhythmic"] / 4.0), float(f["bilateral"]),
-                 min(1.0, f["band_rms_mps"] / (3 * cfg.clonic_min_band_mps)), min(1.0, clon / (2 * a_weak))]
+                 min(1.0, f["band_rms_mps"] / (3 * cfg.clonic_min_band_mps)), min(1.0, conv / (2 * a_weak))]
         if boost < 1.0:
             parts.append(1.0)
     conf = sum(parts) / len(parts)

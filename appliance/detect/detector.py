@@ -220,7 +220,7 @@ class Detector:
         if cond["tonic"]:
             self._last_tonic = t
         level, kind, conf, fired = decide(f, sustained, r, since_tonic_s=t - self._last_tonic)
-        f["duration_s"] = max(sustained["clonic"], sustained["hyper"])
+        f["duration_s"] = sustained["convulsive"]
         f["clonic_s"] = sustained["clonic"]
         f["hyper_s"] = sustained["hyper"]
         f["tonic_s"] = sustained["tonic"]

@@ -112,33 +112,39 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
     ac = np.fft.irfft(bp, n=nfft, axis=0)[:n]                      # (n, 6)
     unbias = n / (n - np.arange(n, dtype=np.float64))              # lag-length correction
     ac = ac * unbias[:, None]
-    lag_min = max(2, int(math.floor(fs / hi)))
-    lag_max = min(n // 2, int(math.ceil(fs / lo)) + 1)
     pooled = ac.sum(axis=1)
-    rhythm, lag = 0.0, 0
-    if pooled[0] > 0 and lag_max > lag_min:
+    band_spec = np.where(inband, power.sum(axis=1), 0.0)
+    rhythm, freq, period = 0.0, 0.0, 0.0
+    if pooled[0] > 0 and band_spec.max() > 0:
+        # Frequency from the pooled spectral peak (parabolic refinement); a jerk train's fundamental
+        # is preferred over its harmonic when the half-frequency bin holds comparable power.
+        k = int(np.argmax(band_spec))
+        half = int(round(k / 2))
+        if freqs[half] >= lo and band_spec[max(half - 1, 0):half + 2].max() >= 0.5 * band_spec[k]:
+            k = half - 1 + int(np.argmax(band_spec[max(half - 1, 0):half + 2])) if half >= 1 else k
+        off = 0.0
+        if 0 < k < band_spec.size - 1 and band_spec[k - 1] > 0 and band_spec[k + 1] > 0:
+            y0, y1, y2 = np.log(band_spec[k - 1:k + 2])
+            den = y0 - 2 * y1 + y2
+            off = 0.5 * (y0 - y2) / den if den < 0 else 0.0
+        freq = float((k + max(-0.5, min(0.5, off))) * fs / nfft)
+        # Rhythmicity: the normalised autocorrelation at the period or a whole multiple of it (at a
+        # fractional lag, interpolated): a 6 Hz rhythm on a 16 Hz grid repeats exactly every 3 periods.
         r = pooled / pooled[0]
-        seg = r[lag_min - 1:lag_max + 2]
-        peaks = np.flatnonzero((seg[1:-1] >= seg[:-2]) & (seg[1:-1] >= seg[2:]) & (seg[1:-1] > 0)) + lag_min
-        if peaks.size:
-            best = r[peaks].max()
-            # The first peak near the best one is the period; later ones are its multiples.
-            lag = int(peaks[np.flatnonzero(r[peaks] >= 0.85 * best)[0]])
-            rhythm = float(min(1.0, r[lag]))
-    freq = 0.0
-    if lag:
-        # Parabolic refinement of the autocorrelation peak gives a sub-sample period.
-        a, b, c = pooled[lag - 1], pooled[lag], pooled[lag + 1] if lag + 1 < n else pooled[lag]
-        den = a - 2 * b + c
-        off = 0.5 * (a - c) / den if den < 0 else 0.0
-        freq = float(fs / (lag + max(-0.5, min(0.5, off))))
-
+        period = fs / freq if freq > 0 else 0.0
+        lags = period * np.arange(1, 8)
+        lags = lags[(lags >= 1.5) & (lags <= n / 2)]
+        if lags.size:
+            rhythm = float(min(1.0, max(0.0, np.interp(lags, np.arange(n), r).max())))
     # Per-region participation: moving in the band, and sharing the pooled rhythm.
     active = band_rms >= min_active_mps
     rhythmic = np.zeros(N_REGIONS, dtype=bool)
-    if lag:
+    if rhythm > 0:
         ac0 = np.where(ac[0] > 0, ac[0], np.inf)
-        near = ac[max(1, lag - 1):min(n, lag + 2)].max(axis=0) / ac0
+        lags = period * np.arange(1, 8)
+        lags = lags[(lags >= 1.5) & (lags <= n / 2)]
+        idx = np.arange(n)
+        near = np.max([np.interp(lags, idx, ac[:, j]) for j in range(N_REGIONS)], axis=1) / ac0
         rhythmic = active & (near >= 0.35)
     sides = len(set(SIDE[rhythmic].tolist()))
     rows = len(set(ROW[rhythmic].tolist()))
