@@ -230,3 +230,54 @@ def cleanup_env():
     env = dict(os.environ)
     env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1]) + os.pathsep + env.get("PYTHONPATH", "")
     return env
+
+
+def publisher_main(argv=None):
+    """Child process for crash tests: an MqttOutput driven by JSON lines on stdin.
+
+    `python -m tests.mosquitto --host H --port P --prefix X --state-dir D` then lines:
+    {"op": "publish", "event": {...}} -> prints `accepted <seq>` once publish() returned (durable);
+    {"op": "health"} -> prints the health as JSON; {"op": "drain", "timeout": s} -> `pending <n>`;
+    {"op": "stop"} -> clean stop and exit.
+    """
+    import argparse
+    import dataclasses
+    import json
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from appliance.config import MqttSettings
+    from appliance.outputs.mqtt import MqttOutput
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--port", type=int, required=True)
+    ap.add_argument("--prefix", required=True)
+    ap.add_argument("--state-dir", required=True)
+    args = ap.parse_args(argv)
+    settings = MqttSettings(host=args.host, port=args.port, topic_prefix=args.prefix, discovery=False,
+                            reconnect_min_s=0.1, reconnect_max_s=0.5, keepalive_s=5)
+    out = MqttOutput(settings, state_dir=args.state_dir)
+    out.start()
+    print("ready", flush=True)
+    for line in sys.stdin:
+        msg = json.loads(line)
+        if msg["op"] == "publish":
+            out.publish(msg["event"])
+            print(f"accepted {msg['event']['seq']}", flush=True)
+        elif msg["op"] == "health":
+            print(json.dumps(dataclasses.asdict(out.health())), flush=True)
+        elif msg["op"] == "drain":
+            deadline = time.monotonic() + msg.get("timeout", 30)
+            while out.health().pending and time.monotonic() < deadline:
+                time.sleep(0.02)
+            print(f"pending {out.health().pending}", flush=True)
+        elif msg["op"] == "stop":
+            out.stop()
+            print("stopped", flush=True)
+            return 0
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(publisher_main())
