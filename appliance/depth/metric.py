@@ -143,10 +143,12 @@ def fit_disparity_plane(disparity, intrinsics, mask=None, n_iter=5, trim=3.0, ma
             # All bed pixels on one row or column: the tilt cannot be estimated.
             return FailedFit("bed pixels are collinear in the image")
         r = y - A @ coef
-        sigma = 1.4826 * np.median(np.abs(r[keep] - np.median(r[keep])))
+        # Centre on the median residual: the first fit, pulled by the body, is offset from the mattress.
+        centre = np.median(r[keep])
+        sigma = 1.4826 * np.median(np.abs(r[keep] - centre))
         # Floor the band at 1e-6 of the signal so a perfectly planar (synthetic) bed keeps all its pixels.
         band = max(trim * sigma, 1e-6 * float(np.median(np.abs(y))))
-        keep = np.abs(r) <= band
+        keep = np.abs(r - centre) <= band
     r = (y - A @ coef)[keep]
     return DisparityPlane(a=float(coef[0]), b=float(coef[1]), c=float(coef[2]),
                           rmse=float(np.sqrt(np.mean(r * r))) if r.size else float("nan"),

@@ -93,31 +93,42 @@ def dark_border_bbox(gray, threshold=16, min_fraction=0.02, min_keep=0.25):
 
 
 def fit_rect_to_aspect(rect, aspect, bounds):
-    """Grow (or, at the image edge, shrink) `rect` about its centre to width/height = `aspect`, inside `bounds`.
+    """Grow `rect` about its centre to width/height = `aspect`; the result may reach beyond `bounds`.
 
-    The model has one fixed input size; resizing a crop of another shape would stretch the scene, and a ViT
-    trained on undistorted photographs sees stretched beds and bodies worse. Growing keeps every pixel the
-    caller asked for whenever the image allows it.
+    The model has one fixed input size. Resizing a crop of another shape would stretch the scene (a ViT
+    trained on undistorted photographs sees stretched beds and bodies worse), and shrinking the crop would
+    silently drop part of what the caller asked to watch. So the rectangle only grows; it is shifted to lie
+    inside `bounds` where it fits, and where it is larger than the image the outside is padded
+    (`make_input`) and marked invalid in the depth map (`valid_window`).
     """
     if aspect <= 0:
         raise ValueError(f"`aspect` must be > 0, got {aspect}")
-    w, h = rect.width, rect.height
+    w, h = float(rect.width), float(rect.height)
     if w / h < aspect:
         w = h * aspect
     else:
         h = w / aspect
-    if w > bounds.width:
-        w, h = bounds.width, bounds.width / aspect
-    if h > bounds.height:
-        h, w = bounds.height, bounds.height * aspect
     w, h = max(1, int(round(w))), max(1, int(round(h)))
-    cx = (rect.x0 + rect.x1) / 2.0
-    cy = (rect.y0 + rect.y1) / 2.0
-    x0 = int(round(cx - w / 2.0))
-    y0 = int(round(cy - h / 2.0))
-    x0 = min(max(x0, bounds.x0), bounds.x1 - w)
-    y0 = min(max(y0, bounds.y0), bounds.y1 - h)
+
+    def place(lo, hi, size, b0, b1):
+        if size <= b1 - b0:
+            return min(max(int(round((lo + hi) / 2.0 - size / 2.0)), b0), b1 - size)
+        return int(round((b0 + b1) / 2.0 - size / 2.0))
+
+    x0 = place(rect.x0, rect.x1, w, bounds.x0, bounds.x1)
+    y0 = place(rect.y0, rect.y1, h, bounds.y0, bounds.y1)
     return Rect(x0, y0, x0 + w, y0 + h)
+
+
+def valid_window(rect, frame_width, frame_height, out_height, out_width):
+    """(v0, v1, u0, u1): the model-resolution pixels whose source lies inside the frame (the rest is padding)."""
+    sx = out_width / rect.width
+    sy = out_height / rect.height
+    u0 = int(np.ceil(max(0, -rect.x0) * sx))
+    v0 = int(np.ceil(max(0, -rect.y0) * sy))
+    u1 = out_width - int(np.ceil(max(0, rect.x1 - frame_width) * sx))
+    v1 = out_height - int(np.ceil(max(0, rect.y1 - frame_height) * sy))
+    return v0, v1, u0, u1
 
 
 def crop_intrinsics(intrinsics, rect, out_height, out_width):
@@ -139,7 +150,7 @@ def make_input(frame, rect, out_height, out_width, mean, std):
     Parameters
     ----------
     frame : ndarray (H, W, 3) RGB or (H, W) grey, uint8
-    rect : Rect in pixels of `frame`
+    rect : Rect in pixels of `frame`; parts outside the frame are padded
     out_height, out_width : int, multiples of 14 (the model's fixed input)
     mean, std : 3 floats, per RGB channel, for values scaled to 0..1
 
@@ -154,7 +165,13 @@ def make_input(frame, rect, out_height, out_width, mean, std):
         raise ValueError(f"`frame` must be uint8, got {frame.dtype}")
     if out_height % PATCH or out_width % PATCH:
         raise ValueError(f"model input {out_height}x{out_width} is not a multiple of {PATCH}")
-    crop = frame[rect.y0:rect.y1, rect.x0:rect.x1]
+    h, w = frame.shape[:2]
+    crop = frame[max(rect.y0, 0):min(rect.y1, h), max(rect.x0, 0):min(rect.x1, w)]
+    pads = (max(0, -rect.y0), max(0, rect.y1 - h), max(0, -rect.x0), max(0, rect.x1 - w))
+    if any(pads):
+        # Pad with the ImageNet mean colour: it normalises to 0, the least informative input for the ViT.
+        fill = [float(round(255 * m)) for m in mean]
+        crop = cv2.copyMakeBorder(crop, *pads, cv2.BORDER_CONSTANT, value=sum(fill) / 3 if crop.ndim == 2 else fill)
     # INTER_AREA averages when shrinking (no aliasing of fine blanket texture); cubic when enlarging, as
     # the DAV2 reference pre-processing does.
     shrink = out_width < crop.shape[1] and out_height < crop.shape[0]

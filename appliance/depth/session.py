@@ -133,7 +133,7 @@ class DepthEstimator:
         return out
 
     def input_rect(self, frame_shape, roi=None):
-        """The crop the model will see: `roi` (or the whole frame), grown to the model's aspect ratio."""
+        """The crop the model will see: `roi` (or the whole frame), grown to the model's aspect ratio (may pad)."""
         h, w = frame_shape[:2]
         bounds = Rect(0, 0, w, h)
         rect = bounds if roi is None else bounds.intersect(roi)
@@ -157,6 +157,12 @@ class DepthEstimator:
                              f"{np.shape(frame)[1]}x{np.shape(frame)[0]}")
         rect = self.input_rect(np.shape(frame), roi)
         values = self.run_tensor(self._tensor(frame, rect))
+        v0, v1, u0, u1 = preprocess.valid_window(rect, intrinsics.width, intrinsics.height, *self.input_hw)
+        if (v0, v1, u0, u1) != (0, self.input_hw[0], 0, self.input_hw[1]):
+            # Padding around a frame of another aspect ratio: the model's guess there is not a measurement.
+            keep = np.zeros(values.shape, dtype=bool)
+            keep[v0:v1, u0:u1] = True
+            values[~keep] = 0.0
         return ModelOutput(values, preprocess.crop_intrinsics(intrinsics, rect, *self.input_hw), self.kind)
 
 

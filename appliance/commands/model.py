@@ -1,0 +1,89 @@
+"""`nocturne model export ...` (workstation: DAV2 -> ONNX + manifest) and `nocturne model check FILE.onnx`."""
+
+import json
+
+
+def register(sub):
+    p = sub.add_parser("model", help="export a depth model to ONNX, or check an exported one")
+    msub = p.add_subparsers(dest="model_command", metavar="ACTION", required=True)
+
+    e = msub.add_parser(
+        "export", help="DAV2 checkpoint or random weights -> FILE.onnx + FILE.json manifest (needs the export extra)",
+        description="Export Depth-Anything-V2 to ONNX at one fixed input size (opset 18) and write its manifest. "
+                    "Never downloads: give a local checkpoint directory (transformers format) or the official "
+                    ".pth file; see docs/depth-model.md.")
+    src = e.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", metavar="PATH",
+                     help="local transformers directory (e.g. Depth-Anything-V2-Small-hf) or official .pth")
+    src.add_argument("--random-weights", nargs="?", const="", metavar="small|tiny",
+                     help="random weights of the DAV2 architecture, for tests and speed figures only")
+    e.add_argument("--config", choices=("small", "tiny"),
+                   help="architecture for --random-weights (same as --random-weights small|tiny)")
+    e.add_argument("--kind", choices=("relative", "metric"),
+                   help="relative (disparity) or metric (metres) head; needed for an official metric .pth")
+    e.add_argument("--size", required=True, metavar="N|WxH",
+                   help="model input in pixels, multiples of 14: 266, or 210x98 for a bed crop")
+    e.add_argument("--quantize", choices=("none", "dynamic", "static"), default="none",
+                   help="int8: dynamic (weights) or static QDQ with synthetic calibration frames")
+    e.add_argument("--optimize", action="store_true", help="save onnxruntime's offline graph fusion")
+    e.add_argument("--calibration-frames", type=int, default=8, metavar="N", help="frames for --quantize static")
+    e.add_argument("--seed", type=int, default=0, help="seed for random weights and calibration frames")
+    e.add_argument("--out", required=True, metavar="FILE.onnx")
+    e.set_defaults(func=run_export)
+
+    c = msub.add_parser("check", help="verify FILE.onnx against its manifest and run one inference")
+    c.add_argument("file", metavar="FILE.onnx")
+    c.add_argument("--threads", type=int, default=2)
+    c.set_defaults(func=run_check)
+
+
+def parse_size(text):
+    """'266' -> (266, 266); '210x98' (width x height) -> (98, 210) as (height, width)."""
+    from ..errors import UsageError
+
+    try:
+        if "x" in text.lower():
+            w, h = (int(v) for v in text.lower().split("x"))
+        else:
+            w = h = int(text)
+    except ValueError:
+        raise UsageError(f"--size {text!r}: expected N or WIDTHxHEIGHT, e.g. 266 or 210x98") from None
+    if w <= 0 or h <= 0 or w % 14 or h % 14:
+        raise UsageError(f"--size {text}: both sides must be positive multiples of 14 (ViT patch), "
+                         f"e.g. {max(14, round(w / 14) * 14)}x{max(14, round(h / 14) * 14)}")
+    return h, w
+
+
+def run_export(args):
+    from ..depth import export
+    from ..errors import UsageError
+
+    height, width = parse_size(args.size)
+    random_arch = None
+    if args.random_weights is not None:
+        if args.random_weights and args.config and args.random_weights != args.config:
+            raise UsageError(f"--random-weights {args.random_weights} contradicts --config {args.config}")
+        random_arch = args.random_weights or args.config or "small"
+        if random_arch not in export.RANDOM_CONFIGS:
+            raise UsageError(f"--random-weights {random_arch!r}; allowed: small, tiny")
+    elif args.config:
+        raise UsageError("--config small|tiny only goes with --random-weights")
+    if not args.out.endswith(".onnx"):
+        raise UsageError(f"--out {args.out!r}: must end in .onnx (the manifest is written beside it as .json)")
+    if args.calibration_frames < 1:
+        raise UsageError(f"--calibration-frames {args.calibration_frames}: must be >= 1")
+    m = export.export_model(args.out, height, width, checkpoint=args.checkpoint, random_arch=random_arch,
+                            kind=args.kind, quantize=args.quantize, optimize=args.optimize,
+                            calibration_frames=args.calibration_frames, seed=args.seed)
+    print(json.dumps({"model": args.out, **m.to_json()}, indent=2, sort_keys=True))
+    return 0
+
+
+def run_check(args):
+    from ..depth.session import DepthEstimator
+
+    est = DepthEstimator(args.file, threads=args.threads)
+    m = est.manifest
+    print(f"{args.file}: OK ({m.kind}, {m.input_width}x{m.input_height}, {m.precision}, sha256 {m.sha256[:12]}…, "
+          f"provider {est.providers[0]})")
+    return 0
