@@ -1,0 +1,101 @@
+"""An alarm output that appends every event as one JSON line to a log file (fsynced, size-rotated)."""
+
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from pathlib import Path
+
+from .base import Output, OutputHealth, wall_clock_iso
+
+logger = logging.getLogger(__name__)
+
+
+class EventLogOutput(Output):
+    """Events as JSON lines in `path`; rotated to `path.1` beyond `max_bytes`.
+
+    `publish` only enqueues (an unbounded queue: events are rare and must never be dropped); the writer
+    thread appends and fsyncs each line, so an event in the log survives a power cut right after it.
+    """
+
+    name = "eventlog"
+
+    def __init__(self, path, max_bytes=10_000_000, on_command=None):
+        super().__init__(on_command)
+        self.path = Path(path)
+        self.max_bytes = int(max_bytes)
+        self._q = queue.Queue()
+        self._stop = threading.Event()
+        self._thread = None
+        self._error = ""
+        self._written = 0
+        self._last_wall = ""
+
+    def start(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._thread = threading.Thread(target=self._run, name="nocturne-eventlog", daemon=True)
+        self._thread.start()
+
+    def publish(self, event):
+        self._q.put(dict(event))
+
+    def health(self):
+        return OutputHealth(self.name, not self._error, self._error, self._q.qsize(), self._last_wall)
+
+    def _write(self, event):
+        line = json.dumps(event, sort_keys=True, default=str) + "\n"
+        try:
+            if self.path.exists() and self.path.stat().st_size + len(line) > self.max_bytes:
+                os.replace(self.path, self.path.with_name(self.path.name + ".1"))
+            with open(self.path, "a", encoding="utf-8") as fh:
+                fh.write(line)
+                fh.flush()
+                os.fsync(fh.fileno())
+        except OSError as exc:
+            self._error = f"{self.path}: {exc.strerror or exc}"
+            return False
+        self._error = ""
+        self._written += 1
+        self._last_wall = wall_clock_iso()
+        return True
+
+    def _run(self):
+        pending = None
+        while not self._stop.is_set() or pending is not None or not self._q.empty():
+            if pending is None:
+                try:
+                    pending = self._q.get(timeout=0.5)
+                except queue.Empty:
+                    continue
+            if self._write(pending):
+                pending = None
+            elif self._stop.is_set():
+                logger.error("event log %s unwritable at shutdown; %d event(s) not logged", self.path,
+                             1 + self._q.qsize())
+                return
+            else:
+                time.sleep(1.0)  # disk full or read-only: keep the event and retry, never drop it
+
+    def stop(self, timeout=5.0):
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+
+def read_events(path, limit=None):
+    """Events of an event log (and its rotated predecessor), oldest first; torn last lines are skipped."""
+    path = Path(path)
+    out = []
+    for p in (path.with_name(path.name + ".1"), path):
+        try:
+            text = p.read_text(encoding="utf-8")
+        except (FileNotFoundError, UnicodeDecodeError):
+            continue
+        for line in text.splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return out[-limit:] if limit else out

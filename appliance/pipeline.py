@@ -1,0 +1,852 @@
+"""The daemon's threads: capture -> depth -> analysis -> alarm bus, bounded queues, supervision, watchdog.
+
+Threads (each loop watches its own stop event; every blocking call has a timeout):
+
+============  =====================================  ==========================  =========================
+thread        input (queue)                          heartbeat / stall timeout   blocking calls (timeout)
+============  =====================================  ==========================  =========================
+capture       frame source                           every read / 5 s            source.read (1 s; V4L2
+                                                                                 select 2 s)
+depth         frame_q: 2 frames, drop oldest         every get / 15 s            frame_q.get (0.5 s),
+                                                                                 model inference
+analysis      core_q: 2 depth items, drop oldest;    every get / 5 s             core_q.get (0.2 s)
+              ctl_q: commands + faults (unbounded)
+bus           bus_q: events (unbounded: never drops) every get / 5 s             bus_q.get (0.5 s)
+supervisor    (stage heartbeats, counters)           pings systemd WATCHDOG=1    sleep (0.25 s)
+clips         clip jobs (4096, drop + count)         (not a stage: never blocks  get (0.5 s)
+                                                     anything upstream)
+eventlog      its own unbounded queue                (an output)                 get (0.5 s)
+log writer    logging QueueHandler queue             (logsetup)                  -
+============  =====================================  ==========================  =========================
+
+Privacy: the camera image (`Frame.image`) exists only in the capture and depth threads. The depth thread
+builds a `DepthItem` (depth float32 metres, intrinsics, motion field) whose constructor refuses anything that
+is not floating point, and drops the frame. `core_q`, the analyzer, event clips and every output see
+depth-derived data only.
+
+Ownership: the analysis thread is the one owner of the analyzer (core + detector + alarm state machine).
+Commands from outputs and faults from the supervisor reach it through `ctl_q`; it stamps each event with a
+sequence number (persisted in `state_dir/seq.json`, so it is monotonic across restarts) and wall time, then
+puts it on `bus_q`, from which the bus thread hands it to every output. Alarms are never dropped: `bus_q` is
+unbounded and `Output.publish` must queue rather than drop.
+
+Start-up is `Pipeline.start()`, a flat list of steps in dependency order; `stop()` runs their undo in
+reverse (SIGTERM: capture stops, depth and analysis finish the item in hand, the open clip is closed, the
+bus flushes to every output, outputs stop) within `stop_timeout_s` (5 s) in total.
+
+Clock: every event time is on the *source* clock (frame `t`); between frames it advances with the monotonic
+clock times `speed`, so mute expiry and auto-clear work while the camera is gone and when replaying fast.
+"""
+
+import collections
+import dataclasses
+import json
+import logging
+import os
+import queue
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .capture import SourceEnded, make_source
+from .clips import ClipRecorder, ClipWriter
+from .config import resolve_path
+from .errors import CaptureError, ConfigError, NocturneError
+from .outputs.base import wall_clock_iso
+from .outputs.eventlog import EventLogOutput
+from .recording import write_json_atomic
+from .sdnotify import Notifier
+from .supervisor import FaultSet, RateMeter, Stage, check_stage
+
+logger = logging.getLogger(__name__)
+
+STATUS_FILE = "status.json"
+SEQ_FILE = "seq.json"
+EVENTLOG_FILE = "events.jsonl"
+OUTPUT_FAULT_KIND = {"mqtt": "broker-unreachable", "bedside": "bedside-lost"}
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthItem:
+    """What crosses from the depth stage to analysis: depth-derived data only (checked on construction).
+
+    t : source time, s. depth : (H, W) float32 metres (NaN invalid) or None (motion-only item).
+    intrinsics : `Intrinsics` of depth. motion : optional floating-point motion field. captured : monotonic
+    time the frame left the source (for frame-to-decision latency).
+    """
+
+    t: float
+    depth: object
+    intrinsics: object
+    motion: object = None
+    captured: float = 0.0
+
+    def __post_init__(self):
+        for name in ("depth", "motion"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, np.ndarray) and v.dtype.kind == "f"):
+                raise TypeError(f"DepthItem.{name} must be a floating-point ndarray (depth-derived data only), "
+                                f"got {type(v).__name__} {getattr(v, 'dtype', '')}")
+
+
+class DropQueue:
+    """A bounded queue whose `put` never blocks: when full, the oldest item is dropped and counted."""
+
+    def __init__(self, maxsize):
+        self._q = queue.Queue(maxsize=int(maxsize))
+        self.maxsize = int(maxsize)
+        self.drops = RateMeter(10.0)
+        self.puts = RateMeter(10.0)
+        self._lock = threading.Lock()
+
+    def put(self, item):
+        with self._lock:  # one put at a time, so "drop oldest then put" cannot race another producer
+            self.puts.add()
+            while True:
+                try:
+                    self._q.put_nowait(item)
+                    return
+                except queue.Full:
+                    try:
+                        self._q.get_nowait()
+                        self.drops.add()
+                    except queue.Empty:
+                        pass
+
+    def get(self, timeout):
+        return self._q.get(timeout=timeout)
+
+    def qsize(self):
+        return self._q.qsize()
+
+    def clear(self):
+        while True:
+            try:
+                self._q.get_nowait()
+            except queue.Empty:
+                return
+
+    def snapshot(self):
+        return {"size": self.qsize(), "maxsize": self.maxsize, "drops": self.drops.total,
+                "puts": self.puts.total, "drops_10s": self.drops.count()}
+
+
+class Sequencer:
+    """Monotonic event sequence numbers, persisted so they keep increasing across daemon restarts."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        self.value = 0
+        try:
+            self.value = int(json.loads(self.path.read_text(encoding="utf-8"))["seq"])
+        except FileNotFoundError:
+            pass
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            # A torn or corrupt file: jump well ahead rather than reuse numbers consumers have seen.
+            self.value = int(time.time())
+            logger.warning("%s unreadable (%s); continuing sequence numbers at %d", self.path, exc, self.value)
+
+    def next(self):
+        with self._lock:
+            self.value += 1
+            try:
+                write_json_atomic(self.path, {"seq": self.value})
+            except OSError as exc:
+                logger.error("cannot persist sequence number to %s: %s", self.path, exc)
+            return self.value
+
+
+def build_outputs(settings, on_command, status_provider=None, console=None):
+    """The alarm outputs the configuration asks for: event log always, console if given, MQTT/bedside/HTTP.
+
+    An output that is enabled but cannot be built is a start-up error (a monitor must refuse to start and
+    say why rather than run without the alarm path the family relies on).
+    """
+    state_dir = Path(settings.general.state_dir)
+    outs = [EventLogOutput(state_dir / EVENTLOG_FILE, on_command=on_command)]
+    if console is not None:
+        outs.append(console)
+    if settings.mqtt.enabled:
+        from .outputs.mqtt import MqttOutput
+        outs.append(MqttOutput(settings.mqtt, on_command=on_command, state_dir=state_dir,
+                               room=settings.general.room))
+    if settings.bedside.enabled:
+        from .outputs.bedside import BedsideOutput
+        outs.append(BedsideOutput(settings.bedside, on_command=on_command))
+    if settings.http.enabled:
+        from .outputs.http_status import HttpStatusOutput
+        outs.append(HttpStatusOutput(settings.http, on_command=on_command, status_provider=status_provider))
+    return outs
+
+
+def _default_analyzer_factory(settings, intrinsics):
+    from .analysis import Analyzer
+    return Analyzer(settings, intrinsics)
+
+
+def _frame_signature(frame):
+    """A cheap fingerprint of a frame (image or depth) to notice a camera that repeats the same picture."""
+    a = frame.image if frame.image is not None else frame.depth
+    if a is None:
+        return None
+    a = np.asarray(a)
+    sub = a[:: max(1, a.shape[0] // 24), :: max(1, a.shape[1] // 32)] if a.ndim >= 2 else a
+    return hash(np.ascontiguousarray(sub).tobytes())
+
+
+def _valid_frame(frame):
+    """'' if the frame has a usable shape, else why not (garbage shapes from a broken driver)."""
+    for name in ("image", "depth"):
+        a = getattr(frame, name)
+        if a is None:
+            continue
+        if not isinstance(a, np.ndarray):
+            return f"{name} is a {type(a).__name__}"
+        if a.ndim not in (2, 3) or a.shape[0] < 8 or a.shape[1] < 8 or (a.ndim == 3 and a.shape[2] not in (1, 3)):
+            return f"{name} has shape {a.shape}"
+        if name == "depth" and a.dtype.kind != "f":
+            return f"depth has dtype {a.dtype}"
+        if name == "image" and a.dtype != np.uint8:
+            return f"image has dtype {a.dtype}"
+    if frame.image is None and frame.depth is None:
+        return "frame has neither image nor depth"
+    if frame.depth is not None and frame.intrinsics is not None and \
+            frame.depth.shape[:2] != (frame.intrinsics.height, frame.intrinsics.width):
+        return f"depth shape {frame.depth.shape} does not match intrinsics {frame.intrinsics.width}x" \
+               f"{frame.intrinsics.height}"
+    if not np.isfinite(frame.t):
+        return f"t = {frame.t}"
+    return ""
+
+
+class Pipeline:
+    """The running monitor. Build, `start()`, later `stop()`; everything else is for status and tests.
+
+    Parameters
+    ----------
+    settings : `Settings`.
+    source : a `FrameSource` (default: `make_source(settings, speed)`).
+    estimator : an object with `process(image, intrinsics) -> obj with .depth, .intrinsics` (the depth stage's
+        `DepthStage`); default: built from `[depth] model` when set, else None (depth sources only).
+    analyzer_factory : callable(settings, intrinsics) -> analyzer (default `appliance.analysis.Analyzer`);
+        called in the analysis thread when the first depth frame arrives.
+    outputs : list of `Output` (default: `build_outputs(settings, ...)`).
+    console : an extra `Output` (the demo's console) added to the default outputs.
+    speed : source playback speed (recordings and the simulator); 1 for a camera.
+    notifier : `Notifier` (sd_notify); default from the environment.
+    """
+
+    def __init__(self, settings, source=None, estimator=None, analyzer_factory=None, outputs=None, console=None,
+                 speed=1.0, notifier=None, stop_timeout_s=5.0):
+        self.settings = settings
+        self.speed = float(speed)
+        self.state_dir = Path(settings.general.state_dir)
+        self.source = source
+        self.estimator = estimator
+        self.analyzer_factory = analyzer_factory or _default_analyzer_factory
+        self._outputs_arg, self._console = outputs, console
+        self.outputs = []
+        self.notifier = notifier or Notifier()
+        self.stop_timeout_s = float(stop_timeout_s)
+
+        self.frame_q = DropQueue(2)
+        self.core_q = DropQueue(2)
+        self.ctl_q = queue.Queue()
+        self.bus_q = queue.Queue()
+        self.finished = threading.Event()     # the source ended (a recording or a simulated night)
+        self.stopped = threading.Event()
+        self._sup_stop = threading.Event()
+        self._undo = []
+        self.started_mono = None
+
+        self.analyzer = None
+        self.sequencer = None
+        self.clip_writer = None
+        self.clips = None
+        self.history = collections.deque(maxlen=2000)
+        self.state = "OK"
+        self.last_alarm = None
+        self.active_faults = {}               # kind -> event, as published
+        self.shell_faults = FaultSet()        # causes the supervisor sees
+        self._announced = set()               # fault kinds published before the analyzer existed
+        self._media = None                    # (source t, monotonic) of the newest analysed frame
+        self._media_last = 0.0
+        self._motion_ok = None
+
+        c = settings.camera
+        self.capture_info = None
+        self.capture_open = False
+        self.capture_error = ""
+        self.last_frame_mono = None
+        self.capture_opened_mono = None
+        self.frames_in = RateMeter(5.0)
+        self.bad_frames = 0
+        self._outage_logged = False
+        self.frozen = False
+        self._sig = None
+        self._sig_since = None
+        self._last_src_t = None
+        self.model_error = ""
+        self.model_errors = 0
+        self.last_key_t = None
+        self.decision_latency = None
+        self.stages = {}
+        self.frozen_after_s = c.frozen_after_s
+        self.watchdog_pings = 0
+        self.progress_ok = False
+
+    # ------------------------------------------------------------------------------------ start / stop
+
+    def start(self):
+        """Start-up: a flat list of steps in dependency order (each registers its undo for `stop`)."""
+        for step in (self._start_state_dir, self._start_outputs, self._start_bus, self._start_clips,
+                     self._start_analysis, self._start_depth, self._start_capture, self._start_supervisor):
+            step()
+        logger.info("pipeline started: source %s, speed %g, state_dir %s", type(self.source).__name__,
+                    self.speed, self.state_dir)
+        return self
+
+    def stop(self):
+        """Shutdown: the start-up steps' undo in reverse order, within `stop_timeout_s` in total."""
+        if self.stopped.is_set():
+            return
+        deadline = time.monotonic() + self.stop_timeout_s
+        self.notifier.stopping("stopping")
+        while self._undo:
+            name, undo = self._undo.pop()
+            try:
+                undo(max(0.05, deadline - time.monotonic()))
+            except Exception:
+                logger.exception("shutdown step %s failed", name)
+        self.stopped.set()
+        logger.info("pipeline stopped")
+
+    def _start_state_dir(self):
+        try:
+            self.state_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"{self.settings.source}: general.state_dir: cannot create {self.state_dir}: "
+                              f"{exc.strerror}") from None
+        if not os.access(self.state_dir, os.W_OK):
+            raise ConfigError(f"{self.settings.source}: general.state_dir: {self.state_dir} is not writable")
+        self.sequencer = Sequencer(self.state_dir / SEQ_FILE)
+        self.started_mono = time.monotonic()
+
+    def _start_outputs(self):
+        self.outputs = list(self._outputs_arg) if self._outputs_arg is not None else \
+            build_outputs(self.settings, self.command, self.snapshot, self._console)
+        started = []
+        for out in self.outputs:
+            out.start()
+            started.append(out)
+
+        def undo(budget):
+            each = budget / max(1, len(started))
+            for out in reversed(started):
+                out.stop(timeout=each)
+        self._undo.append(("outputs", undo))
+
+    def _start_bus(self):
+        self.stages["bus"] = st = Stage("bus", self._bus_body, 5.0)
+        st.start()
+        self._undo.append(("bus", lambda budget: self._stop_stage(st, budget)))
+
+    def _start_clips(self):
+        cs = self.settings.clips
+        if not cs.enabled:
+            return
+        cdir = resolve_path(self.settings, cs.dir, "clips")
+        self.clip_writer = ClipWriter(cdir, cs.max_age_days, cs.max_total_mb)
+        self.clip_writer.start()
+        self.clip_writer.apply_retention()
+        self.clips = ClipRecorder(self.clip_writer, cs.pre_s, cs.post_s, self.settings.depth.keyframe_fps)
+        self._undo.append(("clips", lambda budget: self.clip_writer.stop(timeout=min(budget, 2.0))))
+
+    def _start_analysis(self):
+        self.stages["analysis"] = st = Stage("analysis", self._analysis_body, 5.0)
+        st.start()
+        self._undo.append(("analysis", lambda budget: self._stop_stage(st, budget)))
+
+    def _start_depth(self):
+        if self.estimator is None and self.settings.depth.model:
+            from .depth.session import DepthStage
+            self.estimator = DepthStage.from_settings(self.settings.depth)  # ModelError: refuse to start
+        self.stages["depth"] = st = Stage("depth", self._depth_body, 15.0)
+        st.start()
+        self._undo.append(("depth", lambda budget: self._stop_stage(st, budget)))
+
+    def _start_capture(self):
+        if self.source is None:
+            self.source = make_source(self.settings, speed=self.speed)
+        self.stages["capture"] = st = Stage("capture", self._capture_body, 5.0, teardown=self._capture_close)
+        st.start()
+        self._undo.append(("capture", lambda budget: self._stop_stage(st, min(budget, 2.5))))
+
+    def _start_supervisor(self):
+        self._sup_thread = threading.Thread(target=self._supervisor_loop, name="nocturne-supervisor",
+                                            daemon=True)
+        self._sup_thread.start()
+
+        def undo(budget):
+            self._sup_stop.set()
+            self._sup_thread.join(min(budget, 1.0))
+        self._undo.append(("supervisor", undo))
+
+    def _stop_stage(self, stage, budget):
+        if not stage.stop(budget):
+            logger.error("stage %s did not stop within %.1f s; leaving it behind", stage.name, budget)
+
+    # ------------------------------------------------------------------------------------------ capture
+
+    def _capture_close(self, stage, gen):
+        self.capture_open = False
+        try:
+            self.source.close()
+        except Exception:
+            logger.exception("closing the frame source failed")
+
+    def _capture_body(self, stage, gen):
+        reopen_s = self.settings.camera.reopen_interval_s
+        while stage.running(gen):
+            stage.beat()
+            if not self.capture_open:
+                try:
+                    self.source.close()
+                    self.capture_info = self.source.open()
+                    self.capture_open = True
+                    self.capture_opened_mono = time.monotonic()
+                    self.frames_in = RateMeter(5.0)
+                    self.capture_error = ""
+                    self._sig = self._sig_since = self._last_src_t = None
+                    self.frozen = False
+                except CaptureError as exc:
+                    if not self._outage_logged:
+                        self._outage_logged = True
+                        logger.error("camera: %s (retrying every %.1f s)", exc, reopen_s)
+                    self.capture_error = str(exc)
+                    stage.stop_event.wait(reopen_s)
+                    continue
+            try:
+                frame = self.source.read(timeout=1.0)
+            except SourceEnded as exc:
+                logger.info("source ended: %s", exc)
+                self.finished.set()
+                self.capture_open = False
+                stage.stop_event.wait(0.5)
+                return
+            except CaptureError as exc:
+                if not self._outage_logged:
+                    self._outage_logged = True
+                    logger.error("camera lost: %s (re-opening every %.1f s)", exc, reopen_s)
+                self.capture_error = str(exc)
+                self.capture_open = False
+                stage.stop_event.wait(min(reopen_s, 0.5))
+                continue
+            if frame is None or not stage.running(gen):
+                continue
+            captured = time.monotonic()
+            why = _valid_frame(frame)
+            if why:
+                self.bad_frames += 1
+                self.capture_error = f"garbage frame: {why}"
+                if self.bad_frames in (1, 10, 100) or self.bad_frames % 1000 == 0:
+                    logger.error("camera delivered a garbage frame (%s); %d so far", why, self.bad_frames)
+                continue
+            self._check_frozen(frame, captured)
+            if self._outage_logged:
+                self._outage_logged = False
+                logger.info("camera delivering frames again")
+            self.last_frame_mono = captured
+            self.frames_in.add(now=captured)
+            stage.done(time.monotonic() - captured)
+            self.frame_q.put((frame, captured))
+            del frame  # the image lives on only in frame_q, read by the depth thread
+
+    def _check_frozen(self, frame, now):
+        """Identical pictures or a clock that stopped for `frozen_after_s`: the camera is frozen."""
+        sig = _frame_signature(frame)
+        stale = self._last_src_t is not None and frame.t <= self._last_src_t
+        self._last_src_t = frame.t if not stale else self._last_src_t
+        if (sig is not None and sig == self._sig) or stale:
+            if self._sig_since is None:
+                self._sig_since = now
+            self.frozen = now - self._sig_since >= self.frozen_after_s
+        else:
+            self._sig_since = None
+            self.frozen = False
+        self._sig = sig
+
+    # -------------------------------------------------------------------------------------------- depth
+
+    def _depth_body(self, stage, gen):
+        key_dt = 1.0 / self.settings.depth.keyframe_fps
+        calib_m = self.settings.calibration.camera_to_mattress_m
+        while stage.running(gen):
+            stage.beat()
+            try:
+                frame, captured = self.frame_q.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            t0 = time.monotonic()
+            t = float(frame.t)
+            # Depth only at <= keyframe_fps, as the model delivers it on a small CPU; the time test is on
+            # the source clock so an accelerated replay sees the same keyframes as a live night.
+            is_key = self.last_key_t is None or t - self.last_key_t >= key_dt * 0.999 or t < self.last_key_t
+            depth, intr = None, frame.intrinsics
+            if is_key and self.estimator is not None and frame.image is not None:
+                depth, intr = self._infer(frame, calib_m)
+            elif is_key and frame.depth is not None:
+                depth = np.asarray(frame.depth, dtype=np.float32)
+            motion = None if frame.motion is None else np.asarray(frame.motion, dtype=np.float32)
+            frame = None  # privacy: the camera image ends here; nothing below can reach it
+            if depth is None and motion is None:
+                continue
+            if depth is not None:
+                self.last_key_t = t
+            self.core_q.put(DepthItem(t, depth, intr, motion, captured))
+            stage.done(time.monotonic() - t0)
+
+    def _infer(self, frame, calib_m):
+        """Run the depth model on the camera image; (depth float32 m, intrinsics) or (None, None) on failure."""
+        try:
+            if not getattr(self.estimator, "ready", True) and calib_m > 0:
+                self.estimator.calibrate(frame.image, frame.intrinsics, calib_m)
+            out = self.estimator.process(frame.image, frame.intrinsics)
+            depth = np.asarray(out.depth, dtype=np.float32)
+            if depth.ndim != 2 or not (np.isfinite(depth) & (depth > 0)).any():
+                raise NocturneError(f"depth model output of shape {depth.shape} has no valid pixel")
+            self.model_error = ""
+            return depth, out.intrinsics
+        except Exception as exc:  # onnxruntime raises its own types: every failure is a 'model-error'
+            self.model_errors += 1
+            if not self.model_error:
+                logger.error("depth model failed: %s", exc)
+            self.model_error = f"{type(exc).__name__}: {exc}"
+            return None, None
+
+    # ----------------------------------------------------------------------------------------- analysis
+
+    def media_now(self):
+        """Source-clock time now: the newest frame's t plus wall time since, times `speed` (monotonic)."""
+        mono = time.monotonic()
+        if self._media is None:
+            now = (mono - (self.started_mono or mono)) * self.speed
+        else:
+            now = self._media[0] + (mono - self._media[1]) * self.speed
+        self._media_last = now = max(now, self._media_last)
+        return now
+
+    def command(self, cmd):
+        """Hand a caregiver command (`{"cmd": "ack"|"mute"|"unmute"|"test", ...}`) to the owner thread."""
+        self.ctl_q.put(("cmd", dict(cmd)))
+
+    def _analysis_body(self, stage, gen):
+        last_tick = -1e18
+        while stage.running(gen):
+            stage.beat()
+            self._drain_control()
+            try:
+                item = self.core_q.get(timeout=0.2)
+            except queue.Empty:
+                item = None
+            if item is not None:
+                self._analyse(item)
+                done = time.monotonic()
+                self.decision_latency = done - item.captured
+                stage.done(done - item.captured)
+            now = self.media_now()
+            if self.analyzer is not None and now - last_tick >= 0.5:
+                last_tick = now
+                self._emit_all(self.analyzer.tick(now))
+        # SIGTERM: the item in hand is finished; what the supervisor raised last still goes out.
+        self._drain_control()
+        if self.clips is not None:
+            self.clips.flush()
+
+    def _analyse(self, item):
+        if self.analyzer is None:
+            if item.depth is None:
+                return
+            self.analyzer = self.analyzer_factory(self.settings, item.intrinsics)
+            logger.info("analyzer ready: %dx%d depth", item.intrinsics.width, item.intrinsics.height)
+            now = self.media_now()
+            for kind in list(self.shell_faults.active):  # faults seen before the analyzer existed
+                evs = self.analyzer.fault(kind, True, now)
+                self._emit_all([e for e in evs if not (e.get("event") == "fault" and e.get("kind") in
+                                                       self._announced)])
+            self._announced.clear()
+        self._media = (item.t, time.monotonic())
+        self._media_last = max(self._media_last, item.t)
+        if item.depth is not None and self.clips is not None:
+            self.clips.push(item.t, item.depth, item.intrinsics, item.motion)
+        if item.motion is not None and self._accepts_motion():
+            events = self.analyzer.process(item.t, item.depth, motion=item.motion)
+        elif item.depth is not None:
+            events = self.analyzer.process(item.t, item.depth)
+        else:
+            events = []
+        self._emit_all(events)
+
+    def _accepts_motion(self):
+        if self._motion_ok is None:
+            import inspect
+            try:
+                self._motion_ok = "motion" in inspect.signature(self.analyzer.process).parameters
+            except (TypeError, ValueError):
+                self._motion_ok = False
+        return self._motion_ok
+
+    def _drain_control(self):
+        while True:
+            try:
+                msg = self.ctl_q.get_nowait()
+            except queue.Empty:
+                return
+            now = self.media_now()
+            if msg[0] == "cmd":
+                self._apply_command(msg[1], now)
+            elif msg[0] == "fault":
+                _, kind, active = msg
+                if self.analyzer is not None:
+                    self._emit_all(self.analyzer.fault(kind, active, now))
+                else:  # no analyzer yet (no frame ever arrived): publish the fault ourselves
+                    if active and kind not in self._announced:
+                        self._announced.add(kind)
+                        self._emit(self._shell_event(now, "fault", kind, "FAULT"))
+                    elif not active and kind in self._announced:
+                        self._announced.discard(kind)
+                        self._emit(self._shell_event(now, "fault_clear", kind,
+                                                     "FAULT" if self._announced else "OK"))
+
+    def _apply_command(self, cmd, now):
+        if self.analyzer is not None:
+            self._emit_all(self.analyzer.command(cmd, now))
+        elif cmd.get("cmd") == "test":
+            self._emit(self._shell_event(now, "test", "test", self.state, source=cmd.get("source", "cli")))
+        else:
+            logger.warning("command %s ignored: monitoring has not started (no depth frame yet)", cmd)
+
+    @staticmethod
+    def _shell_event(now, event, kind, state, source="supervisor"):
+        return {"t": float(now), "event": event, "state": state, "kind": kind, "confidence": None,
+                "features": {}, "source": source}
+
+    def _emit_all(self, events):
+        for ev in events or ():
+            self._emit(ev)
+
+    def _emit(self, ev, clip=True):
+        """Stamp seq and wall time (the one place that does), book-keep, clip, hand to the bus."""
+        ev = dict(ev)
+        ev["seq"] = self.sequencer.next()
+        ev["wall"] = wall_clock_iso()
+        ev.setdefault("source", "detector")
+        ev.setdefault("confidence", None)
+        ev.setdefault("features", {})
+        name = ev.get("event")
+        if ev.get("state"):
+            self.state = ev["state"]
+        if name == "fault":
+            self.active_faults[ev.get("kind")] = ev
+        elif name == "fault_clear":
+            self.active_faults.pop(ev.get("kind"), None)
+        if name in ("alarm", "warning"):
+            self.last_alarm = ev
+        self.history.append(ev)
+        log = logger.warning if name in ("alarm", "warning", "fault") else logger.info
+        log("event %s %s state=%s seq=%d", name, ev.get("kind"), ev.get("state"), ev["seq"])
+        if clip and self.clips is not None:  # the clip recorder belongs to the analysis thread
+            self.clips.on_event(ev, float(ev.get("t", self.media_now())))
+        self.bus_q.put(ev)
+
+    # ---------------------------------------------------------------------------------------------- bus
+
+    def _bus_body(self, stage, gen):
+        # On stop the bus drains what is queued (flush to the outputs); an abandoned bus thread does not.
+        while stage.running(gen) or (gen == stage.generation and not self.bus_q.empty()):
+            stage.beat()
+            try:
+                ev = self.bus_q.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            t0 = time.monotonic()
+            for out in self.outputs:
+                try:
+                    out.publish(ev)
+                except Exception:  # one broken output must not keep the alarm from the others
+                    logger.exception("output %s failed to accept event seq %s", out.name, ev.get("seq"))
+            stage.done(time.monotonic() - t0)
+
+    # --------------------------------------------------------------------------------------- supervisor
+
+    def _fault(self, kind, present, detail=""):
+        if self.shell_faults.update(kind, present, detail):
+            (logger.error if present else logger.info)("fault %s %s%s", kind, "raised" if present else "cleared",
+                                                       f": {detail}" if detail and present else "")
+            self.ctl_q.put(("fault", kind, present))
+
+    def _evaluate_faults(self, now):
+        """Each shell-observed cause -> its fault, raised while present, cleared when gone."""
+        c, g = self.settings.camera, self.settings.general
+        if not self.finished.is_set():
+            ref = self.last_frame_mono or self.started_mono
+            lost = now - ref > c.stall_timeout_s
+            self._fault("camera-lost", lost, self.capture_error or "no frame")
+            self._fault("camera-frozen", self.frozen and not lost, "identical or stale frames")
+            expected = (self.capture_info.fps if self.capture_info else c.fps) * self.speed
+            rate = self.frames_in.rate(now)
+            warm = self.capture_opened_mono is not None and now - self.capture_opened_mono > self.frames_in.window_s
+            self._fault("fps-collapse", warm and not lost and rate < c.fps_collapse_ratio * expected,
+                        f"{rate:.1f} frames/s, expected {expected:.1f}")
+        self._fault("model-error", bool(self.model_error), self.model_error)
+        puts = self.frame_q.puts.count(now) + self.core_q.puts.count(now)
+        drops = self.frame_q.drops.count(now) + self.core_q.drops.count(now)
+        self._fault("cpu-overload", puts >= 10 and drops > g.overload_drop_ratio * puts,
+                    f"{drops} of {puts} frames dropped in 10 s")
+        for name, st in self.stages.items():
+            if name != "analysis":
+                self._fault(f"{name}-stage-failing", st.policy.failing(now), st.last_error)
+
+    def _check_disk(self):
+        try:
+            usage = shutil.disk_usage(self.state_dir)
+            free_mb = usage.free / 1e6
+        except OSError as exc:
+            self._fault("disk-full", True, str(exc))
+            return
+        full = free_mb < self.settings.general.min_free_mb or \
+            (self.clip_writer is not None and self.clip_writer.disk_full)
+        self._fault("disk-full", full, f"{free_mb:.0f} MB free on {self.state_dir}")
+
+    def _check_outputs(self):
+        for out in self.outputs:
+            try:
+                h = out.health()
+                ok, detail = h.ok, h.detail
+            except Exception as exc:
+                ok, detail = False, f"health() raised {exc}"
+            self._fault(OUTPUT_FAULT_KIND.get(out.name, f"{out.name}-output-failing"), not ok, detail)
+
+    def _analysis_watch(self, now):
+        """The owner thread itself stalled: faults cannot go through it, so publish one directly."""
+        st = self.stages.get("analysis")
+        bad = st is not None and (st.stalled(now) or (st.thread is not None and not st.alive))
+        if bad and "analysis-stalled" not in self.active_faults:
+            self._emit(self._shell_event(self.media_now(), "fault", "analysis-stalled", "FAULT"), clip=False)
+        elif not bad and "analysis-stalled" in self.active_faults and st.beat_age(now) < 1.0:
+            self._emit(self._shell_event(self.media_now(), "fault_clear", "analysis-stalled", self.state),
+                       clip=False)
+
+    def _supervisor_loop(self):
+        n = 0
+        wd_interval = self.notifier.watchdog_interval_s or 1.0
+        last_wd = 0.0
+        self.notifier.ready("monitoring started")
+        while not self._sup_stop.wait(0.25):
+            now = time.monotonic()
+            try:
+                for st in list(self.stages.values()):
+                    if st.name == "capture" and self.finished.is_set():
+                        continue
+                    check_stage(st, now)
+                self._analysis_watch(now)
+                self._evaluate_faults(now)
+                if n % 4 == 0:
+                    self._check_outputs()
+                    self.write_status()
+                if n % 40 == 0:
+                    self._check_disk()
+                # WATCHDOG=1 only while every stage turns its loop: a hung stage the restarts cannot cure
+                # stops the pings and systemd restarts the whole process.
+                self.progress_ok = all(st.beat_age(now) < st.heartbeat_timeout_s for name, st in self.stages.items()
+                                       if not (name == "capture" and self.finished.is_set()))
+                if self.progress_ok and now - last_wd >= wd_interval:
+                    self.notifier.watchdog()
+                    self.watchdog_pings += 1
+                    last_wd = now
+                    self.notifier.status(self.status_line())
+            except Exception:
+                logger.exception("supervisor step failed")
+            n += 1
+
+    # ------------------------------------------------------------------------------------------- status
+
+    def status_line(self):
+        faults = ",".join(sorted(self.active_faults)) or "none"
+        rate = self.stages["analysis"].rate.rate() if "analysis" in self.stages else 0.0
+        return f"{self.state}; faults {faults}; analysis {rate:.1f}/s"
+
+    def snapshot(self):
+        """Everything `nocturne status` shows, JSON-serialisable."""
+        now = time.monotonic()
+        info = dataclasses.asdict(self.capture_info) if self.capture_info else None
+        healths = [dataclasses.asdict(_health(o)) for o in self.outputs]
+        return {
+            "format": "nocturne-status/1", "pid": os.getpid(), "updated": wall_clock_iso(),
+            "uptime_s": round(now - (self.started_mono or now), 1), "state": self.state,
+            "seq": self.sequencer.value if self.sequencer else 0,
+            "faults": sorted(self.active_faults),
+            "fault_causes": {k: v for k, v in self.shell_faults.active.items()},
+            "last_alarm": self.last_alarm,
+            "last_event": self.history[-1] if self.history else None,
+            "source": {"info": info, "open": self.capture_open, "error": self.capture_error,
+                       "frame_rate_hz": round(self.frames_in.rate(now), 2), "bad_frames": self.bad_frames,
+                       "frozen": self.frozen, "finished": self.finished.is_set(), "speed": self.speed},
+            "stages": {name: st.snapshot(now) for name, st in self.stages.items()},
+            "queues": {"frame": self.frame_q.snapshot(), "core": self.core_q.snapshot(),
+                       "bus": {"size": self.bus_q.qsize()}, "control": {"size": self.ctl_q.qsize()}},
+            "model": {"errors": self.model_errors, "last_error": self.model_error},
+            "clips": None if self.clip_writer is None else
+            {"dir": str(self.clip_writer.dir), "written": self.clip_writer.written,
+             "dropped_frames": self.clip_writer.dropped, "errors": self.clip_writer.errors,
+             "backlog": self.clip_writer.backlog, "buffered_mb": round(self.clips.buffered_bytes / 1e6, 2)},
+            "outputs": healths,
+            "watchdog": {"systemd": self.notifier.enabled, "pings": self.watchdog_pings,
+                         "progress_ok": self.progress_ok},
+            "decision_latency_ms": None if self.decision_latency is None else round(self.decision_latency * 1e3, 1),
+            # the keys the HTTP status endpoint and its /metrics read
+            "health": {**{h["name"]: {"ok": h["ok"], "detail": h["detail"]} for h in healths},
+                       **{f"stage:{n}": {"ok": st.alive and not st.policy.failing(now)}
+                          for n, st in self.stages.items()}},
+            "rates": {**{f"{n}_hz": round(st.rate.rate(now), 3) for n, st in self.stages.items()},
+                      "frame_drops": self.frame_q.drops.total, "core_drops": self.core_q.drops.total},
+            "version": __version__,
+        }
+
+    def write_status(self):
+        """Rewrite `state_dir/status.json` atomically (rename; no fsync: it is rewritten every second)."""
+        path = self.state_dir / STATUS_FILE
+        tmp = path.with_name(path.name + ".tmp")
+        try:
+            tmp.write_text(json.dumps(self.snapshot(), default=str, indent=1), encoding="utf-8")
+            os.replace(tmp, path)
+        except OSError as exc:
+            logger.debug("status file %s: %s", path, exc)
+
+    def summary(self):
+        """Counts of events by type and kind, for `nocturne demo` and the soak."""
+        by = collections.Counter((e.get("event"), e.get("kind")) for e in self.history)
+        return {"events": [{"event": e, "kind": k, "count": n} for (e, k), n in sorted(by.items(), key=str)],
+                "alarms": [e for e in self.history if e.get("event") == "alarm"],
+                "state": self.state, "faults": sorted(self.active_faults),
+                "frames": self.frames_in.total, "analysed": self.stages["analysis"].rate.total
+                if "analysis" in self.stages else 0,
+                "drops": {"frame": self.frame_q.drops.total, "core": self.core_q.drops.total}}
+
+    def wait(self, timeout=None):
+        """Block until the source has ended (recording, simulated night) or `timeout` s; True if ended."""
+        return self.finished.wait(timeout)
+
+
+def _health(out):
+    try:
+        return out.health()
+    except Exception as exc:
+        from .outputs.base import OutputHealth
+        return OutputHealth(getattr(out, "name", "?"), False, f"health() raised {exc}")
+
