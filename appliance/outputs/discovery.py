@@ -18,8 +18,8 @@ _AVAILABILITY_TEMPLATE = "{{ 'online' if value == 'online' else 'offline' }}"
 
 
 def node_id(topic_prefix):
-    """A discovery node id from the topic prefix: only [A-Za-z0-9_-] are allowed there."""
-    node = re.sub(r"[^A-Za-z0-9_-]+", "_", topic_prefix).strip("_")
+    """A discovery node id from the topic prefix: [a-z0-9_] (topics allow A-Z and -, entity ids do not)."""
+    node = re.sub(r"[^a-z0-9_]+", "_", topic_prefix.lower()).strip("_")
     return node or "nocturne"
 
 
