@@ -1,0 +1,422 @@
+"""Bed calibration: pick the mattress among the scene's planes, refit it, and measure the bed rectangle.
+
+A bedroom seen from a bedside camera holds several planes: the floor, one to three walls, the mattress, the
+pillow top, sometimes a night-stand. `choose_bed_plane` uses physics, not "the biggest plane":
+- the camera is mounted upright (image "down" has a non-negative component along gravity, roll within
+  ±45°) and looks down at the bed, so the up direction in the camera frame lies in the {-y, -z} quadrant;
+  a horizontal plane's camera-facing normal therefore has a small image roll (|roll| <= 60°) whenever the
+  camera is not looking straight down (tilt < 8°, where roll is undefined). Walls fail this: a side wall's normal is ±x (roll ±90°), the wall
+  facing the camera has roll 180°.
+  A camera looking steeply down (tilt < 40°, a ceiling mount) may be rotated any way about its axis, so
+  there the roll is not tested;
+- the camera is aimed at the bed: the orientation family whose planes hold most of the image centre is the
+  horizontal one (the floor beside the bed is parallel, so it also points to the right family);
+- the floor is parallel to the mattress and farther from the camera (0.3–0.7 m below it): among the
+  parallel horizontal planes large enough to be a mattress, the bed is the nearest to the camera;
+- a pillow, night-stand or torso is parallel too but much smaller than a mattress (area floor
+  `min_bed_area_m2`, measured on the plane from the pixel footprints, so it does not depend on the camera
+  distance);
+- a technician-measured camera-to-mattress distance along the optical axis is a strong prior: the plane
+  whose intersection with the optical axis lies closest to it (within 25 %) wins outright.
+"""
+
+import dataclasses
+import math
+
+import cv2
+import numpy as np
+
+from .geometry import FailedFit, _check_depth, _check_intrinsics, pixel_rays, valid_points
+from .ransac import extract_planes, lstsq_plane
+from .rotation import angle_between_deg, rotation_to_gravity, tilt_roll_deg
+
+MAX_ROLL_DEG = 60.0          # image roll allowed: ±45° mount tolerance plus pitch/roll coupling and noise
+STRAIGHT_DOWN_DEG = 8.0      # below this tilt the image roll of gravity is undefined and not tested
+STEEP_DEG = 40.0             # a camera this close to looking straight down may be rotated any way (ceiling)
+PARALLEL_DEG = 12.0          # planes within this angle belong to one orientation family
+DISTANCE_PRIOR_TOL = 0.25    # relative tolerance on the technician distance
+
+
+@dataclasses.dataclass(frozen=True)
+class BedRect:
+    """The mattress rectangle, in the bed plane.
+
+    Attributes
+    ----------
+    centre : ndarray (3,) float64, metres, camera frame, on the plane.
+    e_len : ndarray (3,), unit, along the bed's long side; oriented away from the camera along the optical
+        axis (``e_len[2] >= 0``), so region 0 is the end nearer the camera.
+    e_wid : ndarray (3,), unit, ``normal x e_len`` (across the bed).
+    half_length, half_width : float, metres.
+    """
+
+    centre: np.ndarray
+    e_len: np.ndarray
+    e_wid: np.ndarray
+    half_length: float
+    half_width: float
+
+
+@dataclasses.dataclass(frozen=True)
+class BedCalibration:
+    """Everything the per-frame core needs about the bed, found once at calibration.
+
+    Attributes
+    ----------
+    normal : ndarray (3,) float64, unit bed normal in the camera frame, toward the camera (up).
+    d : float, metres: ``height = normal · p + d``; equals the camera's height above the mattress.
+    R : ndarray (3, 3), gravity alignment (Rodrigues, eqs. 5-8): ``R @ normal == (0, -1, 0)``.
+    rect : BedRect.
+    tilt_deg, roll_deg : float, degrees (see `rotation.tilt_roll_deg`).
+    inlier_ratio : float, mattress-plane pixels / valid pixels.
+    rmse_m : float, metres, RMS distance of the mattress pixels to the plane.
+    scale_source : str, "metric" or "distance:<m>".
+    depth_scale : float, factor applied to incoming depth (1.0 for "metric"; from the technician distance).
+    mattress_mask : ndarray (H, W) bool, pixels of the mattress plane at calibration.
+    image_shape : (H, W).
+    """
+
+    normal: np.ndarray
+    d: float
+    R: np.ndarray
+    rect: BedRect
+    tilt_deg: float
+    roll_deg: float
+    inlier_ratio: float
+    rmse_m: float
+    scale_source: str
+    depth_scale: float
+    mattress_mask: np.ndarray
+    image_shape: tuple
+
+    def __bool__(self):
+        return True
+
+    @property
+    def camera_height_above_bed_m(self):
+        return float(self.d)
+
+    def to_dict(self):
+        """JSON-ready summary (the `nocturne calibrate` output)."""
+        r = self.rect
+        return {
+            "plane_normal": [round(float(v), 6) for v in self.normal],
+            "plane_d_m": round(float(self.d), 5),
+            "tilt_deg": round(float(self.tilt_deg), 3),
+            "roll_deg": round(float(self.roll_deg), 3),
+            "camera_height_above_bed_m": round(float(self.d), 5),
+            "inlier_ratio": round(float(self.inlier_ratio), 4),
+            "rmse_m": round(float(self.rmse_m), 5),
+            "scale_source": self.scale_source,
+            "depth_scale": round(float(self.depth_scale), 6),
+            "bed": {"centre_m": [round(float(v), 4) for v in r.centre],
+                    "e_len": [round(float(v), 5) for v in r.e_len],
+                    "e_wid": [round(float(v), 5) for v in r.e_wid],
+                    "length_m": round(2 * r.half_length, 4), "width_m": round(2 * r.half_width, 4)},
+            "rotation_to_gravity": [[round(float(v), 6) for v in row] for row in self.R],
+        }
+
+
+def median_depth(frames):
+    """Per-pixel median of a few depth frames (K, H, W) -> (H, W) float32, NaN where no frame is valid.
+
+    Why: a calibration from one frame inherits that frame's noise and anything moving in it; the median of a
+    few frames is robust to a moving limb and to a glitch frame.
+    """
+    a = np.asarray(frames, dtype=np.float32)
+    if a.ndim == 2:
+        return np.where(a > 0, a, np.float32(np.nan))
+    if a.ndim != 3 or len(a) == 0:
+        raise ValueError(f"`frames` must have shape (K, H, W) with K >= 1, got {a.shape}")
+    a = np.where(a > 0, a, np.float32(np.nan))
+    if len(a) == 1:
+        return a[0]
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmedian(a, axis=0).astype(np.float32)
+
+
+def footprint_coef(normal, intrinsics, rays=None):
+    """Per-pixel factor c with ``area_on_plane = z² · c`` (m²) for a pixel of depth z seen on the plane.
+
+    A pixel subtends ``z² / (fx fy)`` m² at depth z perpendicular to the optical axis; projected onto a plane
+    of normal n the footprint is ``z² / (fx fy |n · ray|)`` for the unit-z ray (derivation: the perpendicular
+    area ``L² Ω`` with ``L = z |ray|``, ``Ω = 1/(fx fy |ray|³)``, divided by ``|n · ray| / |ray|``).
+    """
+    rays = pixel_rays(intrinsics) if rays is None else rays
+    nr = np.abs(rays @ np.asarray(normal, dtype=np.float32))
+    return (1.0 / (intrinsics.fx * intrinsics.fy * np.maximum(nr, 1e-3))).astype(np.float32)
+
+
+def _family(planes, i):
+    return [j for j in range(len(planes)) if angle_between_deg(planes[i].normal, planes[j].normal) < PARALLEL_DEG]
+
+
+def choose_bed_plane(planes, points, intrinsics, flat_index, camera_to_mattress_m=0.0,
+                     min_bed_area_m2=0.6, pixel_step=1):
+    """Index of the mattress among extracted planes, by physics (see the module docstring).
+
+    Parameters
+    ----------
+    planes : list of PlaneFit over `points` (from `extract_planes`), normals toward the camera.
+    points : ndarray (N, 3) float, metres, camera frame.
+    intrinsics : Intrinsics of the image the points come from.
+    flat_index : ndarray (N,) int, pixel index of each point in the (H, W) image (footprint areas).
+    camera_to_mattress_m : float >= 0, technician distance along the optical axis (0: none).
+    min_bed_area_m2 : float > 0, least visible mattress area on the plane.
+    pixel_step : int, the decimation step of `points` (each point stands for step² pixels).
+
+    Returns
+    -------
+    (index, why) : int and a short text, or FailedFit naming what was missing.
+    """
+    if camera_to_mattress_m < 0:
+        raise ValueError(f"`camera_to_mattress_m` must be >= 0, got {camera_to_mattress_m}")
+    if not min_bed_area_m2 > 0:
+        raise ValueError(f"`min_bed_area_m2` must be > 0, got {min_bed_area_m2}")
+    if not planes:
+        return FailedFit("no plane found in the scene")
+    rays = pixel_rays(intrinsics).reshape(-1, 3)
+    z = points[:, 2].astype(np.float64)
+    u = (flat_index % intrinsics.width).astype(np.float64)
+    v = (flat_index // intrinsics.width).astype(np.float64)
+    central = (np.abs(u - intrinsics.cx) < 0.25 * intrinsics.width) & (np.abs(v - intrinsics.cy) < 0.25 * intrinsics.height)
+    cand = []
+    info = {}
+    for i, pl in enumerate(planes):
+        tilt, roll = tilt_roll_deg(pl.normal)
+        sel = pl.inliers
+        coef = 1.0 / (intrinsics.fx * intrinsics.fy * np.maximum(np.abs(rays[flat_index[sel]] @ pl.normal), 1e-3))
+        area = float(np.sum(z[sel] ** 2 * coef)) * pixel_step ** 2
+        upright = tilt < STRAIGHT_DOWN_DEG or abs(roll) <= MAX_ROLL_DEG
+        # A steeply looking-down camera (ceiling mount) may be rotated any way about its axis.
+        steep = tilt < STEEP_DEG
+        info[i] = dict(tilt=tilt, roll=roll, area=area, upright=upright,
+                       central=int(np.count_nonzero(sel & central)))
+        if upright or steep:
+            cand.append(i)
+    if not cand:
+        return FailedFit("no horizontal plane compatible with an upright camera (all planes look like walls)")
+    if camera_to_mattress_m > 0:
+        best, best_err = None, math.inf
+        for i in cand:
+            nz = planes[i].normal[2]
+            if nz >= -1e-3:
+                continue
+            zc = -planes[i].d / nz          # where the optical axis meets the plane
+            err = abs(zc - camera_to_mattress_m) / camera_to_mattress_m
+            if err < best_err:
+                best, best_err = i, err
+        if best is not None and best_err <= DISTANCE_PRIOR_TOL:
+            return best, f"plane meets the optical axis within {100 * best_err:.0f} % of the technician distance"
+    big = [i for i in cand if info[i]["area"] >= min_bed_area_m2]
+    if not big:
+        return FailedFit(f"no horizontal plane of >= {min_bed_area_m2} m² (largest "
+                         f"{max(info[i]['area'] for i in cand):.2f} m²)")
+    # Strongest evidence: the bed-over-floor signature, a mattress-sized plane with a parallel plane
+    # (the floor, >= 0.3 m² visible) 0.2-0.9 m farther from the camera. Walls have no parallel partner
+    # that close. Orientation alone cannot tell a wall seen by a camera pitched 17° below the horizon from
+    # a bed seen by a ceiling camera rotated 180°; this signature can.
+    paired = [i for i in big if any(0.2 <= planes[j].d - planes[i].d <= 0.9 and info[j]["area"] >= 0.3
+                                    for j in _family(planes, i) if j != i)]
+    if paired:
+        bed = max(paired, key=lambda i: info[i]["central"] + 1e-9 * info[i]["area"])
+        family = [j for j in _family(planes, bed) if j in big]
+    else:
+        # Otherwise the horizontal family is the orientation the camera is aimed at: the technician points
+        # it at the bed, so the bed (or the floor beside it, which is parallel) fills the image centre; an
+        # upright orientation counts 1.5x (a wall fills the centre only of a camera aimed too high).
+        lead = max(big, key=lambda i: info[i]["central"] * (1.5 if info[i]["upright"] else 1.0)
+                   + 1e-9 * info[i]["area"])
+        family = [j for j in _family(planes, lead) if j in big]
+        bed = min(family, key=lambda j: planes[j].d)
+    others = [j for j in family if j != bed]
+    why = (f"mattress-sized plane with the floor {min(planes[j].d for j in _family(planes, bed) if j != bed) - planes[bed].d:.2f} m below"
+           if paired else f"nearest of {len(family)} parallel horizontal plane(s) of >= {min_bed_area_m2} m² "
+           "facing the image centre")
+    if others and not paired:
+        why += f"; the next (floor?) is {min(planes[j].d for j in others) - planes[bed].d:.2f} m farther"
+    return bed, why
+
+
+def _mattress_components(mask, points=None, min_fraction=0.25, max_offset_m=1.2):
+    """Union of the connected components of `mask` that belong to the mattress.
+
+    The largest component, plus every other one with >= `min_fraction` of its pixels whose 3-D centroid
+    lies within `max_offset_m` of the largest one's. Why a union: a person lying across the bed can cut the
+    visible mattress in two; both halves are bed. Why an opening first and the distance test: where a wall
+    crosses the mattress plane its pixels are inliers too, in long thin bands (1-2 px) that touch the
+    mattress at the head wall; a 3x3 opening cuts them off, and the kept components are grown back by one
+    pixel within the inliers so the mattress edge is not lost.
+
+    Parameters
+    ----------
+    mask : ndarray (H, W) bool, plane inliers.
+    points : ndarray (H, W, 3) metres, optional; without it the distance test is skipped.
+    """
+    k3 = np.ones((3, 3), np.uint8)
+    m8 = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, k3)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m8, connectivity=8)
+    if n <= 1:
+        return np.zeros_like(mask, dtype=bool)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    big = int(np.argmax(areas)) + 1
+    keep = [big]
+    if points is not None:
+        ok = mask & np.all(np.isfinite(points), axis=-1)
+        flat_lab = lab[ok]
+        pts = points[ok].astype(np.float64)
+        cnt = np.bincount(flat_lab, minlength=n).astype(np.float64)
+        cen = np.stack([np.bincount(flat_lab, weights=pts[:, j], minlength=n) for j in range(3)], axis=1)
+        cen /= np.maximum(cnt, 1)[:, None]
+    for i in range(1, n):
+        if i == big or areas[i - 1] < min_fraction * areas[big - 1]:
+            continue
+        if points is not None and np.linalg.norm(cen[i] - cen[big]) > max_offset_m:
+            continue
+        keep.append(i)
+    grown = cv2.dilate(np.isin(lab, keep).astype(np.uint8), k3)
+    return grown.astype(bool) & mask
+
+
+def bed_rectangle(points, normal, d):
+    """Minimum-area rectangle of mattress points in the bed plane.
+
+    Parameters
+    ----------
+    points : ndarray (N, 3), metres, camera frame, mattress pixels (N >= 3).
+    normal, d : the bed plane (normal unit, toward the camera).
+
+    Returns
+    -------
+    BedRect, or FailedFit when fewer than 3 points.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) < 3:
+        return FailedFit(f"bed rectangle needs >= 3 mattress points, got {len(p)}")
+    n = np.asarray(normal, dtype=np.float64)
+    # In-plane basis: a = the optical axis projected on the plane (or x when looking straight down).
+    a = np.array([0.0, 0.0, 1.0]) - n[2] * n
+    if np.linalg.norm(a) < 1e-6:
+        a = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    proj = p - np.outer(p @ n + d, n)
+    uv = np.stack([proj @ a, proj @ b], axis=1)
+    # Trim the outermost 0.5 % on each axis: stray inliers (a blanket edge, depth bleeding) should not
+    # stretch the rectangle.
+    lo, hi = np.percentile(uv, [0.5, 99.5], axis=0)
+    keep = np.all((uv >= lo) & (uv <= hi), axis=1)
+    (cu, cv), (w, h), ang = cv2.minAreaRect(uv[keep].astype(np.float32))
+    ang = math.radians(ang)
+    ax1 = np.array([math.cos(ang), math.sin(ang)])
+    ax2 = np.array([-math.sin(ang), math.cos(ang)])
+    if h > w:
+        ax1, ax2, w, h = ax2, ax1, h, w
+    e_len = ax1[0] * a + ax1[1] * b
+    if e_len[2] < 0:
+        e_len = -e_len
+    e_wid = np.cross(n, e_len)
+    centre = cu * a + cv * b - d * n
+    return BedRect(centre=centre, e_len=e_len, e_wid=e_wid, half_length=float(w) / 2, half_width=float(h) / 2)
+
+
+def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.05, camera_to_mattress_m=0.0,
+              max_points=20000, min_bed_area_m2=0.6, rng=None):
+    """Find the bed plane, its gravity rotation and rectangle in one (median) depth frame.
+
+    Parameters
+    ----------
+    depth : ndarray (H, W) float, metres along the optical axis; NaN/<= 0 invalid. Ideally the per-pixel
+        median of a few frames (`median_depth`).
+    intrinsics : Intrinsics matching `depth`.
+    plane_threshold_m : float > 0, metres, inlier distance to a plane.
+    min_inlier_ratio : float in (0, 1], least share of valid pixels on the mattress plane.
+    camera_to_mattress_m : float >= 0, technician distance at the image centre along the optical axis
+        (0: depth is taken as metric). When given, depth is rescaled so that the chosen plane meets the
+        optical axis at exactly this distance (``depth_scale``; the plane normal is scale-invariant).
+    max_points : int, the plane extraction runs on at most about this many pixels (regular decimation).
+    min_bed_area_m2 : float, least visible mattress area.
+    rng : None, int or Generator.
+
+    Returns
+    -------
+    BedCalibration, or FailedFit (reason) when no plane qualifies as the bed.
+    """
+    _check_intrinsics(intrinsics)
+    depth = _check_depth(depth, intrinsics)
+    if not (np.isfinite(plane_threshold_m) and plane_threshold_m > 0):
+        raise ValueError(f"`plane_threshold_m` must be > 0, got {plane_threshold_m}")
+    if not 0 < min_inlier_ratio <= 1:
+        raise ValueError(f"`min_inlier_ratio` must be in (0, 1], got {min_inlier_ratio}")
+    if not (np.isfinite(camera_to_mattress_m) and camera_to_mattress_m >= 0):
+        raise ValueError(f"`camera_to_mattress_m` must be >= 0, got {camera_to_mattress_m}")
+    rng = np.random.default_rng(rng)
+    z = np.asarray(depth, dtype=np.float32)
+    valid = np.isfinite(z) & (z > 0)
+    n_valid = int(np.count_nonzero(valid))
+    if n_valid < 100:
+        return FailedFit(f"only {n_valid} valid depth pixels")
+    step = max(1, int(math.ceil(math.sqrt(n_valid / max_points))))
+    pts, flat = valid_points(z, intrinsics, step=step)
+    planes = extract_planes(pts, plane_threshold_m, max_planes=5, min_inliers=max(50, len(pts) // 50), rng=rng)
+    choice = choose_bed_plane(planes, pts, intrinsics, flat, camera_to_mattress_m, min_bed_area_m2,
+                              pixel_step=step)
+    if not choice:
+        return choice
+    bed_i, _why = choice
+    n, d = planes[bed_i].normal, planes[bed_i].d
+
+    # Refit on every full-resolution pixel of the plane's spatially coherent region, so the floor/wall
+    # pixels that happen to cross the plane (thin bands) do not tilt it.
+    rays = pixel_rays(intrinsics)
+    zz = np.where(valid, z, np.float32(np.nan))
+    pts_full = rays * zz[..., None]
+    # The fit uses the region's interior (one pixel in from its edges, where the bed's side faces and the
+    # body's flanks graze the plane) and, within it, a threshold from the residuals' own spread (3 robust
+    # sigmas, never above the RANSAC threshold): exact data then fits exactly, noisy data keeps its inliers.
+    k3 = np.ones((3, 3), np.uint8)
+    for _ in range(4):
+        h = zz * (rays @ n.astype(np.float32)) + np.float32(d)
+        inl = valid & (np.abs(h) < plane_threshold_m)
+        region = _mattress_components(inl, pts_full)
+        if np.count_nonzero(region) < 3:
+            return FailedFit("bed plane has no coherent mattress region")
+        core = cv2.erode(region.astype(np.uint8), k3).astype(bool)
+        if np.count_nonzero(core) < 50:
+            core = region
+        hr = h[core]
+        sigma = 1.4826 * float(np.median(np.abs(hr - np.median(hr))))
+        tight = core & (np.abs(h - np.median(hr)) <= min(plane_threshold_m, max(3.0 * sigma, 1e-4)))
+        if np.count_nonzero(tight) < 3:
+            tight = core
+        fit = lstsq_plane(rays[tight] * zz[tight][:, None])
+        if not fit:
+            return FailedFit(f"mattress refit failed: {fit.reason}")
+        n, d = fit
+    h = zz * (rays @ n.astype(np.float32)) + np.float32(d)
+    region = _mattress_components(valid & (np.abs(h) < plane_threshold_m), pts_full)
+    ratio = float(np.count_nonzero(region)) / n_valid
+    if ratio < min_inlier_ratio:
+        return FailedFit(f"the bed plane holds {100 * ratio:.1f} % of the valid pixels, below "
+                         f"min_inlier_ratio {100 * min_inlier_ratio:.1f} %")
+    rmse = float(np.sqrt(np.mean(h[region].astype(np.float64) ** 2)))
+    scale, source = 1.0, "metric"
+    if camera_to_mattress_m > 0:
+        if n[2] > -1e-3:
+            return FailedFit("the optical axis does not meet the bed plane; the technician distance cannot "
+                             "set the scale")
+        scale = camera_to_mattress_m / (-d / n[2])
+        source = f"distance:{camera_to_mattress_m:g}"
+        d = d * scale
+        rmse *= scale
+    pts_bed = rays[region] * (zz[region] * np.float32(scale))[:, None]
+    rect = bed_rectangle(pts_bed, n, d)
+    if not rect:
+        return rect
+    tilt, roll = tilt_roll_deg(n)
+    return BedCalibration(normal=n, d=float(d), R=rotation_to_gravity(n), rect=rect, tilt_deg=tilt,
+                          roll_deg=roll, inlier_ratio=ratio, rmse_m=rmse, scale_source=source,
+                          depth_scale=float(scale), mattress_mask=region, image_shape=z.shape)

@@ -1,0 +1,350 @@
+"""The per-frame core step: calibrate on the first frames, then height map -> body -> signals, and watch the
+bed plane so a bumped camera is reported ('camera-moved'), never mistaken for motion, and re-calibrated.
+
+`CoreMonitor.step(depth, t) -> (FrameSignals, events)` is what `nocturne replay` and the daemon call for
+every depth frame. It holds only arrays and scalars (no threads, I/O, logging or config objects); the
+shells own those. Events are plain dicts ``{"t", "event", "kind", ...}`` with event one of
+``calibrated | fault | fault_clear`` and kind ``bed-plane`` (calibrated), ``no-plane`` or ``camera-moved``
+(faults). Bed-empty timing belongs to the detector, which gets ``FrameSignals.occupied``.
+
+Camera-moved logic. Per frame, on the mattress reference pixels outside the (dilated) body: the scale
+correction and the median |height| (`plane_residual_m`); every `recheck_s` (every frame while in doubt)
+the least-squares normal of those pixels (scale-invariant). A frame is *suspect* when the residual exceeds
+`moved_residual_m`, the normal is off by more than `moved_angle_deg`, the scale correction jumped by more
+than `moved_offset_m` (at the camera height) from its slow average, or most reference pixels are invalid.
+Suspect frames are invalid (no motion from them). After `moved_confirm_s` of suspicion the plane is
+re-fitted from scratch on the frames since the suspicion began: a different plane (angle or offset beyond
+the thresholds) or none -> fault 'camera-moved'; then re-calibration until two consecutive fits agree ->
+'calibrated' + 'fault_clear'. The same plane -> the mattress reference is refreshed quietly (a blanket
+spread over the bed, a pillow moved), no fault. Body movement cannot trigger it: body pixels are excluded
+and every statistic is a median over the mattress around the body.
+"""
+
+import dataclasses
+import math
+from collections import deque
+
+import cv2
+import numpy as np
+
+from .bed import calibrate, median_depth
+from .geometry import FailedFit
+from .heightmap import (bed_coordinates, bed_geometry, body_mask, scale_correction, smooth_nan,
+                        update_background)
+from .rotation import angle_between_deg
+from .signals import FrameSignals, body_signals
+
+_DILATE = np.ones((5, 5), np.uint8)
+
+
+@dataclasses.dataclass(frozen=True)
+class CoreParams:
+    """Plain-scalar parameters of the core (the lead maps `[calibration]` / `[detector]` config onto them).
+
+    plane_threshold_m : m, RANSAC inlier distance to the bed plane.       (calibration.plane_threshold_m)
+    min_inlier_ratio : share of valid pixels that must lie on the bed.     (calibration.min_inlier_ratio)
+        Default 0.05: a single bed seen from 2.5 m with a 70° lens covers only ~10 % of the image.
+    recheck_s : s, period of the bed-normal check.                         (calibration.recheck_s)
+    moved_angle_deg : deg, bed-normal change meaning the camera moved.     (calibration.moved_angle_deg)
+    moved_offset_m : m, bed-plane offset change meaning the camera moved.  (calibration.moved_offset_m)
+    moved_residual_m : m, median |height| of the mattress meaning the plane no longer fits.
+    moved_confirm_s : s, how long a suspicion must last before the plane is re-fitted.
+    min_body_height_m : m, lowest height of a body pixel.                   (detector.min_body_height_m)
+    max_body_height_m : m, highest.
+    camera_to_mattress_m : m, technician distance (0: depth is metric).     (calibration.camera_to_mattress_m)
+    calib_frames : frames whose per-pixel median is calibrated on.
+    recalib_interval_s : s, between calibration attempts while none holds.
+    min_valid_fraction : least share of valid depth pixels for a valid frame.
+    occupied_min_area_m2 : m², body area from which the bed is occupied (a pillow is ~0.15 m²).
+    bed_margin_m : m, how far the body may overhang the mattress rectangle.
+    max_dt_s : s, a longer gap between frames gives no speed for the frame after it.
+    scale_correction : bool, re-estimate the depth scale on the mattress every frame.
+    background_tau_s : s, time constant of the temporal height background (0: not maintained).
+    seed : int, seed of the RANSAC draws (reproducible replays).
+    """
+
+    plane_threshold_m: float = 0.02
+    min_inlier_ratio: float = 0.05
+    recheck_s: float = 5.0
+    moved_angle_deg: float = 2.0
+    moved_offset_m: float = 0.05
+    moved_residual_m: float = 0.03
+    moved_confirm_s: float = 1.0
+    min_body_height_m: float = 0.04
+    max_body_height_m: float = 1.2
+    camera_to_mattress_m: float = 0.0
+    calib_frames: int = 5
+    recalib_interval_s: float = 1.0
+    min_valid_fraction: float = 0.3
+    occupied_min_area_m2: float = 0.2
+    bed_margin_m: float = 0.10
+    max_dt_s: float = 1.0
+    scale_correction: bool = True
+    background_tau_s: float = 60.0
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("plane_threshold_m", "recheck_s", "moved_angle_deg", "moved_offset_m", "moved_residual_m",
+                     "min_body_height_m", "max_body_height_m", "recalib_interval_s", "occupied_min_area_m2",
+                     "max_dt_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"`{name}` must be a number > 0, got {v!r}")
+        for name in ("camera_to_mattress_m", "moved_confirm_s", "bed_margin_m", "background_tau_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"`{name}` must be a number >= 0, got {v!r}")
+        if not 0 < self.min_inlier_ratio <= 1:
+            raise ValueError(f"`min_inlier_ratio` must be in (0, 1], got {self.min_inlier_ratio}")
+        if not 0 <= self.min_valid_fraction <= 1:
+            raise ValueError(f"`min_valid_fraction` must be in [0, 1], got {self.min_valid_fraction}")
+        if not (isinstance(self.calib_frames, int) and self.calib_frames >= 1):
+            raise ValueError(f"`calib_frames` must be an integer >= 1, got {self.calib_frames!r}")
+        if self.max_body_height_m <= self.min_body_height_m:
+            raise ValueError(f"`max_body_height_m` ({self.max_body_height_m}) must exceed `min_body_height_m` "
+                             f"({self.min_body_height_m})")
+
+
+def calibrate_frames(frames, intrinsics, params=None):
+    """Calibrate on the per-pixel median of `frames` (K, H, W) metres -> BedCalibration | FailedFit."""
+    p = params or CoreParams()
+    return calibrate(median_depth(frames), intrinsics, plane_threshold_m=p.plane_threshold_m,
+                     min_inlier_ratio=p.min_inlier_ratio, camera_to_mattress_m=p.camera_to_mattress_m,
+                     rng=p.seed)
+
+
+def calibrate_recording(recording, params=None, start=0):
+    """Calibrate on the first `params.calib_frames` frames of an open `Recording` (or any object with
+    ``frame(i)``, ``__len__`` and ``intrinsics``).
+
+    Returns
+    -------
+    BedCalibration (``.to_dict()`` is the `nocturne calibrate REC` JSON: plane_normal, tilt_deg, roll_deg,
+    camera_height_above_bed_m, inlier_ratio, rmse_m, scale_source, ...) or FailedFit(reason).
+    """
+    p = params or CoreParams()
+    n = len(recording)
+    idx = range(start, min(n, start + p.calib_frames))
+    if not idx:
+        return FailedFit(f"recording has no frame at index {start}")
+    return calibrate_frames(np.stack([recording.frame(i) for i in idx]), recording.intrinsics, p)
+
+
+class CoreMonitor:
+    """Per-frame core state and step (see the module docstring).
+
+    Parameters
+    ----------
+    intrinsics : Intrinsics of the depth frames.
+    params : CoreParams.
+
+    Attributes (read-only for callers)
+    ----------
+    calibration : BedCalibration or None.
+    fault : None, "no-plane" or "camera-moved" (the standing fault).
+    height : ndarray (H, W) float32 metres, the last valid frame's height above the bed (or None).
+    body : ndarray (H, W) bool, the last body mask (or None).
+    background : ndarray (H, W) float32 metres, temporal height background (or None).
+    """
+
+    def __init__(self, intrinsics, params=None):
+        self.intrinsics = intrinsics
+        self.params = params or CoreParams()
+        self.shape = (intrinsics.height, intrinsics.width)
+        self.calibration = None
+        self.geom = None
+        self.fault = None
+        self.height = None
+        self.body = None
+        self.background = None
+        self._frames = deque(maxlen=self.params.calib_frames)   # (t, depth) for (re)calibration
+        self._last_attempt = -math.inf
+        self._candidate = None      # previous re-calibration attempt while moved
+        self._suspect_since = None
+        self._prev = None           # (t, smoothed height, body) of the previous valid frame
+        self._k_slow = None
+        self._next_normal_check = -math.inf
+        self._in_doubt = False
+        self._pixel_area = None
+
+    # ------------------------------------------------------------------ calibration
+    def _adopt(self, cal, t, reason):
+        self.calibration = cal
+        self.geom = bed_geometry(cal, self.intrinsics, rng=self.params.seed)
+        self._prev = None
+        self._k_slow = None
+        self._suspect_since = None
+        self._in_doubt = False
+        self._next_normal_check = t + self.params.recheck_s
+        self.background = None
+        self.body = None
+        ev = {"t": float(t), "event": "calibrated", "kind": "bed-plane", "reason": reason}
+        ev.update({k: v for k, v in cal.to_dict().items() if k != "rotation_to_gravity"})
+        return ev
+
+    def _calibrate_recent(self, since=-math.inf):
+        frames = [d for (tt, d) in self._frames if tt >= since]
+        if not frames:
+            return FailedFit("no frame to calibrate on")
+        return calibrate_frames(np.stack(frames), self.intrinsics, self.params)
+
+    def _same_plane(self, a, b, loose=1.0):
+        ang = angle_between_deg(a.normal, b.normal)
+        off = abs(a.d - b.d)
+        return ang <= self.params.moved_angle_deg * loose and off <= self.params.moved_offset_m * loose, ang, off
+
+    def _try_calibrate(self, t, events):
+        p = self.params
+        if len(self._frames) < p.calib_frames or t - self._last_attempt < p.recalib_interval_s:
+            return
+        self._last_attempt = t
+        cal = self._calibrate_recent()
+        if self.fault == "camera-moved":
+            # The camera may still be swinging: accept only two consecutive fits that agree.
+            prev, self._candidate = self._candidate, (cal or None)
+            if not cal or prev is None or not self._same_plane(cal, prev, loose=0.5)[0]:
+                return
+        if not cal:
+            if self.fault is None:
+                self.fault = "no-plane"
+                events.append({"t": float(t), "event": "fault", "kind": "no-plane", "reason": cal.reason})
+            return
+        reason = "initial" if self.fault is None else self.fault
+        events.append(self._adopt(cal, t, reason))
+        if self.fault is not None:
+            events.append({"t": float(t), "event": "fault_clear", "kind": self.fault})
+            self.fault = None
+        self._candidate = None
+
+    # ------------------------------------------------------------------ per frame
+    def step(self, depth, t):
+        """Process one depth frame.
+
+        Parameters
+        ----------
+        depth : ndarray (H, W) float32, metres along the optical axis; NaN (or <= 0) invalid.
+        t : float, seconds (the recording's or the pipeline's clock), increasing.
+
+        Returns
+        -------
+        signals : FrameSignals.
+        events : list of dict (often empty).
+        """
+        depth = np.asarray(depth)
+        if depth.shape != self.shape:
+            raise ValueError(f"`depth` has shape {depth.shape}, expected {self.shape} from the intrinsics")
+        if depth.dtype != np.float32:
+            depth = depth.astype(np.float32)
+        t = float(t)
+        events = []
+        p = self.params
+        finite = np.isfinite(depth)
+        if np.any(depth[finite] <= 0):
+            depth = np.where(depth > 0, depth, np.float32(np.nan))
+            finite = np.isfinite(depth)
+        vf = float(np.count_nonzero(finite)) / depth.size
+        self._frames.append((t, depth.copy()))
+
+        if self.calibration is None or self.fault == "camera-moved":
+            self._try_calibrate(t, events)
+            if self.calibration is None or self.fault is not None or not events:
+                return FrameSignals.invalid(t, vf), events
+            # fall through: the frame that completed the calibration is processed too
+        if vf < p.min_valid_fraction:
+            self._prev = None
+            return FrameSignals.invalid(t, vf), events
+
+        g = self.geom
+        exclude = None
+        if self.body is not None:
+            exclude = cv2.dilate(self.body.view(np.uint8), _DILATE).view(bool)
+        k, n_used = scale_correction(depth, g, exclude) if p.scale_correction else (1.0, -1)
+        zk = depth * np.float32(k) if k != 1.0 else depth
+        h = zk * g.nr
+        h += np.float32(g.d)
+
+        # Mattress reference statistics (outside the body).
+        idx = g.ref_index if exclude is None else g.ref_index[~exclude.ravel()[g.ref_index]]
+        hr = h.ravel()[idx]
+        okr = np.isfinite(hr)
+        ref_frac = float(np.count_nonzero(okr)) / max(len(g.ref_index), 1)
+        residual = float(np.median(np.abs(hr[okr]))) if np.count_nonzero(okr) >= 20 else math.nan
+        suspect = not (residual <= p.moved_residual_m) or ref_frac < 0.3 or n_used == 0
+        if not suspect and self._k_slow is not None and abs(k / self._k_slow - 1.0) * g.d > p.moved_offset_m:
+            suspect = True
+        if not suspect and (t >= self._next_normal_check or self._in_doubt):
+            self._next_normal_check = t + p.recheck_s
+            sel = idx[okr]
+            pts = g.ref_rays[np.searchsorted(g.ref_index, sel)] * zk.ravel()[sel][:, None]
+            ang = self._normal_angle(pts, hr[okr])
+            self._in_doubt = not (ang <= p.moved_angle_deg)
+            suspect = self._in_doubt
+
+        if suspect:
+            if self._suspect_since is None:
+                self._suspect_since = t
+            self._prev = None
+            if t - self._suspect_since >= p.moved_confirm_s:
+                self._confirm_moved(t, events)
+            return FrameSignals.invalid(t, vf, residual, k), events
+        self._suspect_since = None
+        if p.scale_correction:
+            a = min(1.0, 0.05 if self._k_slow is not None else 1.0)
+            self._k_slow = k if self._k_slow is None else (1 - a) * self._k_slow + a * k
+
+        # Body and signals.
+        s_len, s_wid = bed_coordinates(zk, g)
+        if self._pixel_area is None or self._pixel_area.shape != h.shape:
+            self._pixel_area = np.empty_like(h)
+        pix_area = np.multiply(zk, zk, out=self._pixel_area)
+        pix_area *= g.area_coef
+        body = body_mask(h, s_len, s_wid, g, pix_area, p.min_body_height_m, p.max_body_height_m, p.bed_margin_m)
+        hs = smooth_nan(h)
+        prev_h = prev_b = None
+        dt = math.nan
+        if self._prev is not None:
+            dt = t - self._prev[0]
+            if dt <= p.max_dt_s:
+                prev_h, prev_b = self._prev[1], self._prev[2]
+        sig = body_signals(hs, body, s_len, s_wid, pix_area, g.half_length, prev_h, prev_b, dt,
+                           p.occupied_min_area_m2, height=h)
+        self._prev = (t, hs, body)
+        self.height, self.body = h, body
+        if p.background_tau_s > 0:
+            self.background = update_background(self.background, h, dt if np.isfinite(dt) else 0.0,
+                                                p.background_tau_s)
+        return FrameSignals(t=t, valid=True, plane_residual_m=residual, valid_fraction=vf,
+                            scale_correction=float(k), **sig), events
+
+    def _normal_angle(self, pts, hr):
+        if len(pts) < 20:
+            return math.nan
+        a = np.abs(hr)
+        keep = a <= np.quantile(a, 0.75)  # a limb on the reference pixels must not tilt the normal
+        q = pts[keep].astype(np.float64)
+        q -= q.mean(axis=0)
+        _, evecs = np.linalg.eigh(q.T @ q)
+        n = evecs[:, 0]
+        ang = angle_between_deg(n, self.calibration.normal)
+        return min(ang, 180.0 - ang)
+
+    def _confirm_moved(self, t, events):
+        cal = self._calibrate_recent(since=self._suspect_since)
+        same = False
+        if cal:
+            same, ang, off = self._same_plane(cal, self.calibration)
+        if same:
+            events.append(self._adopt(cal, t, "refresh"))
+            return
+        self.fault = "camera-moved"
+        ev = {"t": float(t), "event": "fault", "kind": "camera-moved"}
+        if cal:
+            ev.update(angle_deg=round(ang, 3), offset_m=round(off, 4))
+        else:
+            ev["reason"] = cal.reason
+        events.append(ev)
+        self._candidate = cal or None
+        self._last_attempt = t
+        self._suspect_since = None
+        self.body = None
+        self._prev = None

@@ -1,0 +1,153 @@
+"""Per-frame signals of the body on the bed (`FrameSignals`): height, vertical speed, area, per-region values.
+
+Units: seconds, metres, m/s, m². Every spatial statistic is weighted by each pixel's footprint on the bed
+plane (m²), not counted per pixel: a camera sees the near half of the bed with more pixels than the far
+half, and the pixel density changes with the tilt, so pixel counts would make the figures depend on where
+the camera hangs; footprint weights make them statistics of the body surface over the bed (the headline
+tilt-invariance of the paper).
+
+Regions: a 3 x 2 grid over the bed rectangle, 3 along its length (i_len = 0 at the end nearer the camera,
+see `BedRect.e_len`) and 2 across (i_side = 0 for negative ``e_wid`` coordinates); index =
+``2 * i_len + i_side``. Per-region vertical speeds are SIGNED: the detector needs the rhythm (rectifying
+doubles the frequency) and where the motion is (bilateral vs one limb, head vs feet).
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+
+N_REGIONS = 6
+_NAN6 = np.full(N_REGIONS, np.nan)
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameSignals:
+    """One processed depth frame.
+
+    Attributes
+    ----------
+    t : float, seconds, the frame's timestamp.
+    valid : bool, False when the frame cannot be trusted (no calibration, camera moved, too few valid
+        pixels, mattress no longer on the calibrated plane, glitch); then every body figure is NaN/0.
+    occupied : bool, a body of at least the occupancy area lies on the bed.
+    body_height_m : float, metres, footprint-weighted 95th percentile of the body's height above the bed;
+        NaN when there is no body.
+    motion_mps : float, m/s, footprint-weighted mean |vertical speed| of the body surface (pixels of the
+        body in this or the previous frame, valid in both, lightly smoothed); NaN without a usable previous
+        frame (first frame, gap > max_dt, previous frame invalid).
+    body_area_m2 : float, m², body footprint on the bed plane.
+    region_vz : ndarray (6,), m/s, signed mean vertical speed per region (up positive); 0 where the region
+        has no body pixel; NaN when `motion_mps` is NaN.
+    region_height : ndarray (6,), metres, footprint-weighted mean body height per region; NaN where empty.
+    region_area : ndarray (6,), m², body footprint per region.
+    plane_residual_m : float, metres, median |height| of the mattress reference pixels outside the body
+        (after the scale correction): ~ the depth noise when the camera has not moved.
+    valid_fraction : float in [0, 1], valid depth pixels / all pixels.
+    scale_correction : float, the per-frame depth scale factor applied (1 = none).
+    """
+
+    t: float
+    valid: bool
+    occupied: bool
+    body_height_m: float
+    motion_mps: float
+    body_area_m2: float
+    region_vz: np.ndarray
+    region_height: np.ndarray
+    region_area: np.ndarray
+    plane_residual_m: float
+    valid_fraction: float
+    scale_correction: float
+
+    @classmethod
+    def invalid(cls, t, valid_fraction=0.0, plane_residual_m=math.nan, scale_correction=1.0):
+        """A frame without usable body figures."""
+        return cls(t=float(t), valid=False, occupied=False, body_height_m=math.nan, motion_mps=math.nan,
+                   body_area_m2=0.0, region_vz=_NAN6.copy(), region_height=_NAN6.copy(),
+                   region_area=np.zeros(N_REGIONS), plane_residual_m=float(plane_residual_m),
+                   valid_fraction=float(valid_fraction), scale_correction=float(scale_correction))
+
+    def as_dict(self):
+        """JSON/CSV-ready dict (arrays as lists, NaN kept as float NaN)."""
+        out = dataclasses.asdict(self)
+        for k in ("region_vz", "region_height", "region_area"):
+            out[k] = [float(v) for v in getattr(self, k)]
+        return out
+
+
+def weighted_quantile(values, weights, q):
+    """Weighted quantile of 1-D `values` with non-negative `weights` (the lower value at the q-mass point)."""
+    if len(values) == 0:
+        return math.nan
+    order = np.argsort(values)
+    cw = np.cumsum(weights[order], dtype=np.float64)
+    if cw[-1] <= 0:
+        return math.nan
+    i = int(np.searchsorted(cw, q * cw[-1]))
+    return float(values[order[min(i, len(order) - 1)]])
+
+
+def region_index(s_len, s_wid, half_length):
+    """Region 0..5 of points with bed coordinates (s_len, s_wid) metres (1-D arrays)."""
+    i_len = np.floor((s_len + half_length) * (3.0 / (2.0 * half_length))).astype(np.int64)
+    np.clip(i_len, 0, 2, out=i_len)
+    return 2 * i_len + (s_wid >= 0)
+
+
+def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_height_s=None, prev_body=None,
+                 dt_s=math.nan, occupied_min_area_m2=0.2, height=None):
+    """Body figures of one frame (everything of `FrameSignals` except t, validity and plane figures).
+
+    Parameters
+    ----------
+    height_s : ndarray (H, W) float32, metres above the bed, lightly smoothed (used for speeds); NaN invalid.
+    body : ndarray (H, W) bool, the body mask.
+    s_len, s_wid : ndarray (H, W) float32, metres, bed coordinates.
+    pixel_area : ndarray (H, W) float32, m², footprint of each pixel on the bed plane.
+    half_length : float, metres, bed half length (region boundaries).
+    prev_height_s : ndarray (H, W) float32 or None, the previous frame's smoothed height.
+    prev_body : ndarray (H, W) bool or None.
+    dt_s : float, seconds since the previous frame (NaN: no speed).
+    occupied_min_area_m2 : float, m², body area from which the bed counts as occupied.
+    height : ndarray (H, W) float32 or None, unsmoothed height for the height percentiles (default height_s).
+
+    Returns
+    -------
+    dict with occupied, body_height_m, motion_mps, body_area_m2, region_vz, region_height, region_area.
+    """
+    height = height_s if height is None else height
+    bi = np.flatnonzero(body.ravel())
+    w = pixel_area.ravel()[bi].astype(np.float64)
+    hb = height.ravel()[bi]
+    ok = np.isfinite(hb) & np.isfinite(w)
+    bi, w, hb = bi[ok], w[ok], hb[ok]
+    area = float(w.sum())
+    reg = region_index(s_len.ravel()[bi], s_wid.ravel()[bi], half_length)
+    region_area = np.bincount(reg, weights=w, minlength=N_REGIONS)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        region_height = np.bincount(reg, weights=w * hb, minlength=N_REGIONS) / region_area
+    region_height[region_area <= 0] = np.nan
+    body_height = weighted_quantile(hb, w, 0.95) if len(bi) else math.nan
+
+    motion, region_vz = math.nan, _NAN6.copy()
+    if prev_height_s is not None and prev_body is not None and np.isfinite(dt_s) and dt_s > 0:
+        mi = np.flatnonzero((body | prev_body).ravel())
+        dh = height_s.ravel()[mi] - prev_height_s.ravel()[mi]
+        wm = pixel_area.ravel()[mi].astype(np.float64)
+        good = np.isfinite(dh) & np.isfinite(wm)
+        mi, dh, wm = mi[good], dh[good].astype(np.float64), wm[good]
+        region_vz = np.zeros(N_REGIONS)
+        if len(mi):
+            vz = dh / dt_s
+            sw = wm.sum()
+            motion = float(np.abs(vz) @ wm / sw)
+            rm = region_index(s_len.ravel()[mi], s_wid.ravel()[mi], half_length)
+            ra = np.bincount(rm, weights=wm, minlength=N_REGIONS)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                region_vz = np.bincount(rm, weights=wm * vz, minlength=N_REGIONS) / ra
+            region_vz[ra <= 0] = 0.0
+        else:
+            motion = 0.0
+    return dict(occupied=area >= occupied_min_area_m2, body_height_m=body_height, motion_mps=motion,
+                body_area_m2=area, region_vz=region_vz, region_height=region_height, region_area=region_area)
