@@ -64,11 +64,12 @@ class Broker:
     acl: text of a mosquitto ACL file (only meaningful with users).
     tls: the dict of `make_certificates`; the listener then speaks TLS only.
     require_client_cert: mutual TLS.
-    persistence: keep sessions/subscriptions in a database (saved on SIGUSR1, `save()`).
+    persistence: keep sessions/subscriptions in a database (saved on SIGUSR1, `save()`, and every
+    `autosave_interval` s; 0: only on SIGUSR1 and clean exit).
     """
 
     def __init__(self, workdir, *, users=None, acl=None, tls=None, require_client_cert=False,
-                 persistence=False, port=None):
+                 persistence=False, autosave_interval=1, port=None):
         self.dir = Path(workdir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.port = port or free_port()
@@ -98,7 +99,7 @@ class Broker:
                 lines += ["require_certificate true"]
         if persistence:
             lines += ["persistence true", f"persistence_location {self.dir}/", "persistence_file broker.db",
-                      "autosave_interval 1"]
+                      f"autosave_interval {autosave_interval}"]
         self.conf = self.dir / "mosquitto.conf"
         self.conf.write_text("\n".join(lines) + "\n")
 

@@ -182,7 +182,7 @@ class MqttOutput(Output):
         self._client = None
         self._thread = None
         self._started = time.monotonic()
-        self.latencies = collections.deque(maxlen=100000)   # accepted -> PUBACK, seconds (bench/health)
+        self.latencies = collections.deque(maxlen=100000)   # publish() -> event PUBACK, seconds (bench)
         self.delivered = 0
         self.commands_accepted = 0
         self.commands_rejected = 0
@@ -255,8 +255,7 @@ class MqttOutput(Output):
         now = time.monotonic()
         e1 = self.outbox.append(self.topics["event"], _json(ev), qos=1, retain=False)
         e2 = self.outbox.append(self.topics["state"], _json(state), qos=1, retain=True, key="state")
-        self._accepted_at[e1.n] = now
-        self._accepted_at[e2.n] = now
+        self._accepted_at[e1.n] = now      # the event's own PUBACK is what a caregiver waits for
         self._wake.set()
 
     def _state_payload(self, ev):
