@@ -16,8 +16,8 @@ import time
 import numpy as np
 
 # The geometry the issue fixes for the bed-crop target: camera 2 m above a 2 m × 0.9 m bed, 70° HFOV, 640×480.
-GEOMETRY = dict(distance_m=2.0, hfov_deg=70.0, width=640, height=480, bed_length_m=2.0, bed_width_m=0.9,
-                margin=0.10)
+GEOMETRY = {"distance_m": 2.0, "hfov_deg": 70.0, "width": 640, "height": 480, "bed_length_m": 2.0, "bed_width_m": 0.9,
+                "margin": 0.10}
 
 
 # ------------------------------------------------------------------------------------------------ FLOPs
@@ -142,8 +142,8 @@ def bed_roi(geometry=GEOMETRY):
     w_px = g["bed_length_m"] * (1 + g["margin"]) / m_per_px
     h_px = g["bed_width_m"] * (1 + 2 * g["margin"]) / m_per_px
     cx, cy = g["width"] / 2.0, g["height"] / 2.0
-    rect = Rect(int(round(cx - w_px / 2)), int(round(cy - h_px / 2)), int(round(cx + w_px / 2)),
-                int(round(cy + h_px / 2)))
+    rect = Rect(round(cx - w_px / 2), round(cy - h_px / 2), round(cx + w_px / 2),
+                round(cy + h_px / 2))
     return intr, rect, m_per_px
 
 
@@ -225,7 +225,7 @@ def run_worker(mode, model, threads, frames, roi=None, timeout=1800):
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), OPENBLAS_NUM_THREADS=str(threads))
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, check=False)
     if p.returncode != 0:
         from ..errors import ModelError
 
@@ -263,7 +263,7 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None):
 
         g = GEOMETRY
         intr = Intrinsics.from_fov(g["width"], g["height"], g["hfov_deg"])
-        x0, y0, x1, y1 = ov["input_rect"]
+        x0, _y0, x1, _y1 = ov["input_rect"]
         # Metres on the mattress per model pixel: camera pixels per model pixel × metres per camera pixel.
         out["bed_cm_per_pixel"] = 100.0 * (x1 - x0) / m.input_width * g["distance_m"] / intr.fx
     return out

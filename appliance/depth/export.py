@@ -19,18 +19,14 @@ OPSET = 18
 # The DAV2 encoders. `out_indices` are the 1-based transformer blocks the DPT neck taps (DAV2 takes them spread
 # through the depth; DAV1 took the last four). "tiny" exists for unit tests only: same graph, minimal widths.
 ARCHITECTURES = {
-    "small": dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, intermediate_size=1536,
-                  out_indices=[3, 6, 9, 12], neck_hidden_sizes=[48, 96, 192, 384], fusion_hidden_size=64,
-                  head_hidden_size=32),
-    "base": dict(hidden_size=768, num_hidden_layers=12, num_attention_heads=12, intermediate_size=3072,
-                 out_indices=[3, 6, 9, 12], neck_hidden_sizes=[96, 192, 384, 768], fusion_hidden_size=128,
-                 head_hidden_size=32),
-    "large": dict(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, intermediate_size=4096,
-                  out_indices=[5, 12, 18, 24], neck_hidden_sizes=[256, 512, 1024, 1024], fusion_hidden_size=256,
-                  head_hidden_size=32),
-    "tiny": dict(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, intermediate_size=64,
-                 out_indices=[1, 2, 3, 4], neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16,
-                 head_hidden_size=8),
+    "small": {"hidden_size": 384, "num_hidden_layers": 12, "num_attention_heads": 6, "out_indices": [3, 6, 9, 12],
+                  "neck_hidden_sizes": [48, 96, 192, 384], "fusion_hidden_size": 64, "head_hidden_size": 32},
+    "base": {"hidden_size": 768, "num_hidden_layers": 12, "num_attention_heads": 12, "out_indices": [3, 6, 9, 12],
+                 "neck_hidden_sizes": [96, 192, 384, 768], "fusion_hidden_size": 128, "head_hidden_size": 32},
+    "large": {"hidden_size": 1024, "num_hidden_layers": 24, "num_attention_heads": 16, "out_indices": [5, 12, 18, 24],
+                  "neck_hidden_sizes": [256, 512, 1024, 1024], "fusion_hidden_size": 256, "head_hidden_size": 32},
+    "tiny": {"hidden_size": 32, "num_hidden_layers": 4, "num_attention_heads": 2, "out_indices": [1, 2, 3, 4],
+                 "neck_hidden_sizes": [8, 16, 32, 32], "fusion_hidden_size": 16, "head_hidden_size": 8},
 }
 RANDOM_CONFIGS = ("small", "tiny")
 DEFAULT_METRIC_MAX_DEPTH = 20.0  # metres: DAV2 metric-indoor (Hypersim) head; outdoor (VKITTI) uses 80
@@ -57,9 +53,8 @@ def make_config(arch, kind="relative", max_depth=DEFAULT_METRIC_MAX_DEPTH):
     a = ARCHITECTURES[arch]
     backbone = tf.Dinov2Config(
         hidden_size=a["hidden_size"], num_hidden_layers=a["num_hidden_layers"],
-        num_attention_heads=a["num_attention_heads"], intermediate_size=a["intermediate_size"],
-        image_size=518, patch_size=14, out_indices=a["out_indices"], apply_layernorm=True,
-        reshape_hidden_states=False)
+        num_attention_heads=a["num_attention_heads"], mlp_ratio=4, image_size=518, patch_size=14,
+        out_indices=a["out_indices"], apply_layernorm=True, reshape_hidden_states=False)
     # depth_estimation_type is set explicitly: the transformers default ("relative", max_depth=1) would
     # silently give a metric checkpoint a ReLU head.
     return tf.DepthAnythingConfig(
@@ -92,7 +87,21 @@ def build_random_model(arch="small", kind="relative", seed=0, max_depth=DEFAULT_
 # ------------------------------------------------------------------------------------- official .pth files
 
 
-def _official_key_map(arch_cfg):
+# transformers renamed the Dinov2 attention projections (4.x: attention.attention.query / attention.output.dense;
+# 5.x: attention.q_proj / attention.o_proj). The mapping targets whichever the installed version builds.
+_ATTN_NAMES = {
+    "v5": {"query": "attention.q_proj", "key": "attention.k_proj", "value": "attention.v_proj",
+           "out": "attention.o_proj"},
+    "v4": {"query": "attention.attention.query", "key": "attention.attention.key",
+           "value": "attention.attention.value", "out": "attention.output.dense"},
+}
+
+
+def _attn_names(model_keys):
+    return _ATTN_NAMES["v5" if any(".attention.q_proj." in k for k in model_keys) else "v4"]
+
+
+def _official_key_map(arch_cfg, names=_ATTN_NAMES["v5"]):
     """(official name, transformers name) pairs for the DAV2 repository's state dict (qkv handled apart)."""
     pairs = [("pretrained.cls_token", "backbone.embeddings.cls_token"),
              ("pretrained.mask_token", "backbone.embeddings.mask_token"),
@@ -107,7 +116,7 @@ def _official_key_map(arch_cfg):
         for p in ("weight", "bias"):
             pairs += [(f"{src}.norm1.{p}", f"{dst}.norm1.{p}"), (f"{src}.norm2.{p}", f"{dst}.norm2.{p}"),
                       (f"{src}.mlp.fc1.{p}", f"{dst}.mlp.fc1.{p}"), (f"{src}.mlp.fc2.{p}", f"{dst}.mlp.fc2.{p}"),
-                      (f"{src}.attn.proj.{p}", f"{dst}.attention.output.dense.{p}")]
+                      (f"{src}.attn.proj.{p}", f"{dst}.{names['out']}.{p}")]
     for i in range(4):
         for p in ("weight", "bias"):
             pairs.append((f"depth_head.projects.{i}.{p}", f"neck.reassemble_stage.layers.{i}.projection.{p}"))
@@ -130,12 +139,13 @@ def _official_key_map(arch_cfg):
     return pairs
 
 
-def official_to_transformers(state_dict, arch):
-    """Rename an official DAV2 state dict to transformers names; the fused qkv projection is split in three."""
+def official_to_transformers(state_dict, arch, model_keys):
+    """Rename an official DAV2 state dict to the names of `model_keys`; the fused qkv projection is split in three."""
     a = ARCHITECTURES[arch]
+    names = _attn_names(model_keys)
     sd = dict(state_dict)
     out = {}
-    for src, dst in _official_key_map(a):
+    for src, dst in _official_key_map(a, names):
         if src in sd:
             out[dst] = sd.pop(src)
     c = a["hidden_size"]
@@ -145,7 +155,7 @@ def official_to_transformers(state_dict, arch):
             if qkv is None:
                 continue
             for j, name in enumerate(("query", "key", "value")):
-                out[f"backbone.encoder.layer.{i}.attention.attention.{name}.{p}"] = qkv[j * c:(j + 1) * c]
+                out[f"backbone.encoder.layer.{i}.{names[name]}.{p}"] = qkv[j * c:(j + 1) * c]
     return out, sorted(sd)
 
 
@@ -154,15 +164,15 @@ def transformers_to_official(state_dict, arch):
     import torch
 
     a = ARCHITECTURES[arch]
-    back = {dst: src for src, dst in _official_key_map(a)}
+    names = _attn_names(state_dict)
+    back = {dst: src for src, dst in _official_key_map(a, names)}
     out = {}
     for k, v in state_dict.items():
         if k in back:
             out[back[k]] = v
     for i in range(a["num_hidden_layers"]):
         for p in ("weight", "bias"):
-            parts = [state_dict[f"backbone.encoder.layer.{i}.attention.attention.{n}.{p}"]
-                     for n in ("query", "key", "value")]
+            parts = [state_dict[f"backbone.encoder.layer.{i}.{names[n]}.{p}"] for n in ("query", "key", "value")]
             out[f"pretrained.blocks.{i}.attn.qkv.{p}"] = torch.cat(parts, 0)
     return out
 
@@ -194,7 +204,7 @@ def load_checkpoint(path, kind=None, max_depth=None):
             raise ModelError(f"{path}: no config.json: not a transformers checkpoint directory")
         try:
             model = tf.DepthAnythingForDepthEstimation.from_pretrained(path, local_files_only=True).eval()
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 (third-party loaders raise many types)
             raise ModelError(f"{path}: cannot load transformers checkpoint: {exc}") from None
         cfg = model.config
         if kind and kind != cfg.depth_estimation_type:
@@ -206,7 +216,7 @@ def load_checkpoint(path, kind=None, max_depth=None):
         raise ModelError(f"{path}: checkpoint not found")
     try:
         sd = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 (third-party loaders raise many types)
         raise ModelError(f"{path}: cannot read as a PyTorch state dict: {exc}") from None
     if isinstance(sd, dict) and "model" in sd and isinstance(sd["model"], dict):
         sd = sd["model"]
@@ -215,7 +225,7 @@ def load_checkpoint(path, kind=None, max_depth=None):
     if max_depth is None:
         max_depth = DEFAULT_METRIC_MAX_DEPTH
     model = tf.DepthAnythingForDepthEstimation(make_config(arch, kind, max_depth)).eval()
-    converted, leftover = official_to_transformers(sd, arch)
+    converted, leftover = official_to_transformers(sd, arch, model.state_dict().keys())
     missing, unexpected = model.load_state_dict(converted, strict=False)
     if missing or leftover or unexpected:
         raise ModelError(f"{path}: checkpoint does not fit DAV2-{arch}: missing {missing[:5]}, "

@@ -42,7 +42,7 @@ def snap_to_patch(n, patch=PATCH):
     """Nearest multiple of `patch` to `n` (at least one patch): the ViT tokenises 14×14 patches."""
     if n <= 0:
         raise ValueError(f"`n` must be > 0, got {n}")
-    return max(patch, int(round(n / patch)) * patch)
+    return max(patch, round(n / patch) * patch)
 
 
 def luminance(frame):
@@ -108,12 +108,12 @@ def fit_rect_to_aspect(rect, aspect, bounds):
         w = h * aspect
     else:
         h = w / aspect
-    w, h = max(1, int(round(w))), max(1, int(round(h)))
+    w, h = max(1, round(w)), max(1, round(h))
 
     def place(lo, hi, size, b0, b1):
         if size <= b1 - b0:
-            return min(max(int(round((lo + hi) / 2.0 - size / 2.0)), b0), b1 - size)
-        return int(round((b0 + b1) / 2.0 - size / 2.0))
+            return min(max(round((lo + hi) / 2.0 - size / 2.0), b0), b1 - size)
+        return round((b0 + b1) / 2.0 - size / 2.0)
 
     x0 = place(rect.x0, rect.x1, w, bounds.x0, bounds.x1)
     y0 = place(rect.y0, rect.y1, h, bounds.y0, bounds.y1)

@@ -84,7 +84,7 @@ def quantize_static_model(in_path, out_path, frames, height, width, work_dir, in
     prepped = os.path.join(work_dir, "prepped.onnx")
     try:
         quant_pre_process(os.fspath(in_path), prepped, skip_symbolic_shape=False)
-    except Exception:
+    except Exception:  # noqa: BLE001
         # Symbolic shape inference chokes on some exporter outputs; plain ONNX shape inference suffices for
         # fixed-size graphs.
         quant_pre_process(os.fspath(in_path), prepped, skip_symbolic_shape=True)

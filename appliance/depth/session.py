@@ -90,7 +90,7 @@ class DepthEstimator:
         try:
             self._session = ort.InferenceSession(self.path, sess_options=session_options(threads),
                                                  providers=self.providers)
-        except Exception as exc:  # onnxruntime raises several unrelated types for a bad graph
+        except Exception as exc:  # noqa: BLE001 (onnxruntime raises many types for a bad graph)
             raise ModelError(f"{self.path}: onnxruntime cannot load the model: {exc}") from None
         m = self.manifest
         self.input_hw = (m.input_height, m.input_width)
@@ -124,7 +124,7 @@ class DepthEstimator:
         """Run the model on a prepared (1, 3, H, W) float32 input; (H, W) float32 output, or ModelError if not finite."""
         try:
             out = self._session.run([self._output_name], {self._input_name: tensor})[0]
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 (third-party loaders raise many types)
             raise ModelError(f"{self.path}: inference failed: {exc}") from None
         out = out.reshape(self.input_hw)
         if not np.isfinite(out).all():

@@ -1,0 +1,435 @@
+"""Depth stage end to end on tiny random DAV2 models exported by the project's own exporter (needs the export extra).
+
+export -> quantise -> load -> infer -> metric depth; manifest and start-up checks; run-time NaN; privacy.
+"""
+
+import gc
+import json
+import os
+import shutil
+import sys
+import tempfile
+import weakref
+
+import numpy as np
+import pytest
+
+from appliance import cli
+from appliance.depth import manifest as mf
+from appliance.depth.preprocess import Rect
+from appliance.depth.session import DepthEstimator, DepthFrame, DepthStage
+from appliance.errors import ModelError
+from appliance.recording import Intrinsics
+
+W, H = 112, 84  # tiny model input (4:3, multiples of 14)
+CAM = Intrinsics.from_fov(320, 240, 70.0)
+
+
+def _export(out, *extra):
+    rc = cli.main(["model", "export", "--random-weights", "--config", "tiny", "--size", f"{W}x{H}",
+                   "--out", os.fspath(out), *extra])
+    assert rc == 0
+    return os.fspath(out)
+
+
+@pytest.fixture(scope="session")
+def models(tmp_path_factory):
+    """The tiny models, exported once per test session through `nocturne model export`."""
+    d = tmp_path_factory.mktemp("depth-models")
+    return {
+        "fp32": _export(d / "tiny.onnx"),
+        "dynamic": _export(d / "tiny-dyn.onnx", "--quantize", "dynamic"),
+        "static": _export(d / "tiny-static.onnx", "--quantize", "static", "--calibration-frames", "3"),
+        "metric": _export(d / "tiny-metric.onnx", "--kind", "metric", "--optimize"),
+    }
+
+
+def _frames(n, seed=0, h=240, w=320):
+    """Synthetic night scene: dark room, lit bed rectangle, a body blob, noise; RGB uint8."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w]
+    out = []
+    for i in range(n):
+        img = np.full((h, w), 25.0) + 10 * xx / w
+        img[60:190, 40:280] += 90
+        img += 60 * np.exp(-((xx - 150 - 3 * i) ** 2 + (yy - 120) ** 2) / 900.0)
+        img += rng.normal(0, 3, img.shape)
+        g = np.clip(img, 0, 255).astype(np.uint8)
+        out.append(np.repeat(g[:, :, None], 3, axis=2))
+    return out
+
+
+def _read_json(path):
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def _write_json(path, obj):
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(obj, f)
+
+
+def _copy_model(src, dst_dir, name="m.onnx"):
+    dst = os.path.join(dst_dir, name)
+    shutil.copy(src, dst)
+    shutil.copy(mf.manifest_path(src), mf.manifest_path(dst))
+    return dst
+
+
+# ----------------------------------------------------------------------------------------- export, manifest
+
+
+def test_manifest_describes_each_export(models):
+    for name, path in models.items():
+        m = mf.read_manifest(path)
+        assert (m.input_height, m.input_width) == (H, W)
+        assert m.sha256 == mf.sha256_file(path) and m.size_bytes == os.path.getsize(path)
+        assert m.opset == 18 and m.mean == mf.IMAGENET_MEAN and m.std == mf.IMAGENET_STD
+        assert "random-weights:tiny" in m.source
+        raw = _read_json(mf.manifest_path(path))
+        assert raw["output_units"] == ("m" if name == "metric" else "disparity")
+    assert mf.read_manifest(models["fp32"]).precision == "fp32"
+    assert mf.read_manifest(models["dynamic"]).precision == "int8-dynamic"
+    assert mf.read_manifest(models["static"]).precision == "int8-static"
+    m = mf.read_manifest(models["metric"])
+    assert m.kind == "metric" and m.max_depth_m == 20.0
+    # Static int8 stores the weights in a quarter of the space.
+    assert os.path.getsize(models["static"]) < 0.5 * os.path.getsize(models["fp32"])
+
+
+@pytest.mark.parametrize("precision", ["fp32", "dynamic", "static"])
+def test_infer_gives_finite_map_of_model_size_with_adjusted_intrinsics(models, precision):
+    est = DepthEstimator(models[precision], threads=1)
+    out = est.infer(_frames(1)[0], CAM)
+    assert out.values.shape == (H, W) and out.values.dtype == np.float32
+    assert np.isfinite(out.values).all() and (out.values > 0).all()
+    assert (out.intrinsics.width, out.intrinsics.height) == (W, H)
+    assert abs(out.intrinsics.fx - CAM.fx * W / 320) < 1e-9  # 320x240 -> 112x84, same aspect: pure scale
+
+
+def test_quantised_models_agree_with_fp32(models):
+    frame = _frames(1, seed=3)[0]
+    ref = DepthEstimator(models["fp32"], threads=1).infer(frame, CAM).values
+    for q in ("dynamic", "static"):
+        v = DepthEstimator(models[q], threads=1).infer(frame, CAM).values
+        assert np.abs(v - ref).max() < 0.05 * np.abs(ref).mean()
+
+
+def test_relative_model_is_metric_after_calibration(models):
+    stage = DepthStage(DepthEstimator(models["fp32"], threads=1))
+    frames = _frames(3)
+    assert not stage.ready
+    with pytest.raises(ModelError, match="not calibrated"):
+        stage.process(frames[0], CAM)
+    cal, _out = stage.calibrate(frames[0], CAM, distance_m=2.0)
+    assert cal and cal.source == "distance:2" and stage.ready
+    for f in frames:
+        res = stage.process(f, CAM)
+        assert isinstance(res, DepthFrame) and res.depth.shape == (H, W) and res.depth.dtype == np.float32
+        assert np.isfinite(res.depth).all() and (res.depth > 0).all()
+        i = res.intrinsics
+        # The entered distance is reproduced where the optical axis meets the bed.
+        assert abs(float(res.depth[round(i.cy), round(i.cx)]) - 2.0) < 0.01
+
+
+def test_metric_model_needs_no_calibration(models):
+    stage = DepthStage(DepthEstimator(models["metric"], threads=1))
+    assert stage.ready
+    res = stage.process(_frames(1)[0], CAM)
+    assert np.isfinite(res.depth).all() and (res.depth > 0).all() and res.depth.max() <= 20.0
+
+
+def test_bed_roi_narrows_the_view_and_intrinsics_follow(models):
+    stage = DepthStage(DepthEstimator(models["metric"], threads=1))
+    roi = Rect(40, 60, 280, 190)
+    stage.set_roi(roi)
+    res = stage.process(_frames(1)[0], CAM)
+    rect = stage.estimator.input_rect((240, 320), roi)
+    assert rect.x0 <= 40 and rect.x1 >= 280 and rect.y0 <= 60 and rect.y1 >= 190
+    assert abs(rect.width / rect.height - W / H) < 0.02
+    # A 3-D point seen at camera pixel (u, v) lands at the model pixel the returned intrinsics predict.
+    u, v, z = 200.0, 100.0, 2.0
+    x, y = (u - CAM.cx) / CAM.fx * z, (v - CAM.cy) / CAM.fy * z
+    i = res.intrinsics
+    u2, v2 = i.fx * x / z + i.cx, i.fy * y / z + i.cy
+    assert abs(u2 - ((u - rect.x0 + 0.5) * W / rect.width - 0.5)) < 1e-9
+    assert abs(v2 - ((v - rect.y0 + 0.5) * H / rect.height - 0.5)) < 1e-9
+    assert i.fx > CAM.fx * W / 320 * 1.2  # fewer camera pixels per model pixel than the whole frame
+
+
+def test_square_model_pads_4_3_frame_and_marks_padding_invalid(tmp_path):
+    path = os.fspath(tmp_path / "sq.onnx")
+    assert cli.main(["model", "export", "--random-weights", "tiny", "--size", "56", "--kind", "metric",
+                     "--out", path]) == 0
+    res = DepthStage(DepthEstimator(path, threads=1)).process(_frames(1)[0], CAM)
+    assert res.depth.shape == (56, 56)
+    assert (res.depth[:7] == 0).all() and (res.depth[-7:] == 0).all()  # 40 px of padding each side ~ 7 rows
+    assert (res.depth[10:46] > 0).all()
+
+
+# -------------------------------------------------------------------------------------- checkpoint loading
+
+
+def test_pth_and_transformers_directory_checkpoints_export_identically(tmp_path):
+    import torch
+
+    from appliance.depth import export
+
+    model = export.build_random_model("tiny", "relative", seed=7)
+    hf_dir = tmp_path / "hf"
+    model.save_pretrained(hf_dir)
+    pth = tmp_path / "dav2_tiny.pth"
+    torch.save(export.transformers_to_official(model.state_dict(), "tiny"), pth)
+    outs = []
+    for src in (hf_dir, pth):
+        out = tmp_path / f"{src.stem}.onnx"
+        assert cli.main(["model", "export", "--checkpoint", os.fspath(src), "--size", "56", "--out",
+                         os.fspath(out)]) == 0
+        assert "checkpoint:" in mf.read_manifest(out).source
+        outs.append(DepthEstimator(out, threads=1).infer(_frames(1)[0], CAM).values)
+    np.testing.assert_allclose(outs[0], outs[1], rtol=1e-5, atol=1e-6)
+
+
+def test_bad_checkpoint_is_a_clear_error(tmp_path, capsys):
+    import torch
+
+    bogus = tmp_path / "not_dav2.pth"
+    torch.save({"foo": torch.zeros(3)}, bogus)
+    rc = cli.main(["model", "export", "--checkpoint", os.fspath(bogus), "--size", "56", "--out",
+                   os.fspath(tmp_path / "x.onnx")])
+    assert rc == ModelError.exit_code
+    assert "not_dav2.pth" in capsys.readouterr().err
+    rc = cli.main(["model", "export", "--random-weights", "tiny", "--size", "60", "--out",
+                   os.fspath(tmp_path / "x.onnx")])
+    assert rc == 64 and "multiples of 14" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------ start-up failures
+
+
+def test_missing_model_and_missing_manifest(models, tmp_path):
+    with pytest.raises(ModelError, match="manifest missing"):
+        DepthEstimator(tmp_path / "nothing.onnx")
+    p = _copy_model(models["fp32"], tmp_path)
+    os.remove(p)
+    with pytest.raises(ModelError, match=r"m\.onnx: depth model file not found"):
+        DepthEstimator(p)
+
+
+def test_truncated_model(models, tmp_path):
+    p = _copy_model(models["fp32"], tmp_path)
+    with open(p, "r+b") as f:
+        f.truncate(os.path.getsize(p) // 2)
+    with pytest.raises(ModelError, match=r"m\.onnx: model file truncated"):
+        DepthEstimator(p)
+
+
+def test_corrupt_model_fails_sha_then_load(models, tmp_path):
+    p = _copy_model(models["fp32"], tmp_path)
+    with open(p, "r+b") as f:
+        f.seek(100)
+        b = f.read(1)
+        f.seek(100)
+        f.write(bytes([b[0] ^ 0xFF]))
+    with pytest.raises(ModelError, match="SHA-256 mismatch"):
+        DepthEstimator(p)
+    # Garbage that *matches* its manifest (someone re-hashed it) still cannot start.
+    with open(p, "wb") as f:
+        f.write(os.urandom(4096))
+    mf.write_manifest(p, kind="relative", input_height=H, input_width=W)
+    with pytest.raises(ModelError, match="cannot load"):
+        DepthEstimator(p)
+
+
+def test_manifest_input_shape_mismatch(models, tmp_path):
+    p = _copy_model(models["fp32"], tmp_path)
+    raw = _read_json(mf.manifest_path(p))
+    raw["input_height"] = 98
+    _write_json(mf.manifest_path(p), raw)
+    with pytest.raises(ModelError, match=r"model input .* does not match the manifest"):
+        DepthEstimator(p)
+
+
+@pytest.mark.parametrize("key,value,msg", [("kind", "stereo", "kind"), ("input_width", 100, "multiple of 14"),
+                                           ("sha256", "abc", "sha256"), ("std", [0.2, 0, 0.2], "std")])
+def test_invalid_manifest_values_name_the_key(models, tmp_path, key, value, msg):
+    p = _copy_model(models["fp32"], tmp_path)
+    raw = _read_json(mf.manifest_path(p))
+    raw[key] = value
+    _write_json(mf.manifest_path(p), raw)
+    with pytest.raises(ModelError, match=msg) as exc:
+        DepthEstimator(p)
+    assert "m.json" in str(exc.value)
+    with open(mf.manifest_path(p), "w") as f:
+        f.write("{not json")
+    with pytest.raises(ModelError, match="not valid JSON"):
+        DepthEstimator(p)
+
+
+def _nan_model(src, dst, always):
+    """Copy of `src` whose output becomes NaN always, or only for bright frames (input max > 1.5)."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    m = onnx.load(src)
+    g = m.graph
+    out = g.output[0].name
+    g.node[-1].output[0] = out + "_raw"  # exporter puts the output-producing node last
+    for i, n in enumerate(g.node):
+        for j, o in enumerate(n.output):
+            if o == out:
+                n.output[j] = out + "_raw"
+    c = 10.0 if not always else -1.0
+    g.initializer.extend([helper.make_tensor("nan_c", TensorProto.FLOAT, [], [1.5 if not always else c]),
+                          helper.make_tensor("nan_zero", TensorProto.FLOAT, [], [0.0])])
+    g.node.extend([
+        helper.make_node("ReduceMax", [g.input[0].name], ["nan_max"], keepdims=0),
+        helper.make_node("Sub", ["nan_c", "nan_max"], ["nan_d"]),
+        helper.make_node("Sqrt", ["nan_d"], ["nan_s"]),  # NaN when the frame is brighter than the threshold
+        helper.make_node("Mul", ["nan_s", "nan_zero"], ["nan_z"]),
+        helper.make_node("Add", [out + "_raw", "nan_z"], [out]),
+    ])
+    onnx.save(m, dst)
+    return mf.write_manifest(dst, kind="relative", input_height=H, input_width=W)
+
+
+def test_nan_model_is_a_startup_error(models, tmp_path):
+    p = os.fspath(tmp_path / "nan.onnx")
+    _nan_model(models["fp32"], p, always=True)
+    with pytest.raises(ModelError, match=r"nan\.onnx: model output has \d+ non-finite"):
+        DepthEstimator(p)
+
+
+def test_nan_at_run_time_raises_model_error_and_stage_recovers(models, tmp_path):
+    p = os.fspath(tmp_path / "nan-bright.onnx")
+    _nan_model(models["fp32"], p, always=False)
+    stage = DepthStage(DepthEstimator(p, threads=1))  # mid-grey start-up frame is fine
+    stage.calibrate(_frames(1)[0], CAM, distance_m=2.0)
+    white = np.full((240, 320, 3), 255, np.uint8)
+    with pytest.raises(ModelError, match="non-finite"):
+        stage.process(white, CAM)
+    # The error is per frame: the next normal frame is processed (the pipeline shows FAULT, not a crash loop).
+    assert np.isfinite(stage.process(_frames(1)[0], CAM).depth).all()
+
+
+def test_cli_model_check_reports_errors_without_traceback(models, tmp_path, capsys):
+    assert cli.main(["model", "check", models["fp32"]]) == 0
+    assert "OK (relative, 112x84, fp32" in capsys.readouterr().out
+    rc = cli.main(["model", "check", os.fspath(tmp_path / "gone.onnx")])
+    err = capsys.readouterr().err
+    assert rc == ModelError.exit_code and "gone.json" in err and "Traceback" not in err
+
+
+# ------------------------------------------------------------------------------------------------ privacy
+
+
+def _arrays_in(obj, seen=None, depth=0):
+    """Every ndarray reachable from `obj` through attributes, containers and dataclass fields."""
+    seen = set() if seen is None else seen
+    if id(obj) in seen or depth > 6:
+        return []
+    seen.add(id(obj))
+    if isinstance(obj, np.ndarray):
+        return [obj]
+    found = []
+    if isinstance(obj, dict):
+        items = list(obj.values())
+    elif isinstance(obj, (list, tuple, set, frozenset)):
+        items = list(obj)
+    elif hasattr(obj, "__dict__") and not isinstance(obj, type) and type(obj).__module__.startswith("appliance"):
+        items = list(vars(obj).values())
+    else:
+        items = []
+    for it in items:
+        found += _arrays_in(it, seen, depth + 1)
+    return found
+
+
+def test_no_camera_image_leaves_the_stage(models, tmp_path, monkeypatch):
+    stage = DepthStage(DepthEstimator(models["fp32"], threads=1))
+    frames = _frames(3, seed=5)
+    stage.calibrate(frames[0], CAM, distance_m=2.0)
+
+    # 1. Nothing is written, opened for writing or sent while the stage runs.
+    events = []
+    watching = [True]
+
+    def hook(event, args):
+        if not watching[0]:
+            return
+        if event == "open" and len(args) > 1 and isinstance(args[1], str) and any(c in args[1] for c in "wax+"):
+            events.append((event, args[0], args[1]))
+        elif event == "open" and len(args) > 2 and isinstance(args[2], int) and args[2] & (os.O_WRONLY | os.O_RDWR):
+            events.append((event, args[0], args[2]))
+        elif event.startswith(("socket.", "os.rename", "os.link", "shutil.", "subprocess.")):
+            events.append((event,))
+
+    sys.addaudithook(hook)
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    monkeypatch.chdir(scratch)
+    monkeypatch.setattr(tempfile, "tempdir", os.fspath(scratch))
+    before_tmp = set(os.listdir(tempfile.gettempdir()))
+    frame = frames[1].copy()
+    ref = weakref.ref(frame)
+    try:
+        result = stage.process(frame, CAM)
+        result2 = stage.process(frames[2], CAM)
+    finally:
+        watching[0] = False
+    assert events == []
+    assert set(os.listdir(tempfile.gettempdir())) == before_tmp and os.listdir(scratch) == []
+
+    # 2. What comes out is the depth map and its intrinsics, nothing else.
+    assert {f for f in vars(result)} == {"depth", "intrinsics"}
+    assert isinstance(result.intrinsics, Intrinsics)
+    assert result.depth.dtype == np.float32 and result.depth.shape == (H, W)
+
+    # 3. No array reachable from the result or the stage is, or views, a camera image or the model input.
+    for arr in _arrays_in(result) + _arrays_in(result2) + _arrays_in(stage):
+        assert arr.dtype != np.uint8
+        assert not np.shares_memory(arr, frame)
+        assert arr.ndim <= 2 and arr.shape != frame.shape[:2]
+
+    # 4. Nobody holds on to the frame once the caller drops it.
+    del frame
+    gc.collect()
+    assert ref() is None
+    assert not any(isinstance(v, np.ndarray) for v in vars(stage).values())
+    assert not any(isinstance(v, np.ndarray) for v in vars(stage.estimator).values())
+
+
+# ------------------------------------------------------------------------------------------------- bench
+
+
+def test_flop_count_of_a_known_graph(tmp_path):
+    import onnx
+    from onnx import TensorProto, helper
+
+    from appliance.depth.benchmark import count_flops
+
+    w = helper.make_tensor("w", TensorProto.FLOAT, [8, 3, 3, 3], np.zeros(8 * 27, np.float32))
+    b = helper.make_tensor("b", TensorProto.FLOAT, [4, 5], np.zeros(20, np.float32))
+    g = helper.make_graph(
+        [helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1]),
+         helper.make_node("Reshape", ["y", "shape"], ["r"]),
+         helper.make_node("MatMul", ["a", "b"], ["c"])], "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 10, 12]),
+         helper.make_tensor_value_info("a", TensorProto.FLOAT, [2, 6, 4])],
+        [helper.make_tensor_value_info("c", TensorProto.FLOAT, [2, 6, 5]),
+         helper.make_tensor_value_info("r", TensorProto.FLOAT, None)],
+        [w, b, helper.make_tensor("shape", TensorProto.INT64, [1], [-1])])
+    path = tmp_path / "g.onnx"
+    onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 18)]), path)
+    flops, unknown = count_flops(path)
+    assert unknown == 0
+    assert flops == 2 * 8 * 10 * 12 * 3 * 3 * 3 + 2 * 2 * 6 * 4 * 5
+
+
+def test_bench_depth_json_contract(models, capsys):
+    rc = cli.main(["bench", "depth", "--model", models["fp32"], "--json", "--frames", "2", "--threads", "1"])
+    assert rc == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("ms_per_frame", "bare_ms_per_frame", "gflops_per_frame", "peak_gflops", "peak_rss_mb"):
+        assert isinstance(r[key], float) and r[key] > 0, key
+    assert r["input"] == "112x84" and r["uncounted_nodes"] == 0
