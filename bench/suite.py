@@ -16,10 +16,12 @@ TILTS = (-12.0, 0.0, 8.0, 15.0, -5.0)
 FPS = (8.0, 10.0, 12.0, 15.0)
 RES = (160, 120)
 
-# Split sizes: tune 16 seizures + 5 nights; held-out 20 seizures + 6 nights (total 36 seizures, 11 nights).
-TUNE = {"seed0": 1000, "seizures": 16, "nights": 5}
-HELD_OUT = {"seed0": 5000, "seizures": 20, "nights": 6}
-SEIZURE_SECONDS = 150.0
+# Split sizes: tune 16 seizures + 4 nights; held-out 16 seizures + 6 nights (total 32 seizures, 10 nights).
+# Why not more: the simulator renders ~30 ms per 160x120 frame; the suite is ~160k frames (about an hour
+# on the two shared cores). Nights run at 8 fps, the slowest rate the issue asks for.
+TUNE = {"seed0": 1000, "seizures": 16, "nights": 4}
+HELD_OUT = {"seed0": 5000, "seizures": 16, "nights": 6}
+SEIZURE_SECONDS = 130.0   # onset <= 45 s + focal <= 15 s + tonic <= 20 s: clonic onset <= 80 s
 NIGHT_MINUTES = 30.0
 
 
@@ -43,7 +45,7 @@ def _night_cases(split, seed0, count):
     out = []
     for i in range(count):
         out.append({"name": f"{split}-night{i:02d}", "split": split, "group": "night", "scenario": "night",
-                    "seed": seed0 + 500 + i, "seconds": NIGHT_MINUTES * 60.0, "fps": FPS[i % 2],
+                    "seed": seed0 + 500 + i, "seconds": NIGHT_MINUTES * 60.0, "fps": 8.0,
                     "res": RES, "tilt_deg": TILTS[i % len(TILTS)], "placement": PLACEMENTS[i % len(PLACEMENTS)],
                     "blanket": bool(i % 3 != 2)})
     return out
