@@ -1,0 +1,35 @@
+"""Synthetic bedroom: scene, articulated person, camera, ray caster, noise, scenarios, recordings + truth.
+
+Public API
+----------
+simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10, res=(160, 120), tilt_deg=0, roll_deg=0,
+         yaw_deg=0, placement='foot', blanket=True, clean=False, gray=False, ...) -> Path
+    Write a `nocturne-depth/1` recording with `truth.json` beside `meta.json`.
+Simulation(scenario, seed, duration_s, fps, res, placement, ...).frames() -> iterator of Frame
+    The same, in process (clean and noisy depth, labels, per-frame truth).
+list_scenarios() -> [(name, default_seconds, description)]
+preview(rec_or_sim, index=None, out=None) -> Path of a PNG (colour-mapped height/depth) to look at.
+
+truth.json (format "nocturne-sim-truth/1")
+------------------------------------------
+scenario, seed, duration_s, fps, width, height, placement, tilt_deg, roll_deg, yaw_deg, blanket, clean,
+noise {...}, person {scale, breath_rate_hz, breath_depth_m, posture, x}, room {...},
+camera {position (world m), R_wc (3x3 world->camera), plane_normal, plane_d, camera_height_above_bed_m,
+        optical_axis_pitch_down_deg, image_roll_deg},
+bed_plane {normal (camera frame, unit, toward the camera), d}: height above the mattress top = n·p + d,
+camera_height_above_bed_m, bed_rect {center, e_len, e_wid (camera frame), half_length, half_width},
+camera_segments [{t_from, ...camera} ...] (a camera bump starts a new segment),
+events [{kind, start, end, seizure, phases {focal|tonic|clonic|postictal: [a, b]}, params {...}}],
+frames {t, body_height_m (95th pct height of visible body pixels over the bed in the noise-free render,
+        null when none), chest_vz_mps (true vertical speed of the chest top), depth_scale (noise scale)}.
+World frame: z up, floor 0, mattress top 0.5 m, bed centred at x = y = 0, head toward +y.
+"""
+
+from .generate import Frame, Simulation, simulate
+from .noise import NoiseParams
+from .preview import preview
+from .scenarios import SCENARIOS, list_scenarios
+from .writer import SyntheticRecordingWriter
+
+__all__ = ["simulate", "Simulation", "Frame", "NoiseParams", "list_scenarios", "SCENARIOS", "preview",
+           "SyntheticRecordingWriter"]

@@ -1,0 +1,159 @@
+"""Pinhole camera of the simulated bedroom: placements, aim, pitch/roll/yaw offsets, rays, bed-plane truth.
+
+World frame: metres, z up, floor at z = 0, bed centred at x = y = 0 with its long axis along y (head
+at +y). Camera frame: OpenCV (x right, y down, z along the optical axis). `R_wc` maps world vectors to
+camera vectors: p_cam = R_wc (p_world - position).
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+
+from ..errors import SimulationError
+from ..recording import Intrinsics
+
+# Nominal mounts (position, aim point) for a bed whose mattress top is at `top` m. Why these: a bedside
+# camera is usually on a shelf or wall at the foot or side, ~1.3–1.5 m above the mattress, or on the ceiling.
+PLACEMENTS = {
+    "foot": ((0.0, -2.2, 1.95), (0.0, 0.05, 0.55)),
+    "side": ((-1.75, 0.05, 1.85), (0.0, 0.05, 0.55)),
+    "corner": ((-1.7, -2.3, 2.3), (0.0, 0.05, 0.55)),
+    "ceiling": ((0.0, 0.05, 2.5), (0.0, 0.05, 0.5)),
+}
+DEFAULT_HFOV_DEG = 70.0
+
+
+def rot_x(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], float)
+
+
+def rot_y(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], float)
+
+
+def rot_z(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], float)
+
+
+def look_at(position, target):
+    """World->camera rotation (3, 3) of a camera at `position` looking at `target`, image up ≈ world up.
+
+    Straight down (the ceiling mount) the image's up is taken as world +y (toward the bed head).
+    """
+    f = np.asarray(target, float) - np.asarray(position, float)
+    f /= np.linalg.norm(f)
+    up = np.array([0.0, 0.0, 1.0])
+    x = np.cross(f, up)
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(f, np.array([0.0, 1.0, 0.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(f, x)
+    return np.stack([x, y, f])
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """A posed pinhole camera: `position` (3,) world m, `R_wc` (3, 3) world->camera, `intrinsics`."""
+
+    position: np.ndarray
+    R_wc: np.ndarray
+    intrinsics: Intrinsics
+
+    @property
+    def R_cw(self):
+        return self.R_wc.T
+
+    def rays(self):
+        """(unit world directions (H, W, 3), cos factor (H, W)): depth along z = ray length * cos."""
+        k = self.intrinsics
+        u = np.arange(k.width, dtype=float)
+        v = np.arange(k.height, dtype=float)
+        uu, vv = np.meshgrid((u - k.cx) / k.fx, (v - k.cy) / k.fy)
+        dc = np.stack([uu, vv, np.ones_like(uu)], axis=-1)
+        norm = np.linalg.norm(dc, axis=-1)
+        dw = (dc / norm[..., None]) @ self.R_wc   # row vector times R_wc == R_cw @ column vector
+        return dw, 1.0 / norm
+
+    def to_camera(self, p):
+        """World points (..., 3) -> camera frame (..., 3)."""
+        return (np.asarray(p) - self.position) @ self.R_wc.T
+
+    def pixel_bbox(self, center, radius, margin=1):
+        """Conservative pixel window (v0, v1, u0, u1) holding the image of a sphere; None if not in view."""
+        k = self.intrinsics
+        x, y, z = self.to_camera(center)
+        if z - radius <= 0.02:
+            return 0, k.height, 0, k.width
+        zs = (z - radius, z + radius)
+        us = [k.fx * (x + sx) / zz + k.cx for sx in (-radius, radius) for zz in zs]
+        vs = [k.fy * (y + sy) / zz + k.cy for sy in (-radius, radius) for zz in zs]
+        u0, u1 = int(math.floor(min(us))) - margin, int(math.ceil(max(us))) + 1 + margin
+        v0, v1 = int(math.floor(min(vs))) - margin, int(math.ceil(max(vs))) + 1 + margin
+        u0, v0 = max(u0, 0), max(v0, 0)
+        u1, v1 = min(u1, k.width), min(v1, k.height)
+        if u0 >= u1 or v0 >= v1:
+            return None
+        return v0, v1, u0, u1
+
+    def bed_plane(self, top_z):
+        """Plane of the mattress top (world z = top_z) in camera coordinates: (n (3,), d).
+
+        n is the unit world-up direction in the camera frame (points toward a camera above the bed), and
+        n·p + d is the height above the mattress top for a camera-frame point p.
+        """
+        n = self.R_wc @ np.array([0.0, 0.0, 1.0])
+        d = float(self.position[2] - top_z)
+        return n, d
+
+    def truth(self, top_z):
+        """JSON-ready pose and plane."""
+        n, d = self.bed_plane(top_z)
+        # Tilt of the optical axis below the horizontal and roll of the image about it (both in degrees).
+        zc = self.R_wc[2]
+        xc = self.R_wc[0]
+        pitch = math.degrees(math.asin(max(-1.0, min(1.0, -zc[2]))))
+        roll = math.degrees(math.asin(max(-1.0, min(1.0, xc[2]))))
+        return {"position": [float(v) for v in self.position], "R_wc": self.R_wc.tolist(),
+                "plane_normal": [float(v) for v in n], "plane_d": d, "camera_height_above_bed_m": d,
+                "optical_axis_pitch_down_deg": pitch, "image_roll_deg": roll}
+
+
+def make_camera(placement="foot", res=(160, 120), tilt_deg=0.0, roll_deg=0.0, yaw_deg=0.0,
+                hfov_deg=DEFAULT_HFOV_DEG, position=None, target=None):
+    """Build a camera at a named placement (or an explicit `position`/`target`), then offset its attitude.
+
+    Parameters
+    ----------
+    placement : one of PLACEMENTS ('foot', 'side', 'corner', 'ceiling').
+    res : (width, height) pixels.
+    tilt_deg : extra pitch about the camera x axis (positive: optical axis further down).
+    roll_deg : extra roll about the optical axis (positive: image turns clockwise as seen by the camera).
+    yaw_deg : extra yaw about the camera y axis (positive: aim to the right).
+    """
+    if placement not in PLACEMENTS and position is None:
+        raise SimulationError(f"placement {placement!r} unknown; allowed: {', '.join(PLACEMENTS)}")
+    w, h = (int(res[0]), int(res[1]))
+    if not (8 <= w <= 4096 and 8 <= h <= 4096):
+        raise SimulationError(f"resolution {w}x{h} out of range (8..4096 per side)")
+    pos0, tgt0 = PLACEMENTS.get(placement, (None, None))
+    pos = np.asarray(position if position is not None else pos0, float)
+    tgt = np.asarray(target if target is not None else tgt0, float)
+    R = look_at(pos, tgt)
+    R = attitude_offset(tilt_deg, roll_deg, yaw_deg) @ R
+    return Camera(pos, R, Intrinsics.from_fov(w, h, hfov_deg))
+
+
+def attitude_offset(tilt_deg=0.0, roll_deg=0.0, yaw_deg=0.0):
+    """Camera-frame rotation applied after the nominal aim (R_wc' = offset @ R_wc)."""
+    # Pitching the axis down: camera-frame vectors rotate about x so the new z has a larger +y (down).
+    return rot_z(math.radians(roll_deg)) @ rot_x(math.radians(tilt_deg)) @ rot_y(-math.radians(yaw_deg))
+
+
+def bumped(camera, dpitch_deg, dyaw_deg, droll_deg):
+    """The same camera after a knock: its attitude turned by the given offsets, position unchanged."""
+    return Camera(camera.position, attitude_offset(dpitch_deg, droll_deg, dyaw_deg) @ camera.R_wc,
+                  camera.intrinsics)

@@ -1,0 +1,248 @@
+"""Run a scenario: render every frame, add depth-network noise, write the recording and its truth.json.
+
+`Simulation` is the frame source (also usable in-process, e.g. by a live simulated camera);
+`simulate()` writes a `nocturne-depth/1` recording plus `truth.json` beside `meta.json`.
+"""
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SimulationError
+from ..recording import RecordingWriter, write_json_atomic
+from . import raycast
+from .body import body_primitives, chest_top, pet_primitives
+from .camera import PLACEMENTS, bumped, make_camera
+from .noise import DepthNoise, NoiseParams
+from .scenarios import SCENARIOS, build_script
+from .scene import (L_CAREGIVER, L_PATIENT, L_PET, Bedroom, Blanket, Renderer, body_height_p95)
+from .writer import SyntheticRecordingWriter
+
+TRUTH_FORMAT = "nocturne-sim-truth/1"
+
+
+@dataclasses.dataclass
+class Frame:
+    """One simulated frame: nominal index, timestamp, noisy and clean depth (H, W) m, label image."""
+
+    index: int
+    t: float
+    depth: np.ndarray
+    clean: np.ndarray
+    label: np.ndarray
+    body_height_m: object
+    chest_vz_mps: float
+    scale: float
+    gray: object = None
+
+
+class Simulation:
+    """A scenario bound to a camera, a bedroom and a noise model; iterate `frames()` to render it.
+
+    Parameters
+    ----------
+    scenario : name in `SCENARIOS`.
+    seed : int, the only source of randomness (script, person, noise).
+    duration_s : seconds (None: the scenario's default).
+    fps : frames per second (nominal; dropped frames and jitter come from the noise model).
+    res : (width, height) pixels.
+    placement : 'foot' | 'side' | 'corner' | 'ceiling'.
+    tilt_deg, roll_deg, yaw_deg : camera attitude offsets about the nominal aim (degrees).
+    blanket : bool, a blanket over the person up to the chest.
+    clean : bool, no noise at all (truth comparisons).
+    noise : NoiseParams overriding the default (ignored when `clean`).
+    posture, seizure, seizure_at_s : forwarded to `build_script`.
+    gray : bool, also render grey/IR frames (phase 2; see render_gray).
+    """
+
+    def __init__(self, scenario="quiet", seed=0, duration_s=None, fps=10.0, res=(160, 120), placement="foot",
+                 tilt_deg=0.0, roll_deg=0.0, yaw_deg=0.0, blanket=True, clean=False, noise=None, posture=None,
+                 seizure=None, seizure_at_s=None, gray=False, hfov_deg=70.0, light_events=None):
+        if not 1.0 <= float(fps) <= 60.0:
+            raise SimulationError(f"fps must be within 1..60, got {fps}")
+        if placement not in PLACEMENTS:
+            raise SimulationError(f"placement {placement!r} unknown; allowed: {', '.join(PLACEMENTS)}")
+        for name, v in (("tilt_deg", tilt_deg), ("roll_deg", roll_deg), ("yaw_deg", yaw_deg)):
+            if not -60.0 <= float(v) <= 60.0:
+                raise SimulationError(f"{name} must be within -60..60 degrees, got {v}")
+        self.scenario = scenario
+        self.seed = int(seed)
+        ss = np.random.SeedSequence(self.seed)
+        r_script, r_noise, r_scene, r_gray = (np.random.default_rng(s) for s in ss.spawn(4))
+        self.script = build_script(scenario, r_script, duration_s, posture=posture, seizure=seizure,
+                                   seizure_at_s=seizure_at_s)
+        self.fps = float(fps)
+        self.res = (int(res[0]), int(res[1]))
+        self.placement = placement
+        self.attitude = {"tilt_deg": float(tilt_deg), "roll_deg": float(roll_deg), "yaw_deg": float(yaw_deg)}
+        self.room = Bedroom()
+        self.camera0 = make_camera(placement, self.res, tilt_deg, roll_deg, yaw_deg, hfov_deg=hfov_deg)
+        self.blanket = Blanket(self.room, rng=r_scene) if blanket else None
+        self.renderer = Renderer(self.room, self.camera0,
+                                 self.blanket.drape_boxes() if self.blanket is not None else ())
+        self.noise_params = NoiseParams.clean() if clean else (noise or NoiseParams())
+        self.noise = DepthNoise(self.noise_params, (self.res[1], self.res[0]), self.fps, rng=r_noise)
+        self.clean = bool(clean)
+        self.gray = None
+        if gray:
+            from .render_gray import GrayRenderer
+            self.gray = GrayRenderer(self.room, self.renderer, rng=r_gray, light_events=light_events,
+                                     clean=clean, fps=self.fps)
+        self.camera_segments = [{"t_from": 0.0, **self.camera0.truth(self.room.mattress_top)}]
+        self._offset = (0.0, 0.0, 0.0)
+
+    @property
+    def intrinsics(self):
+        return self.camera0.intrinsics
+
+    @property
+    def n_frames(self):
+        return int(math.floor(self.script.duration * self.fps + 1e-9))
+
+    def patient_prims(self, t):
+        return body_primitives(self.script.patient(t), self.script.scale, L_PATIENT, self.room.mattress_top)
+
+    def scene_at(self, t):
+        """(patient prims, all moving prims, blanket field or None) at time t."""
+        pat = self.patient_prims(t)
+        prims = list(pat)
+        for track in self.script.caregivers:
+            q = track(t)
+            if q is not None:
+                prims += body_primitives(q, 1.0, L_CAREGIVER, self.room.mattress_top)
+        bf = self.blanket.field(pat) if self.blanket is not None else None
+        for track in self.script.pets:
+            st = track(t)
+            if st is not None:
+                # Jumping up from the floor beside the bed, then standing on whatever is under it.
+                z = st["jump"] * self.room.mattress_top if st["jump"] < 1 else \
+                    self._support(st["x"], st["y"], pat, bf)
+                prims += pet_primitives(st["x"], st["y"], z + st.get("breath", 0.0), st["yaw"], st["curl"],
+                                        st["phase"], L_PET)
+        return pat, prims, bf
+
+    def _support(self, x, y, pat, bf):
+        """Height (world z) a small animal stands on at (x, y): floor, mattress, blanket or the body."""
+        if not self.room.in_bed(x, y):
+            return 0.0
+        z = self.room.mattress_top
+        if bf is not None:
+            z = max(z, float(raycast.bilinear(bf.z, bf.x0, bf.y0, bf.cell, np.array(x), np.array(y))))
+        o = np.array([x, y, 5.0])
+        d = np.array([[0.0, 0.0, -1.0]])
+        for p in pat:
+            t = (raycast.ray_ellipsoid(o, d, p.a, p.b, p.c) if p.kind == "ellipsoid"
+                 else raycast.ray_capsule(o, d, p.a, p.b, p.c))[0]
+            if np.isfinite(t):
+                z = max(z, 5.0 - t)
+        return z
+
+    def _chest_vz(self, t, h=0.01):
+        a = chest_top(self.patient_prims(max(t - h, 0.0)))
+        b = chest_top(self.patient_prims(t + h))
+        if a is None or b is None:
+            return 0.0
+        return (b - a) / (t + h - max(t - h, 0.0))
+
+    def _update_camera(self, t):
+        off = self.script.camera_offset(t)
+        if off != self._offset:
+            self._offset = off
+            cam = bumped(self.camera0, *off)
+            self.renderer.set_camera(cam)
+            if self.gray is not None:
+                self.gray.set_camera()
+            self.camera_segments.append({"t_from": float(t), **cam.truth(self.room.mattress_top)})
+
+    def frames(self):
+        """Yield `Frame`s in time order (dropped frames are skipped; their index is missing)."""
+        t_prev = -math.inf
+        for i in range(self.n_frames):
+            t_nom = i / self.fps
+            keep = self.noise.keep_frame()
+            if not keep:
+                continue
+            t = self.noise.timestamp(t_nom, t_prev)
+            t_prev = t
+            self._update_camera(t_nom)
+            pat, prims, bf = self.scene_at(t_nom)
+            clean, label = self.renderer.render(prims, bf)
+            depth = self.noise.apply(clean)
+            gray = self.gray.render(t_nom, prims, bf, clean, label) if self.gray is not None else None
+            yield Frame(i, t, depth, clean, label, body_height_p95(self.renderer, clean, label),
+                        self._chest_vz(t_nom), self.noise.last_scale, gray)
+
+    def truth(self, frames_t, heights, vz, scales):
+        """The truth.json dict (see the module docstring of appliance.sim for the schema)."""
+        top = self.room.mattress_top
+        cam = self.camera_segments[0]
+        R = np.array(cam["R_wc"])
+        c_world = np.array([0.0, 0.0, top])
+        center = R @ (c_world - np.array(cam["position"]))
+        return {
+            "format": TRUTH_FORMAT, "scenario": self.scenario, "seed": self.seed,
+            "duration_s": self.script.duration, "fps": self.fps, "width": self.res[0], "height": self.res[1],
+            "placement": self.placement, **self.attitude, "blanket": self.blanket is not None,
+            "clean": self.clean, "noise": dataclasses.asdict(self.noise_params),
+            "person": dict(self.script.params), "room": dataclasses.asdict(self.room),
+            "camera": cam,
+            "bed_plane": {"normal": cam["plane_normal"], "d": cam["plane_d"],
+                          "convention": "height = n·p + d, p in camera frame (m), n toward the camera"},
+            "camera_height_above_bed_m": cam["camera_height_above_bed_m"],
+            "bed_rect": {"center": center.tolist(), "e_len": (R @ [0.0, 1.0, 0.0]).tolist(),
+                         "e_wid": (R @ [1.0, 0.0, 0.0]).tolist(), "half_length": self.room.bed_length / 2,
+                         "half_width": self.room.bed_width / 2},
+            "camera_segments": self.camera_segments,
+            "events": self.script.events,
+            "frames": {"t": [float(x) for x in frames_t],
+                       "body_height_m": [None if h is None else round(h, 5) for h in heights],
+                       "chest_vz_mps": [round(float(v), 6) for v in vz],
+                       "depth_scale": [round(float(s), 6) for s in scales]},
+        }
+
+
+def simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10.0, res=(160, 120), tilt_deg=0.0,
+             roll_deg=0.0, yaw_deg=0.0, placement="foot", blanket=True, clean=False, gray=False, noise=None,
+             posture=None, seizure=None, seizure_at_min=None, light_events=None, dtype=None, progress=None):
+    """Simulate `scenario` and write the recording directory `out` (+ truth.json); returns its Path.
+
+    `minutes` or `seconds` set the length (default: the scenario's). `dtype` of depth defaults to float16,
+    float32 for `clean` recordings (truth comparisons at sub-mm level). `progress(i, n)` is called per frame.
+    """
+    if minutes is not None and seconds is not None:
+        raise SimulationError("give minutes or seconds, not both")
+    dur = seconds if seconds is not None else (minutes * 60.0 if minutes is not None else None)
+    if scenario not in SCENARIOS:
+        raise SimulationError(f"scenario {scenario!r} unknown; allowed: {', '.join(SCENARIOS)}")
+    sim = Simulation(scenario, seed, dur, fps, res, placement, tilt_deg, roll_deg, yaw_deg, blanket, clean,
+                     noise, posture, seizure, None if seizure_at_min is None else 60.0 * seizure_at_min, gray,
+                     light_events=light_events)
+    out = Path(out)
+    dtype = dtype or (np.float32 if clean else np.float16)
+    meta = {"simulated": True, "scenario": scenario, "seed": int(seed)}
+    if gray:
+        g = sim.gray.shape
+        writer = SyntheticRecordingWriter(out, sim.intrinsics, sim.fps, meta=meta,
+                                          streams={"gray": (g, np.uint8)}, dtype=dtype, sync_every=1000)
+    else:
+        writer = RecordingWriter(out, sim.intrinsics, sim.fps, meta=meta, dtype=dtype, sync_every=1000)
+    ts, hs, vz, sc = [], [], [], []
+    n = sim.n_frames
+    with writer:
+        for f in sim.frames():
+            if f.gray is not None:
+                writer.append(f.t, f.depth, gray=f.gray)
+            else:
+                writer.append(f.t, f.depth)
+            ts.append(f.t)
+            hs.append(f.body_height_m)
+            vz.append(f.chest_vz_mps)
+            sc.append(f.scale)
+            if progress is not None:
+                progress(f.index + 1, n)
+        if not ts:
+            raise SimulationError(f"{out}: no frame was rendered (duration {sim.script.duration} s too short)")
+        write_json_atomic(out / "truth.json", sim.truth(ts, hs, vz, sc))
+    return out

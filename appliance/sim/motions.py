@@ -1,0 +1,177 @@
+"""Scripted motions as functions of time on the body's DOFs, composable into a night.
+
+A `Script` holds the patient's posture keyframes (slow changes such as a roll-over), additive motion
+layers (jerks, vibration, scratching, each active in a window), a breathing schedule, the optional
+caregiver / pet tracks and camera-bump times. Each `add_*` function appends one motion starting at `t0`
+with parameters drawn from `rng` inside the clinical ranges (overridable by keyword) and returns its
+ground-truth event dict. Build scripts in time order: posture keyframes must be appended chronologically.
+"""
+
+import math
+
+import numpy as np
+
+from .body import DOFS
+
+# Lying postures: DOF overrides of `DOFS`.
+POSTURES = {
+    "supine": {},
+    # On a side the upper arm and thigh fall forward and down onto the mattress (adduction).
+    "left": {"roll": -80.0, "sh_flex_r": 50.0, "sh_abd_r": -35.0, "elb_r": 60.0, "sh_flex_l": 80.0,
+             "elb_l": 70.0, "hip_flex_r": 45.0, "hip_abd_r": -18.0, "knee_r": 60.0, "hip_flex_l": 20.0,
+             "knee_l": 35.0, "neck_flex": 8.0},
+    "right": {"roll": 80.0, "sh_flex_l": 50.0, "sh_abd_l": -35.0, "elb_l": 60.0, "sh_flex_r": 80.0,
+              "elb_r": 70.0, "hip_flex_l": 45.0, "hip_abd_l": -18.0, "knee_l": 60.0, "hip_flex_r": 20.0,
+              "knee_r": 35.0, "neck_flex": 8.0},
+}
+LIMBS = {"arm_l": ("sh_flex_l", "sh_abd_l", "elb_l"), "arm_r": ("sh_flex_r", "sh_abd_r", "elb_r"),
+         "leg_l": ("hip_flex_l", "hip_abd_l", "knee_l"), "leg_r": ("hip_flex_r", "hip_abd_r", "knee_r")}
+
+
+def smoothstep(x):
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def envelope(t, t0, t1, ramp):
+    """1 inside [t0, t1] with smooth `ramp`-second edges, 0 outside."""
+    if t <= t0 or t >= t1:
+        return 0.0
+    return smoothstep((t - t0) / ramp) * smoothstep((t1 - t) / ramp) if ramp > 0 else 1.0
+
+
+def pulse(tau, width):
+    """A jerk: fast rise, exponential fall; peak 1 at tau = width/3; 0 for tau < 0."""
+    if tau <= 0:
+        return 0.0
+    k = width / 3.0
+    return (tau / k) * math.exp(1 - tau / k)
+
+
+def posture(name, **extra):
+    q = dict(DOFS)
+    q.update(POSTURES[name])
+    q.update(extra)
+    return q
+
+
+class Keyframes:
+    """Piecewise-smooth DOF timeline: full DOF dicts at increasing times, smoothstep between them."""
+
+    def __init__(self, q0):
+        self.times = [0.0]
+        self.poses = [dict(q0)]
+
+    def at(self, t):
+        ts = self.times
+        if t <= ts[0]:
+            return dict(self.poses[0])
+        if t >= ts[-1]:
+            return dict(self.poses[-1])
+        i = int(np.searchsorted(ts, t, side="right")) - 1
+        a, b = self.poses[i], self.poses[i + 1]
+        w = smoothstep((t - ts[i]) / (ts[i + 1] - ts[i]))
+        return {k: a[k] + (b[k] - a[k]) * w for k in a}
+
+    def move(self, t0, t1, changes):
+        """Between t0 and t1 go from the pose at t0 to that pose with `changes` applied; keep it after."""
+        if t0 < self.times[-1] - 1e-9:
+            raise ValueError(f"keyframes must be appended in time order: {t0} < {self.times[-1]}")
+        q = self.at(t0)
+        if t0 > self.times[-1]:
+            self.times.append(t0)
+            self.poses.append(dict(q))
+        q2 = dict(q)
+        q2.update(changes)
+        self.times.append(max(t1, t0 + 1e-3))
+        self.poses.append(q2)
+        return q
+
+
+class Breathing:
+    """Breathing schedule sampled every `dt` s: rate (Hz) and depth (m of chest rise), phase integrated."""
+
+    def __init__(self, duration, rate, depth, rng, dt=0.02):
+        self.dt = dt
+        n = int(duration / dt) + 2
+        self.t = np.arange(n) * dt
+        # Natural variability: ±6 % rate and ±15 % depth, wandering over ~30 s.
+        wob = np.cumsum(rng.standard_normal(n)) * math.sqrt(dt / 30.0)
+        wob -= np.convolve(wob, np.ones(min(n, 1500)) / min(n, 1500), mode="same")
+        self.rate = rate * (1 + 0.06 * np.tanh(wob))
+        self.depth = depth * (1 + 0.15 * np.tanh(wob[::-1]))
+        self._phase = None
+
+    def set(self, t0, t1, rate=None, depth=None, ramp=2.0):
+        """Blend to `rate`/`depth` (None: unchanged) inside [t0, t1] with smooth edges."""
+        w = np.array([envelope(x, t0, t1, ramp) for x in self.t[(self.t > t0) & (self.t < t1)]])
+        sl = (self.t > t0) & (self.t < t1)
+        if rate is not None:
+            self.rate[sl] = self.rate[sl] * (1 - w) + rate * w
+        if depth is not None:
+            self.depth[sl] = self.depth[sl] * (1 - w) + depth * w
+        self._phase = None
+
+    def at(self, t):
+        """(chest rise m, abdomen rise m) at time t."""
+        if self._phase is None:
+            self._phase = 2 * math.pi * np.cumsum(self.rate) * self.dt
+        i = min(int(t / self.dt), len(self.t) - 1)
+        ph, dep = self._phase[i], self.depth[i]
+        chest = dep * (0.5 - 0.5 * math.cos(ph))
+        return chest, 0.7 * chest
+
+
+class Script:
+    """Everything that moves in one recording, as functions of time."""
+
+    def __init__(self, duration, rng, start_posture="supine", scale=1.0, breath_rate=0.25, breath_depth=0.007,
+                 x=0.0, y=None):
+        self.duration = float(duration)
+        self.rng = rng
+        self.scale = float(scale)
+        y = 0.77 - 0.64 * scale if y is None else y
+        self.base_posture = start_posture
+        self.keys = Keyframes(posture(start_posture, x=x, y=y))
+        self.layers = []              # (t0, t1, fn(t) -> {dof: delta})
+        # Own stream: the breathing wobble's length depends on the duration, the other draws must not.
+        self.breath = Breathing(duration, breath_rate, breath_depth, np.random.default_rng(rng.integers(2**63)))
+        self.caregivers = []          # fn(t) -> DOF dict, or None while out of the room
+        self.pets = []                # fn(t) -> dict(x, y, yaw, curl, phase, jump), or None
+        self.camera_bumps = []        # (t, dpitch_deg, dyaw_deg, droll_deg)
+        self.events = []
+
+    def layer(self, t0, t1, fn):
+        self.layers.append((float(t0), float(t1), fn))
+
+    def patient(self, t):
+        """Full DOF dict of the patient at time t (s)."""
+        q = self.keys.at(t)
+        br, ab = self.breath.at(t)
+        q["breath"] += br
+        q["abd_breath"] += ab
+        for t0, t1, fn in self.layers:
+            if t0 <= t <= t1:
+                for k, v in fn(t).items():
+                    q[k] += v
+        return q
+
+    def camera_offset(self, t):
+        """Cumulative camera attitude offset (dpitch, dyaw, droll) in degrees at time t."""
+        off = np.zeros(3)
+        for tb, *d in self.camera_bumps:
+            if t >= tb:
+                off += d
+        return tuple(float(v) for v in off)
+
+
+def _u(rng, lo, hi, given=None):
+    return float(given) if given is not None else float(rng.uniform(lo, hi))
+
+
+def _event(kind, t0, t1, seizure=False, phases=None, **params):
+    e = {"kind": kind, "start": round(float(t0), 4), "end": round(float(t1), 4), "seizure": bool(seizure),
+         "params": {k: (round(v, 5) if isinstance(v, float) else v) for k, v in params.items()}}
+    if phases is not None:
+        e["phases"] = {k: [round(float(a), 4), round(float(b), 4)] for k, (a, b) in phases.items()}
+    return e

@@ -1,0 +1,175 @@
+"""Vectorised analytic ray intersection: boxes, ellipsoids, capsules, the room's inside, a height field.
+
+Every function takes ray origins `o` (3,) or (N, 3) and UNIT directions `d` (N, 3), all in metres in one
+frame, and returns the ray length `t` (N,) of the first hit in front of the origin, `inf` where there is
+none. The caller turns ray length into depth along the optical axis (`t * cos` of the ray's angle).
+"""
+
+import cv2
+import numpy as np
+
+_EPS = 1e-9
+
+
+def ray_aabb(o, d, lo, hi):
+    """First hit of rays from outside with the axis-aligned box [lo, hi] (3,) each; inf on a miss."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / np.where(np.abs(d) < _EPS, _EPS, d)
+        t0 = (np.asarray(lo) - o) * inv
+        t1 = (np.asarray(hi) - o) * inv
+    tmin = np.minimum(t0, t1).max(axis=-1)
+    tmax = np.maximum(t0, t1).min(axis=-1)
+    hit = (tmax >= np.maximum(tmin, 0.0)) & (tmin > 0.0)
+    return np.where(hit, tmin, np.inf)
+
+
+def ray_aabb_span(o, d, lo, hi):
+    """(t_in, t_out) of rays through the box [lo, hi]; t_in clipped at 0; t_out < t_in on a miss."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / np.where(np.abs(d) < _EPS, _EPS, d)
+        t0 = (np.asarray(lo) - o) * inv
+        t1 = (np.asarray(hi) - o) * inv
+    return np.maximum(np.minimum(t0, t1).max(axis=-1), 0.0), np.maximum(t0, t1).min(axis=-1)
+
+
+def ray_room(o, d, lo, hi):
+    """Exit distance of rays starting INSIDE the box [lo, hi]: where they meet a wall, floor or ceiling.
+
+    Returns (t (N,), face (N,) int: 0/1 = x lo/hi wall, 2/3 = y lo/hi wall, 4 = floor, 5 = ceiling).
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dd = np.where(np.abs(d) < _EPS, _EPS, d)
+        bound = np.where(dd > 0, np.asarray(hi), np.asarray(lo))
+        ts = (bound - o) / dd
+    axis = np.argmin(ts, axis=-1)
+    t = np.take_along_axis(ts, axis[:, None], axis=-1)[:, 0]
+    side = (np.take_along_axis(dd, axis[:, None], axis=-1)[:, 0] > 0).astype(int)
+    return t, 2 * axis + side
+
+
+def ray_ellipsoid(o, d, center, axes, radii):
+    """First hit with an ellipsoid: `axes` (3, 3) has the local unit axes as COLUMNS, `radii` (3,) metres."""
+    axes = np.asarray(axes)
+    radii = np.asarray(radii)
+    oc = ((np.asarray(o) - center) @ axes) / radii
+    dc = (d @ axes) / radii
+    a = np.einsum("ij,ij->i", dc, dc)
+    b = (dc @ oc) if oc.ndim == 1 else np.einsum("ij,ij->i", dc, oc)
+    c = (oc @ oc) - 1.0 if oc.ndim == 1 else np.einsum("ij,ij->i", oc, oc) - 1.0
+    disc = b * b - a * c
+    with np.errstate(invalid="ignore"):
+        t = (-b - np.sqrt(disc)) / a
+    return np.where((disc > 0) & (t > 0), t, np.inf)
+
+
+def ray_capsule(o, d, p0, p1, radius):
+    """First hit with a capsule (segment p0–p1 (3,) swept by a sphere of `radius` m); unit `d` required."""
+    o = np.asarray(o, dtype=float)
+    ba = np.asarray(p1, float) - p0
+    oa = o - p0
+    baba = ba @ ba
+    bard = d @ ba
+    baoa = oa @ ba if oa.ndim == 1 else oa @ ba
+    rdoa = d @ oa if oa.ndim == 1 else np.einsum("ij,ij->i", d, oa)
+    oaoa = oa @ oa if oa.ndim == 1 else np.einsum("ij,ij->i", oa, oa)
+    a = baba - bard * bard
+    b = baba * rdoa - baoa * bard
+    c = baba * oaoa - baoa * baoa - radius * radius * baba
+    h = b * b - a * c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_cyl = (-b - np.sqrt(h)) / np.where(np.abs(a) < _EPS, _EPS, a)
+    y = baoa + t_cyl * bard
+    body = (h >= 0) & (np.abs(a) > _EPS) & (y > 0) & (y < baba) & (t_cyl > 0)
+    # Caps: the sphere at whichever end the cylinder hit fell beyond; test both ends, keep the nearest.
+    t = np.where(body, t_cyl, np.inf)
+    for p in (p0, p1):
+        oc = o - p
+        bb = d @ oc if oc.ndim == 1 else np.einsum("ij,ij->i", d, oc)
+        cc = (oc @ oc if oc.ndim == 1 else np.einsum("ij,ij->i", oc, oc)) - radius * radius
+        hh = bb * bb - cc
+        with np.errstate(invalid="ignore"):
+            tc = -bb - np.sqrt(hh)
+        t = np.where((hh > 0) & (tc > 0) & (tc < t), tc, t)
+    return t
+
+
+def bilinear(field, x0, y0, cell, x, y):
+    """Sample a height field (ny, nx) with origin (x0, y0) and square `cell` at points x, y (any shape).
+
+    Outside the grid the edge value is used.
+    """
+    ny, nx = field.shape
+    fx = np.clip((x - x0) / cell, 0.0, nx - 1.000001)
+    fy = np.clip((y - y0) / cell, 0.0, ny - 1.000001)
+    ix = fx.astype(np.intp)
+    iy = fy.astype(np.intp)
+    ax = fx - ix
+    ay = fy - iy
+    f00 = field[iy, ix]
+    f01 = field[iy, ix + 1]
+    f10 = field[iy + 1, ix]
+    f11 = field[iy + 1, ix + 1]
+    return (f00 * (1 - ax) + f01 * ax) * (1 - ay) + (f10 * (1 - ax) + f11 * ax) * ay
+
+
+def _sample(field32, x0, y0, cell, x, y):
+    """Bilinear samples of a float32 field through cv2.remap (SIMD; ~10x numpy fancy indexing)."""
+    shape = x.shape
+    n = x.size
+    cols = 1024 if n >= 1024 else n
+    rows = -(-n // cols)
+    mx = np.zeros(rows * cols, np.float32)
+    my = np.zeros(rows * cols, np.float32)
+    mx[:n] = ((x - x0) / cell).ravel()
+    my[:n] = ((y - y0) / cell).ravel()
+    out = cv2.remap(field32, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return out.ravel()[:n].reshape(shape)
+
+
+def ray_heightfield(o, d, field, x0, y0, cell, zlo, step=0.015, max_steps=64, bisect=7):
+    """First hit of rays from above with the surface z = field(x, y) (world z up), by marching + bisection.
+
+    The surface exists only over the grid's rectangle and above `zlo`. Rays are marched through the
+    bounding box in equal steps of at most `step` m (a smooth blanket has no feature thinner than that;
+    the first step where the ray is below the surface brackets the hit), then the bracket is halved
+    `bisect` times: error ≤ step / 2**bisect.
+    """
+    ny, nx = field.shape
+    lo = np.array([x0, y0, zlo])
+    hi = np.array([x0 + (nx - 1) * cell, y0 + (ny - 1) * cell, float(field.max()) + 1e-4])
+    t_in, t_out = ray_aabb_span(o, d, lo, hi)
+    res = np.full(len(d), np.inf)
+    ok = np.flatnonzero(t_out > t_in)
+    if ok.size == 0:
+        return res
+    dd = d[ok]
+    oo = np.broadcast_to(o, (len(d), 3))[ok]
+    ti, to = t_in[ok], t_out[ok]
+    steps = int(np.clip(np.ceil((to - ti).max() / step), 4, max_steps))
+    s = np.linspace(0.0, 1.0, steps + 1)
+    ts = ti[:, None] + (to - ti)[:, None] * s[None, :]
+    px = oo[:, 0:1] + dd[:, 0:1] * ts
+    py = oo[:, 1:2] + dd[:, 1:2] * ts
+    pz = oo[:, 2:3] + dd[:, 2:3] * ts
+    f32 = np.ascontiguousarray(field, dtype=np.float32)
+    below = pz <= _sample(f32, x0, y0, cell, px, py)
+    anyb = below.any(axis=1)
+    k = np.argmax(below, axis=1)
+    # Entering through a side face already under the surface: the blanket's cut edge is hit at entry.
+    edge = np.flatnonzero(anyb & (k == 0))
+    res[ok[edge]] = ti[edge]
+    sel = np.flatnonzero(anyb & (k > 0))
+    if sel.size == 0:
+        return res
+    ta = ts[sel, k[sel] - 1]
+    tb = ts[sel, k[sel]]
+    o2, d2 = oo[sel], dd[sel]
+    for _ in range(bisect):
+        tm = 0.5 * (ta + tb)
+        p = o2 + d2 * tm[:, None]
+        under = p[:, 2] <= _sample(f32, x0, y0, cell, p[:, 0], p[:, 1])
+        tb = np.where(under, tm, tb)
+        ta = np.where(under, ta, tm)
+    res[ok[sel]] = 0.5 * (ta + tb)
+    return res

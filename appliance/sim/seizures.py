@@ -1,0 +1,205 @@
+"""Seizure motions: focal onset, tonic stiffening, clonic jerking with decaying rhythm, post-ictal breathing,
+hypermotor thrashing. Ranges follow the detector issue's clinical facts (see each function)."""
+
+import math
+
+import numpy as np
+
+from .motions import LIMBS, _event, _u, envelope, pulse, smoothstep
+
+
+def add_focal(s, t0, rng, duration=None, freq=None, part=None):
+    """Focal onset, 3–15 s: one limb (or the face) jerking at 1–3 Hz with growing amplitude."""
+    dur = _u(rng, 3.0, 15.0, duration)
+    f = _u(rng, 1.0, 3.0, freq)
+    part = part or str(rng.choice(["arm_l", "arm_r", "leg_l", "leg_r", "face"]))
+    amp = float(rng.uniform(10.0, 20.0))
+    times = t0 + np.cumsum(np.full(int(dur * f) + 2, 1.0 / f) * rng.uniform(0.85, 1.15, int(dur * f) + 2))
+    times = times[times < t0 + dur]
+    dofs = {"face": ("neck_turn", "neck_side")}.get(part) or (LIMBS[part][0], LIMBS[part][2])
+
+    def fn(t):
+        g = _train(t, times, 0.15)
+        a = amp * (0.4 + 0.6 * (t - t0) / dur) * g
+        return {dofs[0]: a, dofs[1]: 0.8 * a}
+
+    s.layer(t0, t0 + dur + 0.5, fn)
+    return (t0, t0 + dur), {"focal_part": part, "focal_freq_hz": f}
+
+
+def _train(t, times, width):
+    """Sum of pulses of `width` s at the jerk `times` (sorted) evaluated at t."""
+    i = int(np.searchsorted(times, t))
+    g = 0.0
+    for k in range(max(0, i - 4), i):
+        g += pulse(t - times[k], width)
+    return g
+
+
+def add_tonic(s, t0, rng, duration=None, lift=None, vib_hz=None):
+    """Tonic phase, 10–20 s: torso lifts 2–5 cm, limbs extend, fine 6–10 Hz vibration, breathing stops."""
+    dur = _u(rng, 10.0, 20.0, duration)
+    lift_m = _u(rng, 0.02, 0.05, lift)
+    f = _u(rng, 6.0, 10.0, vib_hz)
+    base = s.keys.at(t0)
+    ramp = min(1.5, dur / 4)
+    ph = rng.uniform(0, 2 * math.pi, 6)
+    # Limbs go to extension: elbows and knees straighten, arms abduct a little, feet point, chin lifts.
+    ext = {"elb_l": -base["elb_l"] + 2, "elb_r": -base["elb_r"] + 2, "knee_l": -base["knee_l"],
+           "knee_r": -base["knee_r"], "sh_abd_l": 12.0, "sh_abd_r": 12.0, "ankle_l": 25.0, "ankle_r": 25.0,
+           "hip_flex_l": -base["hip_flex_l"] * 0.7, "hip_flex_r": -base["hip_flex_r"] * 0.7,
+           "sh_flex_l": -base["sh_flex_l"] * 0.5 + 10, "sh_flex_r": -base["sh_flex_r"] * 0.5 + 10,
+           "neck_flex": -12.0}
+
+    def fn(t):
+        e = envelope(t, t0, t0 + dur, ramp)
+        w = 2 * math.pi * f * (t - t0)
+        vib = {"lift": 0.0008 * math.sin(w + ph[0]), "elb_l": 1.2 * math.sin(w + ph[1]),
+               "elb_r": 1.2 * math.sin(w + ph[2]), "knee_l": 1.0 * math.sin(w + ph[3]),
+               "knee_r": 1.0 * math.sin(w + ph[4]), "neck_turn": 0.8 * math.sin(w + ph[5])}
+        out = {k: v * e for k, v in ext.items()}
+        out["lift"] = lift_m * e
+        for k, v in vib.items():
+            out[k] = out.get(k, 0.0) + v * e
+        return out
+
+    s.layer(t0, t0 + dur, fn)
+    s.breath.set(t0, t0 + dur, depth=0.0005, ramp=ramp)
+    return (t0, t0 + dur), {"tonic_lift_m": lift_m, "tonic_vib_hz": f}
+
+
+def clonic_times(t0, dur, f0, f_end, rng):
+    """Jerk times: frequency decays geometrically from f0 to f_end (intervals grow), ±8 % jitter."""
+    times = [t0]
+    while True:
+        tau = (times[-1] - t0) / dur
+        f = f0 * (f_end / f0) ** tau
+        nxt = times[-1] + (1.0 / f) * rng.uniform(0.92, 1.08)
+        if nxt >= t0 + dur:
+            break
+        times.append(nxt)
+    return np.array(times)
+
+
+def add_clonic(s, t0, rng, duration=None, f0=None, f_end=None, amp=None):
+    """Clonic phase, 30–90 s: bilateral rhythmic jerks of limbs and torso, 2–8 Hz slowing to ~1 Hz."""
+    dur = _u(rng, 30.0, 90.0, duration)
+    f0 = _u(rng, 2.0, 8.0, f0)
+    f_end = _u(rng, 0.8, 1.2, f_end)
+    a = _u(rng, 0.7, 1.3, amp)
+    times = clonic_times(t0, dur, f0, f_end, rng)
+    jerk_amp = rng.uniform(0.8, 1.2, len(times))
+    # Faster jerks are smaller (a limb cannot swing 30° eight times a second).
+    freqs = np.r_[1.0 / np.diff(times), f_end]
+    scale = a * np.clip((2.0 / freqs) ** 0.5, 0.45, 1.2) * jerk_amp
+    widths = np.clip(0.6 / freqs, 0.05, 0.25)
+    gains = {"elb_l": 28.0, "elb_r": 28.0, "sh_flex_l": 15.0, "sh_flex_r": 15.0, "hip_flex_l": 12.0,
+             "hip_flex_r": 12.0, "knee_l": 18.0, "knee_r": 18.0, "neck_flex": 8.0, "lift": 0.012,
+             "pitch": 2.0}
+
+    def fn(t):
+        i = int(np.searchsorted(times, t))
+        g = 0.0
+        for k in range(max(0, i - 3), i):
+            g += scale[k] * pulse(t - times[k], widths[k])
+        return {k: v * g for k, v in gains.items()}
+
+    s.layer(t0, t0 + dur + 0.6, fn)
+    # Breathing is irregular and shallow during the clonic phase.
+    s.breath.set(t0, t0 + dur, depth=0.003, rate=0.4, ramp=2.0)
+    return (t0, t0 + dur), {"clonic_f0_hz": f0, "clonic_f_end_hz": f_end, "clonic_amp": a,
+                            "clonic_jerks": int(len(times))}
+
+
+def add_postictal(s, t0, rng, duration=None, rate=None, depth=None):
+    """Post-ictal stillness with deep slow breathing (12–18 mm at 0.15–0.2 Hz) for the rest of the script."""
+    dur = _u(rng, 60.0, 300.0, duration)
+    t1 = min(t0 + dur, s.duration)
+    r = _u(rng, 0.15, 0.2, rate)
+    d = _u(rng, 0.012, 0.018, depth)
+    s.breath.set(t0, t1 + 5.0, rate=r, depth=d, ramp=3.0)
+    return (t0, t1), {"postictal_breath_hz": r, "postictal_breath_m": d}
+
+
+def add_gtcs(s, t0, rng, focal=None, tonic=True, **kw):
+    """Generalised tonic-clonic seizure: optional focal onset, optional tonic, clonic, post-ictal."""
+    phases, params = {}, {}
+    t = t0
+    if focal is None:
+        focal = bool(rng.random() < 0.5)
+    if focal:
+        phases["focal"], p = add_focal(s, t, rng)
+        params.update(p)
+        t = phases["focal"][1]
+    if tonic:
+        phases["tonic"], p = add_tonic(s, t, rng, duration=kw.get("tonic_s"))
+        params.update(p)
+        t = phases["tonic"][1]
+    phases["clonic"], p = add_clonic(s, t, rng, duration=kw.get("clonic_s"), f0=kw.get("f0"))
+    params.update(p)
+    t = phases["clonic"][1]
+    phases["postictal"], p = add_postictal(s, t, rng)
+    params.update(p)
+    ev = _event("tonic-clonic", t0, phases["clonic"][1], seizure=True, phases=phases, **params)
+    s.events.append(ev)
+    return ev
+
+
+def add_clonic_seizure(s, t0, rng, **kw):
+    """Clonic-only seizure (no tonic phase), then post-ictal."""
+    phases, params = {}, {}
+    phases["clonic"], p = add_clonic(s, t0, rng, duration=kw.get("clonic_s"), f0=kw.get("f0"))
+    params.update(p)
+    phases["postictal"], p = add_postictal(s, phases["clonic"][1], rng)
+    params.update(p)
+    ev = _event("clonic", t0, phases["clonic"][1], seizure=True, phases=phases, **params)
+    s.events.append(ev)
+    return ev
+
+
+def _band_noise(rng, n_terms, f_lo, f_hi):
+    """A random smooth signal in [-1, 1]-ish: a sum of sinusoids with random frequencies and phases."""
+    f = rng.uniform(f_lo, f_hi, n_terms)
+    ph = rng.uniform(0, 2 * math.pi, n_terms)
+    a = rng.uniform(0.5, 1.0, n_terms)
+    a /= a.sum()
+    return lambda t: float(np.sum(a * np.sin(2 * math.pi * f * t + ph)))
+
+
+def add_hypermotor(s, t0, rng, duration=None, intensity=None):
+    """Hypermotor seizure, 20–60 s: violent irregular kicking, thrashing and rolling."""
+    dur = _u(rng, 20.0, 60.0, duration)
+    k = _u(rng, 0.8, 1.2, intensity)
+    amps = {"hip_flex_l": 45.0, "hip_flex_r": 45.0, "knee_l": 50.0, "knee_r": 50.0, "sh_flex_l": 55.0,
+            "sh_flex_r": 55.0, "elb_l": 45.0, "elb_r": 45.0, "sh_abd_l": 25.0, "sh_abd_r": 25.0,
+            "hip_abd_l": 12.0, "hip_abd_r": 12.0, "roll": 35.0, "neck_turn": 30.0, "pitch": 12.0,
+            "x": 0.06, "lift": 0.03}
+    sig = {name: _band_noise(rng, 5, 0.4, 3.0) for name in amps}
+    burst = _band_noise(rng, 4, 0.1, 0.5)
+
+    def fn(t):
+        e = envelope(t, t0, t0 + dur, 1.0) * (0.75 + 0.25 * burst(t)) * k
+        out = {}
+        for name, a in amps.items():
+            v = sig[name](t)
+            # Flexion-only DOFs swing one way from rest (a knee does not bend backwards).
+            if name.startswith(("hip_flex", "knee", "elb", "sh_flex")):
+                v = 0.5 * (v + 1.0)
+            if name == "lift":
+                v = abs(v)
+            out[name] = a * v * e
+        return out
+
+    s.layer(t0, t0 + dur, fn)
+    s.breath.set(t0, t0 + dur, rate=0.5, depth=0.012)
+    post = add_postictal(s, t0 + dur, rng, duration=rng.uniform(30.0, 90.0))
+    ev = _event("hypermotor", t0, t0 + dur, seizure=True, phases={"postictal": post[0]},
+                hypermotor_intensity=k, **post[1])
+    s.events.append(ev)
+    return ev
+
+
+SEIZURES = {"gtcs": add_gtcs, "gtcs-no-tonic": lambda s, t0, rng, **kw: add_gtcs(s, t0, rng, tonic=False, **kw),
+            "clonic": add_clonic_seizure, "hypermotor": add_hypermotor}
+__all__ = ["SEIZURES", "add_gtcs", "add_clonic_seizure", "add_hypermotor", "add_focal", "add_tonic",
+           "add_clonic", "add_postictal", "clonic_times", "smoothstep"]

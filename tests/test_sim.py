@@ -1,0 +1,207 @@
+"""Simulator: determinism, metric depth, truth plane, every scenario's recording, noise, blanket, camera bump."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from appliance.cli import main
+from appliance.errors import RecordingError, SimulationError
+from appliance.recording import RecordingWriter, open_recording
+from appliance.sim import SCENARIOS, NoiseParams, Simulation, SyntheticRecordingWriter, simulate
+from appliance.sim.camera import make_camera
+from appliance.sim.noise import DepthNoise
+from appliance.sim.scene import L_BLANKET_BODY, L_MATTRESS, L_PATIENT, Bedroom, Renderer
+
+SMALL = (48, 36)
+
+
+def _backproject(depth, k):
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    return np.stack([(u - k.cx) / k.fx * depth, (v - k.cy) / k.fy * depth, depth], axis=-1)
+
+
+def test_same_seed_same_frames_other_seed_differs():
+    a = [f.depth for f in Simulation("gtcs", seed=5, duration_s=1.5, res=SMALL).frames()]
+    b = [f.depth for f in Simulation("gtcs", seed=5, duration_s=1.5, res=SMALL).frames()]
+    c = [f.depth for f in Simulation("gtcs", seed=6, duration_s=1.5, res=SMALL).frames()]
+    assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(a, c))
+
+
+def test_depth_is_metric_z_straight_down_and_tilted():
+    room = Bedroom()
+    # Straight down from 2.5 m onto the empty mattress top at 0.5 m: z = 2.0 m at every mattress pixel.
+    r = Renderer(room, make_camera("ceiling", (161, 121)))
+    depth = (r.static_t * r.cos)
+    assert abs(depth[60, 80] - 2.0) < 1e-3
+    assert r.static_label[60, 80] == L_MATTRESS
+    # A pitched camera: the optical axis meets the mattress top where geometry says, at depth z = ray length.
+    cam = make_camera("foot", (161, 121), tilt_deg=7.0)
+    r = Renderer(room, cam)
+    axis = cam.R_wc[2]
+    s = (room.mattress_top - cam.position[2]) / axis[2]
+    hit = cam.position + s * axis
+    assert abs(hit[0]) < 0.4 and abs(hit[1]) < 0.9          # on the mattress
+    assert abs(r.static_t[60, 80] * r.cos[60, 80] - s) < 1e-3
+
+
+@pytest.mark.parametrize("placement,tilt,roll", [("foot", 0, 0), ("corner", 12, -8), ("side", -10, 15)])
+def test_truth_plane_matches_clean_depth(tmp_path, placement, tilt, roll):
+    out = simulate("quiet", tmp_path / "r", seed=2, seconds=0.5, fps=4, res=(80, 60), placement=placement,
+                   tilt_deg=tilt, roll_deg=roll, clean=True, blanket=False)
+    rec = open_recording(out)
+    truth = json.loads((out / "truth.json").read_text())
+    n = np.array(truth["bed_plane"]["normal"])
+    d = truth["bed_plane"]["d"]
+    assert abs(np.linalg.norm(n) - 1) < 1e-9 and d == pytest.approx(truth["camera_height_above_bed_m"])
+    assert d > 0                                   # the camera is above the bed, n points toward it
+    sim = Simulation("quiet", seed=2, duration_s=0.5, fps=4, res=(80, 60), placement=placement, tilt_deg=tilt, roll_deg=roll,
+                     clean=True, blanket=False)
+    first = next(sim.frames())
+    label = first.label
+    assert np.array_equal(first.clean, rec.frame(0))          # the recording holds the clean render
+    h = _backproject(rec.frame(0), rec.intrinsics) @ n + d
+    # Mattress pixels: the top surface (most of them) lies at height 0 within 1 mm; the rest are its sides.
+    top = label == L_MATTRESS
+    assert top.sum() > 200
+    assert np.median(np.abs(h[top])) < 1e-4
+    assert np.mean(np.abs(h[top]) < 1e-3) > 0.7
+    assert np.all(h[top] < 1e-3)                     # nothing of the mattress is above its top
+    # Floor pixels are ~0.5 m below the mattress top.
+    floor_h = h[label == 0]
+    assert np.any(np.abs(floor_h + 0.5) < 2e-3)
+
+
+@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
+def test_every_scenario_writes_a_valid_recording(tmp_path, scenario):
+    secs = 240.0 if scenario == "night" else 4.0
+    fps = 0.5 if scenario == "night" else 5.0
+    out = simulate(scenario, tmp_path / scenario, seed=1, seconds=secs, fps=max(fps, 1.0), res=(32, 24))
+    rec = open_recording(out)
+    truth = rec.truth()
+    assert truth["scenario"] == scenario and truth["seed"] == 1
+    assert len(truth["frames"]["t"]) == len(rec)
+    assert np.allclose(truth["frames"]["t"], rec.t)
+    assert len(truth["frames"]["body_height_m"]) == len(rec) == len(truth["frames"]["chest_vz_mps"])
+    for e in truth["events"]:
+        assert e["start"] <= e["end"] and isinstance(e["seizure"], bool)
+        assert e["kind"] in ("tonic-clonic", "clonic", "hypermotor") or e["kind"] in SCENARIOS
+    assert not [p for p in out.glob("*.npy") if p.stem not in ("depth", "t")]
+
+
+def test_seizure_truth_phases_and_clonic_slowing(tmp_path):
+    sim = Simulation("gtcs", seed=11, res=SMALL)
+    ev = [e for e in sim.script.events if e["seizure"]]
+    assert len(ev) == 1 and ev[0]["kind"] == "tonic-clonic"
+    ph = ev[0]["phases"]
+    assert {"tonic", "clonic", "postictal"} <= set(ph)
+    assert 10 <= ph["tonic"][1] - ph["tonic"][0] <= 20 and 30 <= ph["clonic"][1] - ph["clonic"][0] <= 90
+    assert ph["tonic"][1] == pytest.approx(ph["clonic"][0])
+    p = ev[0]["params"]
+    assert 2 <= p["clonic_f0_hz"] <= 8 and p["clonic_f_end_hz"] < 1.3
+    # The chest really moves at the clonic rhythm: the true chest speed is large in the clonic phase only.
+    s = sim.script
+    ts = np.arange(0, s.duration, 0.02)
+    vz = np.array([sim._chest_vz(t) for t in ts[::5]])
+    tt = ts[::5]
+    clonic = (tt > ph["clonic"][0]) & (tt < ph["clonic"][1])
+    quiet = tt < ev[0]["start"] - 1
+    assert np.abs(vz[clonic]).mean() > 5 * np.abs(vz[quiet]).mean()
+
+
+def test_tonic_lifts_the_body():
+    sim = Simulation("gtcs", seed=4, res=SMALL, clean=True, blanket=False, posture="supine")
+    ph = sim.script.events[0]["phases"]["tonic"]
+    t_before = sim.script.events[0]["start"] - 2.0
+    t_tonic = 0.5 * (ph[0] + ph[1])
+    lift = sim.script.events[0]["params"]["tonic_lift_m"]
+    from appliance.sim.body import chest_top
+    rise = chest_top(sim.patient_prims(t_tonic)) - chest_top(sim.patient_prims(t_before))
+    assert rise > 0.8 * lift - 0.01
+
+
+def test_noise_scale_jitter_is_correlated_and_about_one_percent():
+    p = NoiseParams(field_sigma_m=0.0, edge_blur_px=0.0, invalid_fraction=0.0, glitch_prob=0.0,
+                    drift_sigma_per_min=0.0, drop_prob=0.0)
+    nz = DepthNoise(p, (12, 16), fps=10, rng=3)
+    flat = np.full((12, 16), 2.0, np.float32)
+    s = np.array([nz.apply(flat)[0, 0] / 2.0 - 1.0 for _ in range(4000)])
+    assert 0.004 < s.std() < 0.01
+    assert np.corrcoef(s[:-1], s[1:])[0, 1] > 0.8
+    spatial = DepthNoise(NoiseParams(scale_sigma=0.0, drift_sigma_per_min=0.0, invalid_fraction=0.0,
+                                     glitch_prob=0.0), (60, 80), 10, rng=1)
+    err = spatial.apply(np.full((60, 80), 2.5, np.float32)) - 2.5
+    assert 0.004 < err.std() < 0.02                              # ~1 cm
+    assert np.corrcoef(err[:, :-1].ravel(), err[:, 1:].ravel())[0, 1] > 0.9   # smooth, not white
+
+
+def test_dropped_frames_leave_gaps_and_t_strictly_increases(tmp_path):
+    noise = NoiseParams(drop_prob=0.2, t_jitter_s=0.02)
+    out = simulate("quiet", tmp_path / "r", seed=9, seconds=10, fps=10, res=(32, 24), noise=noise)
+    rec = open_recording(out)
+    dt = np.diff(rec.t)
+    assert np.all(dt > 0)
+    assert len(rec) < 95 and np.any(dt > 0.17)
+    assert not np.allclose(dt[dt < 0.15], 0.1)                    # jitter present
+    assert (np.asarray(rec.depth) == 0).any()                     # invalid pixels present
+
+
+def test_clean_is_clean(tmp_path):
+    sim = Simulation("quiet", seed=1, duration_s=1.0, res=SMALL, clean=True)
+    fr = list(sim.frames())
+    assert len(fr) == 10 and all(np.array_equal(f.depth, f.clean) for f in fr)
+    assert [f.t for f in fr] == [i / 10 for i in range(10)]
+
+
+def test_blanket_hides_limbs():
+    kw = dict(seed=3, res=(80, 60), placement="ceiling", clean=True, posture="supine")
+    bare = Simulation("quiet", blanket=False, **kw)
+    cov = Simulation("quiet", blanket=True, **kw)
+    _, lab0 = bare.renderer.render(*bare.scene_at(0.0)[1:])
+    _, lab1 = cov.renderer.render(*cov.scene_at(0.0)[1:])
+    assert (lab0 == L_PATIENT).sum() > 300
+    # Under the blanket only the head, shoulders and upper chest stay visible; the body reads as blanket.
+    assert (lab1 == L_PATIENT).sum() < 0.4 * (lab0 == L_PATIENT).sum()
+    assert (lab1 == L_BLANKET_BODY).sum() > 0.5 * (lab0 == L_PATIENT).sum()
+    # And the blanket smooths: the gap between the legs is filled (fewer mattress pixels between them).
+    assert (lab1 == L_MATTRESS).sum() < (lab0 == L_MATTRESS).sum()
+
+
+def test_camera_bump_changes_the_truth_plane(tmp_path):
+    out = simulate("camera-bump", tmp_path / "r", seed=2, seconds=50, fps=1, res=(32, 24), clean=True)
+    truth = json.loads((out / "truth.json").read_text())
+    segs = truth["camera_segments"]
+    ev = [e for e in truth["events"] if e["kind"] == "camera-bump"]
+    assert len(segs) == 2 and len(ev) == 1
+    assert segs[1]["t_from"] == pytest.approx(math.ceil(ev[0]["start"]), abs=1.0)
+    ang = math.degrees(math.acos(np.clip(np.dot(segs[0]["plane_normal"], segs[1]["plane_normal"]), -1, 1)))
+    assert ang > 0.5
+    assert truth["bed_plane"]["normal"] == segs[0]["plane_normal"]
+    rec = open_recording(out)
+    assert not np.allclose(rec.frame(0), rec.frame(len(rec) - 1), atol=0.01)
+
+
+def test_gray_only_through_the_synthetic_writer(tmp_path):
+    from appliance.recording import Intrinsics
+    k = Intrinsics.from_fov(16, 12, 70)
+    with pytest.raises(RecordingError):
+        RecordingWriter(tmp_path / "a", k, 10, streams={"gray": ((12, 16), np.uint8)})
+    w = SyntheticRecordingWriter(tmp_path / "b", k, 10, streams={"gray": ((12, 16), np.uint8)})
+    w.append(0.0, np.ones((12, 16)), gray=np.zeros((12, 16), np.uint8))
+    w.close()
+    rec = open_recording(tmp_path / "b")
+    assert rec.synthetic and rec.streams == ("gray",)
+
+
+def test_cli_simulate_and_errors(tmp_path, capsys):
+    assert main(["simulate", "--list"]) == 0
+    assert "gtcs" in capsys.readouterr().out
+    assert main(["simulate", "rollover", "--out", str(tmp_path / "r"), "--seconds", "1", "--res", "40x30",
+                 "--placement", "corner", "--tilt-deg", "5", "--no-blanket"]) == 0
+    assert open_recording(tmp_path / "r").intrinsics.width == 40
+    assert main(["simulate", "nosuch", "--out", str(tmp_path / "x")]) == SimulationError.exit_code
+    assert "allowed" in capsys.readouterr().err
+    assert main(["simulate", "quiet", "--out", str(tmp_path / "y"), "--seizure", "gtcs"]) != 0
