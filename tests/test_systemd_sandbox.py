@@ -145,3 +145,20 @@ def _check_group_access(node):
     assert "65534" in inside.stdout and str(video_gid) not in inside.stdout.split("Groups:")[1].split("\n")[0]
     outside = read_as(["--clear-groups"])
     assert outside.returncode != 0 and "Permission denied" in outside.stderr
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("unshare"), reason="needs root and unshare to mount /proc")
+@pytest.mark.skipif(not _have("onnxruntime"), reason="needs onnxruntime")
+def test_proc_subset_pid_would_blind_onnxruntime_cpu_detection():
+    # Why the unit has no ProcSubset=pid: with /proc mounted subset=pid, onnxruntime cannot read
+    # /proc/cpuinfo and falls back to generic kernels. If this test ever fails, ORT stopped needing it:
+    # add ProcSubset=pid to the unit (0.1 less exposure).
+    code = "import onnxruntime; onnxruntime.InferenceSession"
+    script = ("mount -t proc -o subset=pid,hidepid=invisible proc /proc && test ! -e /proc/cpuinfo && "
+              f"exec {sys.executable} -c '{code}'")
+    proc = subprocess.run(["unshare", "--mount", "--propagation", "private", "sh", "-c", script],
+                          capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    if proc.returncode != 0 and "mount" in proc.stderr and "cpuinfo" not in proc.stderr:
+        pytest.skip(f"cannot mount /proc with subset=pid here: {proc.stderr.strip()}")
+    assert "cpuinfo" in proc.stderr, proc.stdout + proc.stderr
+    assert ("Service", "ProcSubset", "pid") not in parse_unit((REPO / "systemd/nocturne.service").read_text())
