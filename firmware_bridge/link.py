@@ -25,8 +25,9 @@ logger = logging.getLogger(__name__)
 HELLO_INTERVAL_S = 0.25     # handshake retry while the link is down
 VERSION_RETRY_S = 5.0       # after NAK(UNSUPPORTED_VERSION): someone must update one side
 RTO_INITIAL_S = 0.1         # first retransmit timeout; doubles on every try
-RETRANSMIT_TRIES = 5        # then RetransmitError and the link is declared down (and re-handshaken)
-COPIES = 2                  # each transmission of a reliable message or HELLO is sent twice back to back
+RTO_MAX_S = 0.8             # the retransmit timeout stops doubling here
+RETRANSMIT_TRIES = 5        # then RetransmitError: health not ok, but the message keeps being retried
+COPIES = 2                  # each transmission of a reliable message, ACK or HELLO is sent twice back to back
 READ_TIMEOUT_S = 0.02
 REOPEN_MIN_S = 0.1          # back-off after a port error, doubling up to REOPEN_MAX_S
 REOPEN_MAX_S = 5.0
@@ -110,6 +111,7 @@ class HostLink:
         self.pending = collections.deque()
         self.tx_seq = 0
         self.up = False
+        self.degraded = None
         self.detail = "not started"
         self.last_error = None
         self.unit_boot_id = None
@@ -147,7 +149,9 @@ class HostLink:
     def status(self):
         with self.lock:
             age = float("inf") if self.last_rx is None else self.clock() - self.last_rx
-            return LinkStatus(self.up, self.detail, len(self.pending) + self.inbox.qsize(), self.unit_fw,
+            ok = self.up and self.degraded is None
+            detail = self.detail if self.degraded is None or not self.up else str(self.degraded)
+            return LinkStatus(ok, detail, len(self.pending) + self.inbox.qsize(), self.unit_fw,
                               self.unit_pattern, age, dict(self.counters))
 
     # ---- the link thread ------------------------------------------------------------------------
@@ -219,6 +223,7 @@ class HostLink:
                 logger.warning("bedside link down: %s", why)
                 self.counters["link_lost"] += 1
             self.up = False
+            self.degraded = None
             self.detail = why
         for out in self.pending:
             out.tries = 0
@@ -259,13 +264,13 @@ class HostLink:
         head = self.pending[0]
         if now < head.next_at:
             return
-        if head.tries >= RETRANSMIT_TRIES:
-            self.last_error = RetransmitError(
+        if head.tries >= RETRANSMIT_TRIES and self.degraded is None:
+            # Named error, reported through health (FAULT), but an alarm is never given up: keep trying.
+            self.degraded = self.last_error = RetransmitError(
                 "bedside unit did not acknowledge %s seq %d after %d tries" % (
                     M.SPECS[head.mtype][0], head.seq, head.tries))
             self.counters["retransmit_exhausted"] += 1
-            self._set_down(str(self.last_error))
-            return
+            logger.warning("%s", self.degraded)
         if head.seq == 0:
             self.tx_seq = self.tx_seq % 255 + 1
             head.seq = self.tx_seq
@@ -275,7 +280,7 @@ class HostLink:
             self._send_now(head.seq, head.mtype, **head.fields)
         head.tries += 1
         head.next_at = now + head.rto
-        head.rto *= 2
+        head.rto = min(head.rto * 2, RTO_MAX_S)
 
     def _heard(self, now):
         with self.lock:
@@ -337,6 +342,10 @@ class HostLink:
         if self.pending and self.pending[0].seq == seq and self.pending[0].tries:
             done = self.pending.popleft()
             self.counters["delivered"] += 1
+            if self.degraded is not None:
+                logger.info("bedside unit acknowledged %s seq %d after %d tries", M.SPECS[done.mtype][0],
+                            done.seq, done.tries)
+                self.degraded = None
             if done.tag is not None:
                 self.on_delivered(done.tag, now - done.queued_at)
 
@@ -356,7 +365,8 @@ class HostLink:
     def _on_button(self, msg):
         if not self.up:
             return                    # unknown boot id: cannot de-duplicate yet; the unit will resend
-        self._send_now(msg.seq, M.H_ACK)
+        for _ in range(COPIES):
+            self._send_now(msg.seq, M.H_ACK)
         if msg.seq == self.unit_last_seq:
             self.counters["duplicates"] += 1
             return

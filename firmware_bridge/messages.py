@@ -127,7 +127,10 @@ class Message:
 
     def to_dict(self):
         """JSON form used by the golden vectors: {"from", "type", "seq", fields...}."""
-        return {"from": self.sender, "type": self.name, "seq": self.seq, **self.fields}
+        d = {"from": self.sender, "type": self.name, "seq": self.seq, **self.fields}
+        if "pattern_steps" in d:
+            d["pattern_steps"] = [list(step) for step in d["pattern_steps"]]
+        return d
 
     @classmethod
     def from_dict(cls, d):
@@ -194,7 +197,7 @@ def decode(seq, mtype, payload, expect_from):
     a loop-back cable) is rejected like an unknown type.
     """
     spec = SPECS.get(mtype)
-    if spec is None or (mtype & FROM_UNIT != 0) != (expect_from == "unit"):
+    if spec is None or bool(mtype & FROM_UNIT) != (expect_from == "unit"):
         return Rejected(NAK_UNKNOWN_TYPE, "unknown type", mtype, seq)
     if not seq_ok(mtype, seq):
         return Rejected(NAK_BAD_PAYLOAD, "bad sequence number", mtype, seq)

@@ -12,9 +12,10 @@ DEBOUNCE_MS = 30            # a button level must be stable this long to count
 HOLD_MS = 2000              # a press held this long is a "hold" (silences the fail-safe)
 HEARTBEAT_MS = 1000         # unit heartbeat period
 FAILSAFE_MS = 4000          # default host silence before "monitor lost" (CONFIG may change it)
-RTO_INITIAL_MS = 50         # first retransmit timeout; doubles per try
-RTO_MAX_MS = 1000
+RTO_INITIAL_MS = 100        # first retransmit timeout; doubles per try
+RTO_MAX_MS = 800
 RETRANSMIT_TRIES = 5        # after this many unacknowledged tries: "retransmit-exhausted" (keeps trying)
+COPIES = 2                  # each transmission is sent twice back to back (PROTOCOL.md §3)
 MAX_PENDING = 8             # queued button presses; the oldest is dropped beyond this
 MIN_ALARM_VOLUME = 30       # an alarm or monitor-lost pattern is never quieter than this (%)
 IDLE_MS = 5                 # longest sleep between loop passes
@@ -126,7 +127,8 @@ class Unit:
         if self.hal.ticks_diff(now, self.next_tx_at) < 0:
             return
         seq, mtype, values = self.pending[0]
-        self.send(seq, mtype, *values)
+        for _ in range(COPIES):
+            self.send(seq, mtype, *values)
         self.tries += 1
         if self.tries == RETRANSMIT_TRIES:
             self.counters["exhausted"] += 1
@@ -193,7 +195,8 @@ class Unit:
         else:
             self.apply(mtype, values, extra, now)
             self.host_last_seq = seq
-        self.send(seq, P.U_ACK)
+        for _ in range(COPIES):
+            self.send(seq, P.U_ACK)
 
     def on_hello(self, values):
         proto_min, proto_max, session = values
@@ -320,6 +323,8 @@ class Unit:
             elif self.fault is not None:
                 event_seq = self.fault[1]
             self.send(0, P.U_STATUS, pattern, leds, volume, flags, event_seq)
+            self.hal.report("STATE", "pattern=%s event_seq=%d leds=%d flags=%d volume=%d" % (
+                PATTERN_NAMES[pattern], event_seq, leds, flags, volume))
         self.hal.buzzer.tick(now)
 
     def step(self):

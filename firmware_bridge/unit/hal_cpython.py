@@ -1,7 +1,7 @@
 """CPython HAL for running the reference firmware against a pseudo-terminal, with simulated buttons.
 
 Buzzer and LED changes are printed one per line on stdout, flushed, as
-``<CLOCK_MONOTONIC seconds> <DEVICE> key=value ...`` (DEVICE: READY BUZZER LED LINK BUTTON ERROR INPUT),
+``<CLOCK_MONOTONIC seconds> <DEVICE> key=value ...`` (DEVICE: READY BUZZER LED STATE LINK BUTTON ERROR INPUT),
 so a test in another process can timestamp them on the same clock. Button presses are read from stdin:
 ``press ack`` | ``press mute`` | ``hold ack 3`` (seconds) | ``quit``.
 """

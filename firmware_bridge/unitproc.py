@@ -1,0 +1,88 @@
+"""Runs the reference firmware as a child process (`python -m firmware_bridge.unit`) and parses what it prints.
+
+Used by the tests and `bench/serial.py`: every stdout line ``<monotonic s> <DEVICE> key=value ...`` becomes
+a `UnitLine`; `wait_for` blocks (with a timeout) until a matching line arrives.
+"""
+
+import os
+import subprocess
+import sys
+import threading
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+class UnitLine:
+    __slots__ = ("t", "device", "fields", "text")
+
+    def __init__(self, text):
+        parts = text.split()
+        self.text = text
+        self.t = float(parts[0])
+        self.device = parts[1]
+        self.fields = dict(p.split("=", 1) for p in parts[2:] if "=" in p)
+
+    def __repr__(self):
+        return "UnitLine(%r)" % self.text
+
+
+class UnitProcess:
+    """The unit firmware on `port`; `lines` is every parsed output line so far."""
+
+    def __init__(self, port, baud=115200):
+        env = dict(os.environ)
+        env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+        self.proc = subprocess.Popen([sys.executable, "-m", "firmware_bridge.unit", "--port", port, "--baud",
+                                      str(baud)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                     bufsize=1, env=env, cwd=ROOT)
+        self.lines = []
+        self.cond = threading.Condition()
+        self.reader = threading.Thread(target=self._read, daemon=True, name="unit-stdout")
+        self.reader.start()
+
+    def _read(self):
+        for text in self.proc.stdout:
+            try:
+                line = UnitLine(text.strip())
+            except (ValueError, IndexError):
+                continue
+            with self.cond:
+                self.lines.append(line)
+                self.cond.notify_all()
+
+    def wait_for(self, device, timeout, since=0, **fields):
+        """First line at index >= `since` with this device and fields; None after `timeout` seconds."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while True:
+                for line in self.lines[since:]:
+                    if line.device == device and all(line.fields.get(k) == v for k, v in fields.items()):
+                        return line
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self.cond.wait(left)
+
+    def mark(self):
+        with self.cond:
+            return len(self.lines)
+
+    def find(self, device, since=0, **fields):
+        with self.cond:
+            return [ln for ln in self.lines[since:] if ln.device == device
+                    and all(ln.fields.get(k) == v for k, v in fields.items())]
+
+    def command(self, text):
+        self.proc.stdin.write(text + "\n")
+        self.proc.stdin.flush()
+
+    def stop(self, timeout=3.0):
+        if self.proc.poll() is None:
+            try:
+                self.command("quit")
+                self.proc.wait(timeout)
+            except (OSError, subprocess.TimeoutExpired):
+                self.proc.kill()
+                self.proc.wait(timeout)
+        self.reader.join(timeout)
