@@ -1,0 +1,92 @@
+"""One owner of the monitoring state: geometry core + seizure detector + alarm state machine, per depth frame.
+
+`Analyzer` is what both `nocturne replay` and the daemon's analysis thread call, so a recording replayed
+gives exactly the events the daemon would have raised. It holds no threads and does no I/O; it maps the
+configuration onto the core's and the detector's plain parameters once, at construction.
+"""
+
+import math
+
+from .core import CoreMonitor, CoreParams
+from .detect import alarm
+from .detect.detector import Monitor
+
+
+def core_params(settings):
+    """`CoreParams` from the `[calibration]` and `[detector]` tables."""
+    c, d = settings.calibration, settings.detector
+    return CoreParams(plane_threshold_m=c.plane_threshold_m, min_inlier_ratio=c.min_inlier_ratio,
+                      recheck_s=c.recheck_s, moved_angle_deg=c.moved_angle_deg, moved_offset_m=c.moved_offset_m,
+                      min_body_height_m=d.min_body_height_m, camera_to_mattress_m=c.camera_to_mattress_m)
+
+
+class Analyzer:
+    """Core + detector + alarm machine for depth frames of one camera.
+
+    Parameters
+    ----------
+    settings : appliance.config.Settings.
+    intrinsics : appliance.recording.Intrinsics of the depth frames.
+
+    Every method returns the list of event dicts to publish (docs/ARCHITECTURE.md, "Alarm events"), without
+    `seq` and `wall`, which the caller stamps.
+    """
+
+    def __init__(self, settings, intrinsics):
+        self.settings = settings
+        self.intrinsics = intrinsics
+        self.core = CoreMonitor(intrinsics, core_params(settings))
+        self.monitor = Monitor.from_settings(settings)
+        self.last_signals = None
+        self.calibration = None
+        self.frames = 0
+
+    @property
+    def state(self):
+        """Displayed alarm state: OK, WARNING, ALARM, FAULT or MUTED."""
+        return self.monitor.state
+
+    def process(self, t, depth, motion=None):
+        """One depth frame (H, W) float32 metres (NaN invalid) at time `t` seconds.
+
+        `motion` (the camera-rate motion field) is accepted for the daemon's interface; the detector uses
+        depth differences until the motion channel is wired in (see docs/ARCHITECTURE.md).
+        """
+        signals, core_events = self.core.step(depth, float(t))
+        self.frames += 1
+        events = []
+        for ev in core_events:
+            if ev.get("event") == "calibrated":
+                self.calibration = ev
+                events.append({**ev, "state": self.monitor.state, "source": "core"})
+            elif ev.get("event") in ("fault", "fault_clear"):
+                events += self.monitor.fault(ev["kind"], ev["event"] == "fault", ev.get("t", t), source="core")
+        events += self.monitor.frame(signals)
+        self.last_signals = signals
+        return events
+
+    def command(self, cmd, now):
+        """A caregiver command dict {"cmd": ack|mute|unmute|test, "duration_s"?, "source"?}."""
+        return self.monitor.command(cmd["cmd"], now, duration_s=cmd.get("duration_s"),
+                                    source=cmd.get("source", "cli"))
+
+    def fault(self, kind, active, now, source="supervisor"):
+        """A fault raised or cleared by the shell (camera-lost, broker-unreachable, ...)."""
+        return self.monitor.fault(kind, active, now, source=source)
+
+    def tick(self, now):
+        """Let time pass without a frame (mute expiry, auto-clear)."""
+        self.monitor.alarm_state, events = alarm.step(self.monitor.alarm_state, None, float(now))
+        return events
+
+    def trace_row(self):
+        """The trace CSV row of the last processed frame (DESIGN §5 columns first)."""
+        s = self.last_signals
+        row = {"t": s.t, "state": self.monitor.state,
+               "body_height_m": "" if not math.isfinite(s.body_height_m) else round(s.body_height_m, 4),
+               "motion_mps": "" if not math.isfinite(s.motion_mps) else round(s.motion_mps, 5),
+               "valid": int(s.valid), "occupied": int(s.occupied), "body_area_m2": round(s.body_area_m2, 4),
+               "plane_residual_m": "" if not math.isfinite(s.plane_residual_m) else round(s.plane_residual_m, 4),
+               "scale_correction": round(s.scale_correction, 5)}
+        row.update(self.monitor.trace_fields())
+        return row

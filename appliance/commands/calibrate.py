@@ -1,0 +1,29 @@
+"""`nocturne calibrate REC`: bed plane, tilt, roll and camera height above the bed, as JSON."""
+
+
+def register(sub):
+    p = sub.add_parser("calibrate", help="fit the bed plane of a recording and print it as JSON")
+    p.add_argument("recording", metavar="REC", help="recording directory (nocturne-depth/1)")
+    p.add_argument("--config", metavar="FILE", help="configuration file (default: built-in defaults)")
+    p.add_argument("--start", type=int, default=0, help="first frame to calibrate on (default 0)")
+    p.set_defaults(func=run)
+
+
+def run(args):
+    import json
+
+    from ..analysis import core_params
+    from ..config import load_or_default
+    from ..core import calibrate_recording
+    from ..recording import open_recording
+    from ..replay import _jsonable
+
+    settings = load_or_default(args.config)
+    rec = open_recording(args.recording)
+    cal, info = calibrate_recording(rec, core_params(settings), start=args.start)
+    if not cal:
+        print(json.dumps({"ok": False, "recording": str(rec.path), "reason": cal.reason}, indent=1))
+        return 1
+    out = {"ok": True, "recording": str(rec.path), **cal.to_dict(), "frames_used": info.get("frames_used")}
+    print(json.dumps(_jsonable(out), indent=1))
+    return 0

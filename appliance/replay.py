@@ -1,0 +1,137 @@
+"""Replay a depth recording through calibration, the core, the detector and the alarm machine, on its own clock.
+
+This is the batch twin of the daemon's analysis thread: the same `Analyzer`, fed from a memory-mapped
+recording as fast as the CPU allows. `--keyframe-fps F` keeps only the depth frames a small CPU's depth
+model would deliver (at most F per second), to show what the detector sees on the target box.
+"""
+
+import dataclasses
+import math
+import sys
+import time
+
+from .analysis import Analyzer
+from .config import Settings
+from .recording import open_recording
+
+TRACE_HEAD = ("t", "state", "body_height_m", "motion_mps")
+
+
+@dataclasses.dataclass
+class ReplayResult:
+    """What a replay produced: events (dicts), trace rows (dicts), frames used, CPU seconds, the recording."""
+
+    events: list
+    trace: list
+    frames: int
+    cpu_s: float
+    recording: object
+
+    @property
+    def realtime_factor(self):
+        return self.recording.duration_s / self.cpu_s if self.cpu_s > 0 else math.inf
+
+
+def keyframe_indices(t, keyframe_fps):
+    """Indices of the frames kept when depth arrives at most `keyframe_fps` times per second."""
+    if not keyframe_fps:
+        return range(len(t))
+    period, last, keep = 1.0 / float(keyframe_fps), -math.inf, []
+    for i, ti in enumerate(t):
+        # A tolerance of 2 % of the period keeps exact-multiple timestamps (10 fps -> 5 fps) from aliasing.
+        if ti - last >= period * 0.98:
+            keep.append(i)
+            last = ti
+    return keep
+
+
+class _Progress:
+    """A one-line progress bar on a terminal (stderr); silent when stderr is not a terminal."""
+
+    def __init__(self, total, enabled=None):
+        self.total, self.enabled = max(1, total), sys.stderr.isatty() if enabled is None else enabled
+        self.last = 0.0
+
+    def update(self, i, force=False):
+        now = time.monotonic()
+        if not self.enabled or (not force and now - self.last < 0.2):
+            return
+        self.last = now
+        frac = min(1.0, i / self.total)
+        bar = "#" * int(frac * 40)
+        sys.stderr.write(f"\rreplay [{bar:<40}] {frac * 100:5.1f}% {i}/{self.total} frames")
+        if force:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def replay_recording(path, settings=None, keyframe_fps=None, on_event=None, progress=None):
+    """Replay the recording at `path`; returns a `ReplayResult`.
+
+    Parameters
+    ----------
+    path : recording directory (`nocturne-depth/1`).
+    settings : appliance.config.Settings (defaults when None).
+    keyframe_fps : keep at most this many depth frames per second (None: every frame).
+    on_event : optional callable(event dict), called as events happen (the CLI prints alarms with it).
+    progress : True/False to force the terminal progress bar on or off (None: on when stderr is a tty).
+    """
+    settings = settings or Settings()
+    rec = open_recording(path)
+    analyzer = Analyzer(settings, rec.intrinsics)
+    idx = keyframe_indices(rec.t, keyframe_fps)
+    bar = _Progress(len(idx), progress)
+    events, trace = [], []
+    cpu0 = time.process_time()
+    for n, i in enumerate(idx):
+        t = float(rec.t[i])
+        for ev in analyzer.process(t, rec.frame(i)):
+            events.append(ev)
+            if on_event:
+                on_event(ev)
+        trace.append(analyzer.trace_row())
+        bar.update(n)
+    bar.update(len(idx), force=True)
+    return ReplayResult(events, trace, len(idx), time.process_time() - cpu0, rec)
+
+
+def _jsonable(v):
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if hasattr(v, "tolist"):
+        return _jsonable(v.tolist())
+    return v
+
+
+def event_line(ev):
+    """One JSON line for the events file: `t`, `event`, `kind` first (DESIGN §5), finite numbers only."""
+    import json
+
+    head = {"t": round(float(ev["t"]), 3), "event": ev["event"], "kind": ev.get("kind", "")}
+    rest = {k: v for k, v in ev.items() if k not in head}
+    return json.dumps(_jsonable({**head, **rest}), sort_keys=False)
+
+
+def write_events(events, path):
+    with open(path, "w", encoding="utf-8") as fh:
+        for ev in events:
+            fh.write(event_line(ev) + "\n")
+
+
+def write_trace(rows, path):
+    import csv
+
+    cols = list(TRACE_HEAD)
+    for r in rows:
+        for k in r:
+            if k not in cols:
+                cols.append(k)
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow(r)
