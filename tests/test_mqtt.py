@@ -1,13 +1,13 @@
 """MQTT output against a real Mosquitto: delivery to an independent subscriber, TLS, passwords, ACL, commands."""
 
 import json
-import os
 import re
 import signal
 import subprocess
 import sys
 import time
 import uuid
+from pathlib import Path
 
 import pytest
 
@@ -15,6 +15,8 @@ from appliance.config import MqttSettings
 from appliance.errors import OutputError
 from appliance.outputs.mqtt import MAX_COMMAND_BYTES, CommandRejected, MqttOutput, parse_command
 from tests.mosquitto import Broker, Subscriber, cleanup_env, make_certificates, mosquitto_pub
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def wait_until(predicate, timeout=10.0, what="condition"):
@@ -137,7 +139,7 @@ def test_mutual_tls_client_certificate(tmp_path, certs, output_factory):
         s2 = settings_for(broker, tls_ca_file=str(certs["ca"]))
         out2 = output_factory(s2)
         out2.publish(alarm_event(1))
-        time.sleep(1.5)
+        wait_until(lambda: out2.health().detail.startswith("broker unreachable"), what="refused handshake")
         h = out2.health()
         assert not h.ok and h.detail.startswith("broker unreachable") and h.pending == 2
     finally:
@@ -204,7 +206,7 @@ def test_clean_stop_says_stopped_and_a_killed_daemon_leaves_offline(broker, tmp_
     sub.close()
     assert msgs[0][1:] == (True, "stopped")
     # A daemon that dies without a word: the broker publishes the last will.
-    code = (f"import sys,time; sys.path.insert(0, {os.getcwd()!r})\n"
+    code = (f"import sys,time; sys.path.insert(0, {str(ROOT)!r})\n"
             "from appliance.config import MqttSettings\nfrom appliance.outputs.mqtt import MqttOutput\n"
             f"o = MqttOutput(MqttSettings(host={broker.host!r}, port={broker.port}, topic_prefix={prefix!r}),"
             f" state_dir={str(tmp_path / 'b')!r})\n"
@@ -299,6 +301,24 @@ def test_broker_acl_decides_who_may_command(tmp_path, output_factory):
         wait_until(lambda: got, what="carer's ack")
         time.sleep(0.5)
         assert got == [{"cmd": "ack", "source": "mqtt", "by": "carer"}]
+    finally:
+        broker.stop()
+
+
+def test_publish_refused_by_acl_is_not_delivered_and_is_kept(tmp_path, output_factory):
+    # MQTT 5 lets the broker say "not authorised" in the PUBACK; the event must stay queued, not vanish.
+    prefix = "home/locked"
+    acl = f"user appliance\ntopic read {prefix}/#\ntopic readwrite ha/#\n"
+    broker = Broker(tmp_path / "acl2", users={"appliance": "a-pw"}, acl=acl).start()
+    try:
+        pw = tmp_path / "pw"
+        pw.write_text("a-pw")
+        out = output_factory(settings_for(broker, prefix, username="appliance", password_file=str(pw)))
+        wait_until(lambda: "connected" in out.health().detail, what="connect")
+        out.publish(alarm_event(1))
+        wait_until(lambda: out.health().detail.startswith("not authorised"), what="refusal noticed")
+        h = out.health()
+        assert not h.ok and "ACL" in h.detail and h.pending == 2 and out.delivered == 0
     finally:
         broker.stop()
 

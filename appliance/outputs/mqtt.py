@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 import paho.mqtt.client as mqtt
+from paho.mqtt.subscribeoptions import SubscribeOptions
 
 from ..errors import OutputError
 from .base import Output, OutputHealth, wall_clock_iso
@@ -46,6 +47,7 @@ COMMANDS = ("ack", "mute", "unmute", "test")
 MUTE_MAX_S = 86400.0          # hard ceiling; the pipeline clamps further to alarm.mute_max_s
 WINDOW = 32                   # unacknowledged messages on the wire at once
 ACK_STALL_S = 10.0            # connected but no PUBACK this long: the broker is not taking our messages
+REFUSED_RETRY_S = 5.0         # after a refusing PUBACK (ACL), wait this long before sending again
 _ID_RE = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 _BY_RE = re.compile(r"^[\w .@:-]{1,64}$")
 _SEEN_IDS = 1024
@@ -172,6 +174,8 @@ class MqttOutput(Output):
         self._inflight = {}               # (gen, mid) -> outbox entry n
         self._sent_at = {}                # n -> monotonic time it went on the wire
         self._gen = 0
+        self._refused_until = 0.0
+        self._refusing = False
         self._connected = False
         self._stopping = False
         self._detail = f"connecting to {settings.host}:{settings.port}"
@@ -201,8 +205,10 @@ class MqttOutput(Output):
 
     def _make_client(self):
         s = self.settings
+        # MQTT 5: a broker that refuses a publish (ACL) says so in the PUBACK; with 3.1.1 Mosquitto
+        # acknowledges and silently drops it, and an alarm would vanish while we report it delivered.
         client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=self.client_id,
-                             protocol=mqtt.MQTTv311, clean_session=True)
+                             protocol=mqtt.MQTTv5)
         if s.username:
             password = _read_secret(s.password_file, "mqtt.password_file") if s.password_file else None
             client.username_pw_set(s.username, password)
@@ -236,7 +242,10 @@ class MqttOutput(Output):
         if self._thread is not None:
             return
         self._client = self._make_client()
-        self._client.connect_async(self.settings.host, self.settings.port, keepalive=self.settings.keepalive_s)
+        # clean_start: commands sent while we were away are stale (an old mute must not arrive late), and
+        # our own retransmission comes from the outbox, not from a broker session.
+        self._client.connect_async(self.settings.host, self.settings.port, keepalive=self.settings.keepalive_s,
+                                   clean_start=True)
         self._client.loop_start()
         self._thread = threading.Thread(target=self._run, name="mqtt-delivery", daemon=True)
         self._thread.start()
@@ -254,7 +263,7 @@ class MqttOutput(Output):
         state = self._state_payload(ev)
         now = time.monotonic()
         e1 = self.outbox.append(self.topics["event"], _json(ev), qos=1, retain=False)
-        e2 = self.outbox.append(self.topics["state"], _json(state), qos=1, retain=True, key="state")
+        self.outbox.append(self.topics["state"], _json(state), qos=1, retain=True, key="state")
         self._accepted_at[e1.n] = now      # the event's own PUBACK is what a caregiver waits for
         self._wake.set()
 
@@ -279,6 +288,10 @@ class MqttOutput(Output):
         ok, detail = connected, self._detail
         if connected and oldest is not None and time.monotonic() - oldest > ACK_STALL_S:
             ok, detail = False, f"broker unreachable: no PUBACK for {ACK_STALL_S:g} s"
+        if self._refusing and pending:
+            ok = False
+            if not detail.startswith("not authorised"):
+                detail = "not authorised: the broker refuses some of our messages (ACL)"
         if self.outbox.error:
             ok, detail = False, self.outbox.error
         return OutputHealth(self.name, ok, detail, pending, self.last_delivery_wall)
@@ -329,13 +342,22 @@ class MqttOutput(Output):
     def _process_acks(self):
         done = []
         while self._acks:
-            key = self._acks.popleft()
+            gen, mid, refused = self._acks.popleft()
             with self._plock:
-                n = self._inflight.pop(key, None)
+                n = self._inflight.pop((gen, mid), None)
                 if n is not None:
                     self._sent_at.pop(n, None)
-            if n is not None:
-                done.append(n)
+            if n is None:
+                continue
+            if refused:
+                # Kept in the outbox and tried again later: a fixed ACL must still get tonight's events out.
+                self._refusing = True
+                self._refused_until = time.monotonic() + REFUSED_RETRY_S
+                self._set_detail(f"not authorised: broker refused to accept a message on {self.prefix}/... "
+                                 f"('{refused}'); check the broker ACL for {self.settings.username or 'anonymous'}",
+                                 logging.ERROR)
+                continue
+            done.append(n)
         if not done:
             return
         now = time.monotonic()
@@ -345,12 +367,16 @@ class MqttOutput(Output):
             if t0 is not None:
                 self.latencies.append(now - t0)
         self.outbox.sync()
+        if not len(self.outbox):
+            self._refusing = False
         self.delivered += len(done)
         self.last_delivery_wall = wall_clock_iso()
 
     def _send_pending(self):
         entries = self.outbox.entries()
         if not entries:
+            return
+        if time.monotonic() < self._refused_until:
             return
         with self._plock:
             if not self._connected:
@@ -416,7 +442,8 @@ class MqttOutput(Output):
             self._sent_at.clear()
             self._connected = True
             client.publish(self.topics["availability"], "online", qos=1, retain=True)
-            client.subscribe([(f"{self.prefix}/cmd/+", 1), (f"{self.settings.discovery_prefix}/status", 1)])
+            opts = SubscribeOptions(qos=1, noLocal=True)   # not our own retained-command clearing
+            client.subscribe([(f"{self.prefix}/cmd/+", opts), (f"{self.settings.discovery_prefix}/status", opts)])
             if self.settings.discovery:
                 self._publish_discovery(client)
         self._detail = f"connected to {self.settings.host}:{self.settings.port}"
@@ -457,7 +484,8 @@ class MqttOutput(Output):
     def _on_publish(self, client, userdata, mid, reason_code, properties):
         # Called with paho's message lock held: never take self._plock here (publish() holds it while it
         # waits for paho's lock). The generation is only changed in on_connect, on this same thread.
-        self._acks.append((self._gen, mid))
+        refused = reason_code is not None and reason_code.is_failure and reason_code.value != 16
+        self._acks.append((self._gen, mid, str(reason_code) if refused else None))
         self._wake.set()
 
     def _on_message(self, client, userdata, msg):
