@@ -1,4 +1,4 @@
-"""install.sh in throwaway roots: fresh layout, config never overwritten, uninstall keeps data, idempotence."""
+"""install.sh in throwaway roots: fresh layout, edited config kept, uninstall keeps data, idempotence."""
 
 import hashlib
 import os
@@ -11,7 +11,9 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-ROOT_ONLY = pytest.mark.skipif(os.geteuid() != 0, reason="install.sh sets owners (root:nocturne); run as root")
+ROOT_ONLY = pytest.mark.skipif(
+    os.geteuid() != 0, reason="install.sh sets owners (root:nocturne); run as root"
+)
 
 # Every file a fresh install lays out (besides the venv) and its mode.
 LAYOUT = {
@@ -37,6 +39,7 @@ def default_config_text():
     if shipped.is_file():
         return shipped.read_text()
     from appliance.commands.config_cmd import default_toml
+
     return default_toml()
 
 
@@ -55,18 +58,27 @@ def make_checkout(dest, config_text=None, with_config=True):
         (dest / "docs" / "install.md").write_text("placeholder\n")
     if with_config:
         (dest / "config").mkdir(exist_ok=True)
-        (dest / "config" / "nocturne.toml").write_text(config_text if config_text is not None
-                                                       else default_config_text())
+        (dest / "config" / "nocturne.toml").write_text(
+            config_text if config_text is not None else default_config_text()
+        )
     return dest
 
 
 def run_install(checkout, root, *args, check=True):
     env = dict(os.environ, TMPDIR=str(Path(root).parent))
-    proc = subprocess.run(["sh", str(Path(checkout) / "install.sh"), "--root", str(root), *args],
-                          capture_output=True, text=True, timeout=240, env=env)
+    proc = subprocess.run(
+        ["sh", str(Path(checkout) / "install.sh"), "--root", str(root), *args],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=env,
+    )
     if check and proc.returncode != 0:
-        raise AssertionError(f"install.sh {' '.join(args)} exited {proc.returncode}\n"
-                             f"stdout:\n{proc.stdout}\nstderr:\n{proc.stderr}")
+        raise AssertionError(
+            f"install.sh {' '.join(args)} exited {proc.returncode}\n"
+            f"stdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
+        )
     return proc
 
 
@@ -109,8 +121,14 @@ def snapshot(root, skip=("opt/nocturne/venv",)):
     return out
 
 
-HOST_PATHS = ("/etc/systemd/system/nocturne.service", "/etc/udev/rules.d/70-nocturne-bedside.rules",
-              "/etc/nocturne", "/opt/nocturne", "/etc/passwd", "/etc/group")
+HOST_PATHS = (
+    "/etc/systemd/system/nocturne.service",
+    "/etc/udev/rules.d/70-nocturne-bedside.rules",
+    "/etc/nocturne",
+    "/opt/nocturne",
+    "/etc/passwd",
+    "/etc/group",
+)
 
 
 def host_state(path):
@@ -143,19 +161,28 @@ def test_fresh_install_lays_out_every_file(checkout, root):
         assert path.is_file(), f"{rel} missing after install"
         assert stat.S_IMODE(path.stat().st_mode) == mode, f"{rel}: mode {oct(path.stat().st_mode)}"
     uid, gid = ids_in_root(root, "user", "nocturne"), ids_in_root(root, "group", "nocturne")
-    assert uid is not None and gid is not None, "systemd-sysusers did not create the nocturne user in the root"
+    assert uid is not None and gid is not None, (
+        "systemd-sysusers did not create the nocturne user in the root"
+    )
     assert {"nocturne"} <= group_members(root, "video") and {"nocturne"} <= group_members(root, "dialout")
     for rel, (mode, user, group) in DIRS.items():
         st = (root / rel).stat()
         assert stat.S_IMODE(st.st_mode) == mode, f"{rel}: mode {oct(st.st_mode)}"
-        assert st.st_uid == (0 if user == "root" else uid) and st.st_gid == gid, f"{rel}: owner {st.st_uid}:{st.st_gid}"
+        assert st.st_uid == (0 if user == "root" else uid) and st.st_gid == gid, (
+            f"{rel}: owner {st.st_uid}:{st.st_gid}"
+        )
     conf = root / "etc/nocturne/nocturne.toml"
     assert (conf.stat().st_uid, conf.stat().st_gid) == (0, gid)
     # The installed unit, snippets and default config are the checkout's, byte for byte.
-    assert (root / "etc/systemd/system/nocturne.service").read_bytes() == \
-        (checkout / "systemd/nocturne.service").read_bytes()
-    assert (root / "etc/sysusers.d/nocturne.conf").read_bytes() == (checkout / "systemd/nocturne.sysusers").read_bytes()
-    assert (root / "etc/tmpfiles.d/nocturne.conf").read_bytes() == (checkout / "systemd/nocturne.tmpfiles").read_bytes()
+    assert (root / "etc/systemd/system/nocturne.service").read_bytes() == (
+        checkout / "systemd/nocturne.service"
+    ).read_bytes()
+    assert (root / "etc/sysusers.d/nocturne.conf").read_bytes() == (
+        checkout / "systemd/nocturne.sysusers"
+    ).read_bytes()
+    assert (root / "etc/tmpfiles.d/nocturne.conf").read_bytes() == (
+        checkout / "systemd/nocturne.tmpfiles"
+    ).read_bytes()
     assert conf.read_text() == (checkout / "config/nocturne.toml").read_text()
     assert os.readlink(root / "usr/local/bin/nocturne") == "/opt/nocturne/venv/bin/nocturne"
     assert "installed the default configuration" in proc.stdout
@@ -167,9 +194,15 @@ def test_fresh_install_lays_out_every_file(checkout, root):
 @ROOT_ONLY
 def test_installed_default_config_passes_config_check(checkout, root):
     run_install(checkout, root, "--no-venv")
-    proc = subprocess.run([sys.executable, "-m", "appliance", "config", "check",
-                           str(root / "etc/nocturne/nocturne.toml")], capture_output=True, text=True,
-                          timeout=60, cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    proc = subprocess.run(
+        [sys.executable, "-m", "appliance", "config", "check", str(root / "etc/nocturne/nocturne.toml")],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
     assert proc.returncode == 0, proc.stderr
     assert "OK" in proc.stdout
 
@@ -180,7 +213,7 @@ def test_reinstall_keeps_an_edited_config_and_installs_new_default_beside_it(tmp
     run_install(old, root, "--no-venv")
     conf = root / "etc/nocturne/nocturne.toml"
     edited = conf.read_text().replace('room = "Bedroom"', 'room = "Mia\'s room"')
-    assert edited != conf.read_text(), "default config has no room = \"Bedroom\" line to edit"
+    assert edited != conf.read_text(), 'default config has no room = "Bedroom" line to edit'
     conf.write_text(edited)
     new_default = default_config_text() + "\n# a later version's default\n"
     new = make_checkout(tmp_path / "v2", config_text=new_default)
@@ -203,9 +236,9 @@ def test_reinstall_updates_an_unedited_config(tmp_path, root):
 def test_a_config_without_dist_record_counts_as_edited(checkout, root):
     # An existing file we did not install (no .dist beside it): never overwrite it.
     (root / "etc/nocturne").mkdir(parents=True)
-    (root / "etc/nocturne/nocturne.toml").write_text("[general]\nroom = \"Nursery\"\n")
+    (root / "etc/nocturne/nocturne.toml").write_text('[general]\nroom = "Nursery"\n')
     run_install(checkout, root, "--no-venv")
-    assert (root / "etc/nocturne/nocturne.toml").read_text() == "[general]\nroom = \"Nursery\"\n"
+    assert (root / "etc/nocturne/nocturne.toml").read_text() == '[general]\nroom = "Nursery"\n'
 
 
 @ROOT_ONLY
@@ -218,9 +251,14 @@ def test_uninstall_keeps_config_clips_and_logs(checkout, root):
     (clip / "meta.json").write_text('{"format": "nocturne-depth/1"}')
     (root / "var/log/nocturne/events.jsonl").write_text('{"event": "alarm"}\n')
     proc = run_install(checkout, root, "--uninstall")
-    for rel in ("etc/systemd/system/nocturne.service", "etc/sysusers.d/nocturne.conf",
-                "etc/tmpfiles.d/nocturne.conf", "etc/udev/rules.d/70-nocturne-bedside.rules",
-                "opt/nocturne", "usr/local/bin/nocturne"):
+    for rel in (
+        "etc/systemd/system/nocturne.service",
+        "etc/sysusers.d/nocturne.conf",
+        "etc/tmpfiles.d/nocturne.conf",
+        "etc/udev/rules.d/70-nocturne-bedside.rules",
+        "opt/nocturne",
+        "usr/local/bin/nocturne",
+    ):
         assert not os.path.lexists(root / rel), f"{rel} left after uninstall"
     assert conf.read_text().endswith("# edited\n")
     assert (clip / "meta.json").is_file() and (root / "var/log/nocturne/events.jsonl").is_file()
@@ -246,8 +284,9 @@ def test_install_is_idempotent(checkout, root):
     first = snapshot(root)
     run_install(checkout, root, "--no-venv")
     second = snapshot(root)
-    assert first == second, {k: (first.get(k), second.get(k)) for k in set(first) | set(second)
-                             if first.get(k) != second.get(k)}
+    assert first == second, {
+        k: (first.get(k), second.get(k)) for k in set(first) | set(second) if first.get(k) != second.get(k)
+    }
 
 
 @ROOT_ONLY
@@ -261,21 +300,36 @@ def test_reinstall_after_uninstall_restores_everything(checkout, root):
 
 @ROOT_ONLY
 def test_bedside_usb_ids_and_serial_are_configurable(checkout, root):
-    run_install(checkout, root, "--no-venv", "--bedside-vid", "2E8A", "--bedside-pid", "000a",
-                "--bedside-serial", "E6614103E7")
-    rule = [ln for ln in (root / "etc/udev/rules.d/70-nocturne-bedside.rules").read_text().splitlines()
-            if ln and not ln.startswith("#")]
+    run_install(
+        checkout,
+        root,
+        "--no-venv",
+        "--bedside-vid",
+        "2E8A",
+        "--bedside-pid",
+        "000a",
+        "--bedside-serial",
+        "E6614103E7",
+    )
+    rule = [
+        ln
+        for ln in (root / "etc/udev/rules.d/70-nocturne-bedside.rules").read_text().splitlines()
+        if ln and not ln.startswith("#")
+    ]
     assert len(rule) == 1
     assert 'ATTRS{idVendor}=="2e8a", ATTRS{idProduct}=="000a", ATTRS{serial}=="E6614103E7",' in rule[0]
     assert "10c4" not in rule[0] and "ea60" not in rule[0]
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--bedside-vid", "10c"], "--bedside-vid '10c': must be 4 hex digits"),
-    (["--bedside-pid", "zz60"], "--bedside-pid 'zz60': must be 4 hex digits"),
-    (["--bedside-serial", 'x", MODE="0666'], "--bedside-serial"),
-    (["--frobnicate"], "unknown option '--frobnicate'"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--bedside-vid", "10c"], "--bedside-vid '10c': must be 4 hex digits"),
+        (["--bedside-pid", "zz60"], "--bedside-pid 'zz60': must be 4 hex digits"),
+        (["--bedside-serial", 'x", MODE="0666'], "--bedside-serial"),
+        (["--frobnicate"], "unknown option '--frobnicate'"),
+    ],
+)
 def test_bad_options_are_refused_before_anything_is_installed(checkout, root, args, message):
     proc = run_install(checkout, root, "--no-venv", *args, check=False)
     assert proc.returncode != 0
@@ -284,8 +338,13 @@ def test_bad_options_are_refused_before_anything_is_installed(checkout, root, ar
 
 
 def test_missing_root_directory_is_refused(checkout, tmp_path):
-    proc = subprocess.run(["sh", str(checkout / "install.sh"), "--root", str(tmp_path / "nope"), "--no-venv"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        ["sh", str(checkout / "install.sh"), "--root", str(tmp_path / "nope"), "--no-venv"],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode != 0 and "no such directory" in proc.stderr
 
 
@@ -295,6 +354,7 @@ def test_without_shipped_config_the_cli_default_is_installed(tmp_path, root):
     checkout = make_checkout(tmp_path / "checkout", with_config=False)
     run_install(checkout, root, "--no-venv", "--python", sys.executable)
     from appliance.commands.config_cmd import default_toml
+
     assert (root / "etc/nocturne/nocturne.toml").read_text() == default_toml()
 
 

@@ -1,4 +1,4 @@
-"""`nocturne doctor` through the real CLI: default config, a real Mosquitto, a pty bedside unit, real files."""
+"""`nocturne doctor` via the real CLI: default config, a real Mosquitto, a pty bedside unit, real files."""
 
 import json
 import os
@@ -17,12 +17,21 @@ REPO = Path(__file__).resolve().parents[1]
 
 def doctor(*args, timeout=60):
     """(exit code, {check name: (status, detail)}, [names in order]) of `nocturne doctor --json ...`."""
-    proc = subprocess.run([sys.executable, "-m", "appliance", "doctor", "--json", *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    proc = subprocess.run(
+        [sys.executable, "-m", "appliance", "doctor", "--json", *args],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
     try:
         report = json.loads(proc.stdout)
     except json.JSONDecodeError:
-        raise AssertionError(f"doctor printed no JSON (exit {proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+        raise AssertionError(
+            f"doctor printed no JSON (exit {proc.returncode}):\n{proc.stdout}\n{proc.stderr}"
+        )
     checks = {c["name"]: (c["status"], c["detail"]) for c in report["checks"]}
     # The exit code and "ok" follow the list: non-zero exactly when something FAILed.
     failed = any(s == "FAIL" for s, _ in checks.values())
@@ -49,7 +58,8 @@ def state(tmp_path):
 
 
 def _has_live_sim():
-    import appliance.sim as sim
+    from appliance import sim
+
     return hasattr(sim, "live_renderer")
 
 
@@ -58,8 +68,10 @@ def test_default_config_with_temp_state_dir(state):
     rc, checks, order = doctor("--config", str(REPO / "config" / "nocturne.toml"), "--state-dir", str(state))
     assert checks["config"][0] == "PASS"
     # The defaults enable neither MQTT nor the bedside unit: that is a failed installation.
-    assert checks["outputs"] == ("FAIL", "mqtt.enabled and bedside.enabled are both false: no alarm reaches a "
-                                         "caregiver")
+    assert checks["outputs"] == (
+        "FAIL",
+        ("mqtt.enabled and bedside.enabled are both false: no alarm reaches a caregiver"),
+    )
     assert rc == 1
     assert checks["permissions: state dir"][0] == "PASS" and str(state) in checks["permissions: state dir"][1]
     assert checks["disk"][0] == "PASS" and "MB free" in checks["disk"][1]
@@ -69,17 +81,34 @@ def test_default_config_with_temp_state_dir(state):
         assert checks["camera: frame"][0] == "PASS" and "depth frame" in checks["camera: frame"][1]
     else:
         # The simulator has no live renderer yet: doctor reports the frame source's own error.
-        assert checks["camera: frame"] == ("FAIL", "camera.source = 'sim': appliance.sim has no live renderer yet")
+        assert checks["camera: frame"] == (
+            "FAIL",
+            "camera.source = 'sim': appliance.sim has no live renderer yet",
+        )
     assert checks["clock"][0] in ("PASS", "WARN")
     assert checks["broker"][0] == "WARN" and checks["bedside"][0] == "WARN"
     assert order[0] == "config"
 
 
 def test_human_output_is_one_line_per_check(state):
-    proc = subprocess.run([sys.executable, "-m", "appliance", "doctor", "--config",
-                           str(REPO / "config" / "nocturne.toml"), "--state-dir", str(state)],
-                          capture_output=True, text=True, timeout=60, cwd=REPO,
-                          env=dict(os.environ, PYTHONPATH=str(REPO)))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "appliance",
+            "doctor",
+            "--config",
+            str(REPO / "config" / "nocturne.toml"),
+            "--state-dir",
+            str(state),
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
     lines = proc.stdout.strip().splitlines()
     body, summary = lines[:-2], lines[-1]
     assert body and all(ln.split()[0] in ("PASS", "WARN", "FAIL") for ln in body)
@@ -89,10 +118,14 @@ def test_human_output_is_one_line_per_check(state):
 
 def test_unparsable_config_is_one_failed_check(tmp_path):
     bad = tmp_path / "bad.toml"
-    bad.write_text("[camera]\nsource = \"webcam\"\n")
+    bad.write_text('[camera]\nsource = "webcam"\n')
     rc, checks, order = doctor("--config", str(bad))
     assert order == ["config"] and rc == 1
-    assert checks["config"][0] == "FAIL" and "camera.source" in checks["config"][1] and "webcam" in checks["config"][1]
+    assert (
+        checks["config"][0] == "FAIL"
+        and "camera.source" in checks["config"][1]
+        and "webcam" in checks["config"][1]
+    )
 
 
 @pytest.fixture
@@ -115,14 +148,24 @@ def bedside(tmp_path):
 def test_real_broker_and_pty_bedside_unit_pass(tmp_path, state, broker, bedside):
     pw = tmp_path / "mqtt-password"
     pw.write_text("s3cret\n")
-    conf = write_config(tmp_path / "n.toml", state,
-                        mqtt={"enabled": True, "host": "127.0.0.1", "port": broker.port, "username": "nocturne",
-                              "password_file": str(pw)},
-                        bedside={"enabled": True, "port": bedside.link_path})
-    rc, checks, _ = doctor("--config", str(conf))
+    conf = write_config(
+        tmp_path / "n.toml",
+        state,
+        mqtt={
+            "enabled": True,
+            "host": "127.0.0.1",
+            "port": broker.port,
+            "username": "nocturne",
+            "password_file": str(pw),
+        },
+        bedside={"enabled": True, "port": bedside.link_path},
+    )
+    _, checks, _ = doctor("--config", str(conf))
     assert "outputs" not in checks
     assert checks["broker"] == ("PASS", f"MQTT CONNECT to 127.0.0.1:{broker.port} as nocturne accepted")
-    assert checks["bedside: port"][0] == "PASS" and checks["bedside: port"][1].startswith(bedside.link_path + " -> /dev/pts/")
+    assert checks["bedside: port"][0] == "PASS" and checks["bedside: port"][1].startswith(
+        bedside.link_path + " -> /dev/pts/"
+    )
     assert checks["permissions: bedside port"][0] == "PASS"
     assert checks["bedside: unit"][0] == "PASS" and "answered the handshake" in checks["bedside: unit"][1]
     # Doctor's connection used its own client id, and the broker saw it leave cleanly.
@@ -133,9 +176,17 @@ def test_real_broker_and_pty_bedside_unit_pass(tmp_path, state, broker, bedside)
 def test_wrong_broker_password_fails(tmp_path, state, broker):
     pw = tmp_path / "mqtt-password"
     pw.write_text("wrong\n")
-    conf = write_config(tmp_path / "n.toml", state, mqtt={"enabled": True, "host": "127.0.0.1",
-                                                          "port": broker.port, "username": "nocturne",
-                                                          "password_file": str(pw)})
+    conf = write_config(
+        tmp_path / "n.toml",
+        state,
+        mqtt={
+            "enabled": True,
+            "host": "127.0.0.1",
+            "port": broker.port,
+            "username": "nocturne",
+            "password_file": str(pw),
+        },
+    )
     rc, checks, _ = doctor("--config", str(conf))
     assert rc == 1
     assert checks["broker"][0] == "FAIL" and "refused" in checks["broker"][1]
@@ -145,12 +196,12 @@ def test_wrong_broker_password_fails(tmp_path, state, broker):
 def test_broker_down_fails_with_tcp_error(tmp_path, state):
     port = free_port()
     conf = write_config(tmp_path / "n.toml", state, mqtt={"enabled": True, "host": "127.0.0.1", "port": port})
-    rc, checks, _ = doctor("--config", str(conf), "--timeout", "2")
+    _, checks, _ = doctor("--config", str(conf), "--timeout", "2")
     assert checks["broker"][0] == "FAIL" and f"TCP connect to 127.0.0.1:{port} failed" in checks["broker"][1]
 
 
 def test_bedside_port_without_a_unit_fails(tmp_path, state):
-    relay = PtyRelay(str(tmp_path / "nocturne-bedside"), rate=0.0, seed=4).start()   # cable, no unit
+    relay = PtyRelay(str(tmp_path / "nocturne-bedside"), rate=0.0, seed=4).start()  # cable, no unit
     try:
         conf = write_config(tmp_path / "n.toml", state, bedside={"enabled": True, "port": relay.link_path})
         rc, checks, _ = doctor("--config", str(conf), "--timeout", "1.5")
@@ -163,12 +214,13 @@ def test_bedside_port_without_a_unit_fails(tmp_path, state):
 
 def test_missing_bedside_port_fails(tmp_path, state):
     conf = write_config(tmp_path / "n.toml", state, bedside={"enabled": True, "port": str(tmp_path / "nope")})
-    rc, checks, _ = doctor("--config", str(conf))
+    _, checks, _ = doctor("--config", str(conf))
     assert checks["bedside: port"][0] == "FAIL" and "does not exist" in checks["bedside: port"][1]
 
 
 def test_model_and_manifest(tmp_path, state):
     from appliance.depth.manifest import write_manifest
+
     model = tmp_path / "depth.onnx"
     model.write_bytes(os.urandom(4096))
     write_manifest(model, kind="relative", input_height=266, input_width=350)
@@ -194,14 +246,18 @@ def test_real_camera_without_model_fails(tmp_path, state):
 
 
 def test_missing_camera_device_fails(tmp_path, state):
-    conf = write_config(tmp_path / "n.toml", state, camera={"source": "v4l2", "device": str(tmp_path / "video9")})
+    conf = write_config(
+        tmp_path / "n.toml", state, camera={"source": "v4l2", "device": str(tmp_path / "video9")}
+    )
     _, checks, _ = doctor("--config", str(conf))
     assert checks["camera: device"][0] == "FAIL" and "does not exist" in checks["camera: device"][1]
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to judge another user's permissions on root's files")
+@pytest.mark.skipif(
+    os.geteuid() != 0, reason="needs root to judge another user's permissions on root's files"
+)
 def test_permissions_are_judged_for_the_service_user(tmp_path, state):
-    state.chmod(0o700)                      # root's private directory
+    state.chmod(0o700)  # root's private directory
     conf = write_config(tmp_path / "n.toml", state)
     conf.chmod(0o600)
     tmp_path.chmod(0o755)
@@ -217,11 +273,29 @@ def test_permissions_are_judged_for_the_service_user(tmp_path, state):
 def test_missing_state_dir_fails(tmp_path):
     conf = write_config(tmp_path / "n.toml", tmp_path / "not-yet")
     _, checks, _ = doctor("--config", str(conf))
-    assert checks["permissions: state dir"][0] == "FAIL" and "does not exist" in checks["permissions: state dir"][1]
+    assert (
+        checks["permissions: state dir"][0] == "FAIL"
+        and "does not exist" in checks["permissions: state dir"][1]
+    )
 
 
 def test_unknown_user_is_a_usage_error(state):
-    proc = subprocess.run([sys.executable, "-m", "appliance", "doctor", "--state-dir", str(state), "--user",
-                           "no-such-user-xyz"], capture_output=True, text=True, timeout=60, cwd=REPO,
-                          env=dict(os.environ, PYTHONPATH=str(REPO)))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "appliance",
+            "doctor",
+            "--state-dir",
+            str(state),
+            "--user",
+            "no-such-user-xyz",
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
     assert proc.returncode == 64 and "no-such-user-xyz" in proc.stderr and "Traceback" not in proc.stderr

@@ -1,4 +1,4 @@
-"""install.sh's venv step for real: `python -m venv` + `pip install` of the checkout, then verify on that root.
+"""install.sh's venv step for real: `python -m venv` + `pip install` of the checkout; verify on that root.
 
 What this does not test: pip resolving and downloading numpy/onnxruntime/opencv (minutes, and the network);
 the venv sees Debian's python3-setuptools/python3-wheel through --system-site-packages and pip runs with
@@ -22,16 +22,26 @@ def _debian_python_can_build():
     if not os.path.exists(DEBIAN_PYTHON):
         return False
     probe = "import sys, venv, ensurepip, setuptools, wheel; sys.exit(sys.version_info < (3, 11))"
-    return subprocess.run([DEBIAN_PYTHON, "-c", probe], capture_output=True, timeout=30).returncode == 0
+    return (
+        subprocess.run([DEBIAN_PYTHON, "-c", probe], check=False, capture_output=True, timeout=30).returncode
+        == 0
+    )
 
 
 pytestmark = [
     pytest.mark.skipif(os.geteuid() != 0, reason="install.sh sets owners (root:nocturne); run as root"),
-    pytest.mark.skipif(not _debian_python_can_build(),
-                       reason="needs /usr/bin/python3 >= 3.11 with python3-venv, python3-setuptools, python3-wheel"),
+    pytest.mark.skipif(
+        not _debian_python_can_build(),
+        reason="needs /usr/bin/python3 >= 3.11 with python3-venv, python3-setuptools, python3-wheel",
+    ),
 ]
-OFFLINE = ["--python", DEBIAN_PYTHON, "--system-site-packages",
-           "--pip-args", "--no-deps --no-index --no-build-isolation"]
+OFFLINE = [
+    "--python",
+    DEBIAN_PYTHON,
+    "--system-site-packages",
+    "--pip-args",
+    "--no-deps --no-index --no-build-isolation",
+]
 
 
 @pytest.fixture(scope="module")
@@ -58,9 +68,19 @@ def test_venv_has_the_console_script(venv_root):
 
 def test_package_is_installed_as_a_copy_not_the_checkout(venv_root):
     checkout, root = venv_root
-    proc = subprocess.run([str(venv_python(root)), "-c",
-                           "import appliance, firmware_bridge; print(appliance.__file__); print(firmware_bridge.__file__)"],
-                          capture_output=True, text=True, timeout=60, cwd="/", env={"PATH": "/usr/bin:/bin"})
+    proc = subprocess.run(
+        [
+            str(venv_python(root)),
+            "-c",
+            "import appliance, firmware_bridge; print(appliance.__file__); print(firmware_bridge.__file__)",
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd="/",
+        env={"PATH": "/usr/bin:/bin"},
+    )
     assert proc.returncode == 0, proc.stderr
     for line in proc.stdout.split():
         assert line.startswith(f"{root}/opt/nocturne/venv/lib/"), line
@@ -73,9 +93,20 @@ def test_installed_command_checks_the_installed_config(venv_root):
     # What ExecStartPre= runs, with the venv's own console script. `config check` needs only the standard
     # library, so it works without numpy in this offline venv.
     _, root = venv_root
-    proc = subprocess.run([str(root / "opt/nocturne/venv/bin/nocturne"), "config", "check",
-                           str(root / "etc/nocturne/nocturne.toml")],
-                          capture_output=True, text=True, timeout=60, cwd="/", env={"PATH": "/usr/bin:/bin"})
+    proc = subprocess.run(
+        [
+            str(root / "opt/nocturne/venv/bin/nocturne"),
+            "config",
+            "check",
+            str(root / "etc/nocturne/nocturne.toml"),
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd="/",
+        env={"PATH": "/usr/bin:/bin"},
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "OK" in proc.stdout
 
@@ -98,8 +129,15 @@ def test_reinstall_reuses_the_venv_and_installs_the_new_code(venv_root):
     finally:
         marker.unlink()
     assert venv_python(root).resolve() == python_before
-    proc = subprocess.run([str(venv_python(root)), "-c", "import appliance._install_marker as m; print(m.VALUE)"],
-                          capture_output=True, text=True, timeout=60, cwd="/", env={"PATH": "/usr/bin:/bin"})
+    proc = subprocess.run(
+        [str(venv_python(root)), "-c", "import appliance._install_marker as m; print(m.VALUE)"],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd="/",
+        env={"PATH": "/usr/bin:/bin"},
+    )
     assert proc.stdout.strip() == "second install", proc.stderr
 
 

@@ -21,11 +21,13 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_systemd_unit import parse_unit
 from tests.test_install import REPO
+from tests.test_systemd_unit import parse_unit
 
-SYSCALLS = {"x86_64": {"mmap": 9, "mprotect": 10, "pkey_mprotect": 329, "sched_setaffinity": 203},
-            "aarch64": {"mmap": 222, "mprotect": 226, "pkey_mprotect": 288, "sched_setaffinity": 122}}
+SYSCALLS = {
+    "x86_64": {"mmap": 9, "mprotect": 10, "pkey_mprotect": 329, "sched_setaffinity": 203},
+    "aarch64": {"mmap": 222, "mprotect": 226, "pkey_mprotect": 288, "sched_setaffinity": 122},
+}
 
 # Installs the filter, then execs the Python given on the command line. seccomp filters survive execve.
 SECCOMP_LAUNCHER = textwrap.dedent("""
@@ -70,9 +72,11 @@ WORKLOAD = textwrap.dedent("""
     import numpy as np, scipy.ndimage, cv2, serial, paho.mqtt.client
     import onnxruntime as ort
     from onnx import TensorProto, helper, numpy_helper
-    w = numpy_helper.from_array(np.random.default_rng(0).standard_normal((8, 3, 3, 3)).astype(np.float32), "w")
+    weights = np.random.default_rng(0).standard_normal((8, 3, 3, 3)).astype(np.float32)
+    w = numpy_helper.from_array(weights, "w")
     graph = helper.make_graph(
-        [helper.make_node("Conv", ["x", "w"], ["c"], pads=[1, 1, 1, 1]), helper.make_node("Relu", ["c"], ["y"])],
+        [helper.make_node("Conv", ["x", "w"], ["c"], pads=[1, 1, 1, 1]),
+         helper.make_node("Relu", ["c"], ["y"])],
         "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 98, 98])],
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 8, 98, 98])], [w])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]).SerializeToString()
@@ -91,18 +95,35 @@ WORKLOAD = textwrap.dedent("""
 
 
 def _have(*modules):
-    return subprocess.run([sys.executable, "-c", "import " + ", ".join(modules)], capture_output=True,
-                          timeout=120).returncode == 0
+    return (
+        subprocess.run(
+            [sys.executable, "-c", "import " + ", ".join(modules)],
+            check=False,
+            capture_output=True,
+            timeout=120,
+        ).returncode
+        == 0
+    )
 
 
-@pytest.mark.skipif(platform.machine() not in SYSCALLS, reason=f"syscall numbers for {platform.machine()} not listed")
-@pytest.mark.skipif(not _have("onnx", "onnxruntime", "cv2"), reason="needs onnx (to build a graph), onnxruntime, cv2")
+@pytest.mark.skipif(
+    platform.machine() not in SYSCALLS, reason=f"syscall numbers for {platform.machine()} not listed"
+)
+@pytest.mark.skipif(
+    not _have("onnx", "onnxruntime", "cv2"), reason="needs onnx (to build a graph), onnxruntime, cv2"
+)
 def test_numeric_stack_runs_under_memory_deny_write_execute(tmp_path):
     (tmp_path / "launch.py").write_text(SECCOMP_LAUNCHER.format(nr=SYSCALLS[platform.machine()]))
     (tmp_path / "work.py").write_text(WORKLOAD)
-    proc = subprocess.run([sys.executable, str(tmp_path / "launch.py"), str(tmp_path / "work.py")],
-                          capture_output=True, text=True, timeout=180, cwd=tmp_path,
-                          env=dict(os.environ, PYTHONPATH=str(REPO)))
+    proc = subprocess.run(
+        [sys.executable, str(tmp_path / "launch.py"), str(tmp_path / "work.py")],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=tmp_path,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
     assert "wx-refused" in proc.stdout, "the filter was not active: the test proved nothing"
     assert "stack-ok" in proc.stdout
@@ -118,8 +139,10 @@ def test_unit_relies_on_what_this_file_checks():
     assert ("Service", "PrivateUsers", "yes") in unit
 
 
-@pytest.mark.skipif(os.geteuid() != 0 or not (shutil.which("setpriv") and shutil.which("unshare")),
-                    reason="needs root, setpriv and unshare (util-linux) to drop to a user and make a userns")
+@pytest.mark.skipif(
+    os.geteuid() != 0 or not (shutil.which("setpriv") and shutil.which("unshare")),
+    reason="needs root, setpriv and unshare (util-linux) to drop to a user and make a userns",
+)
 def test_private_users_keeps_group_device_access():
     # A stand-in for /dev/video0 (root:video 0660); a real device node behaves the same for this check.
     # Not under tmp_path: pytest's base directory is 0700, which "nobody" cannot traverse.
@@ -130,14 +153,31 @@ def test_private_users_keeps_group_device_access():
 
 def _check_group_access(node):
     node.write_text("frame")
-    video_gid = next(int(ln.split(":")[2]) for ln in open("/etc/group") if ln.split(":")[0] == "video")
+    import grp
+
+    video_gid = grp.getgrnam("video").gr_gid
     os.chown(node, 0, video_gid)
     node.chmod(0o660)
 
     def read_as(groups):
-        return subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", *groups, "--inh-caps=-all",
-                               "unshare", "--user", "sh", "-c", f"grep Groups /proc/self/status; cat {node}"],
-                              capture_output=True, text=True, timeout=30)
+        return subprocess.run(
+            [
+                "setpriv",
+                "--reuid=65534",
+                "--regid=65534",
+                *groups,
+                "--inh-caps=-all",
+                "unshare",
+                "--user",
+                "sh",
+                "-c",
+                f"grep Groups /proc/self/status; cat {node}",
+            ],
+            check=False,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
 
     inside = read_as([f"--groups={video_gid}"])
     assert inside.returncode == 0 and "frame" in inside.stdout, inside.stderr
@@ -147,17 +187,27 @@ def _check_group_access(node):
     assert outside.returncode != 0 and "Permission denied" in outside.stderr
 
 
-@pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("unshare"), reason="needs root and unshare to mount /proc")
+@pytest.mark.skipif(
+    os.geteuid() != 0 or not shutil.which("unshare"), reason="needs root and unshare to mount /proc"
+)
 @pytest.mark.skipif(not _have("onnxruntime"), reason="needs onnxruntime")
 def test_proc_subset_pid_would_blind_onnxruntime_cpu_detection():
     # Why the unit has no ProcSubset=pid: with /proc mounted subset=pid, onnxruntime cannot read
     # /proc/cpuinfo and falls back to generic kernels. If this test ever fails, ORT stopped needing it:
     # add ProcSubset=pid to the unit (0.1 less exposure).
     code = "import onnxruntime; onnxruntime.InferenceSession"
-    script = ("mount -t proc -o subset=pid,hidepid=invisible proc /proc && test ! -e /proc/cpuinfo && "
-              f"exec {sys.executable} -c '{code}'")
-    proc = subprocess.run(["unshare", "--mount", "--propagation", "private", "sh", "-c", script],
-                          capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    script = (
+        "mount -t proc -o subset=pid,hidepid=invisible proc /proc && test ! -e /proc/cpuinfo && "
+        f"exec {sys.executable} -c '{code}'"
+    )
+    proc = subprocess.run(
+        ["unshare", "--mount", "--propagation", "private", "sh", "-c", script],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
     if proc.returncode != 0 and "mount" in proc.stderr and "cpuinfo" not in proc.stderr:
         pytest.skip(f"cannot mount /proc with subset=pid here: {proc.stderr.strip()}")
     assert "cpuinfo" in proc.stderr, proc.stdout + proc.stderr

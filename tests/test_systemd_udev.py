@@ -18,8 +18,22 @@ from tests.test_install import REPO, make_checkout, run_install
 
 RULE_FILE = REPO / "systemd" / "70-nocturne-bedside.rules"
 
-MATCH_ONLY = {"ACTION", "DEVPATH", "KERNEL", "KERNELS", "SUBSYSTEM", "SUBSYSTEMS", "DRIVER", "DRIVERS",
-              "ATTRS", "TAGS", "TEST", "PROGRAM", "RESULT", "CONST"}
+MATCH_ONLY = {
+    "ACTION",
+    "DEVPATH",
+    "KERNEL",
+    "KERNELS",
+    "SUBSYSTEM",
+    "SUBSYSTEMS",
+    "DRIVER",
+    "DRIVERS",
+    "ATTRS",
+    "TAGS",
+    "TEST",
+    "PROGRAM",
+    "RESULT",
+    "CONST",
+}
 ASSIGN_ONLY = {"OWNER", "GROUP", "MODE", "SECLABEL", "RUN", "LABEL", "GOTO", "IMPORT", "OPTIONS"}
 BOTH = {"NAME", "SYMLINK", "ATTR", "SYSCTL", "ENV", "TAG"}
 NEEDS_ATTR = {"ATTR", "ATTRS", "ENV", "SYSCTL", "CONST", "SECLABEL", "IMPORT"}
@@ -28,7 +42,7 @@ PAIR = re.compile(r'\s*([A-Z_]+)(?:\{([^}]+)\})?\s*(==|!=|\+=|-=|:=|=)\s*"((?:[^
 
 
 def parse_rules(text):
-    """[[(key, attr, op, value)] per rule]; raise ValueError naming the line for anything udev would reject."""
+    """[[(key, attr, op, value)] per rule]; ValueError naming the line for anything udev would reject."""
     rules = []
     for lineno, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
@@ -37,7 +51,7 @@ def parse_rules(text):
         while pos < len(line):
             m = PAIR.match(line, pos)
             if not m:
-                raise ValueError(f"line {lineno}: cannot parse at column {pos + 1}: {line[pos:pos + 30]!r}")
+                raise ValueError(f"line {lineno}: cannot parse at column {pos + 1}: {line[pos : pos + 30]!r}")
             key, attr, op, value = m.groups()
             if key not in MATCH_ONLY | ASSIGN_ONLY | BOTH:
                 raise ValueError(f"line {lineno}: unknown key {key}")
@@ -60,11 +74,16 @@ def apply_rule(pairs, device):
     """
     parent_keys = [(a, op, v) for k, a, op, v in pairs if k == "ATTRS"]
     for key, attr, op, value in pairs:
-        if op in MATCH_OPS and key in ("SUBSYSTEM", "KERNEL"):
-            if fnmatch.fnmatchcase(device.get(key, ""), value) != (op == "=="):
-                return None
-    if parent_keys and not any(all(fnmatch.fnmatchcase(p.get(a, ""), v) == (op == "==") and a in p
-                                   for a, op, v in parent_keys) for p in device["parents"]):
+        if (
+            op in MATCH_OPS
+            and key in ("SUBSYSTEM", "KERNEL")
+            and fnmatch.fnmatchcase(device.get(key, ""), value) != (op == "==")
+        ):
+            return None
+    if parent_keys and not any(
+        all(fnmatch.fnmatchcase(p.get(a, ""), v) == (op == "==") and a in p for a, op, v in parent_keys)
+        for p in device["parents"]
+    ):
         return None
     result = {"SYMLINK": [], "ENV": {}, "TAG": []}
     for key, attr, op, value in pairs:
@@ -79,10 +98,16 @@ def apply_rule(pairs, device):
 
 
 def cp2102(serial="0001", vid="10c4", pid="ea60"):
-    return {"SUBSYSTEM": "tty", "KERNEL": "ttyUSB0",
-            "parents": [{"port_number": "0"}, {"bInterfaceNumber": "00"},
-                        {"idVendor": vid, "idProduct": pid, "serial": serial, "manufacturer": "Silicon Labs"},
-                        {"idVendor": "1d6b", "idProduct": "0002"}]}
+    return {
+        "SUBSYSTEM": "tty",
+        "KERNEL": "ttyUSB0",
+        "parents": [
+            {"port_number": "0"},
+            {"bInterfaceNumber": "00"},
+            {"idVendor": vid, "idProduct": pid, "serial": serial, "manufacturer": "Silicon Labs"},
+            {"idVendor": "1d6b", "idProduct": "0002"},
+        ],
+    }
 
 
 def only_rule(text):
@@ -106,20 +131,32 @@ def test_bedside_adapter_gets_stable_name_group_and_mode():
     assert "systemd" in out["TAG"]
 
 
-@pytest.mark.parametrize("device", [
-    cp2102(vid="0403", pid="6001"),                                    # an FTDI adapter
-    cp2102(vid="2e8a", pid="000a"),                                    # an RP2040's own USB port (its REPL)
-    {"SUBSYSTEM": "usb", "KERNEL": "1-1", "parents": cp2102()["parents"][2:]},   # the USB device node itself
-    {"SUBSYSTEM": "tty", "KERNEL": "ttyUSB0",                          # vid and pid on different ancestors
-     "parents": [{"idVendor": "10c4", "idProduct": "0001"}, {"idVendor": "1d6b", "idProduct": "ea60"}]},
-])
+@pytest.mark.parametrize(
+    "device",
+    [
+        cp2102(vid="0403", pid="6001"),  # an FTDI adapter
+        cp2102(vid="2e8a", pid="000a"),  # an RP2040's own USB port (its REPL)
+        {
+            "SUBSYSTEM": "usb",
+            "KERNEL": "1-1",
+            "parents": cp2102()["parents"][2:],
+        },  # the USB device node itself
+        {
+            "SUBSYSTEM": "tty",
+            "KERNEL": "ttyUSB0",  # vid and pid on different ancestors
+            "parents": [{"idVendor": "10c4", "idProduct": "0001"}, {"idVendor": "1d6b", "idProduct": "ea60"}],
+        },
+    ],
+)
 def test_other_devices_do_not_match(device):
     assert apply_rule(only_rule(RULE_FILE.read_text()), device) is None
 
 
 def test_group_of_the_rule_exists_on_debian():
     group = apply_rule(only_rule(RULE_FILE.read_text()), cp2102())["GROUP"]
-    assert group in {ln.split(":")[0] for ln in open("/etc/group")}
+    import grp
+
+    assert grp.getgrnam(group).gr_name == group  # KeyError if Debian had no such group
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="install.sh sets owners (root:nocturne); run as root")
@@ -132,14 +169,17 @@ def test_installed_rule_with_serial_matches_only_that_adapter(tmp_path):
     assert apply_rule(pairs, cp2102(serial="0001")) is None
 
 
-@pytest.mark.parametrize("line, message", [
-    ('SUBSYSTEM=="tty", GROUP=="dialout"', "assign-only"),
-    ('SUBSYSTEM=="tty", ATTRS{idVendor}="10c4"', "match-only"),
-    ('SUBSYSTEM=="tty", SYMLNK+="nocturne-bedside"', "unknown key SYMLNK"),
-    ('SUBSYSTEM=="tty", MODE=0660', "cannot parse"),
-    ('SUBSYSTEM=="tty" GROUP="dialout"', "cannot parse"),
-    ('SUBSYSTEM=="tty", ENV="1"', "needs {attribute}"),
-])
+@pytest.mark.parametrize(
+    "line, message",
+    [
+        ('SUBSYSTEM=="tty", GROUP=="dialout"', "assign-only"),
+        ('SUBSYSTEM=="tty", ATTRS{idVendor}="10c4"', "match-only"),
+        ('SUBSYSTEM=="tty", SYMLNK+="nocturne-bedside"', "unknown key SYMLNK"),
+        ('SUBSYSTEM=="tty", MODE=0660', "cannot parse"),
+        ('SUBSYSTEM=="tty" GROUP="dialout"', "cannot parse"),
+        ('SUBSYSTEM=="tty", ENV="1"', "needs {attribute}"),
+    ],
+)
 def test_checker_rejects_broken_rules(line, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         parse_rules(line)
@@ -149,11 +189,15 @@ def _udevadm_verify():
     udevadm = shutil.which("udevadm")
     if not udevadm:
         return None
-    probe = subprocess.run([udevadm, "verify", "--help"], capture_output=True, timeout=30)
+    probe = subprocess.run([udevadm, "verify", "--help"], check=False, capture_output=True, timeout=30)
     return udevadm if probe.returncode == 0 else None
 
 
-@pytest.mark.skipif(_udevadm_verify() is None, reason="no `udevadm verify` here (udev < 254 or not installed)")
+@pytest.mark.skipif(
+    _udevadm_verify() is None, reason="no `udevadm verify` here (udev < 254 or not installed)"
+)
 def test_udevadm_verify():
-    proc = subprocess.run([_udevadm_verify(), "verify", str(RULE_FILE)], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [_udevadm_verify(), "verify", str(RULE_FILE)], check=False, capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -12,7 +12,6 @@ import shlex
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -21,7 +20,9 @@ from tests.test_install import REPO, make_checkout, run_install
 ANALYZE = shutil.which("systemd-analyze") or "/usr/bin/systemd-analyze"
 UNIT = "/etc/systemd/system/nocturne.service"
 pytestmark = [
-    pytest.mark.skipif(not os.path.exists(ANALYZE), reason="systemd-analyze not installed (apt install systemd)"),
+    pytest.mark.skipif(
+        not os.path.exists(ANALYZE), reason="systemd-analyze not installed (apt install systemd)"
+    ),
     pytest.mark.skipif(os.geteuid() != 0, reason="install.sh sets owners (root:nocturne); run as root"),
 ]
 
@@ -46,8 +47,10 @@ def make_launcher_venv(path):
     (path / "bin").mkdir(parents=True)
     (path / "bin" / "python").symlink_to(sys.executable)
     launcher = path / "bin" / "nocturne"
-    launcher.write_text(f'#!/bin/sh\nPYTHONPATH={shlex.quote(str(REPO))} exec {shlex.quote(sys.executable)} '
-                        f'-m appliance "$@"\n')
+    launcher.write_text(
+        f"#!/bin/sh\nPYTHONPATH={shlex.quote(str(REPO))} exec {shlex.quote(sys.executable)} "
+        f'-m appliance "$@"\n'
+    )
     launcher.chmod(0o755)
     return path
 
@@ -69,7 +72,7 @@ def installed(tmp_path_factory):
 
 
 def analyze(*args):
-    return subprocess.run([ANALYZE, *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([ANALYZE, *args], check=False, capture_output=True, text=True, timeout=120)
 
 
 def exposure(output):
@@ -108,8 +111,12 @@ def test_security_exposure_is_ok(installed):
     print(f"systemd-analyze security: exposure {value} {level}")
     assert value <= 2.0 and level == "OK"
     # --threshold is on the 0-100 scale: 20 = 2.0.
-    assert analyze("security", "--offline=true", f"--root={installed}", "--threshold=20",
-                   "nocturne.service").returncode == 0
+    assert (
+        analyze(
+            "security", "--offline=true", f"--root={installed}", "--threshold=20", "nocturne.service"
+        ).returncode
+        == 0
+    )
 
 
 def test_security_rating_discriminates(tmp_path):
@@ -122,20 +129,34 @@ def test_security_rating_discriminates(tmp_path):
 
 
 REQUIRED = [
-    ("Unit", "StartLimitIntervalSec", "900"), ("Unit", "StartLimitBurst", "10"),
-    ("Service", "Type", "notify"), ("Service", "NotifyAccess", "main"), ("Service", "WatchdogSec", "30"),
-    ("Service", "Restart", "always"), ("Service", "RestartSec", "10"),
+    ("Unit", "StartLimitIntervalSec", "900"),
+    ("Unit", "StartLimitBurst", "10"),
+    ("Service", "Type", "notify"),
+    ("Service", "NotifyAccess", "main"),
+    ("Service", "WatchdogSec", "30"),
+    ("Service", "Restart", "always"),
+    ("Service", "RestartSec", "10"),
     ("Service", "ExecStartPre", "/opt/nocturne/venv/bin/nocturne config check /etc/nocturne/nocturne.toml"),
     ("Service", "ExecStart", "/opt/nocturne/venv/bin/nocturne run --config /etc/nocturne/nocturne.toml"),
-    ("Service", "User", "nocturne"), ("Service", "SupplementaryGroups", "video dialout"),
-    ("Service", "StateDirectory", "nocturne"), ("Service", "LogsDirectory", "nocturne"),
-    ("Service", "UMask", "0077"), ("Service", "NoNewPrivileges", "yes"), ("Service", "ProtectSystem", "strict"),
-    ("Service", "ProtectHome", "yes"), ("Service", "PrivateTmp", "yes"), ("Service", "DevicePolicy", "closed"),
-    ("Service", "CapabilityBoundingSet", ""), ("Service", "AmbientCapabilities", ""),
+    ("Service", "User", "nocturne"),
+    ("Service", "SupplementaryGroups", "video dialout"),
+    ("Service", "StateDirectory", "nocturne"),
+    ("Service", "LogsDirectory", "nocturne"),
+    ("Service", "UMask", "0077"),
+    ("Service", "NoNewPrivileges", "yes"),
+    ("Service", "ProtectSystem", "strict"),
+    ("Service", "ProtectHome", "yes"),
+    ("Service", "PrivateTmp", "yes"),
+    ("Service", "DevicePolicy", "closed"),
+    ("Service", "CapabilityBoundingSet", ""),
+    ("Service", "AmbientCapabilities", ""),
     ("Service", "RestrictAddressFamilies", "AF_UNIX AF_INET AF_INET6"),
-    ("Service", "SystemCallFilter", "@system-service"), ("Service", "SystemCallFilter", "~@privileged @resources"),
-    ("Service", "SystemCallErrorNumber", "EPERM"), ("Service", "SystemCallArchitectures", "native"),
-    ("Service", "MemoryDenyWriteExecute", "yes"), ("Service", "PrivateUsers", "yes"),
+    ("Service", "SystemCallFilter", "@system-service"),
+    ("Service", "SystemCallFilter", "~@privileged @resources"),
+    ("Service", "SystemCallErrorNumber", "EPERM"),
+    ("Service", "SystemCallArchitectures", "native"),
+    ("Service", "MemoryDenyWriteExecute", "yes"),
+    ("Service", "PrivateUsers", "yes"),
     ("Service", "ProtectProc", "invisible"),
 ]
 
@@ -146,24 +167,35 @@ def test_unit_sets(section, key, value):
 
 
 def test_devices_are_only_camera_and_bedside_unit():
-    allowed = [v for s, k, v in parse_unit((REPO / "systemd/nocturne.service").read_text()) if k == "DeviceAllow"]
-    assert sorted(allowed) == sorted(["char-video4linux rw", "char-ttyUSB rw", "char-ttyACM rw",
-                                      "/dev/nocturne-bedside rw"])
+    allowed = [
+        v for s, k, v in parse_unit((REPO / "systemd/nocturne.service").read_text()) if k == "DeviceAllow"
+    ]
+    assert sorted(allowed) == sorted(
+        ["char-video4linux rw", "char-ttyUSB rw", "char-ttyACM rw", "/dev/nocturne-bedside rw"]
+    )
 
 
 def test_exec_start_pre_passes_on_the_installed_default_config(installed):
     # Run the unit's own ExecStartPre= line, re-rooted, through the installed command.
-    line = next(v for s, k, v in parse_unit((installed / UNIT.lstrip("/")).read_text()) if k == "ExecStartPre")
-    argv = [str(installed) + a if a.startswith(("/opt/nocturne", "/etc/nocturne")) else a for a in shlex.split(line)]
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    line = next(
+        v for s, k, v in parse_unit((installed / UNIT.lstrip("/")).read_text()) if k == "ExecStartPre"
+    )
+    argv = [
+        str(installed) + a if a.startswith(("/opt/nocturne", "/etc/nocturne")) else a
+        for a in shlex.split(line)
+    ]
+    proc = subprocess.run(argv, check=False, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "OK" in proc.stdout
 
 
 def test_tmpfiles_and_unit_agree_on_the_directories():
     unit = parse_unit((REPO / "systemd/nocturne.service").read_text())
-    tmpfiles = [ln.split() for ln in (REPO / "systemd/nocturne.tmpfiles").read_text().splitlines()
-                if ln.strip() and not ln.startswith("#")]
+    tmpfiles = [
+        ln.split()
+        for ln in (REPO / "systemd/nocturne.tmpfiles").read_text().splitlines()
+        if ln.strip() and not ln.startswith("#")
+    ]
     dirs = {f[1]: (f[2], f[3], f[4]) for f in tmpfiles if f[0] == "d"}
     mode = {k: v for s, k, v in unit}
     assert dirs["/var/lib/nocturne"] == (mode["StateDirectoryMode"], "nocturne", "nocturne")

@@ -1,4 +1,4 @@
-"""`nocturne doctor [--config FILE] [--json]`: check camera, model, disk, clock, broker, bedside unit, permissions.
+"""`nocturne doctor [--config FILE] [--json]`: camera, model, disk, clock, broker, bedside unit, permissions.
 
 Each check gives PASS, WARN or FAIL with one line saying what was found; the exit code is 1 when any check
 FAILs, else 0. The checks use the daemon's own components (frame source, model manifest, bedside link) so
@@ -14,22 +14,36 @@ import sys
 PASS, WARN, FAIL = "PASS", "WARN", "FAIL"
 DEFAULT_CONFIG = "/etc/nocturne/nocturne.toml"
 SERVICE_USER = "nocturne"
-MIN_FREE_MB = 200.0          # below this the outbox and event log may fail to write: FAIL
-V4L_MAJOR = 81               # char-video4linux
+MIN_FREE_MB = 200.0  # below this the outbox and event log may fail to write: FAIL
+V4L_MAJOR = 81  # char-video4linux
 
 
 def register(sub):
-    p = sub.add_parser("doctor", help="check the installation and print a pass/fail list",
-                       description="Checks configuration, camera, depth model and SHA-256, disk space, clock "
-                                   "sync, MQTT broker, bedside unit and permissions. Exit 1 if any check fails.")
-    p.add_argument("--config", metavar="FILE",
-                   help=f"configuration file (default: {DEFAULT_CONFIG} if it exists, else built-in defaults)")
+    p = sub.add_parser(
+        "doctor",
+        help="check the installation and print a pass/fail list",
+        description="Checks configuration, camera, depth model and SHA-256, disk space, clock "
+        "sync, MQTT broker, bedside unit and permissions. Exit 1 if any check fails.",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help=f"configuration file (default: {DEFAULT_CONFIG} if it exists, else built-in defaults)",
+    )
     p.add_argument("--state-dir", metavar="DIR", help="override general.state_dir")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the list")
-    p.add_argument("--user", metavar="NAME",
-                   help=f"judge permissions for this user (default: {SERVICE_USER} if it exists, else you)")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                   help="seconds to wait for a camera frame, the broker and the bedside unit (default 5)")
+    p.add_argument(
+        "--user",
+        metavar="NAME",
+        help=f"judge permissions for this user (default: {SERVICE_USER} if it exists, else you)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="seconds to wait for a camera frame, the broker and the bedside unit (default 5)",
+    )
     p.set_defaults(func=run)
 
 
@@ -52,11 +66,16 @@ def service_identity(name):
     """(description, uid, set of gids) of the user whose permissions matter."""
     import grp
     import pwd
+
     if name is None:
         try:
             pw = pwd.getpwnam(SERVICE_USER)
         except KeyError:
-            return f"you (uid {os.getuid()}; no '{SERVICE_USER}' user here)", os.getuid(), set(os.getgroups()) | {os.getgid()}
+            return (
+                f"you (uid {os.getuid()}; no '{SERVICE_USER}' user here)",
+                os.getuid(),
+                set(os.getgroups()) | {os.getgid()},
+            )
     else:
         try:
             pw = pwd.getpwnam(name)
@@ -83,6 +102,7 @@ def may_access(path, uid, gids, want):
 
 def _group_name(gid):
     import grp
+
     try:
         return grp.getgrgid(gid).gr_name
     except KeyError:
@@ -93,38 +113,64 @@ def _device_permission(report, name, path, ident):
     desc, uid, gids = ident
     st = os.stat(path)
     if may_access(path, uid, gids, "rw"):
-        report.add(name, PASS, f"{desc} may read and write {path} (group {_group_name(st.st_gid)}, "
-                               f"mode {st.st_mode & 0o777:04o})")
+        report.add(
+            name,
+            PASS,
+            f"{desc} may read and write {path} (group {_group_name(st.st_gid)}, "
+            f"mode {st.st_mode & 0o777:04o})",
+        )
     else:
-        report.add(name, FAIL, f"{desc} cannot read+write {path} (owner {st.st_uid}, group "
-                               f"{_group_name(st.st_gid)}, mode {st.st_mode & 0o777:04o}); add the user to "
-                               f"group {_group_name(st.st_gid)} or fix the udev rule")
+        report.add(
+            name,
+            FAIL,
+            f"{desc} cannot read+write {path} (owner {st.st_uid}, group "
+            f"{_group_name(st.st_gid)}, mode {st.st_mode & 0o777:04o}); add the user to "
+            f"group {_group_name(st.st_gid)} or fix the udev rule",
+        )
 
 
 # ----------------------------------------------------------------------------------------------- checks
 def check_camera(report, settings, ident, timeout, daemon_running):
     from ..capture import make_source
     from ..errors import NocturneError
+
     c = settings.camera
     if c.source == "sim":
-        report.add("camera: source", WARN, "camera.source = 'sim': the simulated bedroom, not a camera; this "
-                                           "box watches no one until [camera] names the real camera")
+        report.add(
+            "camera: source",
+            WARN,
+            "camera.source = 'sim': the simulated bedroom, not a camera; this "
+            "box watches no one until [camera] names the real camera",
+        )
     if c.source == "v4l2":
         import stat
+
         if not os.path.exists(c.device):
-            report.add("camera: device", FAIL, f"camera.device: {c.device} does not exist (unplugged? "
-                                               f"`ls /dev/v4l/by-id/` lists the cameras)")
+            report.add(
+                "camera: device",
+                FAIL,
+                f"camera.device: {c.device} does not exist (unplugged? "
+                f"`ls /dev/v4l/by-id/` lists the cameras)",
+            )
             return
         st = os.stat(c.device)
         if not stat.S_ISCHR(st.st_mode) or os.major(st.st_rdev) != V4L_MAJOR:
-            report.add("camera: device", FAIL, f"camera.device: {c.device} is not a V4L2 device (char major "
-                                               f"{V4L_MAJOR}); the service's DeviceAllow= would refuse it")
+            report.add(
+                "camera: device",
+                FAIL,
+                f"camera.device: {c.device} is not a V4L2 device (char major "
+                f"{V4L_MAJOR}); the service's DeviceAllow= would refuse it",
+            )
             return
         report.add("camera: device", PASS, f"{c.device} is a V4L2 device")
         _device_permission(report, "permissions: camera", c.device, ident)
         if daemon_running:
-            report.add("camera: frame", WARN, "not opened: the daemon is running and streams from it "
-                                              "(`nocturne status` shows its frame rate)")
+            report.add(
+                "camera: frame",
+                WARN,
+                "not opened: the daemon is running and streams from it "
+                "(`nocturne status` shows its frame rate)",
+            )
             return
     source = None
     try:
@@ -132,6 +178,7 @@ def check_camera(report, settings, ident, timeout, daemon_running):
         info = source.open()
         frame = None
         import time
+
         deadline = time.monotonic() + timeout
         while frame is None and time.monotonic() < deadline:
             frame = source.read(timeout=max(0.05, deadline - time.monotonic()))
@@ -145,27 +192,41 @@ def check_camera(report, settings, ident, timeout, daemon_running):
         if source is not None:
             source.close()
     if frame is None:
-        report.add("camera: frame", FAIL, f"{info.kind} {info.name} opened but delivered no frame in {timeout:g} s")
+        report.add(
+            "camera: frame", FAIL, f"{info.kind} {info.name} opened but delivered no frame in {timeout:g} s"
+        )
         return
     data = frame.depth if frame.depth is not None else frame.image
     what = "depth" if frame.depth is not None else "image"
     shape = "x".join(str(n) for n in getattr(data, "shape", ())[:2][::-1]) or "?"
-    del frame, data   # the image goes no further than this function
-    report.add("camera: frame", PASS, f"{info.kind} {info.name}: {what} frame {shape} delivered; source reports "
-                                      f"{info.width}x{info.height}@{info.fps:g}{' ' + info.fourcc if info.fourcc else ''}")
+    del frame, data  # the image goes no further than this function
+    report.add(
+        "camera: frame",
+        PASS,
+        f"{info.kind} {info.name}: {what} frame {shape} delivered; source reports "
+        f"{info.width}x{info.height}@{info.fps:g}{' ' + info.fourcc if info.fourcc else ''}",
+    )
 
 
 def check_model(report, settings):
     from ..depth import manifest as mf
     from ..errors import ModelError
+
     model = settings.depth.model
     if not model:
         if settings.camera.source in ("sim", "recording"):
-            report.add("model", PASS, f"depth.model empty: not needed, camera.source = "
-                                      f"'{settings.camera.source}' delivers depth")
+            report.add(
+                "model",
+                PASS,
+                f"depth.model empty: not needed, camera.source = '{settings.camera.source}' delivers depth",
+            )
         else:
-            report.add("model", FAIL, "depth.model is empty but a camera image needs a depth model "
-                                      "(`nocturne model export ...`, then set [depth] model)")
+            report.add(
+                "model",
+                FAIL,
+                "depth.model is empty but a camera image needs a depth model "
+                "(`nocturne model export ...`, then set [depth] model)",
+            )
         return
     try:
         m = mf.read_manifest(model)
@@ -173,13 +234,18 @@ def check_model(report, settings):
     except ModelError as exc:
         report.add("model", FAIL, str(exc))
         return
-    report.add("model", PASS, f"{model}: {m.kind} {m.precision} {m.input_width}x{m.input_height}, "
-                              f"SHA-256 {m.sha256[:12]}... matches its manifest")
+    report.add(
+        "model",
+        PASS,
+        f"{model}: {m.kind} {m.precision} {m.input_width}x{m.input_height}, "
+        f"SHA-256 {m.sha256[:12]}... matches its manifest",
+    )
 
 
 def check_disk(report, settings):
     import shutil
     from pathlib import Path
+
     state = Path(settings.general.state_dir)
     probe = state
     while not probe.exists() and probe != probe.parent:
@@ -195,7 +261,9 @@ def check_disk(report, settings):
                 except OSError:
                     pass
     budget_left = max(0.0, settings.clips.max_total_mb - used_mb) if settings.clips.enabled else 0.0
-    detail = f"{free_mb:.0f} MB free at {probe}; clips use {used_mb:.0f} of {settings.clips.max_total_mb:.0f} MB"
+    detail = (
+        f"{free_mb:.0f} MB free at {probe}; clips use {used_mb:.0f} of {settings.clips.max_total_mb:.0f} MB"
+    )
     if free_mb < MIN_FREE_MB:
         report.add("disk", FAIL, detail + f"; below {MIN_FREE_MB:.0f} MB the outbox and event log may fail")
     elif free_mb < budget_left + MIN_FREE_MB:
@@ -207,25 +275,32 @@ def check_disk(report, settings):
 def _adjtimex_state():
     """The kernel's clock state from adjtimex(2) with no modes: 'synced', 'unsynced' or None."""
     import ctypes
+
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        buf = ctypes.create_string_buffer(1024)        # struct timex is ~208 bytes; modes = 0 reads only
+        buf = ctypes.create_string_buffer(1024)  # struct timex is ~208 bytes; modes = 0 reads only
         state = libc.adjtimex(buf)
     except (OSError, AttributeError):
         return None
     if state < 0:
         return None
-    return "unsynced" if state == 5 else "synced"      # TIME_ERROR: STA_UNSYNC set, nobody disciplines it
+    return "unsynced" if state == 5 else "synced"  # TIME_ERROR: STA_UNSYNC set, nobody disciplines it
 
 
 def clock_sync_state():
     """(state 'synced' | 'unsynced' | 'unknown', how it was found)."""
     import shutil
     import subprocess
+
     if os.path.isdir("/run/systemd/system") and shutil.which("timedatectl"):
         try:
-            out = subprocess.run(["timedatectl", "show", "-p", "NTPSynchronized", "--value"],
-                                 capture_output=True, text=True, timeout=5)
+            out = subprocess.run(
+                ["timedatectl", "show", "-p", "NTPSynchronized", "--value"],
+                check=False,
+                capture_output=True,
+                text=True,
+                timeout=5,
+            )
             if out.returncode == 0 and out.stdout.strip() in ("yes", "no"):
                 return ("synced" if out.stdout.strip() == "yes" else "unsynced"), "timedatectl"
         except (OSError, subprocess.TimeoutExpired):
@@ -234,7 +309,9 @@ def clock_sync_state():
         return "synced", "systemd-timesyncd (/run/systemd/timesync/synchronized)"
     if shutil.which("chronyc"):
         try:
-            out = subprocess.run(["chronyc", "-n", "tracking"], capture_output=True, text=True, timeout=5)
+            out = subprocess.run(
+                ["chronyc", "-n", "tracking"], check=False, capture_output=True, text=True, timeout=5
+            )
             for line in out.stdout.splitlines():
                 if line.startswith("Leap status"):
                     ok = "Not synchronised" not in line
@@ -255,22 +332,28 @@ def check_clock(report, settings):
     if state == "synced":
         report.add("clock", PASS, f"synchronised ({how})")
     elif state == "unsynced":
-        report.add("clock", WARN, f"not synchronised ({how}): alarm times will be wrong"
-                                  + ("; TLS to the broker fails on a wrong clock" if tls else ""))
+        report.add(
+            "clock",
+            WARN,
+            f"not synchronised ({how}): alarm times will be wrong"
+            + ("; TLS to the broker fails on a wrong clock" if tls else ""),
+        )
     else:
         report.add("clock", WARN, f"sync state unknown: {how}")
 
 
 def check_outputs(report, settings):
     if not settings.mqtt.enabled and not settings.bedside.enabled:
-        report.add("outputs", FAIL, "mqtt.enabled and bedside.enabled are both false: no alarm reaches a "
-                                    "caregiver")
+        report.add(
+            "outputs", FAIL, "mqtt.enabled and bedside.enabled are both false: no alarm reaches a caregiver"
+        )
 
 
 def check_broker(report, settings, timeout):
     import socket
     import threading
     from pathlib import Path
+
     m = settings.mqtt
     if not m.enabled:
         report.add("broker", WARN, "mqtt.enabled = false: no phone alerts")
@@ -282,16 +365,26 @@ def check_broker(report, settings, timeout):
         report.add("broker", FAIL, f"TCP connect to {m.host}:{m.port} failed: {exc.strerror or exc}")
         return
     import paho.mqtt.client as mqtt
+
     # Never the daemon's client id: the broker would drop the running daemon's session for ours.
-    client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=f"nocturne-doctor-{os.getpid()}",
-                         protocol=mqtt.MQTTv311, clean_session=True)
+    client = mqtt.Client(
+        mqtt.CallbackAPIVersion.VERSION2,
+        client_id=f"nocturne-doctor-{os.getpid()}",
+        protocol=mqtt.MQTTv311,
+        clean_session=True,
+    )
     try:
         if m.username:
-            password = Path(m.password_file).read_text(encoding="utf-8").strip("\r\n") if m.password_file else None
+            password = (
+                Path(m.password_file).read_text(encoding="utf-8").strip("\r\n") if m.password_file else None
+            )
             client.username_pw_set(m.username, password)
         if m.tls_ca_file or m.tls_cert_file:
-            client.tls_set(ca_certs=m.tls_ca_file or None, certfile=m.tls_cert_file or None,
-                           keyfile=m.tls_key_file or None)
+            client.tls_set(
+                ca_certs=m.tls_ca_file or None,
+                certfile=m.tls_cert_file or None,
+                keyfile=m.tls_key_file or None,
+            )
     except (OSError, ValueError, UnicodeDecodeError) as exc:
         report.add("broker", FAIL, f"mqtt credentials/TLS files: {exc}")
         return
@@ -317,28 +410,40 @@ def check_broker(report, settings, timeout):
             pass
         client.loop_stop()
     if not answered:
-        report.add("broker", FAIL, f"{m.host}:{m.port} accepts TCP but sent no MQTT CONNACK in {timeout:g} s "
-                                   "(not an MQTT broker, or TLS expected)")
+        report.add(
+            "broker",
+            FAIL,
+            f"{m.host}:{m.port} accepts TCP but sent no MQTT CONNACK in {timeout:g} s "
+            "(not an MQTT broker, or TLS expected)",
+        )
     elif result["rc"].is_failure:
         report.add("broker", FAIL, f"{m.host}:{m.port} refused the connection: {result['rc']}")
     else:
         auth = f" as {m.username}" if m.username else " anonymously"
-        report.add("broker", PASS, f"MQTT CONNECT to {m.host}:{m.port}{' over TLS' if m.tls_ca_file else ''}"
-                                   f"{auth} accepted")
+        report.add(
+            "broker",
+            PASS,
+            f"MQTT CONNECT to {m.host}:{m.port}{' over TLS' if m.tls_ca_file else ''}{auth} accepted",
+        )
 
 
 def check_bedside(report, settings, ident, timeout, daemon_running):
     import stat
     import time
+
     b = settings.bedside
     if not b.enabled:
         report.add("bedside", WARN, "bedside.enabled = false: no bedside unit")
         return
     if not os.path.exists(b.port):
         candidates = sorted(os.listdir("/dev/serial/by-id")) if os.path.isdir("/dev/serial/by-id") else []
-        report.add("bedside: port", FAIL, f"bedside.port: {b.port} does not exist (unit unplugged, or its USB ids "
-                                          f"differ from the udev rule's: see `lsusb`, install.sh --bedside-vid/"
-                                          f"--bedside-pid); serial ports seen: {', '.join(candidates) or 'none'}")
+        report.add(
+            "bedside: port",
+            FAIL,
+            f"bedside.port: {b.port} does not exist (unit unplugged, or its USB ids "
+            f"differ from the udev rule's: see `lsusb`, install.sh --bedside-vid/"
+            f"--bedside-pid); serial ports seen: {', '.join(candidates) or 'none'}",
+        )
         return
     if not stat.S_ISCHR(os.stat(b.port).st_mode):
         report.add("bedside: port", FAIL, f"bedside.port: {b.port} is not a character device")
@@ -347,10 +452,14 @@ def check_bedside(report, settings, ident, timeout, daemon_running):
     report.add("bedside: port", PASS, f"{b.port}" + (f" -> {target}" if target != b.port else ""))
     _device_permission(report, "permissions: bedside port", b.port, ident)
     if daemon_running:
-        report.add("bedside: unit", WARN, "not opened: the daemon is running and holds the port "
-                                          "(`nocturne status` shows the link)")
+        report.add(
+            "bedside: unit",
+            WARN,
+            "not opened: the daemon is running and holds the port (`nocturne status` shows the link)",
+        )
         return
     from firmware_bridge.link import HostLink
+
     link = HostLink(b.port, baud=b.baud, heartbeat_s=b.heartbeat_s, link_lost_s=b.link_lost_s)
     link.start()
     try:
@@ -362,24 +471,34 @@ def check_bedside(report, settings, ident, timeout, daemon_running):
     finally:
         link.stop()
     if status.up:
-        report.add("bedside: unit", PASS, f"the unit answered the handshake (firmware {status.unit_fw or '?'})")
+        report.add(
+            "bedside: unit", PASS, f"the unit answered the handshake (firmware {status.unit_fw or '?'})"
+        )
     else:
-        report.add("bedside: unit", FAIL, f"no handshake with a bedside unit on {b.port} in {timeout:g} s: "
-                                          f"{status.detail}")
+        report.add(
+            "bedside: unit",
+            FAIL,
+            f"no handshake with a bedside unit on {b.port} in {timeout:g} s: {status.detail}",
+        )
 
 
 def check_state_dir(report, settings, ident):
     desc, uid, gids = ident
     state = settings.general.state_dir
     if not os.path.isdir(state):
-        report.add("permissions: state dir", FAIL, f"general.state_dir: {state} does not exist (systemd creates "
-                                                   "it at service start; install.sh's tmpfiles line at install)")
+        report.add(
+            "permissions: state dir",
+            FAIL,
+            f"general.state_dir: {state} does not exist (systemd creates "
+            "it at service start; install.sh's tmpfiles line at install)",
+        )
         return
     if not may_access(state, uid, gids, "rwx"):
         report.add("permissions: state dir", FAIL, f"{desc} cannot write {state}")
         return
     if uid == os.getuid():
         import tempfile
+
         try:
             with tempfile.NamedTemporaryFile(dir=state, prefix=".doctor-"):
                 pass
@@ -397,8 +516,11 @@ def check_config_readable(report, settings, ident):
     if may_access(path, uid, gids, "r"):
         report.add("permissions: config", PASS, f"{desc} may read {path}")
     else:
-        report.add("permissions: config", FAIL, f"{desc} cannot read {path}: chown root:{SERVICE_USER} and "
-                                                f"chmod 0640 it")
+        report.add(
+            "permissions: config",
+            FAIL,
+            f"{desc} cannot read {path}: chown root:{SERVICE_USER} and chmod 0640 it",
+        )
 
 
 # -------------------------------------------------------------------------------------------------- run
@@ -419,10 +541,15 @@ def run(args):
         report.add("config", FAIL, str(exc))
         return _print(report, args.json)
     if args.state_dir:
-        settings = dataclasses.replace(settings, general=dataclasses.replace(settings.general,
-                                                                             state_dir=str(args.state_dir)))
-    report.add("config", PASS, f"{settings.source} loads (camera.source = {settings.camera.source!r}, "
-                               f"mqtt.enabled = {settings.mqtt.enabled}, bedside.enabled = {settings.bedside.enabled})")
+        settings = dataclasses.replace(
+            settings, general=dataclasses.replace(settings.general, state_dir=str(args.state_dir))
+        )
+    report.add(
+        "config",
+        PASS,
+        f"{settings.source} loads (camera.source = {settings.camera.source!r}, "
+        f"mqtt.enabled = {settings.mqtt.enabled}, bedside.enabled = {settings.bedside.enabled})",
+    )
     ident = service_identity(args.user)
     if ident is None:
         raise UsageError(f"--user {args.user}: no such user")
@@ -431,9 +558,13 @@ def run(args):
     except Exception:  # noqa: BLE001 - a missing or broken status file means "not running" here
         status = None
     daemon_running = status is not None
-    report.add("daemon", PASS if daemon_running else WARN,
-               "running (its status is fresh)" if daemon_running else
-               "not running: camera and bedside unit are opened here instead")
+    report.add(
+        "daemon",
+        PASS if daemon_running else WARN,
+        "running (its status is fresh)"
+        if daemon_running
+        else "not running: camera and bedside unit are opened here instead",
+    )
 
     check_outputs(report, settings)
     check_config_readable(report, settings, ident)
