@@ -96,6 +96,7 @@ class Unit:
         self.next_tx_at = now
         self.next_hb_at = now
         self.shown = None               # (pattern, volume, leds, flags) last reported
+        self.led_shown = {}
         self.buttons = [Button("ack", P.BUTTON_ACK, hal.button("ack"), now),
                         Button("mute", P.BUTTON_MUTE, hal.button("mute"), now)]
         self.counters = {"frames": 0, "discarded": 0, "rejected": 0, "duplicates": 0, "exhausted": 0}
@@ -309,13 +310,13 @@ class Unit:
             if old is None or old[0] != pattern or old[1] != volume:
                 freq, steps = self.patterns.get(pattern, (0, ()))
                 self.hal.buzzer.play(pattern, PATTERN_NAMES[pattern], freq, steps, volume, now)
-            old_leds = -1 if old is None else old[2]
             for bit, name in ((1, "red"), (2, "amber"), (4, "green")):
-                if old_leds < 0 or (old_leds ^ leds) & bit:
-                    state = "off"
-                    if leds & bit:
-                        state = "blink" if (name == "amber" and self.failsafe) or \
-                            (name == "red" and pattern == PATTERN_WARNING) else "on"
+                state = "off"
+                if leds & bit:
+                    state = "blink" if (name == "amber" and self.failsafe) or \
+                        (name == "red" and self.alarm is not None and self.alarm[0] == P.LEVEL_WARNING) else "on"
+                if self.led_shown.get(name) != state:
+                    self.led_shown[name] = state
                     self.hal.led(name, state)
             event_seq = 0
             if self.alarm is not None:
