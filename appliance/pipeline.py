@@ -60,7 +60,7 @@ from .outputs.base import wall_clock_iso
 from .outputs.eventlog import EventLogOutput
 from .recording import write_json_atomic
 from .sdnotify import Notifier
-from .supervisor import FaultSet, RateMeter, Stage, check_stage
+from .supervisor import FaultSet, RateMeter, RestartPolicy, Stage, check_stage
 
 logger = logging.getLogger(__name__)
 
@@ -239,10 +239,13 @@ class Pipeline:
     console : an extra `Output` (the demo's console) added to the default outputs.
     speed : source playback speed (recordings and the simulator); 1 for a camera.
     notifier : `Notifier` (sd_notify); default from the environment.
+    restart_policy : keywords of `RestartPolicy` for every stage (default 5 restarts per 60 s).
+    heartbeat_timeouts : {stage name: seconds} overriding the stall timeouts in the table above.
     """
 
     def __init__(self, settings, source=None, estimator=None, analyzer_factory=None, outputs=None, console=None,
-                 speed=1.0, notifier=None, stop_timeout_s=5.0):
+                 speed=1.0, notifier=None, stop_timeout_s=5.0, restart_policy=None,
+                 heartbeat_timeouts=None):
         self.settings = settings
         self.speed = float(speed)
         self.state_dir = Path(settings.general.state_dir)
@@ -253,6 +256,8 @@ class Pipeline:
         self.outputs = []
         self.notifier = notifier or Notifier()
         self.stop_timeout_s = float(stop_timeout_s)
+        self.restart_policy = dict(restart_policy or {})   # RestartPolicy keywords (tests shorten it)
+        self.heartbeat_timeouts = dict(heartbeat_timeouts or {})
 
         self.frame_q = DropQueue(2)
         self.core_q = DropQueue(2)
@@ -352,9 +357,9 @@ class Pipeline:
         self._undo.append(("outputs", undo))
 
     def _start_bus(self):
-        self.stages["bus"] = st = Stage("bus", self._bus_body, 5.0)
+        st = self._stage("bus", self._bus_body, 5.0, restart_on_stall=False)
         st.start()
-        self._undo.append(("bus", lambda budget: self._stop_stage(st, budget)))
+        self._undo.append(("bus", lambda budget: self._stop_stage(st, max(0.5, budget - 0.5))))
 
     def _start_clips(self):
         cs = self.settings.clips
@@ -365,27 +370,27 @@ class Pipeline:
         self.clip_writer.start()
         self.clip_writer.apply_retention()
         self.clips = ClipRecorder(self.clip_writer, cs.pre_s, cs.post_s, self.settings.depth.keyframe_fps)
-        self._undo.append(("clips", lambda budget: self.clip_writer.stop(timeout=min(budget, 2.0))))
+        self._undo.append(("clips", lambda budget: self.clip_writer.stop(timeout=min(budget - 1.0, 1.0))))
 
     def _start_analysis(self):
-        self.stages["analysis"] = st = Stage("analysis", self._analysis_body, 5.0)
+        st = self._stage("analysis", self._analysis_body, 5.0, restart_on_stall=False)
         st.start()
-        self._undo.append(("analysis", lambda budget: self._stop_stage(st, budget)))
+        self._undo.append(("analysis", lambda budget: self._stop_stage(st, min(budget - 1.0, 1.5))))
 
     def _start_depth(self):
         if self.estimator is None and self.settings.depth.model:
             from .depth.session import DepthStage
             self.estimator = DepthStage.from_settings(self.settings.depth)  # ModelError: refuse to start
-        self.stages["depth"] = st = Stage("depth", self._depth_body, 15.0)
+        st = self._stage("depth", self._depth_body, 15.0)
         st.start()
-        self._undo.append(("depth", lambda budget: self._stop_stage(st, budget)))
+        self._undo.append(("depth", lambda budget: self._stop_stage(st, min(budget - 2.0, 1.5))))
 
     def _start_capture(self):
         if self.source is None:
             self.source = make_source(self.settings, speed=self.speed)
-        self.stages["capture"] = st = Stage("capture", self._capture_body, 5.0, teardown=self._capture_close)
+        st = self._stage("capture", self._capture_body, 5.0, teardown=self._capture_close)
         st.start()
-        self._undo.append(("capture", lambda budget: self._stop_stage(st, min(budget, 2.5))))
+        self._undo.append(("capture", lambda budget: self._stop_stage(st, min(budget - 3.0, 1.0))))
 
     def _start_supervisor(self):
         self._sup_thread = threading.Thread(target=self._supervisor_loop, name="nocturne-supervisor",
@@ -396,6 +401,13 @@ class Pipeline:
             self._sup_stop.set()
             self._sup_thread.join(min(budget, 1.0))
         self._undo.append(("supervisor", undo))
+
+    def _stage(self, name, body, timeout_s, **kw):
+        st = Stage(name, body, self.heartbeat_timeouts.get(name, timeout_s), **kw)
+        if self.restart_policy:
+            st.policy = RestartPolicy(**self.restart_policy)
+        self.stages[name] = st
+        return st
 
     def _stop_stage(self, stage, budget):
         if not stage.stop(budget):
@@ -506,6 +518,8 @@ class Pipeline:
             frame = None  # privacy: the camera image ends here; nothing below can reach it
             if depth is None and motion is None:
                 continue
+            if not stage.running(gen):
+                return  # abandoned while the model hung: a newer thread owns the queue now
             if depth is not None:
                 self.last_key_t = t
             self.core_q.put(DepthItem(t, depth, intr, motion, captured))
@@ -759,8 +773,8 @@ class Pipeline:
                 if n % 4 == 0:
                     self._check_outputs()
                     self.write_status()
-                if n % 40 == 0:
-                    self._check_disk()
+                if n % 8 == 0:
+                    self._check_disk()  # statvfs: cheap
                 # WATCHDOG=1 only while every stage turns its loop: a hung stage the restarts cannot cure
                 # stops the pings and systemd restarts the whole process.
                 self.progress_ok = all(st.beat_age(now) < st.heartbeat_timeout_s for name, st in self.stages.items()

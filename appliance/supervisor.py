@@ -27,6 +27,7 @@ class RateMeter:
         self.window_s = float(window_s)
         self._times = collections.deque()
         self.total = 0
+        self.created = time.monotonic()
 
     def add(self, n=1, now=None):
         now = time.monotonic() if now is None else now
@@ -45,8 +46,10 @@ class RateMeter:
         return sum(n for t, n in list(self._times) if t >= now - w)
 
     def rate(self, now=None, window_s=None):
+        """Events/s over the window (over the meter's age while it is younger than the window)."""
+        now = time.monotonic() if now is None else now
         w = self.window_s if window_s is None else window_s
-        return self.count(now, w) / w
+        return self.count(now, w) / max(1e-3, min(w, now - self.created))
 
 
 class LatencyWindow:
@@ -109,10 +112,15 @@ class Stage:
     body : callable(stage, gen) running the loop; returns when `stage.running(gen)` is False.
     heartbeat_timeout_s : a heartbeat older than this means the stage is stalled.
     setup, teardown : optional callables run in the thread before / after the body (open / close a device).
+    restart_on_stall : False for a stage that owns state a second thread must not touch (the analysis
+        thread owns the analyzer; a stall there is reported, and if it never ends the systemd watchdog
+        restarts the process). A crashed stage is always restarted.
     """
 
-    def __init__(self, name, body, heartbeat_timeout_s, setup=None, teardown=None):
+    def __init__(self, name, body, heartbeat_timeout_s, setup=None, teardown=None, restart_on_stall=True):
         self.name, self.body, self.heartbeat_timeout_s = name, body, float(heartbeat_timeout_s)
+        self.restart_on_stall = restart_on_stall
+        self.in_stall = False
         self.setup, self.teardown = setup, teardown
         self.stop_event = threading.Event()
         self.generation = 0
@@ -214,6 +222,17 @@ def check_stage(stage, now, stopping=False):
         return ""
     action = ""
     if stage.restart_due is None:
+        if stage.stalled(now) and not stage.restart_on_stall:
+            if not stage.in_stall:
+                stage.in_stall = True
+                stage.stalls += 1
+                stage.last_error = f"no heartbeat for {stage.beat_age(now):.1f} s"
+                logger.error("stage %s stalled (%s); it owns state, so it is not restarted", stage.name,
+                             stage.last_error)
+            return "stalled"
+        if stage.in_stall and not stage.stalled(now):
+            stage.in_stall = False
+            logger.info("stage %s is running again", stage.name)
         if stage.stalled(now):
             stage.stalls += 1
             stage.last_error = f"no heartbeat for {stage.beat_age(now):.1f} s"
