@@ -205,3 +205,14 @@ def test_cli_simulate_and_errors(tmp_path, capsys):
     assert main(["simulate", "nosuch", "--out", str(tmp_path / "x")]) == SimulationError.exit_code
     assert "allowed" in capsys.readouterr().err
     assert main(["simulate", "quiet", "--out", str(tmp_path / "y"), "--seizure", "gtcs"]) != 0
+
+
+@pytest.mark.parametrize("scenario", ["hypermotor", "caregiver", "pet"])
+def test_incremental_render_equals_full_render(scenario):
+    sim = Simulation(scenario, seed=3, res=(64, 48), clean=True)
+    ev = sim.script.events[0]
+    for t in np.arange(ev["start"], ev["start"] + 3.0, 0.1):
+        _, prims, bf = sim.scene_at(t)
+        d_inc, l_inc = sim.renderer.render(prims, bf)
+        d_full, l_full = sim.renderer.render(prims, bf, incremental=False)
+        assert np.array_equal(d_inc, d_full) and np.array_equal(l_inc, l_full)

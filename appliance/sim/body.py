@@ -87,7 +87,8 @@ def _limb(origin, flex, abd, distal, side, upper, lower, r_up, r_lo, leg, ankle=
     return out
 
 
-def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_half=(0.46, 1.0)):
+def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_half=(0.46, 1.0),
+                    trunk_only=False):
     """Primitives (list of `Prim`, world frame) of a person in pose `dofs` (missing keys: `DOFS` values).
 
     Parameters
@@ -97,6 +98,7 @@ def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_h
     label : integer label written in the render's label image for this person.
     mattress_top, floor : support heights (m, world z).
     bed_half : (half width, half length) of the mattress (m): limbs over it cannot sink into it.
+    trunk_only : return only pelvis, abdomen, chest, neck and head (cheaper; same positions).
     """
     q = dict(DOFS)
     q.update(dofs)
@@ -118,7 +120,8 @@ def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_h
         @ axis_angle(ex, -q["neck_flex"])
     parts.append(("c", neck0, neck0 + 0.08 * s * ndir, 0.05 * s, "neck"))
     parts.append(("e", neck0 + 0.15 * s * ndir, head_axes, s * np.array([0.075, 0.10, 0.09]), "head"))
-    for side, tag in ((-1, "l"), (1, "r")):
+    st = min(max(q["standing"], 0.0), 1.0)
+    for side, tag in ((-1, "l"), (1, "r")) if (not trunk_only or st > 0) else ():
         sh = np.array([side * 0.19 * s, 0.45 * s, -0.035 * s + 0.9 * lift])
         segs = _limb(sh, q[f"sh_flex_{tag}"], q[f"sh_abd_{tag}"], q[f"elb_{tag}"], side,
                      0.29 * s, 0.29 * s, 0.042 * s, 0.036 * s, leg=False)
@@ -137,8 +140,7 @@ def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_h
                        ((np.zeros(3), s * np.array([0.165, 0.10, 0.095])),
                         (np.array([0, 0.36 * s, 0.01 * s]), s * np.array([0.175, 0.15, 0.10]))))
     feet = [p for p in parts if p[4].startswith("foot") or p[4].startswith("shin")]
-    lowest_feet = min(min((R @ p[1])[2], (R @ p[2])[2]) - p[3] for p in feet)
-    st = min(max(q["standing"], 0.0), 1.0)
+    lowest_feet = min(min((R @ p[1])[2], (R @ p[2])[2]) - p[3] for p in feet) if st > 0 else 0.0
     z = (1 - st) * (mattress_top - SINK_M - lowest_trunk) + st * (floor - lowest_feet) + q["z_off"]
     root = np.array([q["x"], q["y"], z])
     prims = []
@@ -152,6 +154,8 @@ def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_h
         return p
 
     for p in parts:
+        if trunk_only and p[4] not in ("pelvis", "abdomen", "chest", "neck", "head"):
+            continue
         if p[0] == "e":
             prims.append(ellipsoid(root + R @ p[1], R @ p[2], p[3], label, p[4]))
         else:

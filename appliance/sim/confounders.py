@@ -208,7 +208,9 @@ def add_caregiver(s, t0, rng, duration=None, tuck_hz=None):
     k = Keyframes(stand)
     k.move(t0, t0 + 4.0, {"x": 0.78, "y": float(rng.uniform(-0.4, 0.2))})
     k.move(t0 + 4.0, t0 + 5.0, {"yaw": 270.0})
-    bend = {"pitch": 90.0 - lean, "hip_flex_l": lean, "hip_flex_r": lean, "sh_flex_l": 60.0 + lean,
+    # Leaning forward: the trunk pitches past upright (anterior is where pitch grows); the hips flex back
+    # by the same angle so the legs stay vertical.
+    bend = {"pitch": 90.0 + lean, "hip_flex_l": lean, "hip_flex_r": lean, "sh_flex_l": 60.0 + lean,
             "sh_flex_r": 60.0 + lean, "elb_l": 20.0, "elb_r": 20.0, "neck_flex": 20.0}
     k.move(t0 + 5.0, t0 + 7.0, bend)
     k.move(t0 + 7.0 + dur, t0 + 9.0 + dur, {kk: stand[kk] for kk in bend})

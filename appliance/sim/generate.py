@@ -101,8 +101,9 @@ class Simulation:
     def n_frames(self):
         return int(math.floor(self.script.duration * self.fps + 1e-9))
 
-    def patient_prims(self, t):
-        return body_primitives(self.script.patient(t), self.script.scale, L_PATIENT, self.room.mattress_top)
+    def patient_prims(self, t, trunk_only=False):
+        return body_primitives(self.script.patient(t), self.script.scale, L_PATIENT, self.room.mattress_top,
+                               trunk_only=trunk_only)
 
     def scene_at(self, t):
         """(patient prims, all moving prims, blanket field or None) at time t."""
@@ -140,8 +141,8 @@ class Simulation:
         return z
 
     def _chest_vz(self, t, h=0.01):
-        a = chest_top(self.patient_prims(max(t - h, 0.0)))
-        b = chest_top(self.patient_prims(t + h))
+        a = chest_top(self.patient_prims(max(t - h, 0.0), trunk_only=True))
+        b = chest_top(self.patient_prims(t + h, trunk_only=True))
         if a is None or b is None:
             return 0.0
         return (b - a) / (t + h - max(t - h, 0.0))

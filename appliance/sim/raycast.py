@@ -112,64 +112,65 @@ def bilinear(field, x0, y0, cell, x, y):
     return (f00 * (1 - ax) + f01 * ax) * (1 - ay) + (f10 * (1 - ax) + f11 * ax) * ay
 
 
-def _sample(field32, x0, y0, cell, x, y):
-    """Bilinear samples of a float32 field through cv2.remap (SIMD; ~10x numpy fancy indexing)."""
-    shape = x.shape
-    n = x.size
-    cols = 1024 if n >= 1024 else n
-    rows = -(-n // cols)
-    mx = np.zeros(rows * cols, np.float32)
-    my = np.zeros(rows * cols, np.float32)
-    mx[:n] = ((x - x0) / cell).ravel()
-    my[:n] = ((y - y0) / cell).ravel()
-    out = cv2.remap(field32, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REPLICATE)
-    return out.ravel()[:n].reshape(shape)
+def _remap(f32, mx, my):
+    """Bilinear samples of a float32 field at fractional cell coordinates (2-D float32 maps)."""
+    return cv2.remap(f32, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
-def ray_heightfield(o, d, field, x0, y0, cell, zlo, step=0.015, max_steps=64, bisect=7):
+def ray_heightfield(o, d, field, x0, y0, cell, zlo, zhi=None, steps=32, bisect=10, chunk=8192):
     """First hit of rays from above with the surface z = field(x, y) (world z up), by marching + bisection.
 
-    The surface exists only over the grid's rectangle and above `zlo`. Rays are marched through the
-    bounding box in equal steps of at most `step` m (a smooth blanket has no feature thinner than that;
-    the first step where the ray is below the surface brackets the hit), then the bracket is halved
-    `bisect` times: error ≤ step / 2**bisect.
+    The surface exists only over the grid's rectangle and within [zlo, zhi] (zhi default: the field's
+    maximum; pass a fixed bound to make each ray's result independent of the rest of the field). Rays are
+    marched through the
+    bounding box in `steps` equal steps (a fixed count, so a ray's result never depends on which other
+    rays share the call; the blanket slab is ≤ ~0.5 m of ray, i.e. ≤ 1.6 cm steps, finer than any fold
+    of a blanket smoothed over 4 cm); the first step below the surface brackets the hit, then the bracket
+    is halved `bisect` times. Samples go through cv2.remap in float32 (SIMD bilinear): the ray is affine
+    in the march parameter, so each sample costs a few float32 operations.
     """
     ny, nx = field.shape
     lo = np.array([x0, y0, zlo])
-    hi = np.array([x0 + (nx - 1) * cell, y0 + (ny - 1) * cell, float(field.max()) + 1e-4])
+    hi = np.array([x0 + (nx - 1) * cell, y0 + (ny - 1) * cell, float(field.max()) + 1e-4 if zhi is None else zhi])
     t_in, t_out = ray_aabb_span(o, d, lo, hi)
     res = np.full(len(d), np.inf)
     ok = np.flatnonzero(t_out > t_in)
     if ok.size == 0:
         return res
     dd = d[ok]
-    oo = np.broadcast_to(o, (len(d), 3))[ok]
-    ti, to = t_in[ok], t_out[ok]
-    steps = int(np.clip(np.ceil((to - ti).max() / step), 4, max_steps))
-    s = np.linspace(0.0, 1.0, steps + 1)
-    ts = ti[:, None] + (to - ti)[:, None] * s[None, :]
-    px = oo[:, 0:1] + dd[:, 0:1] * ts
-    py = oo[:, 1:2] + dd[:, 1:2] * ts
-    pz = oo[:, 2:3] + dd[:, 2:3] * ts
+    oo = np.broadcast_to(np.asarray(o, float), (len(d), 3))[ok]
+    ti, span = t_in[ok], t_out[ok] - t_in[ok]
+    # Entry point and per-unit-s increments, in cell units for x, y and metres for z.
+    ax = ((oo[:, 0] + dd[:, 0] * ti - x0) / cell).astype(np.float32)
+    ay = ((oo[:, 1] + dd[:, 1] * ti - y0) / cell).astype(np.float32)
+    az = (oo[:, 2] + dd[:, 2] * ti).astype(np.float32)
+    bx = (dd[:, 0] * span / cell).astype(np.float32)
+    by = (dd[:, 1] * span / cell).astype(np.float32)
+    bz = (dd[:, 2] * span).astype(np.float32)
     f32 = np.ascontiguousarray(field, dtype=np.float32)
-    below = pz <= _sample(f32, x0, y0, cell, px, py)
-    anyb = below.any(axis=1)
-    k = np.argmax(below, axis=1)
+    s = np.linspace(0.0, 1.0, steps + 1, dtype=np.float32)[None, :]
+    k = np.zeros(len(ok), np.intp)
+    anyb = np.zeros(len(ok), bool)
+    for c0 in range(0, len(ok), chunk):
+        c = slice(c0, c0 + chunk)
+        mx = ax[c, None] + bx[c, None] * s
+        my = ay[c, None] + by[c, None] * s
+        below = (az[c, None] + bz[c, None] * s) <= _remap(f32, mx, my)
+        anyb[c] = below.any(axis=1)
+        k[c] = np.argmax(below, axis=1)
     # Entering through a side face already under the surface: the blanket's cut edge is hit at entry.
     edge = np.flatnonzero(anyb & (k == 0))
     res[ok[edge]] = ti[edge]
     sel = np.flatnonzero(anyb & (k > 0))
     if sel.size == 0:
         return res
-    ta = ts[sel, k[sel] - 1]
-    tb = ts[sel, k[sel]]
-    o2, d2 = oo[sel], dd[sel]
+    sa = s[0, k[sel] - 1]
+    sb = s[0, k[sel]]
+    ax, ay, az, bx, by, bz = (v[sel, None] for v in (ax, ay, az, bx, by, bz))
     for _ in range(bisect):
-        tm = 0.5 * (ta + tb)
-        p = o2 + d2 * tm[:, None]
-        under = p[:, 2] <= _sample(f32, x0, y0, cell, p[:, 0], p[:, 1])
-        tb = np.where(under, tm, tb)
-        ta = np.where(under, ta, tm)
-    res[ok[sel]] = 0.5 * (ta + tb)
+        sm = (0.5 * (sa + sb))[:, None]
+        under = ((az + bz * sm) <= _remap(f32, ax + bx * sm, ay + by * sm))[:, 0]
+        sb = np.where(under, sm[:, 0], sb)
+        sa = np.where(under, sa, sm[:, 0])
+    res[ok[sel]] = ti[sel] + span[sel] * (0.5 * (sa.astype(float) + sb))
     return res

@@ -70,6 +70,7 @@ class BlanketField:
     y0: float
     cell: float
     zlo: float
+    zhi: float
 
 
 class Blanket:
@@ -126,7 +127,12 @@ class Blanket:
         base = cv2.dilate(base, np.ones((3, 3), np.uint8))
         sm = cv2.GaussianBlur(base, (0, 0), 2.0, borderType=cv2.BORDER_REPLICATE).astype(float)
         z = np.maximum(sm, top) + room.blanket_thickness + self.folds
-        return BlanketField(z, covers, self.x0, self.y0, self.cell, float(z.min()) - 1e-3)
+        # Fixed march bounds: the field never dips below thickness - max fold, and the top bound moves in
+        # 5 cm steps only, so a ray's hit depends on the field along that ray alone (incremental renders
+        # are then exact).
+        zlo = top + room.blanket_thickness - 0.013
+        zhi = top + 0.05 * np.ceil((float(z.max()) - top + 1e-3) / 0.05)
+        return BlanketField(z, covers, self.x0, self.y0, self.cell, zlo, float(zhi))
 
 
 def _cast(p, o, d):
@@ -166,52 +172,113 @@ class Renderer:
         lab[closer] = L_PILLOW
         self.static_t = t.reshape(h, w)
         self.static_label = lab.reshape(h, w)
+        self._prev = None
 
-    def render(self, prims, blanket=None):
+    def render(self, prims, blanket=None, incremental=True):
         """Cast moving primitives and an optional `BlanketField` over the cached background.
+
+        With `incremental`, only the pixel windows where something changed since the previous call are
+        re-cast (the old and new screen windows of every changed primitive, and of the changed part of the
+        blanket); the result is identical to a full render because every pixel is computed from its own ray.
 
         Returns
         -------
         depth : ndarray (H, W) float32, metres along the optical axis (no invalid pixels: it is a room).
         label : ndarray (H, W) uint8, one of the L_* labels.
         """
-        t = self.static_t.copy()
-        lab = self.static_label.copy()
-        o = self.camera.position
-        for p in prims:
-            box = self.camera.pixel_bbox(p.bcenter, p.bradius)
-            if box is None:
-                continue
-            v0, v1, u0, u1 = box
-            sub = self.dirs[v0:v1, u0:u1].reshape(-1, 3)
-            tp = _cast(p, o, sub).reshape(v1 - v0, u1 - u0)
-            tt = t[v0:v1, u0:u1]
-            closer = tp < tt
-            tt[closer] = tp[closer]
-            lab[v0:v1, u0:u1][closer] = p.label
-        if blanket is not None:
-            self._blanket(blanket, t, lab)
-        return (t * self.cos).astype(np.float32), lab
+        k = self.camera.intrinsics
+        full = (0, k.height, 0, k.width)
+        prev = self._prev if incremental else None
+        if prev is None:
+            windows = [full]
+            t = np.empty_like(self.static_t)
+            lab = np.empty_like(self.static_label)
+        else:
+            windows = _merge(self._dirty(prev, prims, blanket))
+            t, lab = prev["t"], prev["lab"]
+            if sum((w[1] - w[0]) * (w[3] - w[2]) for w in windows) > 0.6 * k.width * k.height:
+                windows = [full]
+        pw = [self._prim_window(p) for p in prims]
+        for win in windows:
+            self._render_window(win, prims, pw, blanket, t, lab)
+        self._prev = {"prims": list(prims), "blanket": blanket, "t": t, "lab": lab}
+        return (t * self.cos).astype(np.float32), lab.copy()
 
-    def _blanket(self, bf, t, lab):
-        ny, nx = bf.z.shape
-        xs = (bf.x0, bf.x0 + (nx - 1) * bf.cell)
-        ys = (bf.y0, bf.y0 + (ny - 1) * bf.cell)
-        zs = (bf.zlo, float(bf.z.max()))
-        corners = np.array([[x, y, z] for x in xs for y in ys for z in zs])
+    def _prim_window(self, p):
+        return self.camera.pixel_bbox(p.bcenter, p.bradius)
+
+    def _dirty(self, prev, prims, bf):
+        """Pixel windows that may differ from the previous render."""
+        k = self.camera.intrinsics
+        full = (0, k.height, 0, k.width)
+        old = prev["prims"]
+        if len(old) != len(prims) or any(a.kind != b.kind or a.label != b.label for a, b in zip(old, prims)):
+            return [full]
+        wins = []
+        for a, b in zip(old, prims):
+            if not (np.array_equal(a.a, b.a) and np.array_equal(a.b, b.b) and np.array_equal(a.c, b.c)):
+                wins += [w for w in (self._prim_window(a), self._prim_window(b)) if w is not None]
+        ob = prev["blanket"]
+        if (ob is None) != (bf is None):
+            return [full]
+        if bf is not None and ob is not bf and ob.zhi != bf.zhi:
+            return [full]
+        if bf is not None and ob is not bf:
+            changed = (ob.z != bf.z) | (ob.covers != bf.covers)
+            if changed.any():
+                jj, ii = np.nonzero(changed)
+                # One cell of margin: bilinear samples in a cell next to a changed node change too.
+                lo = (bf.x0 + bf.cell * (ii.min() - 1), bf.y0 + bf.cell * (jj.min() - 1), bf.zlo)
+                hi = (bf.x0 + bf.cell * (ii.max() + 1), bf.y0 + bf.cell * (jj.max() + 1),
+                      float(max(ob.z[changed].max(), bf.z[changed].max())))
+                w = self._aabb_window(lo, hi)
+                if w is not None:
+                    wins.append(w)
+        return wins
+
+    def _aabb_window(self, lo, hi):
+        """Pixel window (v0, v1, u0, u1) holding the image of a world box; None when out of view."""
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         pc = self.camera.to_camera(corners)
         k = self.camera.intrinsics
-        if np.all(pc[:, 2] > 0.05):
-            u = k.fx * pc[:, 0] / pc[:, 2] + k.cx
-            v = k.fy * pc[:, 1] / pc[:, 2] + k.cy
-            u0, u1 = max(int(u.min()) - 1, 0), min(int(np.ceil(u.max())) + 2, k.width)
-            v0, v1 = max(int(v.min()) - 1, 0), min(int(np.ceil(v.max())) + 2, k.height)
-            if u0 >= u1 or v0 >= v1:
-                return
-        else:
-            v0, v1, u0, u1 = 0, k.height, 0, k.width
+        if not np.all(pc[:, 2] > 0.05):
+            return 0, k.height, 0, k.width
+        u = k.fx * pc[:, 0] / pc[:, 2] + k.cx
+        v = k.fy * pc[:, 1] / pc[:, 2] + k.cy
+        u0, u1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 2, k.width)
+        v0, v1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 2, k.height)
+        if u0 >= u1 or v0 >= v1:
+            return None
+        return v0, v1, u0, u1
+
+    def _render_window(self, win, prims, pwins, bf, t, lab):
+        v0, v1, u0, u1 = win
+        t[v0:v1, u0:u1] = self.static_t[v0:v1, u0:u1]
+        lab[v0:v1, u0:u1] = self.static_label[v0:v1, u0:u1]
+        o = self.camera.position
+        for p, pw in zip(prims, pwins):
+            box = _intersect(pw, win)
+            if box is None:
+                continue
+            a0, a1, b0, b1 = box
+            sub = self.dirs[a0:a1, b0:b1].reshape(-1, 3)
+            tp = _cast(p, o, sub).reshape(a1 - a0, b1 - b0)
+            tt = t[a0:a1, b0:b1]
+            closer = tp < tt
+            tt[closer] = tp[closer]
+            lab[a0:a1, b0:b1][closer] = p.label
+        if bf is not None:
+            ny, nx = bf.z.shape
+            box = _intersect(self._aabb_window((bf.x0, bf.y0, bf.zlo), (bf.x0 + (nx - 1) * bf.cell,
+                                               bf.y0 + (ny - 1) * bf.cell, bf.zhi)), win)
+            if box is not None:
+                self._blanket(bf, box, t, lab)
+
+    def _blanket(self, bf, box, t, lab):
+        ny, nx = bf.z.shape
+        v0, v1, u0, u1 = box
         sub = self.dirs[v0:v1, u0:u1].reshape(-1, 3)
-        tb = raycast.ray_heightfield(self.camera.position, sub, bf.z, bf.x0, bf.y0, bf.cell, bf.zlo)
+        tb = raycast.ray_heightfield(self.camera.position, sub, bf.z, bf.x0, bf.y0, bf.cell, bf.zlo, bf.zhi)
         tb = tb.reshape(v1 - v0, u1 - u0)
         tt = t[v0:v1, u0:u1]
         closer = tb < tt
@@ -230,13 +297,43 @@ class Renderer:
         return p[..., 2] - self.room.mattress_top, self.room.in_bed(p[..., 0], p[..., 1])
 
 
+def _merge(wins):
+    """Merge overlapping pixel windows into their bounding windows (no pixel is cast twice)."""
+    wins = list(dict.fromkeys(wins))
+    merged = True
+    while merged and len(wins) > 1:
+        merged = False
+        for i in range(len(wins)):
+            for j in range(i + 1, len(wins)):
+                if _intersect(wins[i], wins[j]) is not None:
+                    a, b = wins[i], wins[j]
+                    wins[i] = (min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3]))
+                    del wins[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return wins
+
+
+def _intersect(a, b):
+    if a is None or b is None:
+        return None
+    v0, v1, u0, u1 = max(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), min(a[3], b[3])
+    return (v0, v1, u0, u1) if v0 < v1 and u0 < u1 else None
+
+
 def body_height_p95(renderer, depth, label):
     """95th-percentile height above the mattress of visible body pixels over the bed, None if none."""
-    h, over = renderer.heights(depth)
-    m = np.isin(label, BODY_LABELS) & over
+    m = np.isin(label, BODY_LABELS)
     if not m.any():
         return None
-    return float(np.percentile(h[m], 95))
+    r = renderer
+    p = r.camera.position + r.dirs[m] * (depth[m] / r.cos[m])[:, None]
+    over = r.room.in_bed(p[:, 0], p[:, 1])
+    if not over.any():
+        return None
+    return float(np.percentile(p[over, 2] - r.room.mattress_top, 95))
 
 
 __all__ = ["Bedroom", "Blanket", "BlanketField", "Renderer", "Prim", "body_height_p95"]
