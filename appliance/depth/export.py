@@ -236,6 +236,19 @@ def load_checkpoint(path, kind=None, max_depth=None):
 # ------------------------------------------------------------------------------------------------- export
 
 
+def _use_eager_attention(model):
+    """Trace attention as MatMul-Softmax-MatMul rather than through SDPA.
+
+    The SDPA path exports a NaN guard after every softmax (IsNaN + Where, for fully masked rows that a ViT
+    without a mask never has); on this box those 24 nodes cost ~11 % of a 266² frame. Same arithmetic otherwise.
+    """
+    try:
+        model.set_attn_implementation("eager")
+    except (AttributeError, ValueError):
+        model.config._attn_implementation = "eager"
+        model.backbone.config._attn_implementation = "eager"
+
+
 def export_onnx(model, out_path, height, width, opset=OPSET):
     """Trace `model` to a single-file ONNX graph fixed at (1, 3, height, width) -> (1, height, width).
 
@@ -254,6 +267,7 @@ def export_onnx(model, out_path, height, width, opset=OPSET):
         def forward(self, pixel_values):
             return self.m(pixel_values=pixel_values).predicted_depth
 
+    _use_eager_attention(model)
     wrapper = _Wrapper(model).eval()
     x = torch.zeros(1, 3, height, width)
     with torch.no_grad():
