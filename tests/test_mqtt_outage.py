@@ -109,7 +109,7 @@ class Child:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "tests.mosquitto", "--host", broker.host, "--port", str(broker.port),
              "--prefix", prefix, "--state-dir", str(state_dir)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=cleanup_env(), cwd=os.getcwd(), text=True)
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=cleanup_env(), text=True)
         assert self.proc.stdout.readline().strip() == "ready"
 
     def ask(self, obj):
@@ -162,6 +162,7 @@ def test_outbox_keeps_order_across_reopen_and_ignores_torn_writes(tmp_path):
     assert [e.n for e in entries] == [1, 2, 3, 4, 5] and state.n == 6
     assert box.superseded(state) == []
     assert box.remove(2) and not box.remove(2)
+    box.sync()
     # A crash between the temporary write and its rename leaves a .tmp: never accepted, so never sent.
     (tmp_path / "ob" / ".000000000099.tmp").write_text("{partial")
     # A file damaged on disk is moved aside, not sent and not fatal.

@@ -47,6 +47,7 @@ COMMANDS = ("ack", "mute", "unmute", "test")
 MUTE_MAX_S = 86400.0          # hard ceiling; the pipeline clamps further to alarm.mute_max_s
 WINDOW = 32                   # unacknowledged messages on the wire at once
 ACK_STALL_S = 10.0            # connected but no PUBACK this long: the broker is not taking our messages
+REMOVAL_SYNC_S = 0.2          # at most this often a directory fsync for delivered (removed) entries
 REFUSED_RETRY_S = 5.0         # after a refusing PUBACK (ACL), wait this long before sending again
 _ID_RE = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 _BY_RE = re.compile(r"^[\w .@:-]{1,64}$")
@@ -170,7 +171,7 @@ class MqttOutput(Output):
         self._plock = threading.Lock()   # connected/gen/inflight and every client.publish from our thread
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._acks = collections.deque()  # (connection generation, mid) from on_publish
+        self._acks = collections.deque()  # (connection generation, mid, refusal or None) from on_publish
         self._inflight = {}               # (gen, mid) -> outbox entry n
         self._sent_at = {}                # n -> monotonic time it went on the wire
         self._gen = 0
@@ -262,8 +263,8 @@ class MqttOutput(Output):
         ev.setdefault("t", None)
         state = self._state_payload(ev)
         now = time.monotonic()
-        e1 = self.outbox.append(self.topics["event"], _json(ev), qos=1, retain=False)
-        self.outbox.append(self.topics["state"], _json(state), qos=1, retain=True, key="state")
+        e1, _ = self.outbox.append_many([(self.topics["event"], _json(ev), 1, False, ""),
+                                         (self.topics["state"], _json(state), 1, True, "state")])
         self._accepted_at[e1.n] = now      # the event's own PUBACK is what a caregiver waits for
         self._wake.set()
 
@@ -271,6 +272,8 @@ class MqttOutput(Output):
         prev = self._last_state
         state = ev.get("state") or (prev or {}).get("state") or "OK"
         since = ev["wall"] if prev is None or prev.get("state") != state else prev.get("since", ev["wall"])
+        if isinstance(ev.get("since"), str):
+            since = ev["since"]      # the pipeline knows when a state began, also across our restarts
         health = ev.get("health")
         if not isinstance(health, dict):
             health = {"ok": state != "FAULT", "detail": ev.get("kind", "") if state == "FAULT" else ""}
@@ -324,12 +327,16 @@ class MqttOutput(Output):
 
     # ----------------------------------------------------------------- delivery thread
     def _run(self):
-        next_heartbeat = time.monotonic()
+        next_heartbeat = next_sync = time.monotonic()
         while not self._stop.is_set():
             self._wake.wait(timeout=0.25)
             self._wake.clear()
             try:
                 self._process_acks()
+                if time.monotonic() >= next_sync:
+                    # Removals made durable in batches, off the publish path's journal commits.
+                    next_sync = time.monotonic() + REMOVAL_SYNC_S
+                    self.outbox.sync()
                 self._send_pending()
                 if time.monotonic() >= next_heartbeat:
                     next_heartbeat = time.monotonic() + self.settings.heartbeat_s
@@ -338,6 +345,7 @@ class MqttOutput(Output):
                 logger.exception("mqtt delivery loop error; continuing")
                 time.sleep(0.2)
         self._process_acks()
+        self.outbox.sync()
 
     def _process_acks(self):
         done = []
@@ -362,11 +370,10 @@ class MqttOutput(Output):
             return
         now = time.monotonic()
         for n in done:
-            self.outbox.remove(n, sync=False)
+            self.outbox.remove(n)
             t0 = self._accepted_at.pop(n, None)
             if t0 is not None:
                 self.latencies.append(now - t0)
-        self.outbox.sync()
         if not len(self.outbox):
             self._refusing = False
         self.delivered += len(done)
@@ -390,7 +397,7 @@ class MqttOutput(Output):
         keep = []
         for e in entries:
             if e.key and newest[e.key] != e.n and e.n not in busy:
-                self.outbox.remove(e.n, sync=False)
+                self.outbox.remove(e.n)
                 self._accepted_at.pop(e.n, None)
             else:
                 keep.append(e)

@@ -108,36 +108,59 @@ class Outbox:
         finally:
             os.close(fd)
 
-    def _write(self, entry):
-        tmp = self.dir / f".{entry.n:012d}.tmp"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    def _write_many(self, entries):
+        # Write and fsync every file, then rename them all and fsync the directory once: two journal
+        # commits per batch instead of two per message (an alarm's event and state travel together).
+        tmps = []
         try:
-            os.write(fd, _encode(entry))
+            for entry in entries:
+                tmp = self.dir / f".{entry.n:012d}.tmp"
+                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+                tmps.append(tmp)
+                try:
+                    os.write(fd, _encode(entry))
+                    if self.fsync:
+                        os.fsync(fd)
+                finally:
+                    os.close(fd)
+            for entry, tmp in zip(entries, tmps):
+                os.replace(tmp, self._path(entry.n))
             if self.fsync:
-                os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, self._path(entry.n))
-        if self.fsync:
-            self._fsync_dir()
+                self._fsync_dir()
+                self._dir_dirty = False   # earlier removals are durable with it
+        except OSError:
+            for tmp in tmps:
+                try:
+                    tmp.unlink(missing_ok=True)
+                except OSError:
+                    pass
+            raise
 
     def append(self, topic, payload, *, qos=1, retain=False, key=""):
         """Queue one message durably; returns its `Entry` (never raises for a disk problem)."""
-        if not isinstance(payload, str):
-            raise TypeError(f"`payload` must be str, got {type(payload).__name__}")
+        return self.append_many([(topic, payload, qos, retain, key)])[0]
+
+    def append_many(self, messages):
+        """Queue several (topic, payload, qos, retain, key) messages durably, in order; returns the entries."""
+        for m in messages:
+            if not isinstance(m[1], str):
+                raise TypeError(f"`payload` must be str, got {type(m[1]).__name__}")
         with self._lock:
-            entry = Entry(self._next, topic, payload, qos, retain, key)
-            self._next += 1
+            entries = []
+            for topic, payload, qos, retain, key in messages:
+                entries.append(Entry(self._next, topic, payload, qos, retain, key))
+                self._next += 1
             try:
-                self._write(entry)
+                self._write_many(entries)
                 if self.error.startswith("outbox write"):
                     self.error = ""
             except OSError as exc:
                 self.error = f"outbox write to {self.dir} failed: {exc.strerror or exc}"
                 logger.error("%s; message kept in memory only", self.error)
-                entry = dataclasses.replace(entry, durable=False)
-            self._entries[entry.n] = entry
-            return entry
+                entries = [dataclasses.replace(e, durable=False) for e in entries]
+            for e in entries:
+                self._entries[e.n] = e
+            return entries
 
     def entries(self):
         """Snapshot of the queued entries, oldest first."""
@@ -151,8 +174,12 @@ class Outbox:
         with self._lock:
             return [e for e in self._entries.values() if e.key == entry.key and e.n < entry.n]
 
-    def remove(self, n, *, sync=True):
-        """Forget entry `n` (delivered or superseded); True if it was queued."""
+    def remove(self, n):
+        """Forget entry `n` (delivered or superseded); True if it was queued.
+
+        Not fsync'd here (`sync()` does it for a batch): a removal that a power cut undoes only makes the
+        message go out once more, which consumers de-duplicate by `seq`.
+        """
         with self._lock:
             entry = self._entries.pop(n, None)
             if entry is None:
@@ -161,22 +188,18 @@ class Outbox:
                 try:
                     self._path(n).unlink(missing_ok=True)
                     self._dir_dirty = True
-                    if sync:
-                        self._sync_locked()
                 except OSError as exc:
                     logger.warning("outbox: cannot remove %s: %s (it may be sent again)", self._path(n), exc)
             return True
 
-    def _sync_locked(self):
-        if self._dir_dirty and self.fsync:
-            self._fsync_dir()
-        self._dir_dirty = False
-
     def sync(self):
-        """Make earlier `remove(..., sync=False)` calls durable (one directory fsync for a batch)."""
+        """Make earlier removals durable with one directory fsync (no-op when there were none)."""
         with self._lock:
+            if not (self._dir_dirty and self.fsync):
+                return
+            self._dir_dirty = False
             try:
-                self._sync_locked()
+                self._fsync_dir()
             except OSError as exc:
                 logger.warning("outbox: directory sync failed: %s", exc)
 
