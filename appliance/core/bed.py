@@ -226,10 +226,12 @@ def choose_bed_plane(planes, points, intrinsics, flat_index, camera_to_mattress_
         family = [j for j in _family(planes, bed) if j in big]
     else:
         # Otherwise the horizontal family is the orientation the camera is aimed at: the technician points
-        # it at the bed, so the bed (or the floor beside it, which is parallel) fills the image centre; an
-        # upright orientation counts 1.5x (a wall fills the centre only of a camera aimed too high).
-        lead = max(big, key=lambda i: info[i]["central"] * (1.5 if info[i]["upright"] else 1.0)
-                   + 1e-9 * info[i]["area"])
+        # it at the bed, so the bed (or the floor beside it, which is parallel) fills the image centre.
+        # Upright candidates come first: without the floor as a witness, a plane that would make the camera
+        # upside down (a ceiling mount rotated 180°) loses to one that keeps it upright; a camera aimed
+        # too high sees the wall in its centre, but that wall would put the camera upside down.
+        pool = [i for i in big if info[i]["upright"]] or big
+        lead = max(pool, key=lambda i: info[i]["central"] + 1e-9 * info[i]["area"])
         family = [j for j in _family(planes, lead) if j in big]
         bed = min(family, key=lambda j: planes[j].d)
     others = [j for j in family if j != bed]
@@ -323,7 +325,7 @@ def bed_rectangle(points, normal, d):
     return BedRect(centre=centre, e_len=e_len, e_wid=e_wid, half_length=float(w) / 2, half_width=float(h) / 2)
 
 
-def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.05, camera_to_mattress_m=0.0,
+def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.02, camera_to_mattress_m=0.0,
               max_points=20000, min_bed_area_m2=0.6, rng=None):
     """Find the bed plane, its gravity rotation and rectangle in one (median) depth frame.
 
@@ -361,7 +363,8 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.05, 
         return FailedFit(f"only {n_valid} valid depth pixels")
     step = max(1, int(math.ceil(math.sqrt(n_valid / max_points))))
     pts, flat = valid_points(z, intrinsics, step=step)
-    planes = extract_planes(pts, plane_threshold_m, max_planes=5, min_inliers=max(50, len(pts) // 50), rng=rng)
+    # Up to 8 planes: a wide lens sees floor, ceiling and three walls before the (smaller) mattress.
+    planes = extract_planes(pts, plane_threshold_m, max_planes=8, min_inliers=max(50, len(pts) // 100), rng=rng)
     choice = choose_bed_plane(planes, pts, intrinsics, flat, camera_to_mattress_m, min_bed_area_m2,
                               pixel_step=step)
     if not choice:
@@ -420,3 +423,28 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.05, 
     return BedCalibration(normal=n, d=float(d), R=rotation_to_gravity(n), rect=rect, tilt_deg=tilt,
                           roll_deg=roll, inlier_ratio=ratio, rmse_m=rmse, scale_source=source,
                           depth_scale=float(scale), mattress_mask=region, image_shape=z.shape)
+
+
+def refit_calibration(cal, normal, d):
+    """The same calibration on a slightly different plane (normal, d): rotation, tilt, roll and the bed
+    rectangle follow (the rectangle is projected onto the new plane); mask, ratio and rmse are kept.
+
+    Parameters
+    ----------
+    cal : BedCalibration.
+    normal : array-like (3,), unit-normalised here; flipped toward the camera if needed.
+    d : float, metres, in the calibration's (depth_scale-corrected) units.
+    """
+    n = np.asarray(normal, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    if n @ cal.normal < 0:
+        n, d = -n, -d
+    r = cal.rect
+    centre = r.centre - (n @ r.centre + d) * n
+    e_len = r.e_len - (r.e_len @ n) * n
+    e_len /= np.linalg.norm(e_len)
+    rect = BedRect(centre=centre, e_len=e_len, e_wid=np.cross(n, e_len), half_length=r.half_length,
+                   half_width=r.half_width)
+    tilt, roll = tilt_roll_deg(n)
+    return dataclasses.replace(cal, normal=n, d=float(d), R=rotation_to_gravity(n), rect=rect, tilt_deg=tilt,
+                               roll_deg=roll)

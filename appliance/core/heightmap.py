@@ -200,6 +200,7 @@ def bed_coordinates(depth, geom, scale=1.0):
     return s_len, s_wid
 
 
+END_INSET_M = 0.04
 _OPEN_KERNEL = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
@@ -215,7 +216,11 @@ def body_mask(height, s_len, s_wid, geom, pixel_area, min_height_m=0.04, max_hei
     pixel_area : ndarray (H, W) float32, m², each pixel's footprint on the bed plane.
     min_height_m : float, metres: lower bound (noise and blanket folds stay below).
     max_height_m : float, metres: upper bound (someone standing by the bed leans over it higher).
-    margin_m : float, metres the body may overhang the mattress edge (an arm over the side).
+    margin_m : float, metres the body may overhang the mattress's long sides (an arm over the side). Not
+        applied at the head and foot ends, which are even pulled in by `END_INSET_M`: a headboard or
+        footboard stands right there, rising above the mattress like a body (and the calibrated rectangle
+        can include the strip of it that touches the mattress plane), while a lying person's head and feet
+        are well inside the mattress.
     min_component_m2 : float, m²: smaller connected regions are noise and are dropped.
 
     Returns
@@ -227,7 +232,7 @@ def body_mask(height, s_len, s_wid, geom, pixel_area, min_height_m=0.04, max_hei
     independent of the camera distance) removes what the opening leaves.
     """
     m = (height > min_height_m) & (height < max_height_m)
-    m &= np.abs(s_len) < np.float32(geom.half_length + margin_m)
+    m &= np.abs(s_len) < np.float32(geom.half_length - END_INSET_M)
     m &= np.abs(s_wid) < np.float32(geom.half_width + margin_m)
     m8 = cv2.morphologyEx(m.view(np.uint8), cv2.MORPH_OPEN, _OPEN_KERNEL)
     n, lab = cv2.connectedComponents(m8, connectivity=8)

@@ -27,7 +27,7 @@ from collections import deque
 import cv2
 import numpy as np
 
-from .bed import calibrate, median_depth
+from .bed import calibrate, median_depth, refit_calibration
 from .geometry import FailedFit
 from .heightmap import (bed_coordinates, bed_geometry, body_mask, scale_correction, smooth_nan,
                         update_background)
@@ -43,7 +43,8 @@ class CoreParams:
 
     plane_threshold_m : m, RANSAC inlier distance to the bed plane.       (calibration.plane_threshold_m)
     min_inlier_ratio : share of valid pixels that must lie on the bed.     (calibration.min_inlier_ratio)
-        Default 0.05: a single bed seen from 2.5 m with a 70° lens covers only ~10 % of the image.
+        Default 0.02: a single bed seen from 2.5 m covers ~10 % of a 70° lens's image, ~4 % of a 100°
+        one; the real test of a mattress is its area on the plane (0.6 m², `calibrate`).
     recheck_s : s, period of the bed-normal check.                         (calibration.recheck_s)
     moved_angle_deg : deg, bed-normal change meaning the camera moved.     (calibration.moved_angle_deg)
     moved_offset_m : m, bed-plane offset change meaning the camera moved.  (calibration.moved_offset_m)
@@ -56,15 +57,19 @@ class CoreParams:
     recalib_interval_s : s, between calibration attempts while none holds.
     min_valid_fraction : least share of valid depth pixels for a valid frame.
     occupied_min_area_m2 : m², body area from which the bed is occupied (a pillow is ~0.15 m²).
-    bed_margin_m : m, how far the body may overhang the mattress rectangle.
+    bed_margin_m : m, how far the body may overhang the mattress's long sides.
     max_dt_s : s, a longer gap between frames gives no speed for the frame after it.
     scale_correction : bool, re-estimate the depth scale on the mattress every frame.
     background_tau_s : s, time constant of the temporal height background (0: not maintained).
+    refine_s : s, after a calibration the plane is re-estimated as the average of per-frame mattress fits
+        over this long, then adopted ('calibrated' event, reason 'refined'); 0: no refinement.
+    height_weighting : "area" (each pixel weighs its footprint on the bed, view-independent) or "pixel"
+        (plain pixel percentiles, as the simulator's truth is defined).
     seed : int, seed of the RANSAC draws (reproducible replays).
     """
 
     plane_threshold_m: float = 0.02
-    min_inlier_ratio: float = 0.05
+    min_inlier_ratio: float = 0.02
     recheck_s: float = 5.0
     moved_angle_deg: float = 2.0
     moved_offset_m: float = 0.05
@@ -81,6 +86,8 @@ class CoreParams:
     max_dt_s: float = 1.0
     scale_correction: bool = True
     background_tau_s: float = 60.0
+    refine_s: float = 60.0
+    height_weighting: str = "area"
     seed: int = 0
 
     def __post_init__(self):
@@ -90,7 +97,9 @@ class CoreParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"`{name}` must be a number > 0, got {v!r}")
-        for name in ("camera_to_mattress_m", "moved_confirm_s", "bed_margin_m", "background_tau_s"):
+        if self.height_weighting not in ("area", "pixel"):
+            raise ValueError(f"`height_weighting` must be 'area' or 'pixel', got {self.height_weighting!r}")
+        for name in ("camera_to_mattress_m", "moved_confirm_s", "bed_margin_m", "background_tau_s", "refine_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"`{name}` must be a number >= 0, got {v!r}")
@@ -114,20 +123,43 @@ def calibrate_frames(frames, intrinsics, params=None):
 
 
 def calibrate_recording(recording, params=None, start=0):
-    """Calibrate on the first `params.calib_frames` frames of an open `Recording` (or any object with
-    ``frame(i)``, ``__len__`` and ``intrinsics``).
+    """Calibrate on a recording as the monitor does: the median of the first `calib_frames` frames, then
+    the plane refined over `refine_s` seconds (or what the recording holds).
+
+    Parameters
+    ----------
+    recording : an open `appliance.recording.Recording` (or anything with ``iter_frames(start, stop)``,
+        ``__len__`` and ``intrinsics``).
+    params : CoreParams.
+    start : int, first frame index.
 
     Returns
     -------
-    BedCalibration (``.to_dict()`` is the `nocturne calibrate REC` JSON: plane_normal, tilt_deg, roll_deg,
-    camera_height_above_bed_m, inlier_ratio, rmse_m, scale_source, ...) or FailedFit(reason).
+    (calibration, info) : BedCalibration and a dict {"frames_used", "refined", "events"}, or
+    (FailedFit(reason), info). ``calibration.to_dict()`` is the `nocturne calibrate REC` JSON:
+    plane_normal (camera frame), tilt_deg, roll_deg, camera_height_above_bed_m, inlier_ratio, rmse_m,
+    scale_source, depth_scale, bed {centre_m, e_len, e_wid, length_m, width_m}, rotation_to_gravity.
     """
     p = params or CoreParams()
-    n = len(recording)
-    idx = range(start, min(n, start + p.calib_frames))
-    if not idx:
-        return FailedFit(f"recording has no frame at index {start}")
-    return calibrate_frames(np.stack([recording.frame(i) for i in idx]), recording.intrinsics, p)
+    mon = CoreMonitor(recording.intrinsics, p)
+    events, used, refined = [], 0, False
+    for _i, t, depth in recording.iter_frames(start, len(recording)):
+        used += 1
+        _, ev = mon.step(depth, t)
+        events.extend(ev)
+        if any(e["event"] == "calibrated" and e.get("reason") == "refined" for e in ev):
+            refined = True
+            break
+    if mon.calibration is not None and not refined and mon._refine is not None:
+        ev = []
+        mon._finish_refine(float(recording.t[min(len(recording) - 1, start + used - 1)]), ev)
+        events.extend(ev)
+        refined = bool(ev)
+    info = {"frames_used": used, "refined": refined, "events": events}
+    if mon.calibration is None:
+        reasons = [e.get("reason") for e in events if e["event"] == "fault"]
+        return FailedFit(reasons[-1] if reasons else f"no calibration from {used} frames"), info
+    return mon.calibration, info
 
 
 class CoreMonitor:
@@ -166,10 +198,15 @@ class CoreMonitor:
         self._next_normal_check = -math.inf
         self._in_doubt = False
         self._pixel_area = None
+        self._bg_t = -math.inf
+        self._refine = None
+        self._refine_until = math.inf
 
     # ------------------------------------------------------------------ calibration
-    def _adopt(self, cal, t, reason):
+    def _adopt(self, cal, t, reason, refine=True):
         self.calibration = cal
+        self._refine = [np.zeros(3), 0.0, 0] if refine and self.params.refine_s > 0 else None
+        self._refine_until = t + self.params.refine_s
         self.geom = bed_geometry(cal, self.intrinsics, rng=self.params.seed)
         self._prev = None
         self._k_slow = None
@@ -238,11 +275,9 @@ class CoreMonitor:
         t = float(t)
         events = []
         p = self.params
-        finite = np.isfinite(depth)
-        if np.any(depth[finite] <= 0):
+        if np.any(depth <= 0):  # NaN compares False
             depth = np.where(depth > 0, depth, np.float32(np.nan))
-            finite = np.isfinite(depth)
-        vf = float(np.count_nonzero(finite)) / depth.size
+        vf = float(np.count_nonzero(np.isfinite(depth))) / depth.size
         self._frames.append((t, depth.copy()))
 
         if self.calibration is None or self.fault == "camera-moved":
@@ -272,14 +307,21 @@ class CoreMonitor:
         suspect = not (residual <= p.moved_residual_m) or ref_frac < 0.3 or n_used == 0
         if not suspect and self._k_slow is not None and abs(k / self._k_slow - 1.0) * g.d > p.moved_offset_m:
             suspect = True
-        if not suspect and (t >= self._next_normal_check or self._in_doubt):
+        refining = self._refine is not None
+        if not suspect and (refining or t >= self._next_normal_check or self._in_doubt):
             self._next_normal_check = t + p.recheck_s
             sel = idx[okr]
             pts = g.ref_rays[np.searchsorted(g.ref_index, sel)] * zk.ravel()[sel][:, None]
-            ang = self._normal_angle(pts, hr[okr])
+            plane = self._ref_plane(pts, hr[okr])
+            ang = angle_between_deg(plane[0], self.calibration.normal) if plane else math.nan
             self._in_doubt = not (ang <= p.moved_angle_deg)
             suspect = self._in_doubt
-
+            if refining and not suspect:
+                # Accumulate this frame's plane in raw depth units (undo the per-frame scale, so the average
+                # offset is the metric camera height with the scale jitter averaged out).
+                self._refine[0] += plane[0]
+                self._refine[1] += plane[1] / k
+                self._refine[2] += 1
         if suspect:
             if self._suspect_since is None:
                 self._suspect_since = t
@@ -288,6 +330,9 @@ class CoreMonitor:
                 self._confirm_moved(t, events)
             return FrameSignals.invalid(t, vf, residual, k), events
         self._suspect_since = None
+        if self._refine is not None and t >= self._refine_until:
+            self._finish_refine(t, events)
+            return FrameSignals.invalid(t, vf, residual, k), events
         if p.scale_correction:
             a = min(1.0, 0.05 if self._k_slow is not None else 1.0)
             self._k_slow = k if self._k_slow is None else (1 - a) * self._k_slow + a * k
@@ -307,26 +352,49 @@ class CoreMonitor:
             if dt <= p.max_dt_s:
                 prev_h, prev_b = self._prev[1], self._prev[2]
         sig = body_signals(hs, body, s_len, s_wid, pix_area, g.half_length, prev_h, prev_b, dt,
-                           p.occupied_min_area_m2, height=h)
+                           p.occupied_min_area_m2, height=h, pixel_weights=p.height_weighting == "pixel")
         self._prev = (t, hs, body)
         self.height, self.body = h, body
         if p.background_tau_s > 0:
-            self.background = update_background(self.background, h, dt if np.isfinite(dt) else 0.0,
-                                                p.background_tau_s)
+            # A minute-scale background needs no update at frame rate: every 0.5 s is plenty and cheaper.
+            if self.background is None or t - self._bg_t >= 0.5:
+                self.background = update_background(self.background, h, t - self._bg_t if self.background
+                                                    is not None else 0.0, p.background_tau_s)
+                self._bg_t = t
         return FrameSignals(t=t, valid=True, plane_residual_m=residual, valid_fraction=vf,
                             scale_correction=float(k), **sig), events
 
-    def _normal_angle(self, pts, hr):
+    def _ref_plane(self, pts, hr):
+        """Least-squares plane (n toward the camera, d) of the reference points, or None when too few."""
         if len(pts) < 20:
-            return math.nan
+            return None
         a = np.abs(hr)
         keep = a <= np.quantile(a, 0.75)  # a limb on the reference pixels must not tilt the normal
         q = pts[keep].astype(np.float64)
-        q -= q.mean(axis=0)
+        mu = q.mean(axis=0)
+        q -= mu
         _, evecs = np.linalg.eigh(q.T @ q)
         n = evecs[:, 0]
-        ang = angle_between_deg(n, self.calibration.normal)
-        return min(ang, 180.0 - ang)
+        if n @ self.calibration.normal < 0:
+            n = -n
+        return n, -float(n @ mu)
+
+    def _finish_refine(self, t, events):
+        """Replace the first-frames plane by the average of the per-frame planes over `refine_s`.
+
+        Why: the depth network's error field is spatially smooth and changes over seconds, so a plane from
+        half a second of frames inherits one realisation of it (~0.5° of tilt, ~1 % of height); the average
+        over `refine_s` of per-frame fits on the mattress shrinks both by the square root of the number of
+        independent realisations.
+        """
+        n_sum, d_sum, cnt = self._refine
+        self._refine = None
+        if cnt < 3:
+            return
+        n = n_sum / np.linalg.norm(n_sum)
+        cal = refit_calibration(self.calibration, n, d_sum / cnt)
+        events.append(self._adopt(cal, t, "refined", refine=False))
+        events[-1]["frames_averaged"] = int(cnt)
 
     def _confirm_moved(self, t, events):
         cal = self._calibrate_recent(since=self._suspect_since)

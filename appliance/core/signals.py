@@ -33,9 +33,11 @@ class FrameSignals:
     occupied : bool, a body of at least the occupancy area lies on the bed.
     body_height_m : float, metres, footprint-weighted 95th percentile of the body's height above the bed;
         NaN when there is no body.
-    motion_mps : float, m/s, footprint-weighted mean |vertical speed| of the body surface (pixels of the
-        body in this or the previous frame, valid in both, lightly smoothed); NaN without a usable previous
-        frame (first frame, gap > max_dt, previous frame invalid).
+    motion_mps : float, m/s, footprint-weighted mean |vertical speed| of the body surface: the height change
+        over dt of the pixels that are body in both this and the previous frame (lightly smoothed); NaN
+        without a usable previous frame (first frame, gap > max_dt, previous frame invalid). Why "in both":
+        a pixel at the body's outline that sees the body in one frame and the mattress in the next changes
+        height by the body's whole thickness in one frame: an occlusion edge, not a vertical speed.
     body_area_m2 : float, m², body footprint on the bed plane.
     region_vz : ndarray (6,), m/s, signed mean vertical speed per region (up positive); 0 where the region
         has no body pixel; NaN when `motion_mps` is NaN.
@@ -96,7 +98,7 @@ def region_index(s_len, s_wid, half_length):
 
 
 def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_height_s=None, prev_body=None,
-                 dt_s=math.nan, occupied_min_area_m2=0.2, height=None):
+                 dt_s=math.nan, occupied_min_area_m2=0.2, height=None, pixel_weights=False):
     """Body figures of one frame (everything of `FrameSignals` except t, validity and plane figures).
 
     Parameters
@@ -111,6 +113,8 @@ def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_hei
     dt_s : float, seconds since the previous frame (NaN: no speed).
     occupied_min_area_m2 : float, m², body area from which the bed counts as occupied.
     height : ndarray (H, W) float32 or None, unsmoothed height for the height percentiles (default height_s).
+    pixel_weights : bool, weigh every pixel 1 in the height percentile and region means instead of its
+        footprint (areas stay areas).
 
     Returns
     -------
@@ -126,13 +130,16 @@ def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_hei
     reg = region_index(s_len.ravel()[bi], s_wid.ravel()[bi], half_length)
     region_area = np.bincount(reg, weights=w, minlength=N_REGIONS)
     with np.errstate(invalid="ignore", divide="ignore"):
-        region_height = np.bincount(reg, weights=w * hb, minlength=N_REGIONS) / region_area
+        wh = np.ones_like(w) if pixel_weights else w
+    with np.errstate(invalid="ignore", divide="ignore"):
+        region_height = (np.bincount(reg, weights=wh * hb, minlength=N_REGIONS)
+                         / np.bincount(reg, weights=wh, minlength=N_REGIONS))
     region_height[region_area <= 0] = np.nan
-    body_height = weighted_quantile(hb, w, 0.95) if len(bi) else math.nan
+    body_height = weighted_quantile(hb, wh, 0.95) if len(bi) else math.nan
 
     motion, region_vz = math.nan, _NAN6.copy()
     if prev_height_s is not None and prev_body is not None and np.isfinite(dt_s) and dt_s > 0:
-        mi = np.flatnonzero((body | prev_body).ravel())
+        mi = np.flatnonzero((body & prev_body).ravel())
         dh = height_s.ravel()[mi] - prev_height_s.ravel()[mi]
         wm = pixel_area.ravel()[mi].astype(np.float64)
         good = np.isfinite(dh) & np.isfinite(wm)
