@@ -178,6 +178,15 @@ def test_outbox_keeps_order_across_reopen_and_ignores_torn_writes(tmp_path):
     assert [e.n for e in again.superseded(s2)] == [6]
 
 
+def test_outbox_entry_delivered_during_its_write_leaves_no_file(tmp_path):
+    box = Outbox(tmp_path / "ob")
+    # The sender gets the entries before the fsync; if the PUBACK wins the race the file is never kept.
+    entries = box.append_many([("t/e", "{}", 1, False, ""), ("t/s", "{}", 1, True, "state")],
+                              on_queued=lambda es: box.remove(es[0].n))
+    assert [e.n for e in box.entries()] == [entries[1].n]
+    assert sorted(p.name for p in (tmp_path / "ob").iterdir()) == [f"{entries[1].n:012d}.msg"]
+
+
 def test_outbox_write_failure_keeps_the_message_in_memory(tmp_path):
     box = Outbox(tmp_path / "ob")
     os.chmod(tmp_path / "ob", 0o500)

@@ -9,7 +9,8 @@ Topics under `<prefix>` (`mqtt.topic_prefix`):
   cmd_result    QoS 1     JSON: the verdict on each command message (`command_rejected` / `command_accepted`)
 
 Delivery: `publish()` writes the event and the resulting state to the on-disk outbox (fsync) before it
-returns, so an accepted event survives SIGKILL and power cuts. One delivery thread sends the outbox in
+returns, so an accepted event survives SIGKILL and power cuts; the delivery thread already sends them while
+that fsync runs, so a slow disk delays neither the alarm nor its PUBACK. One delivery thread sends the outbox in
 order, at most `WINDOW` unacknowledged at a time, and deletes an entry only when its PUBACK arrives. On every
 (re)connect the client's own retransmission queue is dropped and the whole outbox is re-sent from the
 oldest entry: the thread owns ordering, paho only carries packets. Delivery is at-least-once; a message
@@ -263,10 +264,13 @@ class MqttOutput(Output):
         ev.setdefault("t", None)
         state = self._state_payload(ev)
         now = time.monotonic()
-        e1, _ = self.outbox.append_many([(self.topics["event"], _json(ev), 1, False, ""),
-                                         (self.topics["state"], _json(state), 1, True, "state")])
-        self._accepted_at[e1.n] = now      # the event's own PUBACK is what a caregiver waits for
-        self._wake.set()
+
+        def queued(entries):
+            self._accepted_at[entries[0].n] = now   # the event's PUBACK is what a caregiver waits for
+            self._wake.set()                        # on the wire while the fsync runs
+
+        self.outbox.append_many([(self.topics["event"], _json(ev), 1, False, ""),
+                                 (self.topics["state"], _json(state), 1, True, "state")], on_queued=queued)
 
     def _state_payload(self, ev):
         prev = self._last_state

@@ -50,8 +50,8 @@ def _decode(raw):
 class Outbox:
     """Ordered, durable message queue in `directory` (thread-safe).
 
-    `append` returns only after the entry is on disk (when `fsync` is true), so a message accepted before a
-    SIGKILL or power cut is still there afterwards. If the disk refuses the write the entry is kept in memory
+    `append` returns only after the entry is on disk (when `fsync` is true) or already delivered, so a
+    message accepted before a SIGKILL or power cut is still there afterwards. If the disk refuses the write the entry is kept in memory
     (`durable=False`) and `error` says why: an alarm is never dropped because a disk is full.
     """
 
@@ -108,59 +108,70 @@ class Outbox:
         finally:
             os.close(fd)
 
-    def _write_many(self, entries):
-        # Write and fsync every file, then rename them all and fsync the directory once: two journal
-        # commits per batch instead of two per message (an alarm's event and state travel together).
-        tmps = []
+    def _write_tmp(self, entry):
+        tmp = self.dir / f".{entry.n:012d}.tmp"
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         try:
-            for entry in entries:
-                tmp = self.dir / f".{entry.n:012d}.tmp"
-                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-                tmps.append(tmp)
-                try:
-                    os.write(fd, _encode(entry))
-                    if self.fsync:
-                        os.fsync(fd)
-                finally:
-                    os.close(fd)
-            for entry, tmp in zip(entries, tmps):
-                os.replace(tmp, self._path(entry.n))
+            os.write(fd, _encode(entry))
             if self.fsync:
-                self._fsync_dir()
-                self._dir_dirty = False   # earlier removals are durable with it
-        except OSError:
-            for tmp in tmps:
-                try:
-                    tmp.unlink(missing_ok=True)
-                except OSError:
-                    pass
-            raise
+                os.fsync(fd)
+        finally:
+            os.close(fd)
+        return tmp
 
     def append(self, topic, payload, *, qos=1, retain=False, key=""):
         """Queue one message durably; returns its `Entry` (never raises for a disk problem)."""
         return self.append_many([(topic, payload, qos, retain, key)])[0]
 
-    def append_many(self, messages):
-        """Queue several (topic, payload, qos, retain, key) messages durably, in order; returns the entries."""
+    def append_many(self, messages, on_queued=None):
+        """Queue (topic, payload, qos, retain, key) messages in order; return their entries once durable.
+
+        The entries are numbered and visible to `entries()` first, then `on_queued(entries)` is called, then they
+        are written: a sender may put them on the wire while the fsync runs, so the disk never delays an
+        alarm. One that is delivered (removed) before its write finished is simply not kept on disk.
+        Files are written and fsync'd, then renamed, then the directory is fsync'd once for the batch.
+        """
         for m in messages:
             if not isinstance(m[1], str):
                 raise TypeError(f"`payload` must be str, got {type(m[1]).__name__}")
         with self._lock:
             entries = []
             for topic, payload, qos, retain, key in messages:
-                entries.append(Entry(self._next, topic, payload, qos, retain, key))
+                entry = Entry(self._next, topic, payload, qos, retain, key)
                 self._next += 1
-            try:
-                self._write_many(entries)
+                self._entries[entry.n] = entry
+                entries.append(entry)
+        if on_queued is not None:
+            on_queued(entries)
+        tmps = []
+        try:
+            for entry in entries:
+                tmps.append(self._write_tmp(entry))
+            with self._lock:
+                for entry, tmp in zip(entries, tmps):
+                    if entry.n in self._entries:
+                        os.replace(tmp, self._path(entry.n))
+                    else:
+                        tmp.unlink(missing_ok=True)     # already delivered while we were writing it
+            if self.fsync:
+                self._fsync_dir()
+            with self._lock:
                 if self.error.startswith("outbox write"):
                     self.error = ""
-            except OSError as exc:
+        except OSError as exc:
+            for tmp in tmps:
+                try:
+                    tmp.unlink(missing_ok=True)
+                except OSError:
+                    pass
+            with self._lock:
                 self.error = f"outbox write to {self.dir} failed: {exc.strerror or exc}"
                 logger.error("%s; message kept in memory only", self.error)
-                entries = [dataclasses.replace(e, durable=False) for e in entries]
-            for e in entries:
-                self._entries[e.n] = e
-            return entries
+                for i, entry in enumerate(entries):
+                    entries[i] = dataclasses.replace(entry, durable=False)
+                    if entry.n in self._entries:
+                        self._entries[entry.n] = entries[i]
+        return entries
 
     def entries(self):
         """Snapshot of the queued entries, oldest first."""
