@@ -1,5 +1,7 @@
 """`nocturne doctor` via the real CLI: default config, a real Mosquitto, a pty bedside unit, real files."""
 
+import contextlib
+import io
 import json
 import os
 import subprocess
@@ -8,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from appliance.cli import main
 from firmware_bridge.ptyrelay import PtyRelay
 from firmware_bridge.unitproc import UnitProcess
 from tests.mosquitto import Broker, free_port
@@ -15,31 +18,30 @@ from tests.mosquitto import Broker, free_port
 REPO = Path(__file__).resolve().parents[1]
 
 
-def doctor(*args, timeout=60):
-    """(exit code, {check name: (status, detail)}, [names in order]) of `nocturne doctor --json ...`."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "appliance", "doctor", "--json", *args],
-        check=False,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=REPO,
-        env=dict(os.environ, PYTHONPATH=str(REPO)),
-    )
+def doctor(*args):
+    """(exit code, {check name: (status, detail)}, [names in order]) of `nocturne doctor --json ...`.
+
+    In process through the CLI's `main` (an interpreter start per call would double this file's run time);
+    the tests at the end run the installed-style subprocess for the human output and the usage error.
+    """
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = main(["doctor", "--json", *args])
     try:
-        report = json.loads(proc.stdout)
+        report = json.loads(out.getvalue())
     except json.JSONDecodeError:
-        raise AssertionError(
-            f"doctor printed no JSON (exit {proc.returncode}):\n{proc.stdout}\n{proc.stderr}"
-        )
+        raise AssertionError(f"doctor printed no JSON (exit {rc}):\n{out.getvalue()}") from None
     checks = {c["name"]: (c["status"], c["detail"]) for c in report["checks"]}
     # The exit code and "ok" follow the list: non-zero exactly when something FAILed.
     failed = any(s == "FAIL" for s, _ in checks.values())
-    assert report["ok"] is (not failed) and proc.returncode == (1 if failed else 0), (proc.returncode, checks)
-    return proc.returncode, checks, [c["name"] for c in report["checks"]]
+    assert report["ok"] is (not failed) and rc == (1 if failed else 0), (rc, checks)
+    return rc, checks, [c["name"] for c in report["checks"]]
 
 
 def write_config(path, state_dir, **tables):
+    # No HTTP endpoint: doctor would otherwise ask 127.0.0.1:8080 whether a daemon runs, and another test's
+    # daemon there would change the answer.
+    tables.setdefault("http", {"enabled": False})
     lines = [f'[general]\nstate_dir = "{state_dir}"\n']
     for table, values in tables.items():
         lines.append(f"[{table}]")
@@ -57,12 +59,6 @@ def state(tmp_path):
     return d
 
 
-def _has_live_sim():
-    from appliance import sim
-
-    return hasattr(sim, "live_renderer")
-
-
 def test_default_config_with_temp_state_dir(state):
     # The shipped default file (what install.sh puts in /etc/nocturne), with a temporary state directory.
     rc, checks, order = doctor("--config", str(REPO / "config" / "nocturne.toml"), "--state-dir", str(state))
@@ -77,14 +73,8 @@ def test_default_config_with_temp_state_dir(state):
     assert checks["disk"][0] == "PASS" and "MB free" in checks["disk"][1]
     assert checks["model"][0] == "PASS" and "not needed" in checks["model"][1]
     assert checks["camera: source"][0] == "WARN" and "simulated" in checks["camera: source"][1]
-    if _has_live_sim():
-        assert checks["camera: frame"][0] == "PASS" and "depth frame" in checks["camera: frame"][1]
-    else:
-        # The simulator has no live renderer yet: doctor reports the frame source's own error.
-        assert checks["camera: frame"] == (
-            "FAIL",
-            "camera.source = 'sim': appliance.sim has no live renderer yet",
-        )
+    # The simulated source always delivers: a depth frame through the daemon's own frame source.
+    assert checks["camera: frame"][0] == "PASS" and "depth frame" in checks["camera: frame"][1]
     assert checks["clock"][0] in ("PASS", "WARN")
     assert checks["broker"][0] == "WARN" and checks["bedside"][0] == "WARN"
     assert order[0] == "config"
@@ -299,3 +289,42 @@ def test_unknown_user_is_a_usage_error(state):
         env=dict(os.environ, PYTHONPATH=str(REPO)),
     )
     assert proc.returncode == 64 and "no-such-user-xyz" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def _write_status(state_dir, age_s, **fields):
+    import datetime
+
+    wall = datetime.datetime.now(datetime.timezone.utc) - datetime.timedelta(seconds=age_s)
+    status = {
+        "format": "nocturne-status/1",
+        "pid": 1,
+        "updated": wall.strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z",
+    }
+    status.update(fields)
+    (state_dir / "status.json").write_text(json.dumps(status))
+
+
+def test_running_daemon_in_fault_fails_and_its_devices_are_left_alone(tmp_path, state):
+    _write_status(state, 0.5, state="FAULT", faults=["camera-lost"])
+    relay = PtyRelay(str(tmp_path / "nocturne-bedside"), rate=0.0, seed=5).start()
+    try:
+        conf = write_config(tmp_path / "n.toml", state, bedside={"enabled": True, "port": relay.link_path})
+        rc, checks, _ = doctor("--config", str(conf))
+    finally:
+        relay.stop()
+    assert checks["daemon"][0] == "FAIL" and "state FAULT, faults camera-lost" in checks["daemon"][1]
+    # The daemon holds the port: doctor does not try a handshake (which would fail and mislead).
+    assert checks["bedside: unit"][0] == "WARN" and "daemon is running" in checks["bedside: unit"][1]
+    assert rc == 1
+
+
+def test_running_daemon_ok_passes(tmp_path, state):
+    _write_status(state, 0.5, state="OK", faults=[])
+    _, checks, _ = doctor("--config", str(write_config(tmp_path / "n.toml", state)))
+    assert checks["daemon"][0] == "PASS" and "state OK" in checks["daemon"][1]
+
+
+def test_stale_status_means_not_running(tmp_path, state):
+    _write_status(state, 60.0, state="OK", faults=[])
+    _, checks, _ = doctor("--config", str(write_config(tmp_path / "n.toml", state)))
+    assert checks["daemon"][0] == "WARN" and "not running" in checks["daemon"][1]

@@ -523,13 +523,36 @@ def check_config_readable(report, settings, ident):
         )
 
 
+def check_daemon(report, settings):
+    """Whether the daemon is running (fresh status.json or the local HTTP endpoint), and its own verdict."""
+    from .status import STALE_S, read_status
+
+    try:
+        status, where, age = read_status(settings)
+    except Exception:  # noqa: BLE001 - a broken status file or endpoint means "not running" here
+        status, where, age = None, "", None
+    if status is None or age is None or age > STALE_S:
+        report.add("daemon", WARN, "not running (no fresh status): camera and bedside unit are opened here")
+        return False
+    state = status.get("state", "?")
+    faults = status.get("faults") or []
+    detail = f"running ({where}): state {state}" + (
+        f", faults {', '.join(map(str, faults))}" if faults else ""
+    )
+    report.add(
+        "daemon",
+        FAIL if state == "FAULT" or faults else WARN if state in ("ALARM", "WARNING") else PASS,
+        detail,
+    )
+    return True
+
+
 # -------------------------------------------------------------------------------------------------- run
 def run(args):
     import dataclasses
 
     from ..config import load_or_default
     from ..errors import NocturneError, UsageError
-    from .status import read_status
 
     if not args.timeout > 0:
         raise UsageError(f"--timeout must be > 0, got {args.timeout}")
@@ -553,18 +576,7 @@ def run(args):
     ident = service_identity(args.user)
     if ident is None:
         raise UsageError(f"--user {args.user}: no such user")
-    try:
-        status, _, _ = read_status(settings)
-    except Exception:  # noqa: BLE001 - a missing or broken status file means "not running" here
-        status = None
-    daemon_running = status is not None
-    report.add(
-        "daemon",
-        PASS if daemon_running else WARN,
-        "running (its status is fresh)"
-        if daemon_running
-        else "not running: camera and bedside unit are opened here instead",
-    )
+    daemon_running = check_daemon(report, settings)
 
     check_outputs(report, settings)
     check_config_readable(report, settings, ident)
