@@ -2,9 +2,10 @@
 
     python bench/mqtt.py [--trials 100] [--appliances 50] [--events 40] [--json]
 
-1. latency: one appliance publishes alarm events 20 ms apart; decision (the `publish()` call, which
-   includes the fsync'd outbox write) -> PUBACK of the event, and decision -> receipt by an independent
-   subscriber, p50/p99/max.
+1. latency: one appliance publishes alarm events 20 ms apart; decision (entry into `publish()`) -> PUBACK
+   of the event, and decision -> receipt by an independent subscriber, p50/p99/max; and how long the
+   `publish()` call itself takes (it returns once the event is fsync'd in the outbox; the message is
+   already on the wire meanwhile).
 2. outages: a persistent subscriber (a carer's phone) and one appliance; each trial raises events, SIGKILLs
    the broker in the middle of them, raises more while it is down, restarts it after 0.1-0.4 s and
    waits until everything arrived. Counted: lost, reordered, duplicated events at the subscriber.
@@ -262,11 +263,11 @@ def main(argv=None):
         return 0
     if "latency" in results:
         r = results["latency"]
-        print("decision -> PUBACK (loopback, fsync'd outbox): p50 {p50_ms} ms  p99 {p99_ms} ms  max {max_ms} ms"
+        print("decision -> PUBACK (loopback):                 p50 {p50_ms} ms  p99 {p99_ms} ms  max {max_ms} ms"
               .format(**r["decision_to_puback"]), "(target p99 <= 50 ms)")
         print("decision -> subscriber:                        p50 {p50_ms} ms  p99 {p99_ms} ms  max {max_ms} ms"
               .format(**r["decision_to_subscriber"]))
-        print("publish() call incl. fsync:                    p50 {p50_ms} ms  p99 {p99_ms} ms"
+        print("publish() call (returns when fsync'd):         p50 {p50_ms} ms  p99 {p99_ms} ms"
               .format(**r["publish_call_incl_fsync"]))
     if "outages" in results:
         r = results["outages"]
