@@ -43,7 +43,8 @@ Usage: install.sh [options]            install Nocturne from $CHECKOUT
                           only DIR is touched: no daemon-reload, no udevadm, no systemctl start
   --uninstall             remove the program, unit, udev rule and snippets; keep /etc/nocturne (config),
                           /var/lib/nocturne (state, clips), /var/log/nocturne and the nocturne user
-  --enable                enable and start nocturne.service at the end (live system only)
+  --enable                enable and start nocturne.service at the end (with --root or without a running
+                          systemd: enable only, so it starts at the next boot)
   --python PY             interpreter for the venv (default: python3; Nocturne needs >= 3.11)
   --system-site-packages  let the venv see the distribution's Python packages (apt's python3-numpy ...)
   --pip-args "ARGS"       extra arguments for pip install (e.g. "--no-deps --no-index --no-build-isolation")
@@ -153,13 +154,13 @@ case "$VENV_MODE" in
         command -v "$PYTHON" >/dev/null 2>&1 || die "'$PYTHON' not found: install Python 3.11+ (apt install python3)"
         "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' \
             || die "$PYTHON is $("$PYTHON" -c 'import sys; print(sys.version.split()[0])'); Nocturne needs >= 3.11 (Debian 12 / Raspberry Pi OS bookworm)"
-        "$PYTHON" -c 'import venv, ensurepip' 2>/dev/null \
-            || die "$PYTHON cannot make a venv: apt install python3-venv"
         if [ -L "$VENV" ]; then rm -f "$VENV"; fi
-        if [ ! -x "$VENV/bin/python" ]; then
+        # Reuse a working venv; a half-made one (no pip: python3-venv was missing last time) is made again.
+        if ! { [ -x "$VENV/bin/python" ] && "$VENV/bin/python" -m pip --version >/dev/null 2>&1; }; then
             say "creating the venv $PREFIX_REL/venv"
             # shellcheck disable=SC2086  # SYSTEM_SITE is empty or one flag
-            "$PYTHON" -m venv $SYSTEM_SITE "$VENV"
+            "$PYTHON" -m venv --clear $SYSTEM_SITE "$VENV" \
+                || die "$PYTHON could not make a venv (on Debian / Raspberry Pi OS: apt install python3-venv)"
         fi
         # Build from a clean copy of the sources so pip's in-tree build leaves nothing in the checkout.
         STAGE=$(mktemp -d "${TMPDIR:-/tmp}/nocturne-build.XXXXXX")
@@ -267,7 +268,9 @@ if [ "$SYSTEMD_RUNNING" = yes ]; then
         systemctl enable --now nocturne.service
     fi
 elif [ "$ENABLE" = yes ]; then
-    say "warning: --enable ignored: $( [ -n "$ROOT" ] && echo "--root install" || echo "systemd is not running" )"
+    # An image build or a chroot: enable offline (the wants/ link); it starts at the next boot.
+    if [ -n "$ROOT" ]; then systemctl --root="$ROOT" enable nocturne.service
+    else systemctl enable nocturne.service; fi
 fi
 
 say "$CONF_STATE"

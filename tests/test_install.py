@@ -367,3 +367,12 @@ def test_venv_from_links_an_existing_venv(checkout, root, tmp_path):
     assert os.readlink(root / "opt/nocturne/venv") == str(fake)
     run_install(checkout, root, "--uninstall")
     assert (fake / "bin" / "python").exists(), "uninstall followed the venv link and deleted its target"
+
+
+@ROOT_ONLY
+def test_enable_in_a_root_links_the_unit_and_uninstall_unlinks_it(checkout, root):
+    proc = run_install(checkout, root, "--no-venv", "--enable")
+    wants = root / "etc/systemd/system/multi-user.target.wants/nocturne.service"
+    assert os.readlink(wants) == "/etc/systemd/system/nocturne.service", proc.stderr
+    run_install(checkout, root, "--uninstall")
+    assert not os.path.lexists(wants)
