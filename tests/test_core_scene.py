@@ -35,7 +35,7 @@ def look_at(position, target, tilt_deg=0.0, roll_deg=0.0):
     y = np.cross(f, x)
     r_wc = np.stack([x, y, f])
     # Attitude offsets are rotations of the camera body, composed in the camera frame.
-    off = rot_axis([0, 0, 1], roll_deg) @ rot_axis([1, 0, 0], -tilt_deg)
+    off = rot_axis([1, 0, 0], -tilt_deg) @ rot_axis([0, 0, 1], roll_deg)
     return off.T @ r_wc
 
 

@@ -405,7 +405,10 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.02, 
     if ratio < min_inlier_ratio:
         return FailedFit(f"the bed plane holds {100 * ratio:.1f} % of the valid pixels, below "
                          f"min_inlier_ratio {100 * min_inlier_ratio:.1f} %")
-    rmse = float(np.sqrt(np.mean(h[region].astype(np.float64) ** 2)))
+    # RMSE over the region's interior: its one-pixel rim grazes the bed's side faces and the body's flanks.
+    core = cv2.erode(region.astype(np.uint8), k3).astype(bool)
+    core = core if np.count_nonzero(core) >= 50 else region
+    rmse = float(np.sqrt(np.mean(h[core].astype(np.float64) ** 2)))
     scale, source = 1.0, "metric"
     if camera_to_mattress_m > 0:
         if n[2] > -1e-3:

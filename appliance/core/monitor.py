@@ -32,7 +32,7 @@ from .geometry import FailedFit
 from .heightmap import (bed_coordinates, bed_geometry, body_mask, scale_correction, smooth_nan,
                         update_background)
 from .rotation import angle_between_deg
-from .signals import FrameSignals, body_signals
+from .signals import FrameSignals, body_signals, smooth_surface_mask
 
 _DILATE = np.ones((5, 5), np.uint8)
 
@@ -345,15 +345,19 @@ class CoreMonitor:
         pix_area *= g.area_coef
         body = body_mask(h, s_len, s_wid, g, pix_area, p.min_body_height_m, p.max_body_height_m, p.bed_margin_m)
         hs = smooth_nan(h)
+        smooth = smooth_surface_mask(h)
         prev_h = prev_b = None
         dt = math.nan
+        motion_mask = smooth
         if self._prev is not None:
             dt = t - self._prev[0]
             if dt <= p.max_dt_s:
                 prev_h, prev_b = self._prev[1], self._prev[2]
+                motion_mask = smooth & self._prev[3]
         sig = body_signals(hs, body, s_len, s_wid, pix_area, g.half_length, prev_h, prev_b, dt,
-                           p.occupied_min_area_m2, height=h, pixel_weights=p.height_weighting == "pixel")
-        self._prev = (t, hs, body)
+                           p.occupied_min_area_m2, height=h, pixel_weights=p.height_weighting == "pixel",
+                           motion_mask=motion_mask)
+        self._prev = (t, hs, body, smooth)
         self.height, self.body = h, body
         if p.background_tau_s > 0:
             # A minute-scale background needs no update at frame rate: every 0.5 s is plenty and cheaper.

@@ -15,9 +15,11 @@ doubles the frequency) and where the motion is (bilateral vs one limb, head vs f
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 
 N_REGIONS = 6
+_K3 = np.ones((3, 3), np.uint8)
 _NAN6 = np.full(N_REGIONS, np.nan)
 
 
@@ -34,7 +36,8 @@ class FrameSignals:
     body_height_m : float, metres, footprint-weighted 95th percentile of the body's height above the bed;
         NaN when there is no body.
     motion_mps : float, m/s, footprint-weighted mean |vertical speed| of the body surface: the height change
-        over dt of the pixels that are body in both this and the previous frame (lightly smoothed); NaN
+        over dt of the pixels that are body in both this and the previous frame and off steep edges in both
+        (`smooth_surface_mask`), lightly smoothed; NaN
         without a usable previous frame (first frame, gap > max_dt, previous frame invalid). Why "in both":
         a pixel at the body's outline that sees the body in one frame and the mattress in the next changes
         height by the body's whole thickness in one frame: an occlusion edge, not a vertical speed.
@@ -90,6 +93,19 @@ def weighted_quantile(values, weights, q):
     return float(values[order[min(i, len(order) - 1)]])
 
 
+def smooth_surface_mask(height, max_step_m=0.05):
+    """Pixels whose 3x3 neighbourhood spans less than `max_step_m` of height (H, W) bool.
+
+    Why: at a depth edge (a body's outline, the side of a limb) the surface seen by a pixel jumps between
+    the top and the flank as the body moves, and the image of a rising body grows; the height change at
+    such a pixel is the edge sweeping past, not the surface's vertical speed. On the smooth top of the body
+    the height at a pixel follows the surface.
+    """
+    h = np.nan_to_num(height, nan=0.0)
+    grad = cv2.morphologyEx(h, cv2.MORPH_GRADIENT, _K3)
+    return grad < max_step_m
+
+
 def region_index(s_len, s_wid, half_length):
     """Region 0..5 of points with bed coordinates (s_len, s_wid) metres (1-D arrays)."""
     i_len = np.floor((s_len + half_length) * (3.0 / (2.0 * half_length))).astype(np.int64)
@@ -98,7 +114,7 @@ def region_index(s_len, s_wid, half_length):
 
 
 def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_height_s=None, prev_body=None,
-                 dt_s=math.nan, occupied_min_area_m2=0.2, height=None, pixel_weights=False):
+                 dt_s=math.nan, occupied_min_area_m2=0.2, height=None, pixel_weights=False, motion_mask=None):
     """Body figures of one frame (everything of `FrameSignals` except t, validity and plane figures).
 
     Parameters
@@ -115,6 +131,8 @@ def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_hei
     height : ndarray (H, W) float32 or None, unsmoothed height for the height percentiles (default height_s).
     pixel_weights : bool, weigh every pixel 1 in the height percentile and region means instead of its
         footprint (areas stay areas).
+    motion_mask : ndarray (H, W) bool or None, pixels allowed in the speeds (the monitor passes the pixels
+        off steep edges in both frames, see `smooth_surface_mask`).
 
     Returns
     -------
@@ -139,7 +157,10 @@ def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_hei
 
     motion, region_vz = math.nan, _NAN6.copy()
     if prev_height_s is not None and prev_body is not None and np.isfinite(dt_s) and dt_s > 0:
-        mi = np.flatnonzero((body & prev_body).ravel())
+        both = body & prev_body
+        if motion_mask is not None:
+            both &= motion_mask
+        mi = np.flatnonzero(both.ravel())
         dh = height_s.ravel()[mi] - prev_height_s.ravel()[mi]
         wm = pixel_area.ravel()[mi].astype(np.float64)
         good = np.isfinite(dh) & np.isfinite(wm)
