@@ -89,6 +89,49 @@ def run_link(n_alarms, rate, seed, timeout_s):
             "noise": noise}
 
 
+_HOST = """
+import sys, time
+from firmware_bridge.link import HostLink
+link = HostLink(sys.argv[1])
+link.start()
+while not link.status().up:
+    time.sleep(0.01)
+print("UP", flush=True)
+time.sleep(600)
+"""
+
+
+def run_failsafe(n_kills, seed):
+    """Start a host process, SIGKILL it at a random phase of its heartbeat, time the unit's monitor-lost."""
+    import signal
+    import subprocess
+    from firmware_bridge.ptyrelay import PtyRelay
+    from firmware_bridge.unitproc import ROOT, UnitProcess
+
+    rng = random.Random(seed)
+    tmp = tempfile.mkdtemp(prefix="nocturne-bench-")
+    relay = PtyRelay(os.path.join(tmp, "bedside"), seed=seed, baud=115200).start()
+    unit = UnitProcess(relay.unit_path)
+    delays = []
+    try:
+        unit.wait_for("READY", 10)
+        for _ in range(n_kills):
+            host = subprocess.Popen([sys.executable, "-c", _HOST, relay.link_path], stdout=subprocess.PIPE,
+                                    text=True, env=dict(os.environ, PYTHONPATH=ROOT))
+            host.stdout.readline()
+            time.sleep(1.5 + rng.random())
+            mark = unit.mark()
+            t_kill = time.monotonic()
+            host.send_signal(signal.SIGKILL)
+            host.wait(5)
+            line = unit.wait_for("BUZZER", 10, since=mark, pattern="monitor-lost")
+            delays.append(float("inf") if line is None else line.t - t_kill)
+    finally:
+        unit.stop()
+        relay.stop()
+    return {"kills": n_kills, "max_s": max(delays), "min_s": min(delays), "delays_s": delays}
+
+
 def _crc16_frame(body):
     return body + struct.pack("<H", binascii.crc_hqx(body, 0xFFFF))
 
@@ -213,6 +256,7 @@ def main(argv=None):
     result = {"clean": run_link(n_clean, 0.0, args.seed, 5.0),
               "noise_5pct": run_link(n_noisy, 0.05, args.seed + 1, 120.0),
               "noise_10pct": run_link(n_noisy, 0.10, args.seed + 2, 120.0),
+              "failsafe": run_failsafe(2 if args.quick else 5, args.seed),
               "fuzz": fuzz(n_fuzz, args.seed)}
     if args.json:
         print(json.dumps(result))
@@ -224,6 +268,9 @@ def main(argv=None):
               % (key, 100 * r["rate"], r["delivered"], r["alarms"], r["p50_ms"], r["p99_ms"], r["max_ms"],
                  r["retransmits"], r["retransmit_exhausted"], r["host_link_lost"],
                  r["unit_monitor_lost_episodes"], r["elapsed_s"]))
+    fs = result["failsafe"]
+    print("fail-safe: host SIGKILLed %d times, unit sounded monitor-lost after %.2f .. %.2f s"
+          % (fs["kills"], fs["min_s"], fs["max_s"]))
     f = result["fuzz"]
     print("fuzz: %d corrupted frames in %.1f s (%.0f/s): %d passed CRC-32+structure, %d false messages accepted"
           % (f["corrupted_frames"], f["seconds"], f["frames_per_s"], f["passed_crc32_and_structure"],

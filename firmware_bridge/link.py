@@ -25,7 +25,7 @@ logger = logging.getLogger(__name__)
 HELLO_INTERVAL_S = 0.25     # handshake retry while the link is down
 VERSION_RETRY_S = 5.0       # after NAK(UNSUPPORTED_VERSION): someone must update one side
 RTO_INITIAL_S = 0.1         # first retransmit timeout; doubles on every try
-RTO_MAX_S = 0.8             # the retransmit timeout stops doubling here
+RTO_MAX_S = 0.4             # the retransmit timeout stops doubling here
 RETRANSMIT_TRIES = 5        # then RetransmitError: health not ok, but the message keeps being retried
 COPIES = 2                  # each transmission of a reliable message, ACK or HELLO is sent twice back to back
 READ_TIMEOUT_S = 0.02
@@ -111,6 +111,7 @@ class HostLink:
         self.pending = collections.deque()
         self.tx_seq = 0
         self.up = False
+        self.silent = False         # down because the unit fell silent; comes back on its next frame
         self.degraded = None
         self.detail = "not started"
         self.last_error = None
@@ -200,6 +201,8 @@ class HostLink:
             return
         logger.info("bedside port %s open", self.port)
         self.ser = ser
+        with self.lock:
+            self.detail = "port %s open, waiting for the unit's HELLO" % self.port
         self.reader = framing.FrameReader()
         self.reopen_delay = REOPEN_MIN_S
         self.counters["opens"] += 1
@@ -223,6 +226,7 @@ class HostLink:
                 logger.warning("bedside link down: %s", why)
                 self.counters["link_lost"] += 1
             self.up = False
+            self.silent = False
             self.degraded = None
             self.detail = why
         for out in self.pending:
@@ -244,8 +248,17 @@ class HostLink:
                 return
             self.pending.append(_Outgoing(mtype, fields, tag, t))
 
+    def _set_silent(self, now):
+        why = "bedside unit silent for %.1f s (limit %.1f s)" % (now - self.last_rx, self.link_lost_s)
+        logger.warning("bedside link down: %s", why)
+        with self.lock:
+            self.up = False
+            self.silent = True
+            self.detail = why
+            self.counters["link_lost"] += 1
+
     def _timers(self, now):
-        if not self.up:
+        if not self.up and not self.silent:
             if now >= self.next_hello:
                 self.next_hello = now + (VERSION_RETRY_S if isinstance(self.last_error, VersionError)
                                          else HELLO_INTERVAL_S)
@@ -253,9 +266,10 @@ class HostLink:
                     self._send_now(0, M.H_HELLO, proto_min=M.PROTO_MIN, proto_max=M.PROTO_MAX, session=self.session)
                 self.counters["hello_tx"] += 1
             return
-        if self.last_rx is not None and now - self.last_rx > self.link_lost_s:
-            self._set_down("bedside unit silent for %.1f s (limit %.1f s)" % (now - self.last_rx, self.link_lost_s))
-            return
+        if self.up and self.last_rx is not None and now - self.last_rx > self.link_lost_s:
+            # Health goes bad now; heartbeats and retransmits go on, so that the unit (which may only have
+            # lost its way back to us) still hears us, and the first frame it gets through restores the link.
+            self._set_silent(now)
         if now >= self.next_hb:
             self.next_hb = now + self.heartbeat_s
             self._send_now(0, M.H_HEARTBEAT)
@@ -314,6 +328,14 @@ class HostLink:
             self._on_nak(msg)
         elif mtype == M.U_BUTTON:
             self._on_button(msg)
+        if self.silent:
+            # Same session, same boot (a reboot shows as NAK NOT_READY or uptime going back, both of which
+            # force a handshake): the de-duplication state still holds, no handshake needed.
+            with self.lock:
+                self.up, self.silent = True, False
+                self.detail = "up (unit fw %s), heard again" % self.unit_fw
+            self.counters["link_back"] += 1
+            logger.info("bedside unit heard again")
 
     def _on_hello(self, msg, now):
         if msg.session != self.session or not M.PROTO_MIN <= msg.proto <= M.PROTO_MAX:
@@ -363,8 +385,8 @@ class HostLink:
             self.counters["refused"] += 1
 
     def _on_button(self, msg):
-        if not self.up:
-            return                    # unknown boot id: cannot de-duplicate yet; the unit will resend
+        if not self.up and not self.silent:
+            return                    # no handshake yet: cannot de-duplicate; the unit will resend
         for _ in range(COPIES):
             self._send_now(msg.seq, M.H_ACK)
         if msg.seq == self.unit_last_seq:

@@ -138,3 +138,10 @@ def test_unplugged_at_start_reports_not_ok_and_recovers(rig):
     relay.replug()
     assert wait_until(lambda: out.health().ok, 8), out.health()
     assert unit.wait_for("STATE", 3, pattern="alarm", event_seq="60")
+
+
+@pytest.mark.parametrize("kw, key", [(dict(heartbeat_s=3.0), "failsafe_s"), (dict(link_lost_s=1.0), "link_lost_s")])
+def test_timings_that_would_flap_are_refused(kw, key):
+    from appliance.errors import ConfigError
+    with pytest.raises(ConfigError, match="bedside." + key):
+        BedsideOutput(BedsideSettings(enabled=True, **kw))

@@ -2,11 +2,13 @@
 
 import logging
 
+from ..errors import ConfigError
 from .base import Output, OutputHealth, wall_clock_iso
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_MUTE_S = 1800.0     # a mute from the unit's button when the settings carry no mute length
+UNIT_HEARTBEAT_S = 1.0      # the unit's heartbeat period (PROTOCOL.md §6)
 DEFAULT_FAILSAFE_S = 4.0    # host silence before the unit sounds "monitor lost" (target: <= 5 s)
 
 
@@ -54,6 +56,14 @@ class BedsideOutput(Output):
         self.settings = settings
         self.mute_s = float(getattr(settings, "mute_s", DEFAULT_MUTE_S))
         failsafe_s = float(getattr(settings, "failsafe_s", DEFAULT_FAILSAFE_S))
+        # Timings that would make either side declare a healthy link lost are a configuration error.
+        if failsafe_s < 2 * settings.heartbeat_s:
+            raise ConfigError("bedside.failsafe_s = %g must be at least twice bedside.heartbeat_s = %g, or the "
+                              "unit sounds 'monitor lost' whenever one heartbeat is late" % (
+                                  failsafe_s, settings.heartbeat_s))
+        if settings.link_lost_s < UNIT_HEARTBEAT_S * 2:
+            raise ConfigError("bedside.link_lost_s = %g must be >= %g (twice the unit's heartbeat period)" % (
+                settings.link_lost_s, UNIT_HEARTBEAT_S * 2))
         self.config_fields = dict(volume=int(settings.volume), failsafe_ds=int(round(failsafe_s * 10)))
         self.alarm = None        # (mtype, fields) of the alarm/warning the unit should be sounding, or None
         self.fault = None
