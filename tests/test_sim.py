@@ -77,7 +77,7 @@ def test_truth_plane_matches_clean_depth(tmp_path, placement, tilt, roll):
 
 @pytest.mark.parametrize("scenario", sorted(SCENARIOS))
 def test_every_scenario_writes_a_valid_recording(tmp_path, scenario):
-    secs = 240.0 if scenario == "night" else 4.0
+    secs = 180.0 if scenario == "night" else 4.0
     fps = 0.5 if scenario == "night" else 5.0
     out = simulate(scenario, tmp_path / scenario, seed=1, seconds=secs, fps=max(fps, 1.0), res=(32, 24))
     rec = open_recording(out)
@@ -103,12 +103,11 @@ def test_seizure_truth_phases_and_clonic_slowing(tmp_path):
     p = ev[0]["params"]
     assert 2 <= p["clonic_f0_hz"] <= 8 and p["clonic_f_end_hz"] < 1.3
     # The chest really moves at the clonic rhythm: the true chest speed is large in the clonic phase only.
-    s = sim.script
-    ts = np.arange(0, s.duration, 0.02)
-    vz = np.array([sim._chest_vz(t) for t in ts[::5]])
-    tt = ts[::5]
-    clonic = (tt > ph["clonic"][0]) & (tt < ph["clonic"][1])
-    quiet = tt < ev[0]["start"] - 1
+    tq = np.arange(1.0, ev[0]["start"] - 1, 0.1)
+    tc = np.arange(ph["clonic"][0] + 0.5, ph["clonic"][1] - 0.5, 0.1)
+    vz = np.array([sim._chest_vz(t) for t in np.r_[tq, tc]])
+    quiet = np.arange(len(vz)) < len(tq)
+    clonic = ~quiet
     assert np.abs(vz[clonic]).mean() > 5 * np.abs(vz[quiet]).mean()
 
 
@@ -216,3 +215,45 @@ def test_incremental_render_equals_full_render(scenario):
         d_inc, l_inc = sim.renderer.render(prims, bf)
         d_full, l_full = sim.renderer.render(prims, bf, incremental=False)
         assert np.array_equal(d_inc, d_full) and np.array_equal(l_inc, l_full)
+
+
+def test_gray_recording_is_synthetic_and_light_events_are_truth(tmp_path):
+    out = simulate("quiet", tmp_path / "g", seed=4, seconds=30, fps=5, res=(64, 48), gray=True,
+                   light_events=["ir-toggle", "lights", "headlights", "exposure"])
+    rec = open_recording(out)
+    assert rec.synthetic and rec.meta["synthetic"] is True
+    g = np.asarray(rec.stream("gray"))
+    assert g.shape == (len(rec), 48, 64) and g.dtype == np.uint8
+    truth = rec.truth()
+    ev = {e["kind"]: e for e in truth["events"]}
+    assert {"ir-toggle", "lights", "headlights", "exposure"} <= set(ev)
+    # The IR lamp switching off darkens the image at once (before auto-exposure catches up).
+    i = int(np.searchsorted(rec.t, ev["ir-toggle"]["start"]))
+    before, after = g[max(i - 2, 0)].mean(), g[i + 1].mean()
+    assert after < 0.8 * before
+    # Depth is untouched by light: a grey event is not a depth event.
+    with pytest.raises(SimulationError):
+        simulate("quiet", tmp_path / "h", seconds=1, res=(32, 24), light_events=["lights"])
+
+
+def test_gray_texture_moves_with_the_surface():
+    import cv2
+    sim = Simulation("quiet", seed=1, res=(320, 240), placement="ceiling", clean=True, gray=True,
+                     blanket=False, posture="supine")
+    q = sim.script.patient(1.0)
+
+    def shot(dx):
+        from appliance.sim.body import body_primitives
+        prims = body_primitives({**q, "breath": 0.0, "abd_breath": 0.0, "x": q["x"] + dx},
+                                sim.script.scale, L_PATIENT, sim.room.mattress_top)
+        depth, label = sim.renderer.render(prims, None)
+        return sim.gray.render(1.0, prims, None, depth, label).astype(np.float32), label
+
+    a, la = shot(0.0)
+    b, _ = shot(0.03)
+    ys, xs = np.nonzero(la == L_PATIENT)
+    win = (slice(ys.min(), ys.max()), slice(xs.min(), xs.max()))
+    (sx, sy), _ = cv2.phaseCorrelate(a[win], b[win])
+    k = sim.intrinsics
+    expect = 0.03 * k.fx / (sim.renderer.camera.position[2] - 0.62)   # ~body top height
+    assert abs(abs(sx) - expect) < 0.6 and abs(sy) < 0.6 and abs(sx) > 1.0

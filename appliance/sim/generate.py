@@ -89,7 +89,10 @@ class Simulation:
         if gray:
             from .render_gray import GrayRenderer
             self.gray = GrayRenderer(self.room, self.renderer, rng=r_gray, light_events=light_events,
-                                     clean=clean, fps=self.fps)
+                                     clean=clean, fps=self.fps, duration=self.script.duration)
+            self.script.events = sorted(self.script.events + self.gray.events, key=lambda e: e["start"])
+        elif light_events:
+            raise SimulationError("light events change only the grey image: they need gray=True")
         self.camera_segments = [{"t_from": 0.0, **self.camera0.truth(self.room.mattress_top)}]
         self._offset = (0.0, 0.0, 0.0)
 

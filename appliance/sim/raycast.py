@@ -112,9 +112,26 @@ def bilinear(field, x0, y0, cell, x, y):
     return (f00 * (1 - ax) + f01 * ax) * (1 - ay) + (f10 * (1 - ax) + f11 * ax) * ay
 
 
+def remap_any(img, mx, my, border=cv2.BORDER_REPLICATE):
+    """cv2.remap (bilinear) at fractional pixel coordinates of any shape (remap wants < 32767 per side)."""
+    shape = np.shape(mx)
+    n = int(np.prod(shape))
+    if len(shape) == 2 and shape[0] < 32767 and shape[1] < 32767:
+        return cv2.remap(img, np.asarray(mx, np.float32), np.asarray(my, np.float32), cv2.INTER_LINEAR,
+                         borderMode=border)
+    cols = 1024
+    rows = -(-n // cols)
+    a = np.zeros(rows * cols, np.float32)
+    b = np.zeros(rows * cols, np.float32)
+    a[:n] = np.ravel(mx)
+    b[:n] = np.ravel(my)
+    out = cv2.remap(img, a.reshape(rows, cols), b.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
+    return out.ravel()[:n].reshape(shape)
+
+
 def _remap(f32, mx, my):
-    """Bilinear samples of a float32 field at fractional cell coordinates (2-D float32 maps)."""
-    return cv2.remap(f32, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    """Bilinear samples of a float32 field at fractional cell coordinates."""
+    return remap_any(f32, mx, my)
 
 
 def ray_heightfield(o, d, field, x0, y0, cell, zlo, zhi=None, steps=32, bisect=10, chunk=8192):

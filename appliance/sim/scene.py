@@ -16,6 +16,7 @@ from .body import Prim
 # Labels in the label image.
 L_ROOM, L_MATTRESS, L_PILLOW, L_PATIENT, L_BLANKET, L_BLANKET_BODY, L_CAREGIVER, L_PET, L_FURNITURE = range(9)
 BODY_LABELS = (L_PATIENT, L_BLANKET_BODY)
+ID_STATIC, ID_BLANKET = -1, -2      # primitive-id image codes besides indices into the moving primitives
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,15 +194,19 @@ class Renderer:
             windows = [full]
             t = np.empty_like(self.static_t)
             lab = np.empty_like(self.static_label)
+            ids = np.empty(self.static_t.shape, np.int16)
         else:
             windows = _merge(self._dirty(prev, prims, blanket))
-            t, lab = prev["t"], prev["lab"]
+            t, lab, ids = prev["t"], prev["lab"], prev["ids"]
             if sum((w[1] - w[0]) * (w[3] - w[2]) for w in windows) > 0.6 * k.width * k.height:
                 windows = [full]
         pw = [self._prim_window(p) for p in prims]
         for win in windows:
-            self._render_window(win, prims, pw, blanket, t, lab)
-        self._prev = {"prims": list(prims), "blanket": blanket, "t": t, "lab": lab}
+            self._render_window(win, prims, pw, blanket, t, lab, ids)
+        self._prev = {"prims": list(prims), "blanket": blanket, "t": t, "lab": lab, "ids": ids}
+        # Which primitive each pixel shows (index into `prims`; ID_STATIC, ID_BLANKET): for the grey render.
+        self.ids = ids
+        self.last_prims = list(prims)
         return (t * self.cos).astype(np.float32), lab.copy()
 
     def _prim_window(self, p):
@@ -251,12 +256,13 @@ class Renderer:
             return None
         return v0, v1, u0, u1
 
-    def _render_window(self, win, prims, pwins, bf, t, lab):
+    def _render_window(self, win, prims, pwins, bf, t, lab, ids):
         v0, v1, u0, u1 = win
         t[v0:v1, u0:u1] = self.static_t[v0:v1, u0:u1]
         lab[v0:v1, u0:u1] = self.static_label[v0:v1, u0:u1]
+        ids[v0:v1, u0:u1] = ID_STATIC
         o = self.camera.position
-        for p, pw in zip(prims, pwins):
+        for i, (p, pw) in enumerate(zip(prims, pwins)):
             box = _intersect(pw, win)
             if box is None:
                 continue
@@ -267,14 +273,15 @@ class Renderer:
             closer = tp < tt
             tt[closer] = tp[closer]
             lab[a0:a1, b0:b1][closer] = p.label
+            ids[a0:a1, b0:b1][closer] = i
         if bf is not None:
             ny, nx = bf.z.shape
             box = _intersect(self._aabb_window((bf.x0, bf.y0, bf.zlo), (bf.x0 + (nx - 1) * bf.cell,
                                                bf.y0 + (ny - 1) * bf.cell, bf.zhi)), win)
             if box is not None:
-                self._blanket(bf, box, t, lab)
+                self._blanket(bf, box, t, lab, ids)
 
-    def _blanket(self, bf, box, t, lab):
+    def _blanket(self, bf, box, t, lab, ids):
         ny, nx = bf.z.shape
         v0, v1, u0, u1 = box
         sub = self.dirs[v0:v1, u0:u1].reshape(-1, 3)
@@ -290,6 +297,7 @@ class Renderer:
         cov = bf.covers[iy, ix]
         sl = lab[v0:v1, u0:u1]
         sl[closer] = np.where(cov[closer], L_BLANKET_BODY, L_BLANKET)
+        ids[v0:v1, u0:u1][closer] = ID_BLANKET
 
     def heights(self, depth):
         """World points' height above the mattress top (H, W) m, and whether they lie over the bed."""
