@@ -10,6 +10,7 @@
   still counts in the kernel's permission check inside a user namespace.
 """
 
+import importlib.util
 import os
 import platform
 import shutil
@@ -95,15 +96,8 @@ WORKLOAD = textwrap.dedent("""
 
 
 def _have(*modules):
-    return (
-        subprocess.run(
-            [sys.executable, "-c", "import " + ", ".join(modules)],
-            check=False,
-            capture_output=True,
-            timeout=120,
-        ).returncode
-        == 0
-    )
+    # find_spec, not import: these imports take seconds and the skip conditions run at collection.
+    return all(importlib.util.find_spec(m) is not None for m in modules)
 
 
 @pytest.mark.skipif(
