@@ -328,6 +328,62 @@ class RenderSource(FrameSource):
         return Frame(t=t, image=gray, depth=depth, intrinsics=self.intrinsics)
 
 
+class SimulationSource(FrameSource):
+    """The simulated bedroom (`appliance.sim.Simulation`) as a live source, paced by `speed`.
+
+    Depth comes straight from the renderer (it plays the part of the depth model); the synthetic grey image,
+    when the simulation renders one, is delivered as `Frame.image` so the model path can run on it.
+    `loop` starts the night over (with time continuing) for soak runs longer than one simulation.
+    """
+
+    kind = "sim"
+
+    def __init__(self, make_simulation, speed=1.0, loop=False, name="simulated bedroom"):
+        self.make_simulation = make_simulation
+        self.loop = loop
+        self.name = name
+        self._pacer = _Pacer(speed)
+        self._sim = self._it = self._pending = None
+        self._t_offset = 0.0
+        self._last_t = 0.0
+        self.info = None
+
+    def open(self):
+        if self._sim is None:
+            self._sim = self.make_simulation()
+            self._it = iter(self._sim.frames())
+        intr = self._sim.intrinsics
+        self._pacer.reset()
+        self.info = SourceInfo(self.kind, f"{self.name}: {self._sim.scenario} seed {self._sim.seed}", intr.width,
+                               intr.height, self._sim.fps, "", f"{self._sim.script.duration:.0f} s")
+        return self.info
+
+    def read(self, timeout=1.0):
+        if self._sim is None:
+            raise CaptureError(f"{self.name}: not open")
+        if self._pending is None:
+            try:
+                f = next(self._it)
+            except StopIteration:
+                if not self.loop:
+                    raise SourceEnded(f"{self.name}: end of the simulated night") from None
+                self._t_offset = self._last_t + 1.0 / self._sim.fps
+                self._sim = self.make_simulation()
+                self._it = iter(self._sim.frames())
+                f = next(self._it)
+            self._pending = f
+        f = self._pending
+        t = self._t_offset + float(f.t)
+        if not self._pacer.wait(t, timeout):
+            return None
+        self._pending = None
+        self._last_t = t
+        return Frame(t=t, image=f.gray, depth=f.depth, intrinsics=self._sim.intrinsics)
+
+    def close(self):
+        pass  # the simulation keeps its place: re-opening after a simulated outage continues the night
+
+
 def make_source(settings, speed=1.0, loop=None):
     """The source `[camera] source` names, configured from `[camera]`; `CaptureError` if it cannot be built."""
     c = settings.camera
@@ -339,19 +395,24 @@ def make_source(settings, speed=1.0, loop=None):
     if c.source == "recording":
         return RecordingSource(c.url, speed=speed, loop=bool(loop))
     if c.source == "sim":
-        return sim_source(settings, speed=speed)
+        return sim_source(settings, speed=speed, loop=bool(loop))
     raise CaptureError(f"camera.source: {c.source!r} is not a known source")
 
 
-def sim_source(settings, speed=1.0, scenario=None, seed=0, duration_s=None):
-    """The simulated bedroom as a live source (the embedded default of `nocturne demo`)."""
+def sim_source(settings, speed=1.0, scenario="night", seed=0, duration_s=None, loop=False, res=(160, 120),
+               **sim_kwargs):
+    """The simulated bedroom as a live source (the embedded default of `nocturne demo` and `nocturne run`).
+
+    The grey image is rendered only when a depth model is configured (it is what the model then sees).
+    Extra keywords go to `appliance.sim.Simulation` (e.g. `seizure_at_s`).
+    """
     try:
-        from . import sim
+        from .sim import Simulation
     except ImportError as exc:
         raise CaptureError(f"camera.source = 'sim': the simulator is not available ({exc})") from None
-    factory = getattr(sim, "live_renderer", None)
-    if factory is None:
-        raise CaptureError("camera.source = 'sim': appliance.sim has no live renderer yet")
-    render, intrinsics, fps, duration = factory(scenario=scenario, seed=seed, fps=settings.camera.fps,
-                                                duration_s=duration_s)
-    return RenderSource(render, intrinsics, fps=fps, duration_s=duration, speed=speed)
+    gray = bool(settings.depth.model)
+
+    def make():
+        return Simulation(scenario, seed=seed, duration_s=duration_s, fps=settings.camera.fps, res=res,
+                          gray=gray, **sim_kwargs)
+    return SimulationSource(make, speed=speed, loop=loop)

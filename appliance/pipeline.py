@@ -86,11 +86,23 @@ class DepthItem:
     captured: float = 0.0
 
     def __post_init__(self):
-        for name in ("depth", "motion"):
-            v = getattr(self, name)
-            if v is not None and not (isinstance(v, np.ndarray) and v.dtype.kind == "f"):
-                raise TypeError(f"DepthItem.{name} must be a floating-point ndarray (depth-derived data only), "
-                                f"got {type(v).__name__} {getattr(v, 'dtype', '')}")
+        d = self.depth
+        if d is not None and not (isinstance(d, np.ndarray) and d.dtype.kind == "f"):
+            raise TypeError(f"DepthItem.depth must be a floating-point ndarray (depth-derived data only), "
+                            f"got {type(d).__name__} {getattr(d, 'dtype', '')}")
+        m = self.motion
+        if m is None:
+            return
+        if isinstance(m, np.ndarray):
+            parts = [m]
+        elif dataclasses.is_dataclass(m):  # a FlowField: check every array it carries
+            parts = [v for v in (getattr(m, f.name) for f in dataclasses.fields(m)) if isinstance(v, np.ndarray)]
+        else:
+            parts = [None]
+        for v in parts:
+            if not (isinstance(v, np.ndarray) and v.dtype.kind == "f"):
+                raise TypeError(f"DepthItem.motion must be a floating-point field (depth-derived data only), "
+                                f"got {type(m).__name__} {getattr(v, 'dtype', '')}")
 
 
 class DropQueue:
@@ -292,6 +304,8 @@ class Pipeline:
         self.frames_in = RateMeter(5.0)
         self.bad_frames = 0
         self._outage_logged = False
+        self._flow = None          # FlowTracker: lives in the depth thread (it keeps the previous small image)
+        self._flow_error = ""
         self.frozen = False
         self._sig = None
         self._sig_since = None
@@ -506,24 +520,44 @@ class Pipeline:
                 continue
             t0 = time.monotonic()
             t = float(frame.t)
-            # Depth only at <= keyframe_fps, as the model delivers it on a small CPU; the time test is on
-            # the source clock so an accelerated replay sees the same keyframes as a live night.
-            is_key = self.last_key_t is None or t - self.last_key_t >= key_dt * 0.999 or t < self.last_key_t
             depth, intr = None, frame.intrinsics
-            if is_key and self.estimator is not None and frame.image is not None:
-                depth, intr = self._infer(frame, calib_m)
-            elif is_key and frame.depth is not None:
-                depth = np.asarray(frame.depth, dtype=np.float32)
             motion = None if frame.motion is None else np.asarray(frame.motion, dtype=np.float32)
+            if frame.image is not None:
+                motion = self._flow_field(frame.image, t)
+            src_fps = self.capture_info.fps if self.capture_info else self.settings.camera.fps
+            # Depth at <= keyframe_fps whenever a camera image drives the camera-rate motion channel (what a
+            # small CPU's model delivers); the test is on the source clock, so an accelerated replay sees the
+            # same keyframes, with half a frame of tolerance for timestamp jitter. A depth-only source (a
+            # recording, the simulator without grey frames) gives every depth frame, as `nocturne replay` does.
+            keyed = frame.image is not None
+            due = not keyed or self.last_key_t is None or t < self.last_key_t or \
+                t - self.last_key_t >= key_dt - 0.5 / max(src_fps, 1e-3)
+            if due and self.estimator is not None and frame.image is not None:
+                depth, intr = self._infer(frame, calib_m)
+            elif due and frame.depth is not None:
+                depth = np.asarray(frame.depth, dtype=np.float32)
+            if due and keyed:
+                self.last_key_t = t
             frame = None  # privacy: the camera image ends here; nothing below can reach it
             if depth is None and motion is None:
                 continue
             if not stage.running(gen):
                 return  # abandoned while the model hung: a newer thread owns the queue now
-            if depth is not None:
-                self.last_key_t = t
             self.core_q.put(DepthItem(t, depth, intr, motion, captured))
             stage.done(time.monotonic() - t0)
+
+    def _flow_field(self, image, t):
+        """Camera-rate motion field from the grey image (`appliance.motion.FlowTracker`), or None."""
+        try:
+            if self._flow is None:
+                from .motion import FlowTracker
+                self._flow = FlowTracker()
+            return self._flow.update(image, t)
+        except Exception as exc:  # the motion channel failing must not stop depth
+            if not self._flow_error:
+                logger.error("motion channel failed: %s", exc)
+            self._flow_error = str(exc)
+            return None
 
     def _infer(self, frame, calib_m):
         """Run the depth model on the camera image; (depth float32 m, intrinsics) or (None, None) on failure."""
@@ -597,7 +631,13 @@ class Pipeline:
         self._media = (item.t, time.monotonic())
         self._media_last = max(self._media_last, item.t)
         if item.depth is not None and self.clips is not None:
-            self.clips.push(item.t, item.depth, item.intrinsics, item.motion)
+            if self.capture_info is not None:  # the clip's nominal rate: the model's, or the depth source's
+                self.clips.fps = self.settings.depth.keyframe_fps if self.estimator is not None \
+                    else self.capture_info.fps
+            # A FlowField arrives at camera rate and does not align with keyframe depth: clips keep depth only
+            # then (see docs); a motion array that comes with each depth frame is kept beside it.
+            self.clips.push(item.t, item.depth, item.intrinsics,
+                            item.motion if isinstance(item.motion, np.ndarray) else None)
         if item.motion is not None and self._accepts_motion():
             events = self.analyzer.process(item.t, item.depth, motion=item.motion)
         elif item.depth is not None:

@@ -138,11 +138,17 @@ def test_no_camera_image_passes_the_depth_stage_or_reaches_the_disk(tmp_path):
     finally:
         p.stop()
     assert seen and all(isinstance(i, DepthItem) for i in seen)
+    assert any(i.motion is not None for i in seen)   # the camera-rate motion channel ran on the images
+
+    def arrays(obj, depth=0):
+        if isinstance(obj, np.ndarray):
+            yield obj
+        elif depth < 3 and hasattr(obj, "__dict__"):
+            for v in vars(obj).values():
+                yield from arrays(v, depth + 1)
     for item in seen:
-        for v in (item.depth, item.motion):
-            assert v is None or v.dtype.kind == "f"
-        assert not any(isinstance(getattr(item, f), np.ndarray) and getattr(item, f).dtype == np.uint8
-                       for f in ("depth", "motion", "intrinsics", "t"))
+        for a in arrays(item):
+            assert a.dtype.kind == "f", (a.dtype, a.shape)    # no uint8 picture of any shape
     written = [f for f in (tmp_path / "state").rglob("*") if f.is_file()]
     assert any(f.name == "depth.npy" for f in written)        # a clip was written (depth only)
     probes = [bytes(images[i][20, :]) for i in range(0, len(images), max(1, len(images) // 20))]

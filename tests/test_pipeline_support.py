@@ -199,6 +199,7 @@ class MotionAnalyzer:
         self.intrinsics = intrinsics
         self.prev = None
         self.shaking_since = None
+        self.last_moving_t = -1e9
         self.last_signals = None
         self.frames = 0
 
@@ -223,7 +224,10 @@ class MotionAnalyzer:
         moving = float(np.mean(diff > 0.01))  # noise is 2 mm per pixel; the body covers ~11 % of the image
         speed = float(np.nanmean(diff)) / max(t - t0, 1e-3)
         self.last_signals = {"t": t, "motion_mps": speed, "moving_fraction": moving}
-        shaking = moving > 0.03
+        if moving > 0.03:
+            self.last_moving_t = t
+        # sampled shaking has instants of zero displacement between two frames: hold for 0.35 s
+        shaking = t - self.last_moving_t <= 0.35
         if shaking and self.shaking_since is None:
             self.shaking_since = t
         if not shaking:
