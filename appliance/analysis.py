@@ -7,9 +7,12 @@ configuration onto the core's and the detector's plain parameters once, at const
 
 import math
 
-from .core import CoreMonitor, CoreParams
+import numpy as np
+
+from .core import CoreMonitor, CoreParams, bed_coordinates, region_index
 from .detect import alarm
 from .detect.detector import Monitor
+from .motion import MotionChannel, grid_intrinsics
 
 
 def core_params(settings):
@@ -40,6 +43,9 @@ class Analyzer:
         self.last_signals = None
         self.calibration = None
         self.frames = 0
+        self.motion = MotionChannel(max_keyframe_age_s=max(3.0, 3.0 / settings.depth.keyframe_fps))
+        self.motion_active = False  # set once a flow field arrives: the detector then takes camera-rate samples
+        self.motion_samples = 0
 
     @property
     def state(self):
@@ -47,23 +53,57 @@ class Analyzer:
         return self.monitor.state
 
     def process(self, t, depth, motion=None):
-        """One depth frame (H, W) float32 metres (NaN invalid) at time `t` seconds.
+        """One camera frame's data at time `t` seconds: a depth keyframe, a flow field, or both.
 
-        `motion` (the camera-rate motion field) is accepted for the daemon's interface; the detector uses
-        depth differences until the motion channel is wired in (see docs/ARCHITECTURE.md).
+        Parameters
+        ----------
+        depth : ndarray (H, W) float32 metres (NaN invalid), or None between depth keyframes.
+        motion : `appliance.motion.FlowField` of this camera frame, or None (depth-only recordings).
+
+        With depth only, the detector runs on the core's depth-difference speeds. Once flow fields arrive,
+        the detector takes one sample per camera frame: speeds lifted from the flow with the latest
+        keyframe's geometry, heights from that keyframe (`appliance.motion.channel`).
         """
-        signals, core_events = self.core.step(depth, float(t))
-        self.frames += 1
         events = []
-        for ev in core_events:
-            if ev.get("event") == "calibrated":
-                self.calibration = ev
-                events.append({**ev, "state": self.monitor.state, "source": "core"})
-            elif ev.get("event") in ("fault", "fault_clear"):
-                events += self.monitor.fault(ev["kind"], ev["event"] == "fault", ev.get("t", t), source="core")
-        events += self.monitor.frame(signals)
-        self.last_signals = signals
+        if depth is not None:
+            signals, core_events = self.core.step(depth, float(t))
+            self.frames += 1
+            for ev in core_events:
+                if ev.get("event") == "calibrated":
+                    self.calibration = ev
+                    events.append({**ev, "state": self.monitor.state, "source": "core"})
+                elif ev.get("event") in ("fault", "fault_clear"):
+                    events += self.monitor.fault(ev["kind"], ev["event"] == "fault", ev.get("t", t),
+                                                 source="core")
+            self.last_signals = signals
+            if motion is not None or self.motion_active:
+                self._keyframe(t, depth, signals, motion)
+            else:
+                events += self.monitor.frame(signals)
+        if motion is not None:
+            self.motion_active = True
+            sample = self.motion.sample(motion)
+            if sample is not None:
+                self.motion_samples += 1
+                self.last_signals = sample
+                events += self.monitor.frame(sample)
         return events
+
+    def _keyframe(self, t, depth, signals, field):
+        """Hand the core's geometry of this depth frame to the motion channel (on the flow grid)."""
+        core = self.core
+        if not signals.valid or core.body is None or core.geom is None or field is None and \
+                self.motion.keyframe is None:
+            if not signals.valid:
+                self.motion.invalidate()
+            return
+        shape = field.flow.shape[:2] if field is not None else self.motion.keyframe.region.shape
+        grid = grid_intrinsics(self.intrinsics, shape[1], shape[0])
+        s_len, s_wid = bed_coordinates(np.where(np.isfinite(depth), depth, 0).astype(np.float32), core.geom,
+                                       signals.scale_correction)
+        region = region_index(s_len.ravel(), s_wid.ravel(), core.geom.half_length).reshape(depth.shape)
+        self.motion.update_keyframe(t, depth, self.intrinsics, grid, core.calibration.normal, core.body, region,
+                                    signals)
 
     def command(self, cmd, now):
         """A caregiver command dict {"cmd": ack|mute|unmute|test, "duration_s"?, "source"?}."""

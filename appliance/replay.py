@@ -10,7 +10,10 @@ import math
 import sys
 import time
 
+import numpy as np
+
 from .analysis import Analyzer
+from .motion import FlowTracker
 from .config import Settings
 from .recording import open_recording
 
@@ -65,7 +68,7 @@ class _Progress:
         sys.stderr.flush()
 
 
-def replay_recording(path, settings=None, keyframe_fps=None, on_event=None, progress=None):
+def replay_recording(path, settings=None, keyframe_fps=None, on_event=None, progress=None, use_gray=True):
     """Replay the recording at `path`; returns a `ReplayResult`.
 
     Parameters
@@ -75,24 +78,34 @@ def replay_recording(path, settings=None, keyframe_fps=None, on_event=None, prog
     keyframe_fps : keep at most this many depth frames per second (None: every frame).
     on_event : optional callable(event dict), called as events happen (the CLI prints alarms with it).
     progress : True/False to force the terminal progress bar on or off (None: on when stderr is a tty).
+    use_gray : drive the motion channel from `gray.npy` when a synthetic recording has one.
     """
     settings = settings or Settings()
     rec = open_recording(path)
     analyzer = Analyzer(settings, rec.intrinsics)
     idx = keyframe_indices(rec.t, keyframe_fps)
-    bar = _Progress(len(idx), progress)
+    # Synthetic recordings with grey frames drive the camera-rate motion channel at every frame; depth is
+    # used only at the keyframes. Depth-only recordings are replayed keyframe by keyframe.
+    gray = rec.stream("gray") if (use_gray and "gray" in rec.streams) else None
+    tracker = FlowTracker() if gray is not None else None
+    order = range(len(rec)) if gray is not None else idx
+    keys = set(idx)
+    bar = _Progress(len(order), progress)
     events, trace = [], []
     cpu0 = time.process_time()
-    for n, i in enumerate(idx):
+    for n, i in enumerate(order):
         t = float(rec.t[i])
-        for ev in analyzer.process(t, rec.frame(i)):
+        depth = rec.frame(i) if i in keys else None
+        field = tracker.update(np.asarray(gray[i]), t) if tracker is not None else None
+        for ev in analyzer.process(t, depth, motion=field) if field is not None else analyzer.process(t, depth):
             events.append(ev)
             if on_event:
                 on_event(ev)
-        trace.append(analyzer.trace_row())
+        if analyzer.last_signals is not None:
+            trace.append(analyzer.trace_row())
         bar.update(n)
-    bar.update(len(idx), force=True)
-    return ReplayResult(events, trace, len(idx), time.process_time() - cpu0, rec)
+    bar.update(len(order), force=True)
+    return ReplayResult(events, trace, len(order), time.process_time() - cpu0, rec)
 
 
 def _jsonable(v):

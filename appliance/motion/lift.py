@@ -1,0 +1,103 @@
+"""Lift 2-D optical flow into vertical speed in the gravity-aligned bed frame, with the latest depth keyframe.
+
+A single view sees 2 of the 3 components of a point's velocity: motion along the viewing ray is invisible.
+What the detector needs is the vertical (gravity) component, so we ask, for every pixel, how the image
+would move if its 3-D point moved straight up by one metre — the *vertical sensitivity* j (pixels per
+metre, from the projection Jacobian at the keyframe's point) — and take the least-squares vertical speed
+that explains the observed flow: vz = (j·f) / (j·j). Over a region the estimate is Σ j·f / Σ j·j, which
+weighs each pixel by how well it sees vertical motion. Where the ray is nearly vertical (a camera straight
+above the bed) j is small and vertical motion shows only as a slight zoom: such pixels are dropped and the
+quality figure says so; the depth keyframes still measure height there.
+
+For pure vertical motion the estimate is unbiased; horizontal motion leaks into it only through the part
+of the horizontal image motion parallel to j (for an oblique camera, motion toward or away from it).
+"""
+
+import numpy as np
+
+N_REGIONS = 6
+
+
+def vertical_sensitivity(depth, fx, fy, cx, cy, normal):
+    """Image motion (pixels per metre) of each pixel's point when it moves by +1 m along `normal` (up).
+
+    Parameters
+    ----------
+    depth : ndarray (h, w) float32, metres along the optical axis on the flow grid (NaN invalid).
+    fx, fy, cx, cy : float, intrinsics of the flow grid in its pixels.
+    normal : (3,) unit up vector in the camera frame (the bed normal, toward the camera).
+
+    Returns
+    -------
+    ndarray (h, w, 2) float32: (du/dh, dv/dh), pixels per metre; NaN where depth is invalid.
+    """
+    depth = np.asarray(depth, np.float32)
+    if depth.ndim != 2:
+        raise ValueError(f"`depth` must be (h, w), got shape {depth.shape}")
+    n = np.asarray(normal, np.float64)
+    if n.shape != (3,) or not np.isfinite(n).all() or abs(np.linalg.norm(n) - 1) > 1e-3:
+        raise ValueError(f"`normal` must be a unit 3-vector, got {normal!r}")
+    h, w = depth.shape
+    xh = (np.arange(w, dtype=np.float32) - np.float32(cx)) / np.float32(fx)
+    yh = (np.arange(h, dtype=np.float32) - np.float32(cy)) / np.float32(fy)
+    inv_z = np.where(depth > 0, 1.0 / depth, np.nan).astype(np.float32)
+    j = np.empty((h, w, 2), np.float32)
+    j[..., 0] = np.float32(fx) * (np.float32(n[0]) - np.float32(n[2]) * xh[None, :]) * inv_z
+    j[..., 1] = np.float32(fy) * (np.float32(n[1]) - np.float32(n[2]) * yh[:, None]) * inv_z
+    return j
+
+
+def lift_flow(flow, sensitivity, min_sensitivity=20.0):
+    """Per-pixel vertical speed (m/s, up positive) from flow and the vertical sensitivity.
+
+    Parameters
+    ----------
+    flow : ndarray (h, w, 2) float32, pixels per second (NaN invalid).
+    sensitivity : ndarray (h, w, 2) float32, pixels per metre (`vertical_sensitivity`).
+    min_sensitivity : float, pixels per metre below which a pixel cannot see vertical motion (NaN there).
+
+    Returns
+    -------
+    vz : ndarray (h, w) float32, m/s.
+    jj : ndarray (h, w) float32, |j|² (the least-squares weight), 0 where unusable.
+    """
+    if flow.shape != sensitivity.shape:
+        raise ValueError(f"`flow` {flow.shape} and `sensitivity` {sensitivity.shape} differ in shape")
+    jj = np.einsum("hwc,hwc->hw", sensitivity, sensitivity)
+    jf = np.einsum("hwc,hwc->hw", sensitivity, flow)
+    usable = np.isfinite(jj) & np.isfinite(jf) & (jj >= np.float32(min_sensitivity) ** 2)
+    jj = np.where(usable, jj, 0).astype(np.float32)
+    vz = np.where(usable, jf / np.where(usable, jj, 1), np.nan).astype(np.float32)
+    return vz, jj
+
+
+def region_speeds(flow, sensitivity, region, min_sensitivity=20.0):
+    """Least-squares vertical speed per region and the body's mean |vertical speed|.
+
+    Parameters
+    ----------
+    flow, sensitivity : ndarray (h, w, 2) float32 (see `lift_flow`).
+    region : ndarray (h, w) int, region 0..5 of each body pixel, -1 elsewhere.
+
+    Returns
+    -------
+    region_vz : ndarray (6,) float64, m/s (0 where a region has no usable body pixel).
+    motion_mps : float, weighted mean |vz| over the body (NaN without usable pixels).
+    coverage : float in [0, 1], share of body pixels that could see vertical motion (quality figure).
+    """
+    vz, jj = lift_flow(flow, sensitivity, min_sensitivity)
+    body = region >= 0
+    n_body = int(np.count_nonzero(body))
+    use = body & (jj > 0)
+    n_use = int(np.count_nonzero(use))
+    out = np.zeros(N_REGIONS)
+    if n_use == 0:
+        return out, float("nan"), 0.0 if n_body else float("nan")
+    r = region[use]
+    w = jj[use].astype(np.float64)
+    jf = (vz[use].astype(np.float64)) * w
+    num = np.bincount(r, weights=jf, minlength=N_REGIONS)[:N_REGIONS]
+    den = np.bincount(r, weights=w, minlength=N_REGIONS)[:N_REGIONS]
+    out = np.where(den > 0, num / np.where(den > 0, den, 1), 0.0)
+    motion = float(np.sum(np.abs(vz[use]) * w) / np.sum(w))
+    return out, motion, n_use / n_body

@@ -1,0 +1,121 @@
+"""Motion channel: flow recovers known image motion, lifting recovers known vertical speed, light is gated."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from appliance.core import rotation_to_gravity
+from appliance.motion import FlowTracker, lift_flow, region_speeds, vertical_sensitivity
+from appliance.recording import Intrinsics
+
+
+def texture(h, w, seed=0):
+    rng = np.random.default_rng(seed)
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.float32), (0, 0), 1.5)
+    base = (base - base.min()) / (base.max() - base.min()) * 180 + 40
+    return base.astype(np.uint8)
+
+
+def shifted(img, dx, dy):
+    m = np.float32([[1, 0, dx], [0, 1, dy]])
+    return cv2.warpAffine(img, m, (img.shape[1], img.shape[0]), borderMode=cv2.BORDER_REFLECT)
+
+
+def test_flow_recovers_a_known_shift_in_pixels_per_second():
+    tr = FlowTracker(width=160)
+    img = texture(120, 160)
+    assert not tr.update(img, 0.0).valid  # first frame: nothing to compare with
+    f = tr.update(shifted(img, 1.5, -0.75), 0.04)
+    assert f.valid and f.scale == 1.0 and f.texture > 0.5
+    inner = f.flow[20:-20, 20:-20]
+    assert np.median(inner[..., 0]) == pytest.approx(1.5 / 0.04, rel=0.1)
+    assert np.median(inner[..., 1]) == pytest.approx(-0.75 / 0.04, rel=0.1)
+
+
+def test_still_scene_with_exposure_drift_gives_no_motion():
+    tr = FlowTracker(width=160)
+    img = texture(120, 160, 1).astype(np.float32)
+    for i, g in enumerate([1.0, 1.03, 1.06, 1.09]):  # auto-exposure creeping up 3 % a frame
+        f = tr.update(np.clip(img * g, 0, 255).astype(np.uint8), i * 0.04)
+    assert f.valid
+    assert np.percentile(np.hypot(f.flow[..., 0], f.flow[..., 1]), 95) < 0.2 / 0.04
+
+
+@pytest.mark.parametrize("gain", [1.6, 0.5])
+def test_light_switched_is_gated_not_motion(gain):
+    tr = FlowTracker(width=160)
+    img = texture(120, 160, 2).astype(np.float32)
+    tr.update(img.astype(np.uint8), 0.0)
+    f = tr.update(np.clip(img * gain, 0, 255).astype(np.uint8), 0.04)
+    assert not f.valid and f.reason == "photometric jump" and np.isnan(f.flow).all()
+
+
+def test_lamp_switched_on_one_side_is_gated():
+    tr = FlowTracker(width=160)
+    img = texture(120, 160, 3).astype(np.float32)
+    tr.update(img.astype(np.uint8), 0.0)
+    ramp = np.linspace(1.0, 2.2, 160, dtype=np.float32)[None, :]  # a lamp on the right: uneven brightening
+    f = tr.update(np.clip(img * ramp, 0, 255).astype(np.uint8), 0.04)
+    assert not f.valid and f.reason.startswith("photometric")
+
+
+def test_gap_gives_no_flow():
+    tr = FlowTracker(width=160, max_dt_s=0.5)
+    img = texture(120, 160)
+    tr.update(img, 0.0)
+    assert tr.update(img, 2.0).reason.startswith("gap")
+
+
+def project(P, K):
+    return np.stack([K.fx * P[..., 0] / P[..., 2] + K.cx, K.fy * P[..., 1] / P[..., 2] + K.cy], -1)
+
+
+@pytest.mark.parametrize("pitch_deg", [25.0, 45.0, 65.0])
+def test_lifting_recovers_vertical_speed_for_any_tilt(pitch_deg):
+    K = Intrinsics.from_fov(160, 120, 70.0)
+    a = math.radians(pitch_deg)
+    up = np.array([0.0, -math.cos(a), -math.sin(a)])  # camera pitched down by `pitch_deg`
+    d = 1.5
+    # Points on the bed plane n·p + d = 0 seen through every pixel.
+    u, v = np.meshgrid(np.arange(160, dtype=np.float64), np.arange(120, dtype=np.float64))
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1)
+    z = -d / (rays @ up)
+    ok = z > 0
+    P = rays * np.where(ok, z, np.nan)[..., None]
+    vz_true, dt = 0.05, 0.04
+    flow = (project(P + up * vz_true * dt, K) - project(P, K)) / dt
+    sens = vertical_sensitivity(np.where(ok, z, np.nan).astype(np.float32), K.fx, K.fy, K.cx, K.cy, up)
+    vz, jj = lift_flow(flow.astype(np.float32), sens, min_sensitivity=5.0)
+    good = jj > 0
+    assert np.count_nonzero(good) > 0.8 * np.count_nonzero(ok)
+    assert np.nanmedian(np.abs(vz[good] - vz_true)) < 0.02 * vz_true
+    region = np.where(ok, (u > 80).astype(int), -1)
+    rvz, motion, cov = region_speeds(flow.astype(np.float32), sens, region, min_sensitivity=5.0)
+    assert rvz[:2] == pytest.approx([vz_true, vz_true], rel=0.03) and cov > 0.8
+    assert motion == pytest.approx(vz_true, rel=0.03)
+
+
+def test_overhead_camera_reports_it_cannot_see_vertical_motion():
+    K = Intrinsics.from_fov(160, 120, 70.0)
+    up = np.array([0.0, 0.0, -1.0])  # looking straight down: vertical motion is along the central ray
+    z = np.full((120, 160), 1.5, np.float32)
+    sens = vertical_sensitivity(z, K.fx, K.fy, K.cx, K.cy, up)
+    centre = np.hypot(*sens[60, 80])
+    assert centre < 1.0  # px per metre: invisible at the centre
+    flow = np.zeros((120, 160, 2), np.float32)
+    region = np.zeros((120, 160), int)
+    region[50:70, 70:90] = 0
+    region[:50] = -1
+    region[70:] = -1
+    region[:, :70] = -1
+    region[:, 90:] = -1
+    _, motion, cov = region_speeds(flow, sens, region, min_sensitivity=20.0)
+    assert cov < 0.05 and math.isnan(motion)
+
+
+def test_rotation_helper_is_consistent_with_up_vector():
+    # The motion channel lifts along the bed normal; the core rotates that normal onto gravity-up.
+    n = np.array([0.0, -math.cos(0.7), -math.sin(0.7)])
+    assert rotation_to_gravity(n) @ n == pytest.approx([0, -1, 0], abs=1e-9)
