@@ -19,8 +19,8 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from appliance.depth import benchmark, export  # noqa: E402
-from appliance.depth.manifest import manifest_path  # noqa: E402
+from appliance.depth import benchmark, export
+from appliance.depth.manifest import manifest_path
 
 # Bed-crop models: the bed + margin of the reference geometry is ~503x228 camera pixels (aspect 2.2).
 BED_SIZES = {"bed": (98, 210), "bed-small": (70, 154)}

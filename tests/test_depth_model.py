@@ -22,11 +22,12 @@ from appliance.errors import ModelError
 from appliance.recording import Intrinsics
 
 W, H = 112, 84  # tiny model input (4:3, multiples of 14)
+SQ = 84  # the tiny metric model is square
 CAM = Intrinsics.from_fov(320, 240, 70.0)
 
 
-def _export(out, *extra):
-    rc = cli.main(["model", "export", "--random-weights", "--config", "tiny", "--size", f"{W}x{H}",
+def _export(out, *extra, size=f"{W}x{H}"):
+    rc = cli.main(["model", "export", "--random-weights", "--config", "tiny", "--size", size,
                    "--out", os.fspath(out), *extra])
     assert rc == 0
     return os.fspath(out)
@@ -40,7 +41,8 @@ def models(tmp_path_factory):
         "fp32": _export(d / "tiny.onnx"),
         "dynamic": _export(d / "tiny-dyn.onnx", "--quantize", "dynamic"),
         "static": _export(d / "tiny-static.onnx", "--quantize", "static", "--calibration-frames", "3"),
-        "metric": _export(d / "tiny-metric.onnx", "--kind", "metric", "--optimize"),
+        # Square on purpose: a 4:3 frame on it exercises the padding path.
+        "metric": _export(d / "tiny-metric.onnx", "--kind", "metric", "--optimize", size=f"{SQ}"),
     }
 
 
@@ -82,7 +84,7 @@ def _copy_model(src, dst_dir, name="m.onnx"):
 def test_manifest_describes_each_export(models):
     for name, path in models.items():
         m = mf.read_manifest(path)
-        assert (m.input_height, m.input_width) == (H, W)
+        assert (m.input_height, m.input_width) == ((SQ, SQ) if name == "metric" else (H, W))
         assert m.sha256 == mf.sha256_file(path) and m.size_bytes == os.path.getsize(path)
         assert m.opset == 18 and m.mean == mf.IMAGENET_MEAN and m.std == mf.IMAGENET_STD
         assert "random-weights:tiny" in m.source
@@ -136,7 +138,8 @@ def test_metric_model_needs_no_calibration(models):
     stage = DepthStage(DepthEstimator(models["metric"], threads=1))
     assert stage.ready
     res = stage.process(_frames(1)[0], CAM)
-    assert np.isfinite(res.depth).all() and (res.depth > 0).all() and res.depth.max() <= 20.0
+    inside = res.depth[11:-11]  # rows outside are padding (see the square-model test)
+    assert np.isfinite(res.depth).all() and (inside > 0).all() and res.depth.max() <= 20.0
 
 
 def test_bed_roi_narrows_the_view_and_intrinsics_follow(models):
@@ -146,25 +149,24 @@ def test_bed_roi_narrows_the_view_and_intrinsics_follow(models):
     res = stage.process(_frames(1)[0], CAM)
     rect = stage.estimator.input_rect((240, 320), roi)
     assert rect.x0 <= 40 and rect.x1 >= 280 and rect.y0 <= 60 and rect.y1 >= 190
-    assert abs(rect.width / rect.height - W / H) < 0.02
+    assert abs(rect.width / rect.height - 1.0) < 0.02
     # A 3-D point seen at camera pixel (u, v) lands at the model pixel the returned intrinsics predict.
     u, v, z = 200.0, 100.0, 2.0
     x, y = (u - CAM.cx) / CAM.fx * z, (v - CAM.cy) / CAM.fy * z
     i = res.intrinsics
     u2, v2 = i.fx * x / z + i.cx, i.fy * y / z + i.cy
-    assert abs(u2 - ((u - rect.x0 + 0.5) * W / rect.width - 0.5)) < 1e-9
-    assert abs(v2 - ((v - rect.y0 + 0.5) * H / rect.height - 0.5)) < 1e-9
-    assert i.fx > CAM.fx * W / 320 * 1.2  # fewer camera pixels per model pixel than the whole frame
+    assert abs(u2 - ((u - rect.x0 + 0.5) * SQ / rect.width - 0.5)) < 1e-9
+    assert abs(v2 - ((v - rect.y0 + 0.5) * SQ / rect.height - 0.5)) < 1e-9
+    assert i.fx > CAM.fx * SQ / 320 * 1.2  # fewer camera pixels per model pixel than the whole frame
 
 
-def test_square_model_pads_4_3_frame_and_marks_padding_invalid(tmp_path):
-    path = os.fspath(tmp_path / "sq.onnx")
-    assert cli.main(["model", "export", "--random-weights", "tiny", "--size", "56", "--kind", "metric",
-                     "--out", path]) == 0
-    res = DepthStage(DepthEstimator(path, threads=1)).process(_frames(1)[0], CAM)
-    assert res.depth.shape == (56, 56)
-    assert (res.depth[:7] == 0).all() and (res.depth[-7:] == 0).all()  # 40 px of padding each side ~ 7 rows
-    assert (res.depth[10:46] > 0).all()
+def test_square_model_pads_4_3_frame_and_marks_padding_invalid(models):
+    res = DepthStage(DepthEstimator(models["metric"], threads=1)).process(_frames(1)[0], CAM)
+    assert res.depth.shape == (SQ, SQ)
+    pad = int(np.ceil(40 * SQ / 320))  # the 320x240 frame sits in a 320x320 square: 40 rows padded each side
+    assert (res.depth[:pad] == 0).all() and (res.depth[-pad:] == 0).all()
+    assert (res.depth[pad:-pad] > 0).all()
+    assert abs(res.intrinsics.cy - ((CAM.cy + 40 + 0.5) * SQ / 320 - 0.5)) < 1e-9
 
 
 # -------------------------------------------------------------------------------------- checkpoint loading

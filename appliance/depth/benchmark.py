@@ -173,7 +173,7 @@ def worker(mode, model, threads, frames, roi):
     from ..recording import Intrinsics
     from .metric import DisparityScale
     from .preprocess import Rect
-    from .session import DepthEstimator, DepthStage, session_options
+    from .session import DepthEstimator, DepthStage
 
     g = GEOMETRY
     intr = Intrinsics.from_fov(g["width"], g["height"], g["hfov_deg"])
@@ -193,7 +193,10 @@ def worker(mode, model, threads, frames, roi):
         from .manifest import read_manifest
 
         m = read_manifest(model)
-        bare = ort.InferenceSession(model, sess_options=session_options(threads), providers=["CPUExecutionProvider"])
+        # Bare: onnxruntime's defaults with only the thread count set, so the stage's own options are on trial too.
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = int(threads)
+        bare = ort.InferenceSession(model, sess_options=so, providers=["CPUExecutionProvider"])
         feed = {m.input_name: np.random.default_rng(0).standard_normal(
             (1, 3, m.input_height, m.input_width), dtype=np.float32)}
     t_stage, t_bare = [], []
