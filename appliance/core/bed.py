@@ -430,7 +430,7 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.02, 
 
 def refit_calibration(cal, normal, d):
     """The same calibration on a slightly different plane (normal, d): rotation, tilt, roll and the bed
-    rectangle follow (the rectangle is projected onto the new plane); mask, ratio and rmse are kept.
+    rectangle follow (rescaled by d / cal.d and projected onto the new plane); mask, ratio, rmse kept.
 
     Parameters
     ----------
@@ -443,11 +443,15 @@ def refit_calibration(cal, normal, d):
     if n @ cal.normal < 0:
         n, d = -n, -d
     r = cal.rect
-    centre = r.centre - (n @ r.centre + d) * n
+    # A different offset d means the first calibration's depth scale was off by d / cal.d: every length
+    # measured with it (the rectangle) scales by the same factor, then moves onto the new plane.
+    s = float(d) / cal.d if cal.d > 0 else 1.0
+    centre = r.centre * s
+    centre = centre - (n @ centre + d) * n
     e_len = r.e_len - (r.e_len @ n) * n
     e_len /= np.linalg.norm(e_len)
-    rect = BedRect(centre=centre, e_len=e_len, e_wid=np.cross(n, e_len), half_length=r.half_length,
-                   half_width=r.half_width)
+    rect = BedRect(centre=centre, e_len=e_len, e_wid=np.cross(n, e_len), half_length=r.half_length * s,
+                   half_width=r.half_width * s)
     tilt, roll = tilt_roll_deg(n)
     return dataclasses.replace(cal, normal=n, d=float(d), R=rotation_to_gravity(n), rect=rect, tilt_deg=tilt,
                                roll_deg=roll)
