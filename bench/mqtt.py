@@ -6,8 +6,8 @@
    of the event, and decision -> receipt by an independent subscriber, p50/p99/max; and how long the
    `publish()` call itself takes (it returns once the event is fsync'd in the outbox; the message is
    already on the wire meanwhile).
-2. outages: a persistent subscriber (a carer's phone) and one appliance; each trial raises events, SIGKILLs
-   the broker in the middle of them, raises more while it is down, restarts it after 0.1-0.4 s and
+2. outages: a persistent subscriber (a carer's phone) and one appliance; each trial raises a burst of events
+   while a timer SIGKILLs the broker at a random moment within it, raises more while it is down, restarts it after 0.1-0.4 s and
    waits until everything arrived. Counted: lost, reordered, duplicated events at the subscriber.
 3. fleet: N appliances (threads, each with its own paho client and on-disk outbox) publish to one broker;
    decision->PUBACK and decision->subscriber p50/p99, and loss.
@@ -157,14 +157,18 @@ def bench_outages(work, trials=100, seed=7):
     out.start()
     wait_until(lambda: out.health().ok, 10)
     seq = 0
-    downtime, recovery, stuck = [], [], 0
+    downtime, recovery, stuck, unacked_at_kill = [], [], 0, 0
     t_start = time.monotonic()
     for _ in range(trials):
-        for _ in range(rng.randint(1, 4)):          # in flight when the broker dies
+        # The broker dies at a random moment while a burst is going out, so some messages are on the wire
+        # without their PUBACK (the case that tests re-sending and ordering).
+        killer = threading.Timer(rng.uniform(0.0, 0.03), broker.kill)
+        killer.start()
+        for _ in range(rng.randint(1, 4)):
             seq += 1
             out.publish(event(seq))
-            time.sleep(rng.uniform(0, 0.004))
-        broker.kill()
+        killer.join()
+        unacked_at_kill += bool(out._inflight)     # sent, PUBACK not yet seen when the broker died
         for _ in range(rng.randint(1, 5)):          # raised while it is down
             seq += 1
             out.publish(event(seq, rng.choice(["alarm", "clear", "warning"])))
@@ -182,7 +186,7 @@ def bench_outages(work, trials=100, seed=7):
         recovery.append(time.monotonic() - t_up)
     time.sleep(0.5)
     stats = order_stats([p["seq"] for p, _ in sub.items()], seq)
-    stats.update({"trials": trials, "trials_timed_out": stuck, "outage_s_mean": round(sum(downtime) / trials, 3),
+    stats.update({"trials": trials, "trials_timed_out": stuck, "trials_with_unacked_at_kill": unacked_at_kill, "outage_s_mean": round(sum(downtime) / trials, 3),
                   "restart_to_all_delivered": ms(recovery), "wall_s": round(time.monotonic() - t_start, 1),
                   "outbox_left": out.health().pending})
     out.stop(timeout=1)
@@ -272,7 +276,8 @@ def main(argv=None):
     if "outages" in results:
         r = results["outages"]
         print(f"broker outages: {r['trials']} trials, {r['expected']} events: lost {r['lost']}, reordered "
-              f"{r['reordered']}, duplicated {r['duplicated']}, timed out {r['trials_timed_out']} "
+              f"{r['reordered']}, duplicated {r['duplicated']}, timed out {r['trials_timed_out']}, "
+              f"{r['trials_with_unacked_at_kill']} trials with messages unacknowledged at the kill "
               f"(target 0 lost, 0 reordered); restart -> all delivered p50 "
               f"{r['restart_to_all_delivered']['p50_ms']} ms p99 {r['restart_to_all_delivered']['p99_ms']} ms")
     if "fleet" in results:
