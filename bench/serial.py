@@ -18,13 +18,13 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.getcwd()) != _HERE]
 sys.path.insert(0, os.path.dirname(_HERE))
 
-import argparse  # noqa: E402
-import binascii  # noqa: E402
-import json  # noqa: E402
-import random  # noqa: E402
-import struct  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
+import argparse
+import binascii
+import json
+import random
+import struct
+import tempfile
+import time
 
 
 def _percentile(values, q):
@@ -105,6 +105,7 @@ def run_failsafe(n_kills, seed):
     """Start a host process, SIGKILL it at a random phase of its heartbeat, time the unit's monitor-lost."""
     import signal
     import subprocess
+
     from firmware_bridge.ptyrelay import PtyRelay
     from firmware_bridge.unitproc import ROOT, UnitProcess
 

@@ -59,7 +59,7 @@ class LinkStatus:
 
 
 class _Outgoing:
-    __slots__ = ("mtype", "fields", "seq", "tries", "next_at", "rto", "queued_at", "tag")
+    __slots__ = ("fields", "mtype", "next_at", "queued_at", "rto", "seq", "tag", "tries")
 
     def __init__(self, mtype, fields, tag, now):
         self.mtype, self.fields, self.tag, self.queued_at = mtype, fields, tag, now
@@ -98,7 +98,7 @@ class HostLink:
         self.port, self.baud = port, baud
         self.heartbeat_s, self.link_lost_s = heartbeat_s, link_lost_s
         self.on_button = on_button or (lambda msg: None)
-        self.on_link_up = on_link_up or (lambda: [])
+        self.on_link_up = on_link_up or (list)
         self.on_status = on_status or (lambda msg: None)
         self.on_delivered = on_delivered or (lambda tag, latency: None)
         self.session = session or (int.from_bytes(os.urandom(4), "little") or 1)
@@ -181,7 +181,7 @@ class HostLink:
                 self._timers(now)
             except (serial.SerialException, OSError) as exc:
                 self._close("port %s failed: %s" % (self.port, exc))
-            except Exception:       # noqa: BLE001 - a bug must not silently end the alarm path
+            except Exception:
                 logger.exception("bedside link thread error; reopening %s", self.port)
                 self._close("internal error")
                 self.stop_event.wait(0.5)

@@ -91,7 +91,7 @@ _PATTERN_HEAD = struct.Struct("<BH")
 class Message:
     """One decoded or to-be-encoded message: type code, sequence byte and named fields."""
 
-    __slots__ = ("mtype", "seq", "fields")
+    __slots__ = ("fields", "mtype", "seq")
 
     def __init__(self, mtype, seq=0, **fields):
         self.mtype, self.seq, self.fields = mtype, seq, fields
@@ -145,7 +145,7 @@ class Message:
 class Rejected:
     """A frame with a valid CRC that is not a valid message; falsy. `reason` is a NAK_* code."""
 
-    __slots__ = ("reason", "detail", "mtype", "seq")
+    __slots__ = ("detail", "mtype", "reason", "seq")
 
     def __init__(self, reason, detail, mtype, seq):
         self.reason, self.detail, self.mtype, self.seq = reason, detail, mtype, seq

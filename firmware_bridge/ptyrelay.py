@@ -75,6 +75,7 @@ class PtyRelay:
         self.link_path = link_path
         self.baud = baud
         self.noise = {"to_unit": Noise(rate, seed), "to_host": Noise(rate, seed + 1)}
+        self.captured = {"to_unit": bytearray(), "to_host": bytearray()}    # clean bytes, first MiB
         self.unit = _Pty()
         self.host = None
         self.lock = threading.Lock()
@@ -150,6 +151,8 @@ class PtyRelay:
                 continue
             if self.baud:
                 time.sleep(len(data) * 10.0 / self.baud)    # a byte arrives only once it has been sent
+            if len(self.captured[name]) < 1 << 20:
+                self.captured[name] += data
             out = noise.apply(data)
             with self.lock:
                 wfd = self._fd(dst)

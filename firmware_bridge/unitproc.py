@@ -14,7 +14,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 class UnitLine:
-    __slots__ = ("t", "device", "fields", "text")
+    __slots__ = ("device", "fields", "t", "text")
 
     def __init__(self, text):
         parts = text.split()

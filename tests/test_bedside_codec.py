@@ -145,3 +145,15 @@ def test_constants_have_the_same_names_and_values_on_both_sides():
 def test_vectors_file_is_what_the_generator_writes():
     from firmware_bridge import vectors
     assert vectors.build() == VECTORS
+
+
+def test_dump_tool_turns_a_capture_back_into_messages(tmp_path):
+    from firmware_bridge import dump
+    case = VECTORS["streams"][0]
+    lines = dump.describe(bytes.fromhex(case["wire_hex"]))
+    assert "discarded 4 bytes: 1337ff00" in lines[0]
+    assert sum("host ALARM" in ln for ln in lines) == 1 and sum("host HEARTBEAT" in ln for ln in lines) == 1
+    path = tmp_path / "capture.hex"
+    path.write_text(case["wire_hex"])
+    assert dump.main([str(path), "--hex"]) == 0
+    assert dump.main([str(tmp_path / "missing.bin")]) == 65

@@ -17,7 +17,7 @@ def _field_strategy(mtype, field):
     # Probe the declared range check for the smallest and largest accepted values.
     check = dict(M.SPECS[mtype][2])[field]
     hi = 0xFFFFFFFF if field in ("event_seq", "uptime_ms") else (0xFFFF if field == "failsafe_ds" else 255)
-    lo = next(v for v in range(0, hi + 1) if check(v))
+    lo = next(v for v in range(hi + 1) if check(v))
     top = next(v for v in range(hi, -1, -1) if check(v)) if hi <= 0xFFFF else hi
     return st.integers(lo, top)
 

@@ -4,7 +4,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
@@ -72,6 +71,13 @@ def test_alarm_sounds_and_button_reaches_host_exactly_once(rig):
     press = link.buttons[0]
     assert (press.button, press.action, press.event_seq) == (M.BUTTON_ACK, M.ACTION_PRESS, 42)
     assert link.delivered == [42]
+    # Klipper-style: what the host wrote, decoded back from the captured byte stream.
+    from firmware_bridge.dump import describe
+    host_said = "\n".join(describe(bytes(relay.captured["to_unit"])))
+    unit_said = "\n".join(describe(bytes(relay.captured["to_host"])))
+    assert "host HELLO" in host_said and "host ALARM, seq=1, event_seq=42" in host_said
+    assert "host ACK, seq=1" in host_said and "discarded" not in host_said
+    assert "unit HELLO" in unit_said and "unit BUTTON, seq=1, action=1, button=1, event_seq=42" in unit_said
     # A resend of the alarm the caregiver acknowledged on the unit does not sound again.
     mark = unit.mark()
     link.send(M.H_ALARM, tag=1042, level=M.LEVEL_ALARM, kind=1, event_seq=42)
@@ -203,7 +209,7 @@ def test_every_alarm_delivered_through_line_noise(rig, rate):
         link.send(M.H_ALARM, tag=seq, level=M.LEVEL_ALARM, kind=1, event_seq=seq)
         assert unit.wait_for("BUZZER", 40, since=mark, pattern="alarm"), "alarm %d lost at %.0f%%" % (seq, rate * 100)
         link.send(M.H_CLEAR, tag=seq + 1, target=M.TARGET_ALARM, reason=M.REASON_CLEAR, event_seq=seq + 1)
-        assert wait_until(lambda: seq + 1 in link.delivered, 40), "clear %d lost" % (seq + 1)
+        assert wait_until(lambda s=seq + 1: s in link.delivered, 40), "clear %d lost" % (seq + 1)
     assert sorted(link.delivered) == sorted(list(sent_at) + [s + 1 for s in sent_at])
     noise = relay.noise["to_unit"]
     assert sum(noise.counts.values()) > 0 and noise.bytes > 0

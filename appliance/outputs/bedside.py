@@ -109,7 +109,7 @@ class BedsideOutput(Output):
         logger.info("bedside button: %s", cmd)
         try:
             self.on_command(cmd)
-        except Exception:      # noqa: BLE001 - the link thread must survive a faulty callback
+        except Exception:
             logger.exception("bedside: on_command failed for %s", cmd)
 
     def health(self):

@@ -1,12 +1,13 @@
 """MicroPython HAL for a board with `machine` (e.g. RP2040): UART0, two buttons, PWM buzzer, three LEDs.
 
-Pin numbers are this reference design's (see PROTOCOL.md §6.4); change PINS for another board. Not
+Pin numbers are this reference design's (see PROTOCOL.md §6.2); change PINS for another board. Not
 exercised by the test suite (no board here): the CPython HAL in hal_cpython.py is what the tests run.
 """
 
-import machine
 import os
 import time
+
+import machine
 
 from .hal import NullPin, PatternPlayer
 
