@@ -190,12 +190,18 @@ def fuzz(n_frames, seed):
                 data[i] = getrandbits(8)
         return bytes(data)
 
-    t0 = time.perf_counter()
+    t_gen = t_dec = t_c16 = 0.0
     while corrupted < n_frames:
-        wire, msg, wire16 = pool[randrange(len(pool))]
-        bad = mutate(wire)
-        if bad != wire:
-            corrupted += 1
+        # Corrupt a batch first, then time the decoder alone on it: the figure is the checker's speed.
+        t0 = time.perf_counter()
+        batch = []
+        while len(batch) < min(100000, n_frames - corrupted):
+            wire, msg, wire16 = pool[randrange(len(pool))]
+            bad = mutate(wire)
+            if bad != wire:
+                batch.append((bad, wire, msg))
+        t1 = time.perf_counter()
+        for bad, wire, msg in batch:
             # Every frame the reader would extract from these bytes (a mutation can split one in two).
             buf = bad
             while buf:
@@ -212,8 +218,15 @@ def fuzz(n_frames, seed):
                 if got and got != msg:
                     false_accepts += 1
                 buf = buf[n:]
-        bad16 = mutate(wire16)
-        if bad16 != wire16:
+        t2 = time.perf_counter()
+        corrupted += len(batch)
+        t_gen += t1 - t0
+        t_dec += t2 - t1
+        for _ in range(len(batch)):
+            wire, msg, wire16 = pool[randrange(len(pool))]
+            bad16 = mutate(wire16)
+            if bad16 == wire16:
+                continue
             c16_corrupted += 1
             for part in bad16.split(b"\x00"):
                 raw = cobs_decode(part) if part else None
@@ -228,7 +241,7 @@ def fuzz(n_frames, seed):
                 got = decode(body[1], body[2], body[3:], expect_from=msg.sender)
                 if got and got != msg:
                     c16_false += 1
-    elapsed = time.perf_counter() - t0
+        t_c16 += time.perf_counter() - t2
 
     # How much the message check adds: random frames with a *valid* CRC, how many are well-formed messages?
     n_random, well_formed = 200000, 0
@@ -238,8 +251,8 @@ def fuzz(n_frames, seed):
         if decode(getrandbits(8), mtype, payload, expect_from="host" if rand() < 0.5 else "unit"):
             well_formed += 1
     return {"corrupted_frames": corrupted, "passed_crc32_and_structure": crc_pass,
-            "false_messages_accepted": false_accepts, "seconds": elapsed,
-            "frames_per_s": corrupted / elapsed,
+            "false_messages_accepted": false_accepts, "decode_seconds": t_dec, "corrupt_seconds": t_gen,
+            "frames_per_s": corrupted / t_dec, "crc16_control_seconds": t_c16,
             "crc16_control": {"corrupted_frames": c16_corrupted, "passed_crc16_and_structure": c16_pass,
                               "false_messages_accepted": c16_false},
             "message_check_accepts_random_crc_valid_frames": well_formed / n_random}
@@ -273,9 +286,10 @@ def main(argv=None):
     print("fail-safe: host SIGKILLed %d times, unit sounded monitor-lost after %.2f .. %.2f s"
           % (fs["kills"], fs["min_s"], fs["max_s"]))
     f = result["fuzz"]
-    print("fuzz: %d corrupted frames in %.1f s (%.0f/s): %d passed CRC-32+structure, %d false messages accepted"
-          % (f["corrupted_frames"], f["seconds"], f["frames_per_s"], f["passed_crc32_and_structure"],
-             f["false_messages_accepted"]))
+    print("fuzz: %d corrupted frames decoded in %.1f s (%.0f frames/s; corrupting them took %.1f s): "
+          "%d passed CRC-32+structure, %d false messages accepted"
+          % (f["corrupted_frames"], f["decode_seconds"], f["frames_per_s"], f["corrupt_seconds"],
+             f["passed_crc32_and_structure"], f["false_messages_accepted"]))
     c = f["crc16_control"]
     print("control, same framing with CRC-16/CCITT-FALSE: %d corrupted, %d passed CRC-16, %d false messages"
           % (c["corrupted_frames"], c["passed_crc16_and_structure"], c["false_messages_accepted"]))
