@@ -94,6 +94,7 @@ class Blanket:
         self.folds = 0.006 * np.clip(folds / (folds.std() + 1e-9), -2.0, 2.0)
         self.origins = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, 5.0)], axis=1)
         self.down = np.tile(np.array([0.0, 0.0, -1.0]), (gx.size, 1))
+        self._cache = {}           # primitive index -> (prim, cell indices, top heights) of the last call
 
     def drape_boxes(self):
         """(lo, hi, label) boxes of the blanket hanging over the two sides and the foot of the mattress."""
@@ -109,16 +110,26 @@ class Blanket:
         top = room.mattress_top
         ny, nx = len(self.ys), len(self.xs)
         body = np.full(ny * nx, -np.inf)
-        for p in prims:
-            # Only cells under the primitive's bounding sphere are cast.
-            cx, cy, r = p.bcenter[0], p.bcenter[1], p.bradius
-            i0, i1 = np.searchsorted(self.xs, [cx - r, cx + r])
-            j0, j1 = np.searchsorted(self.ys, [cy - r, cy + r])
-            if i0 >= i1 or j0 >= j1:
-                continue
-            idx = (np.arange(j0, j1)[:, None] * nx + np.arange(i0, i1)[None, :]).ravel()
-            t = _cast(p, self.origins[idx], self.down[idx])
-            body[idx] = np.maximum(body[idx], 5.0 - t)
+        cache = {}
+        for k, p in enumerate(prims):
+            # Only cells under the primitive's bounding sphere are cast, and only when it moved.
+            old = self._cache.get(k)
+            if old is not None and old[0].kind == p.kind and np.array_equal(old[0].a, p.a) \
+                    and np.array_equal(old[0].b, p.b) and np.array_equal(old[0].c, p.c):
+                idx, ztop = old[1], old[2]
+            else:
+                cx, cy, r = p.bcenter[0], p.bcenter[1], p.bradius
+                i0, i1 = np.searchsorted(self.xs, [cx - r, cx + r])
+                j0, j1 = np.searchsorted(self.ys, [cy - r, cy + r])
+                if i0 >= i1 or j0 >= j1:
+                    idx, ztop = None, None
+                else:
+                    idx = (np.arange(j0, j1)[:, None] * nx + np.arange(i0, i1)[None, :]).ravel()
+                    ztop = 5.0 - _cast(p, self.origins[idx], self.down[idx])
+            cache[k] = (p, idx, ztop)
+            if idx is not None:
+                body[idx] = np.maximum(body[idx], ztop)
+        self._cache = cache
         body = body.reshape(ny, nx)
         # The blanket lies on the lap when the person sits up: it cannot tent higher than this.
         body = np.minimum(body, top + 0.30)
