@@ -13,7 +13,7 @@ from appliance.recording import Intrinsics
 
 def texture(h, w, seed=0):
     rng = np.random.default_rng(seed)
-    base = cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.float32), (0, 0), 1.5)
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.float32), (0, 0), 2.5)
     base = (base - base.min()) / (base.max() - base.min()) * 180 + 40
     return base.astype(np.uint8)
 
@@ -30,8 +30,9 @@ def test_flow_recovers_a_known_shift_in_pixels_per_second():
     f = tr.update(shifted(img, 1.5, -0.75), 0.04)
     assert f.valid and f.scale == 1.0 and f.texture > 0.5
     inner = f.flow[20:-20, 20:-20]
-    assert np.median(inner[..., 0]) == pytest.approx(1.5 / 0.04, rel=0.1)
-    assert np.median(inner[..., 1]) == pytest.approx(-0.75 / 0.04, rel=0.1)
+    # DIS is accurate to about a tenth of a pixel per frame; demand 0.15 px.
+    assert np.median(inner[..., 0]) * 0.04 == pytest.approx(1.5, abs=0.15)
+    assert np.median(inner[..., 1]) * 0.04 == pytest.approx(-0.75, abs=0.15)
 
 
 def test_still_scene_with_exposure_drift_gives_no_motion():

@@ -57,10 +57,13 @@ class FlowTracker:
         `changed_level` (relative) beyond which the frame is a photometric jump unless flow explains it.
     max_dt_s : float, a longer gap gives no flow (the next frame starts afresh).
     texture_grad : float, grey levels per pixel of gradient from which a pixel counts as textured.
+    preset : "ultrafast" | "fast" | "medium", the DIS preset (accuracy against cost; see bench/motion.py).
     """
 
+    PRESETS = ("ultrafast", "fast", "medium")
+
     def __init__(self, width=160, jump_log_ratio=0.15, changed_fraction=0.5, changed_level=0.12, max_dt_s=0.5,
-                 texture_grad=2.0):
+                 texture_grad=2.0, preset="fast"):
         import cv2
 
         if not width >= 32:
@@ -72,7 +75,9 @@ class FlowTracker:
         self.max_dt_s = float(max_dt_s)
         self.texture_grad = float(texture_grad)
         self._cv2 = cv2
-        self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+        if preset not in self.PRESETS:
+            raise ValueError(f"`preset` must be one of {self.PRESETS}, got {preset!r}")
+        self._dis = cv2.DISOpticalFlow_create(getattr(cv2, f"DISOPTICAL_FLOW_PRESET_{preset.upper()}"))
         self._prev = None
         self._prev_t = None
         self.scale = None
