@@ -8,6 +8,8 @@ for cmd_pkg in mosquitto:mosquitto mosquitto_sub:mosquitto-clients mosquitto_pas
                systemd-analyze:systemd openssl:openssl; do
   command -v "${cmd_pkg%%:*}" >/dev/null 2>&1 || [ -x "/usr/sbin/${cmd_pkg%%:*}" ] || need_pkgs+=("${cmd_pkg##*:}")
 done
+# install.sh's test builds a real venv with the system python: it needs python3-venv (Debian splits it out).
+python3 -c "import ensurepip" >/dev/null 2>&1 || need_pkgs+=(python3-venv)
 if [ ${#need_pkgs[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq
