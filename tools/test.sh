@@ -9,7 +9,9 @@ for cmd_pkg in mosquitto:mosquitto mosquitto_sub:mosquitto-clients mosquitto_pas
   command -v "${cmd_pkg%%:*}" >/dev/null 2>&1 || [ -x "/usr/sbin/${cmd_pkg%%:*}" ] || need_pkgs+=("${cmd_pkg##*:}")
 done
 # install.sh's test builds a real venv with the system python: it needs python3-venv (Debian splits it out).
-python3 -c "import ensurepip" >/dev/null 2>&1 || need_pkgs+=(python3-venv)
+probe=$(mktemp -d)
+python3 -m venv "$probe/v" >/dev/null 2>&1 || need_pkgs+=(python3-venv)
+rm -rf "$probe"
 if [ ${#need_pkgs[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq
