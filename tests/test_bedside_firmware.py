@@ -258,3 +258,23 @@ def test_firmware_core_uses_only_micropython_features():
                 assert {a.name for a in node.names} <= allowed, (name, node.lineno)
             if isinstance(node, ast.ImportFrom) and node.level == 0:
                 assert node.module in allowed, (name, node.module)
+
+
+def test_press_during_fail_safe_is_delivered_when_the_host_returns():
+    b = Bench()
+    b.hello()
+    b.host(M.H_ALARM, level=2, kind=1, event_seq=300)
+    b.run(5)
+    b.run(FW.FAILSAFE_MS + 50, step=10)
+    assert b.unit.failsafe and b.pattern == "alarm"
+    b.received.clear()
+    b.hal.pins["ack"].level = 1
+    b.run(100)
+    b.hal.pins["ack"].level = 0
+    b.run(500)
+    assert b.pattern == "monitor-lost"          # the alarm is acknowledged locally; the fail-safe remains
+    assert b.sent("BUTTON") == []                # the host is gone: the press waits
+    b.host(M.H_HEARTBEAT)
+    b.run(20)
+    presses = b.sent("BUTTON")
+    assert presses and presses[0].event_seq == 300 and b.pattern == "off"
