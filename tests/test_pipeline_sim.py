@@ -1,0 +1,43 @@
+"""The real daemon (real Analyzer) on the simulated bedroom: a seizure raises the alarm, and its clip replays to it."""
+
+import time
+
+from appliance import config
+from appliance.capture import sim_source
+from appliance.clips import list_clips
+from appliance.pipeline import Pipeline
+from appliance.recording import open_recording
+from appliance.replay import replay_recording
+from tests.test_pipeline_support import ListOutput
+
+
+def test_simulated_seizure_alarms_and_its_clip_replays_to_the_same_alarm(tmp_path):
+    s = config.from_dict({"general": {"state_dir": str(tmp_path / "state")}, "http": {"enabled": False},
+                          "camera": {"fps": 10.0}, "clips": {"pre_s": 30.0, "post_s": 10.0}}, source="<test>")
+    speed = 4.0
+    src = sim_source(s, speed=speed, scenario="gtcs", seed=0, duration_s=55.0, seizure_at_s=10.0)
+    out = ListOutput()
+    p = Pipeline(s, source=src, outputs=[out], speed=speed)
+    p.start()
+    try:
+        assert p.wait(120.0), "the simulated night did not end"
+        time.sleep(0.5)
+    finally:
+        p.stop()
+    events = [e["event"] for e in out.events]
+    assert events[0] == "calibrated" and "alarm" in events, out.events
+    alarm = next(e for e in out.events if e["event"] == "alarm")
+    assert 10.0 < alarm["t"] < 55.0 and alarm["kind"] == "tonic-clonic" and 0 < alarm["confidence"] <= 1
+    drops = p.frame_q.drops.total + p.core_q.drops.total      # counted, and few: the shell kept up at 4x
+    assert drops <= 0.05 * p.frame_q.puts.total, (drops, p.frame_q.puts.total)
+    (clip,) = list_clips(tmp_path / "state" / "clips")
+    rec = open_recording(clip["path"])
+    assert rec.streams == () and rec.t[0] <= alarm["t"] <= rec.t[-1]
+    assert clip["meta"]["trigger"]["event"] == "warning"
+    replayed = replay_recording(clip["path"], s).events
+    alarms = [e for e in replayed if e["event"] == "alarm"]
+    # The clip starts pre_s before the first warning, so the detector's window lacks the night before the
+    # onset; the alarm is reproduced (same episode, close in time), its kind may be named from less context.
+    assert alarms, [(e["event"], e.get("kind")) for e in replayed]
+    print("live alarm", alarm["t"], alarm["kind"], "clip replay alarm", alarms[0]["t"], alarms[0]["kind"])
+    assert abs(alarms[0]["t"] - alarm["t"]) < 15.0
