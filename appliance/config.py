@@ -41,6 +41,12 @@ class CameraSettings:
     cy: float = opt(0.0, unit="px", ge=0.0, doc="Principal point y (0: image centre).")
     stall_timeout_s: float = opt(2.0, unit="s", gt=0.0, le=30.0,
                                  doc="No new frame for this long is a 'camera-lost' fault.")
+    frozen_after_s: float = opt(2.0, unit="s", gt=0.0, le=60.0,
+                                doc="Identical frames (or a clock that stops) for this long: 'camera-frozen'.")
+    fps_collapse_ratio: float = opt(0.4, gt=0.0, le=1.0,
+                                    doc="Frame rate below this fraction of the camera's rate: 'fps-collapse'.")
+    reopen_interval_s: float = opt(1.0, unit="s", gt=0.0, le=60.0,
+                                   doc="How often a lost camera is re-opened.")
 
 
 @dataclass(frozen=True)
@@ -61,8 +67,9 @@ class CalibrationSettings:
         doc="Technician-measured distance from the camera to the mattress centre along the optical axis. "
             "Needed for relative (disparity) depth models; 0 with a metric model.")
     plane_threshold_m: float = opt(0.02, unit="m", gt=0.0, le=0.2, doc="RANSAC inlier distance to the bed plane.")
-    min_inlier_ratio: float = opt(0.15, ge=0.01, le=1.0,
-                                  doc="Least fraction of valid pixels on the bed plane for a calibration.")
+    min_inlier_ratio: float = opt(0.05, ge=0.01, le=1.0,
+                                  doc="Least fraction of valid pixels on the bed plane for a calibration "
+                                      "(a single bed seen from 2.5 m with a 70 degree lens fills ~10 %).")
     recheck_s: float = opt(5.0, unit="s", gt=0.0, le=600.0, doc="How often the bed plane is re-verified.")
     moved_angle_deg: float = opt(2.0, unit="deg", gt=0.0, le=45.0,
                                  doc="Bed normal change that means the camera was moved.")
@@ -126,6 +133,9 @@ class BedsideSettings:
     heartbeat_s: float = opt(1.0, unit="s", gt=0.0, le=10.0, doc="Host heartbeat interval.")
     link_lost_s: float = opt(5.0, unit="s", gt=0.0, le=60.0, doc="Unit silence that raises 'bedside-lost'.")
     volume: int = opt(80, unit="%", ge=0, le=100, doc="Buzzer volume sent to the unit.")
+    failsafe_s: float = opt(4.0, unit="s", ge=2.0, le=60.0,
+                            doc="Host silence after which the unit sounds its own 'monitor lost' pattern.")
+    mute_s: float = opt(1800.0, unit="s", gt=0.0, le=86400.0, doc="Mute length asked for by the unit's mute button.")
 
 
 @dataclass(frozen=True)
@@ -143,6 +153,10 @@ class GeneralSettings:
     state_dir: str = opt("/var/lib/nocturne", doc="Where the daemon keeps its state (sequence, outbox, clips).")
     log_level: str = opt("info", doc="Log level.", choices=("debug", "info", "warning", "error"))
     room: str = opt("Bedroom", doc="Human name of the room, shown in alarms and Home Assistant.")
+    overload_drop_ratio: float = opt(0.3, gt=0.0, le=1.0,
+                                     doc="Share of frames dropped between stages (10 s) that is 'cpu-overload'.")
+    min_free_mb: float = opt(100.0, unit="MB", ge=0.0,
+                             doc="Free space on the state_dir disk below which 'disk-full' is raised.")
 
 
 @dataclass(frozen=True)
