@@ -137,7 +137,7 @@ def scale_correction(depth, geom, exclude=None, min_pixels=50, max_change=0.5):
     a = a[np.isfinite(a)]
     if len(a) < min_pixels:
         return 1.0, 0
-    med = float(np.median(a))
+    med = fast_median(a)
     if med >= 0:
         return 1.0, 0
     k = -geom.d / med
@@ -238,13 +238,27 @@ def body_mask(height, s_len, s_wid, geom, pixel_area, min_height_m=0.04, max_hei
     n, lab = cv2.connectedComponents(m8, connectivity=8)
     if n <= 1:
         return m8.astype(bool)
-    if n == 2:
-        keep = np.array([False, float(pixel_area[m8 > 0].sum()) >= min_component_m2])
-    else:
-        area = np.bincount(lab.ravel(), weights=np.nan_to_num(pixel_area).ravel(), minlength=n)
-        keep = area >= min_component_m2
-        keep[0] = False
+    on = np.flatnonzero(m8.ravel())
+    area = np.bincount(lab.ravel()[on], weights=pixel_area.ravel()[on], minlength=n)
+    keep = area >= min_component_m2   # NaN areas (invalid depth) compare False
+    keep[0] = False
     return keep[lab]
+
+
+def fast_median(a):
+    """Median of a non-empty 1-D float array (np.partition; the lower middle for even sizes: ~4x cheaper
+    than np.median on the few thousand values of a frame, and a bias of half a sample spacing)."""
+    k = len(a) // 2
+    return float(np.partition(a, k)[k])
+
+
+_BOX3 = np.full((3, 3), 1.0 / 9.0, np.float32)
+
+
+def smooth3(a):
+    """3x3 mean of a float32 (H, W) map; a NaN spoils only its own 3x3 neighbourhood (direct convolution,
+    unlike a running-sum box filter, where one NaN poisons the rest of its row)."""
+    return cv2.filter2D(a, -1, _BOX3, borderType=cv2.BORDER_REPLICATE)
 
 
 def smooth_nan(a, ksize=3):

@@ -29,7 +29,7 @@ import numpy as np
 
 from .bed import calibrate, median_depth, refit_calibration
 from .geometry import FailedFit
-from .heightmap import (bed_coordinates, bed_geometry, body_mask, scale_correction, smooth_nan,
+from .heightmap import (bed_coordinates, bed_geometry, body_mask, fast_median, scale_correction, smooth3,
                         update_background)
 from .rotation import angle_between_deg
 from .signals import FrameSignals, body_signals, smooth_surface_mask
@@ -303,7 +303,7 @@ class CoreMonitor:
         hr = h.ravel()[idx]
         okr = np.isfinite(hr)
         ref_frac = float(np.count_nonzero(okr)) / max(len(g.ref_index), 1)
-        residual = float(np.median(np.abs(hr[okr]))) if np.count_nonzero(okr) >= 20 else math.nan
+        residual = fast_median(np.abs(hr[okr])) if np.count_nonzero(okr) >= 20 else math.nan
         suspect = not (residual <= p.moved_residual_m) or ref_frac < 0.3 or n_used == 0
         if not suspect and self._k_slow is not None and abs(k / self._k_slow - 1.0) * g.d > p.moved_offset_m:
             suspect = True
@@ -344,8 +344,8 @@ class CoreMonitor:
         pix_area = np.multiply(zk, zk, out=self._pixel_area)
         pix_area *= g.area_coef
         body = body_mask(h, s_len, s_wid, g, pix_area, p.min_body_height_m, p.max_body_height_m, p.bed_margin_m)
-        hs = smooth_nan(h)
-        smooth = smooth_surface_mask(h)
+        hs = smooth3(h)
+        smooth = smooth_surface_mask(h, hs)
         prev_h = prev_b = None
         dt = math.nan
         motion_mask = smooth

@@ -15,11 +15,9 @@ doubles the frequency) and where the motion is (bilateral vs one limb, head vs f
 import dataclasses
 import math
 
-import cv2
 import numpy as np
 
 N_REGIONS = 6
-_K3 = np.ones((3, 3), np.uint8)
 _NAN6 = np.full(N_REGIONS, np.nan)
 
 
@@ -37,7 +35,7 @@ class FrameSignals:
         NaN when there is no body.
     motion_mps : float, m/s, footprint-weighted mean |vertical speed| of the body surface: the height change
         over dt of the pixels that are body in both this and the previous frame and off steep edges in both
-        (`smooth_surface_mask`), lightly smoothed; NaN
+        (`smooth_surface_mask`), lightly smoothed (3x3 mean); NaN
         without a usable previous frame (first frame, gap > max_dt, previous frame invalid). Why "in both":
         a pixel at the body's outline that sees the body in one frame and the mattress in the next changes
         height by the body's whole thickness in one frame: an occlusion edge, not a vertical speed.
@@ -93,17 +91,15 @@ def weighted_quantile(values, weights, q):
     return float(values[order[min(i, len(order) - 1)]])
 
 
-def smooth_surface_mask(height, max_step_m=0.05):
-    """Pixels whose 3x3 neighbourhood spans less than `max_step_m` of height (H, W) bool.
+def smooth_surface_mask(height, height_s, max_dev_m=0.015):
+    """Pixels whose height is within `max_dev_m` of its 3x3 mean `height_s` (H, W) bool.
 
     Why: at a depth edge (a body's outline, the side of a limb) the surface seen by a pixel jumps between
     the top and the flank as the body moves, and the image of a rising body grows; the height change at
-    such a pixel is the edge sweeping past, not the surface's vertical speed. On the smooth top of the body
-    the height at a pixel follows the surface.
+    such a pixel is the edge sweeping past, not the surface's vertical speed. A smooth surface, even a
+    steep one, equals its local mean (a plane does exactly); an edge does not. NaN -> False.
     """
-    h = np.nan_to_num(height, nan=0.0)
-    grad = cv2.morphologyEx(h, cv2.MORPH_GRADIENT, _K3)
-    return grad < max_step_m
+    return np.abs(height - height_s) < max_dev_m
 
 
 def region_index(s_len, s_wid, half_length):
@@ -139,16 +135,15 @@ def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_hei
     dict with occupied, body_height_m, motion_mps, body_area_m2, region_vz, region_height, region_area.
     """
     height = height_s if height is None else height
+    # The speed pixels are a subset of the body pixels (body in both frames), so every per-pixel quantity
+    # is gathered once, for the body pixels.
     bi = np.flatnonzero(body.ravel())
     w = pixel_area.ravel()[bi].astype(np.float64)
     hb = height.ravel()[bi]
-    ok = np.isfinite(hb) & np.isfinite(w)
-    bi, w, hb = bi[ok], w[ok], hb[ok]
     area = float(w.sum())
     reg = region_index(s_len.ravel()[bi], s_wid.ravel()[bi], half_length)
     region_area = np.bincount(reg, weights=w, minlength=N_REGIONS)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        wh = np.ones_like(w) if pixel_weights else w
+    wh = np.ones_like(w) if pixel_weights else w
     with np.errstate(invalid="ignore", divide="ignore"):
         region_height = (np.bincount(reg, weights=wh * hb, minlength=N_REGIONS)
                          / np.bincount(reg, weights=wh, minlength=N_REGIONS))
@@ -157,20 +152,17 @@ def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_hei
 
     motion, region_vz = math.nan, _NAN6.copy()
     if prev_height_s is not None and prev_body is not None and np.isfinite(dt_s) and dt_s > 0:
-        both = body & prev_body
-        if motion_mask is not None:
-            both &= motion_mask
-        mi = np.flatnonzero(both.ravel())
-        dh = height_s.ravel()[mi] - prev_height_s.ravel()[mi]
-        wm = pixel_area.ravel()[mi].astype(np.float64)
-        good = np.isfinite(dh) & np.isfinite(wm)
-        mi, dh, wm = mi[good], dh[good].astype(np.float64), wm[good]
+        both = prev_body if motion_mask is None else prev_body & motion_mask
+        sub = both.ravel()[bi]
+        dh = height_s.ravel()[bi[sub]] - prev_height_s.ravel()[bi[sub]]
+        good = np.isfinite(dh)
+        dh = dh[good].astype(np.float64)
+        wm = w[sub][good]
+        rm = reg[sub][good]
         region_vz = np.zeros(N_REGIONS)
-        if len(mi):
+        if len(dh):
             vz = dh / dt_s
-            sw = wm.sum()
-            motion = float(np.abs(vz) @ wm / sw)
-            rm = region_index(s_len.ravel()[mi], s_wid.ravel()[mi], half_length)
+            motion = float(np.abs(vz) @ wm / wm.sum())
             ra = np.bincount(rm, weights=wm, minlength=N_REGIONS)
             with np.errstate(invalid="ignore", divide="ignore"):
                 region_vz = np.bincount(rm, weights=wm * vz, minlength=N_REGIONS) / ra
