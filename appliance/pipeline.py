@@ -306,6 +306,8 @@ class Pipeline:
         self._outage_logged = False
         self._flow = None          # FlowTracker: lives in the depth thread (it keeps the previous small image)
         self._flow_error = ""
+        self._analyzer_ready = None
+        self.overload_warmup_s = 10.0
         self.frozen = False
         self._sig = None
         self._sig_since = None
@@ -621,6 +623,7 @@ class Pipeline:
             if item.depth is None:
                 return
             self.analyzer = self.analyzer_factory(self.settings, item.intrinsics)
+            self._analyzer_ready = time.monotonic()
             logger.info("analyzer ready: %dx%d depth", item.intrinsics.width, item.intrinsics.height)
             now = self.media_now()
             for kind in list(self.shell_faults.active):  # faults seen before the analyzer existed
@@ -748,7 +751,7 @@ class Pipeline:
         """Each shell-observed cause -> its fault, raised while present, cleared when gone."""
         c, g = self.settings.camera, self.settings.general
         if not self.finished.is_set():
-            ref = self.last_frame_mono or self.started_mono
+            ref = self.last_frame_mono or self.capture_opened_mono or self.started_mono
             lost = now - ref > c.stall_timeout_s
             self._fault("camera-lost", lost, self.capture_error or "no frame")
             self._fault("camera-frozen", self.frozen and not lost, "identical or stale frames")
@@ -760,7 +763,9 @@ class Pipeline:
         self._fault("model-error", bool(self.model_error), self.model_error)
         puts = self.frame_q.puts.count(now) + self.core_q.puts.count(now)
         drops = self.frame_q.drops.count(now) + self.core_q.drops.count(now)
-        self._fault("cpu-overload", puts >= 10 and drops > g.overload_drop_ratio * puts,
+        # Not in the first 10 s of analysis: building the analyzer and the first calibration take a while.
+        warm = self._analyzer_ready is not None and now - self._analyzer_ready > self.overload_warmup_s
+        self._fault("cpu-overload", warm and puts >= 10 and drops > g.overload_drop_ratio * puts,
                     f"{drops} of {puts} frames dropped in 10 s")
         for name, st in self.stages.items():
             if name != "analysis":

@@ -146,6 +146,7 @@ class _SlowAnalyzer(MotionAnalyzer):
 def test_cpu_overload_from_queue_drops_and_disk_full(tmp_path):
     s = settings_for(tmp_path, general={"min_free_mb": 1e12}, depth={"keyframe_fps": 10.0})
     p, src, out = _start(tmp_path, analyzer=_SlowAnalyzer, settings=s)
+    p.overload_warmup_s = 1.0
     try:
         assert out.wait_for("fault", "disk-full", timeout=3.0)
         assert out.wait_for("fault", "cpu-overload", timeout=12.0), p.snapshot()["queues"]
