@@ -170,6 +170,8 @@ def score_case(case, truth, events):
                       "warning": any(lo <= x["t"] <= hi for x in warnings),
                       "alarm": any(lo <= x["t"] <= hi for x in alarms if id(x) not in used)})
     return {"name": case["name"], "group": case["group"], "seconds": truth.get("duration_s"),
+            "setup": f"{case['placement']:7s} tilt {case['tilt_deg']:+5.1f} {case['fps']:4.1f} fps "
+                     f"blanket {'on ' if case['blanket'] else 'off'}",
             "found": found, "false": false, "confounders": table}
 
 
@@ -208,6 +210,14 @@ def report(results, title):
                     ("warning latency from clonic onset", warn_cl)):
         if v:
             print(f"  {name:36s} median {np.median(v):6.1f} s   max {np.max(v):6.1f} s   min {np.min(v):6.1f} s")
+    print("  per seizure (alarm latency from onset / from clonic onset, warning from clonic onset):")
+    for r in results:
+        for f in r["found"]:
+            lat = (f"alarm {f['latency_onset_s']:6.1f} / {f['latency_clonic_s']:6.1f} s  ({f['alarm_kind']})"
+                   if f["detected"] else "MISSED")
+            w = f"{f['warning_clonic_s']:6.1f}" if f["warning_clonic_s"] is not None else "  none"
+            ph = "".join(("F" if f["focal"] else "-", "T" if f["tonic"] else "-"))
+            print(f"    {r['name']:28s} {ph} {r['setup']}  {lat}  warning {w}")
     missed = [(r["name"], f["truth_kind"]) for r in results for f in r["found"] if not f["detected"]]
     if missed:
         print("  missed:", ", ".join(f"{n}" for n, _ in missed))
@@ -235,6 +245,7 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--split", choices=("tune", "held-out", "both"), default="both")
     p.add_argument("--only", default="", help="comma-separated case names (debugging)")
+    p.add_argument("--no-prepare", action="store_true", help="score the cached cases only; simulate nothing")
     a = p.parse_args(argv)
     splits = ("tune", "held-out") if a.split == "both" else (a.split,)
     cases = suite.cases(splits)
@@ -243,7 +254,11 @@ def main(argv=None):
     Path(a.cache).mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     todo = [c for c in cases if not (Path(a.cache) / c["name"] / "signals.npz").exists()]
-    if todo:
+    # Tuning material first, nights (slowest) before seizures within each split.
+    todo.sort(key=lambda c: (c["split"] != "tune", c["group"] != "night"))
+    if todo and a.no_prepare:
+        print(f"{len(todo)} of {len(cases)} cases not prepared yet; scoring the others")
+    elif todo:
         print(f"preparing {len(todo)} of {len(cases)} cases with {a.workers} workers ...", flush=True)
         with Pool(a.workers) as pool:
             for name, ts, tc, err in pool.imap_unordered(prepare, [(c, a.cache) for c in todo]):

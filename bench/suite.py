@@ -15,6 +15,9 @@ PLACEMENTS = ("foot", "side", "corner", "ceiling")
 TILTS = (-12.0, 0.0, 8.0, 15.0, -5.0)
 FPS = (8.0, 10.0, 12.0, 15.0)
 RES = (160, 120)
+# Nights render at 96x72: the detector reads six region means, so pixel count matters little, and the
+# ray caster's cost (the suite's bottleneck on two shared cores) falls with it.
+NIGHT_RES = (96, 72)
 
 # Split sizes: tune 16 seizures + 4 nights; held-out 16 seizures + 6 nights (total 32 seizures, 10 nights).
 # Why not more: the simulator renders ~30 ms per 160x120 frame; the suite is ~160k frames (about an hour
@@ -46,7 +49,8 @@ def _night_cases(split, seed0, count):
     for i in range(count):
         out.append({"name": f"{split}-night{i:02d}", "split": split, "group": "night", "scenario": "night",
                     "seed": seed0 + 500 + i, "seconds": NIGHT_MINUTES * 60.0, "fps": 8.0,
-                    "res": RES, "tilt_deg": TILTS[i % len(TILTS)], "placement": PLACEMENTS[i % len(PLACEMENTS)],
+                    "res": NIGHT_RES, "tilt_deg": TILTS[i % len(TILTS)],
+                    "placement": PLACEMENTS[i % len(PLACEMENTS)],
                     "blanket": bool(i % 3 != 2)})
     return out
 
