@@ -1,9 +1,15 @@
-"""`nocturne calibrate REC`: bed plane, tilt, roll and camera height above the bed, as JSON."""
+"""`nocturne calibrate REC|--camera`: bed plane, tilt, roll and camera height above the bed, as JSON."""
 
 
 def register(sub):
     p = sub.add_parser("calibrate", help="fit the bed plane of a recording and print it as JSON")
-    p.add_argument("recording", metavar="REC", help="recording directory (nocturne-depth/1)")
+    p.add_argument("recording", metavar="REC", nargs="?", help="recording directory (nocturne-depth/1)")
+    p.add_argument("--camera", action="store_true",
+                   help="calibrate from the configured camera instead of a recording (appliance.camera_calibration)")
+    p.add_argument("--preview", metavar="PNG", help="--camera: write a depth/height-map preview PNG here")
+    p.add_argument("--frames", type=int, default=30, help="--camera: frames to grab (default 30)")
+    p.add_argument("--timeout", type=float, default=10.0, metavar="S",
+                   help="--camera: longest wait for one frame, s (default 10)")
     p.add_argument("--config", metavar="FILE", help="configuration file (default: built-in defaults)")
     p.add_argument("--start", type=int, default=0, help="first frame to calibrate on (default 0)")
     p.set_defaults(func=run)
@@ -18,6 +24,12 @@ def run(args):
     from ..recording import open_recording
     from ..replay import _jsonable
 
+    if args.camera or not args.recording:
+        from ..errors import UsageError
+        if args.camera == bool(args.recording):
+            raise UsageError("calibrate: give either a recording REC or --camera, not both and not neither")
+        from ..camera_calibration import run as run_camera
+        return run_camera(args)
     settings = load_or_default(args.config)
     rec = open_recording(args.recording)
     cal, info = calibrate_recording(rec, core_params(settings), start=args.start)
