@@ -118,7 +118,8 @@ def _event(now, event, st, kind, confidence=None, features=None, source="detecto
 
 
 def _settle(st):
-    return replace(st, state=displayed(st))
+    d = displayed(st)
+    return st if d == st.state else replace(st, state=d)
 
 
 def step(st, inp, now):
@@ -224,14 +225,14 @@ def _on_observation(st, obs, now, actions):
 
     # Observed stillness: a gap in observations restarts it (we could not see).
     gap = st.last_obs_t is None or now - st.last_obs_t > st.config.observation_gap_s
+    upd = {"last_obs_t": now}
     if moving:
-        st = replace(st, last_motion_t=now, still_since=None)
+        upd.update(last_motion_t=now, still_since=None)
     elif gap or st.still_since is None:
-        st = replace(st, still_since=now)
-    st = replace(st, last_obs_t=now)
-
+        upd["still_since"] = now
     if level == "none" and st.acked_episode:
-        st = replace(st, acked_episode=False)
+        upd["acked_episode"] = False
+    st = replace(st, **upd)
 
     if st.alarm_kind is not None:
         # Latched: only stillness (or an ack) clears it; a stronger confidence is remembered.

@@ -25,36 +25,40 @@ KINDS = ("tonic-clonic", "clonic", "hypermotor")
 class ClassifierConfig:
     """Thresholds of the rules (units in the names); defaults justified in docs/detector.md."""
 
-    min_active_mps: float = 0.03        # band RMS speed from which a region takes part
+    min_active_mps: float = 0.015       # band RMS speed from which a region takes part (absolute) ...
+    floor_ratio: float = 2.0            # ... and relative to its own quiet-sleep noise floor
     rhythm_min: float = 0.45            # pooled autocorrelation peak that counts as rhythmic
-    clonic_min_regions: int = 2         # rhythmic regions needed (scratching: one)
-    clonic_min_band_mps: float = 0.05   # pooled band RMS speed of a clonic window
-    strong_min_regions: int = 3         # "whole body": this many rhythmic regions ...
-    strong_min_freq_hz: float = 1.8     # ... at this rate or faster (coughing is 1-2 Hz)
-    warn_s: float = 2.0                 # clonic condition sustained this long: WARNING
-    alarm_strong_s: float = 5.0         # strong (bilateral, whole-body, fast) clonic: ALARM
-    alarm_weak_s: float = 12.0          # any clonic condition (e.g. late slow clonus, one side): ALARM
-    hyper_min_mps: float = 0.12         # mean surface speed of violent thrashing
+    snr_min: float = 2.0                # pooled band RMS over the pooled noise floor (multi-region)
+    single_snr_min: float = 2.2         # one region's band RMS over its floor (one-limb path)
+    clonic_min_regions: int = 2         # rhythmic regions of the multi-region path (scratching: one)
+    clonic_min_band_mps: float = 0.03   # pooled band RMS speed of a clonic window
+    strong_min_freq_hz: float = 1.8     # bilateral rhythm this fast is the strong path (coughing: 1-2 Hz)
+    warn_s: float = 2.0                 # any convulsive condition sustained this long: WARNING
+    alarm_strong_s: float = 5.0         # bilateral, fast, multi-region rhythm: ALARM
+    alarm_multi_s: float = 10.0         # multi-region rhythm (one side, or slow)
+    alarm_single_s: float = 20.0        # one region only: longer than any scratching fit (<= 15 s)
+    hyper_min_mps: float = 0.08         # mean surface speed of violent thrashing (absolute) ...
+    hyper_floor_ratio: float = 3.0      # ... and relative to the quiet motion floor
     hyper_min_regions: int = 3          # thrashing involves most of the body
-    hyper_min_reversals_hz: float = 0.6  # repeated direction changes (one roll-over reverses ~once)
     hyper_warn_s: float = 3.0
-    hyper_alarm_s: float = 8.0
-    tonic_min_m: float = 0.03           # torso risen this far above its pre-event baseline ...
+    hyper_alarm_s: float = 8.0          # longer than any roll-over (<= 6 s)
+    tonic_min_m: float = 0.01           # torso (region mean) risen this far above its baseline ...
     tonic_max_m: float = 0.25           # ... but not this far (sitting up, standing)
     tonic_max_mps: float = 0.15         # stiffening is slow; faster is a movement, not tone
+    tonic_min_s: float = 4.0            # ... for this long: a tonic phase
     tonic_boost_window_s: float = 30.0  # a tonic phase this recent shortens the clonic alarm ...
     tonic_boost_factor: float = 0.7     # ... to this fraction of its duration
-    upright_m: float = 0.55             # body higher than this: sitting up, standing or a caregiver
-    move_mps: float = 0.02              # "moving" for the alarm's auto-clear
+    upright_rise_m: float = 0.30        # body top this far above its lying baseline: sitting up, a caregiver
+    move_mps: float = 0.02              # "moving" for the alarm's auto-clear (and 2x the motion floor)
 
     def validate(self):
         """Raise ValueError naming the first nonsensical field."""
         for name, val in self.__dict__.items():
             if not val >= 0:
                 raise ValueError(f"`{name}` must be >= 0, got {val!r}")
-        if self.alarm_strong_s < self.warn_s or self.alarm_weak_s < self.alarm_strong_s:
-            raise ValueError("durations must satisfy warn_s <= alarm_strong_s <= alarm_weak_s, got "
-                             f"{self.warn_s}, {self.alarm_strong_s}, {self.alarm_weak_s}")
+        if not self.warn_s <= self.alarm_strong_s <= self.alarm_multi_s <= self.alarm_single_s:
+            raise ValueError("durations must satisfy warn_s <= alarm_strong_s <= alarm_multi_s <= alarm_single_s,"
+                             f" got {self.warn_s}, {self.alarm_strong_s}, {self.alarm_multi_s}, {self.alarm_single_s}")
         if self.hyper_alarm_s < self.hyper_warn_s:
             raise ValueError(f"`hyper_alarm_s` ({self.hyper_alarm_s}) must be >= `hyper_warn_s` "
                              f"({self.hyper_warn_s})")
@@ -71,35 +75,59 @@ def conditions(f, cfg, upright=False):
     Parameters
     ----------
     f : dict
-        Output of `appliance.detect.features.window_features`.
+        Output of `appliance.detect.features.window_features` (+ ``motion_floor_mps``).
     cfg : ClassifierConfig
     upright : bool
-        The body (or something) stands higher than ``cfg.upright_m``: sitting up, a caregiver.
+        The body (or something) rose far above its lying height: sitting up, a caregiver.
 
     Returns
     -------
     dict of str -> bool
-        ``clonic`` (rhythmic, multi-region, in band, intense enough), ``strong`` (clonic and whole-body,
-        bilateral and fast), ``hyper`` (violent irregular multi-region thrashing), ``convulsive`` (clonic
-        or hyper: carries the seizure's duration), ``tonic`` (torso held
+        ``single`` (rhythmic motion well above the noise in at least one region), ``clonic`` (rhythmic
+        in >= 2 regions), ``strong`` (clonic, bilateral and fast), ``hyper`` (violent multi-region
+        thrashing), ``convulsive`` (any of those: carries the seizure's duration), ``tonic`` (torso held
         risen, slow), ``moving``.
     """
-    rhythmic = f["rhythmicity"] >= cfg.rhythm_min
-    clonic = (rhythmic and f["n_rhythmic"] >= cfg.clonic_min_regions
-              and f["band_rms_mps"] >= cfg.clonic_min_band_mps and not upright)
-    strong = (clonic and f["bilateral"] == 1 and f["n_rhythmic"] >= cfg.strong_min_regions
-              and f["freq_hz"] >= cfg.strong_min_freq_hz)
-    hyper = (f["motion_mps"] >= cfg.hyper_min_mps and f["n_active"] >= cfg.hyper_min_regions
-             and f["reversals_hz"] >= cfg.hyper_min_reversals_hz and not upright)
+    snr = f.get("snr", float("nan"))
+    peak = f.get("peak_snr", float("nan"))
+    loud = snr >= cfg.snr_min if snr == snr else f["band_rms_mps"] >= 2 * cfg.clonic_min_band_mps
+    rhythmic = f["rhythmicity"] >= cfg.rhythm_min and f["band_rms_mps"] >= cfg.clonic_min_band_mps \
+        and not upright
+    single = rhythmic and f["n_rhythmic"] >= 1 and (peak >= cfg.single_snr_min if peak == peak else loud)
+    clonic = rhythmic and f["n_rhythmic"] >= cfg.clonic_min_regions and loud
+    strong = clonic and f["bilateral"] == 1 and f["freq_hz"] >= cfg.strong_min_freq_hz
+    mfloor = f.get("motion_floor_mps", float("nan"))
+    mfloor = mfloor if mfloor == mfloor else 0.0
+    hyper = (f["motion_mps"] >= max(cfg.hyper_min_mps, cfg.hyper_floor_ratio * mfloor)
+             and f["n_active"] >= cfg.hyper_min_regions and not upright)
     torso = _finite(f["torso_elevation_m"], -1.0)
     tonic = (cfg.tonic_min_m <= torso <= cfg.tonic_max_m and f["motion_mps"] <= cfg.tonic_max_mps
              and not upright)
-    moving = f["motion_mps"] >= cfg.move_mps or f["band_rms_mps"] >= cfg.min_active_mps
-    return {"clonic": clonic, "strong": strong, "hyper": hyper, "convulsive": clonic or hyper,
-            "tonic": tonic, "moving": moving}
+    moving = f["motion_mps"] >= max(cfg.move_mps, 2.0 * mfloor) or (snr == snr and snr >= cfg.snr_min)
+    return {"single": single, "clonic": clonic, "strong": strong, "hyper": hyper,
+            "convulsive": single or clonic or hyper, "tonic": tonic, "moving": moving}
 
 
-def decide(f, sustained, cfg, since_tonic_s=float("inf")):
+def evidence_rate(cond, cfg, boost=1.0):
+    """How fast this window's conditions move the alarm evidence (1 = ALARM), per second.
+
+    Each path's rate is the inverse of the time it alone needs to alarm: the weaker the evidence, the
+    longer it must last. A seizure whose windows alternate between paths (strong, multi-region, one
+    region, thrashing) keeps accumulating instead of starting over on each path.
+    """
+    rate = 0.0
+    if cond.get("strong"):
+        rate = max(rate, 1.0 / (cfg.alarm_strong_s * boost))
+    if cond.get("clonic"):
+        rate = max(rate, 1.0 / (cfg.alarm_multi_s * boost))
+    if cond.get("single"):
+        rate = max(rate, 1.0 / (cfg.alarm_single_s * boost))
+    if cond.get("hyper"):
+        rate = max(rate, 1.0 / cfg.hyper_alarm_s)
+    return rate
+
+
+def decide(f, sustained, cfg, since_tonic_s=float("inf"), evidence=0.0):
     """Level, kind, confidence and fired features from how long each condition has held.
 
     Parameters
@@ -107,10 +135,12 @@ def decide(f, sustained, cfg, since_tonic_s=float("inf")):
     f : dict
         This window's features.
     sustained : dict of str -> float
-        Seconds each condition of `conditions` has held (0 when it does not hold now).
+        Seconds each condition of `conditions` has held (leaky; 0 when it lapsed too long).
     cfg : ClassifierConfig
     since_tonic_s : float
         Seconds since a tonic phase last held (inf: none seen); a recent one shortens the clonic alarm.
+    evidence : float
+        Accumulated `evidence_rate` (>= 1: ALARM).
 
     Returns
     -------
@@ -118,37 +148,35 @@ def decide(f, sustained, cfg, since_tonic_s=float("inf")):
         ``level`` in ``none|warning|alarm``; ``kind`` in `KINDS` or None; ``confidence`` 0..1 (0 when
         level is none); ``fired``: the names of the conditions and features behind the decision.
     """
-    clon, strong, hyp = sustained.get("clonic", 0.0), sustained.get("strong", 0.0), sustained.get("hyper", 0.0)
-    conv = sustained.get("convulsive", max(clon, hyp))
+    g = sustained.get
+    single, clon, strong, hyp, conv = g("single", 0.0), g("clonic", 0.0), g("strong", 0.0), g("hyper", 0.0), \
+        g("convulsive", 0.0)
     boost = cfg.tonic_boost_factor if since_tonic_s <= cfg.tonic_boost_window_s else 1.0
-    a_strong, a_weak = cfg.alarm_strong_s * boost, cfg.alarm_weak_s * boost
-
-    # The convulsive condition (clonic OR hypermotor) carries the duration: a seizure whose rhythm
-    # aliases or breaks up for a few windows keeps counting instead of starting over.
-    level, kind, fired = "none", None, []
-    if conv > 0:
-        alarm = strong >= a_strong or hyp >= cfg.hyper_alarm_s or conv >= a_weak
-        level = "alarm" if alarm else "warning" if conv >= cfg.warn_s else "none"
-        if hyp > 0 and (strong < a_strong or hyp > clon):
-            kind, fired = "hypermotor", ["motion_mps", "n_active", "reversals_hz"]
-        else:
-            kind = "tonic-clonic" if boost < 1.0 else "clonic"
-            fired = ["rhythmicity", "n_rhythmic", "band_rms_mps"]
-            if strong > 0:
-                fired += ["bilateral", "freq_hz"]
-        if boost < 1.0:
-            fired.append("tonic_phase")
+    if conv <= 0 and evidence <= 0:
+        return "none", None, 0.0, ()
+    level = "alarm" if evidence >= 1.0 else "warning" if conv >= cfg.warn_s else "none"
     if level == "none":
         return "none", None, 0.0, ()
-    fired.append("duration_s")
+    if max(single, clon) >= hyp:
+        kind = "tonic-clonic" if boost < 1.0 else "clonic"
+        fired = ["rhythmicity", "freq_hz", "n_rhythmic", "snr" if clon > 0 else "peak_snr"]
+        if strong > 0:
+            fired.append("bilateral")
+    else:
+        kind, fired = "hypermotor", ["motion_mps", "n_active"]
+    if boost < 1.0:
+        fired.append("tonic_phase")
+    fired += [f"path:{p}" for p, v in (("strong", strong), ("clonic", clon), ("single", single), ("hyper", hyp))
+              if v > 0] + ["duration_s"]
 
     # Confidence: the mean of sub-scores in 0..1, each saying how far past its threshold a feature is.
+    snr = _finite(f.get("snr", float("nan")), 0.0)
     if kind == "hypermotor":
         parts = [min(1.0, f["motion_mps"] / (2 * cfg.hyper_min_mps)), min(1.0, f["n_active"] / 6.0),
                  min(1.0, conv / (2 * cfg.hyper_alarm_s))]
     else:
-        parts = [min(1.0, f["rhythmicity"]), min(1.0, f["n_rhythmic"] / 4.0), float(f["bilateral"]),
-                 min(1.0, f["band_rms_mps"] / (3 * cfg.clonic_min_band_mps)), min(1.0, conv / (2 * a_weak))]
+        parts = [min(1.0, f["rhythmicity"]), min(1.0, f["n_rhythmic"] / 3.0), float(f["bilateral"]),
+                 min(1.0, snr / (2 * cfg.snr_min)), min(1.0, conv / (2 * cfg.alarm_multi_s))]
         if boost < 1.0:
             parts.append(1.0)
     conf = sum(parts) / len(parts)

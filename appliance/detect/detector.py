@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .classifier import ClassifierConfig, conditions, decide
+from .classifier import ClassifierConfig, conditions, decide, evidence_rate
 from .features import N_REGIONS, resolvable_band, window_features
 
 # Grid channels: 6 region speeds, 6 region heights, motion, body height.
@@ -34,10 +34,15 @@ class DetectorConfig:
     window_s: float = 4.0          # analysis window: >= 4 cycles at 1 Hz, short enough for latency
     hop_s: float = 0.5             # analysis cadence (2 Hz)
     max_gap_s: float = 1.0         # a longer hole in the frame stream restarts the window
+    vz_clip_mps: float = 0.5       # region speeds are clipped to +-this (glitch frames)
     band_lo_hz: float = 1.0
     band_hi_hz: float = 8.0
-    hold_s: float = 1.5            # a condition may lapse this long without ending its duration
+    hold_s: float = 4.0            # a condition may lapse this long without ending its duration ...
+    leak: float = 1.0              # ... while its duration shrinks at this rate (s per s of lapse)
     baseline_tau_s: float = 20.0   # region-height baseline time constant (quiet windows only)
+    floor_history_s: float = 300.0  # noise floor: a low percentile of the band RMS over this long ...
+    floor_percentile: float = 20.0  # ... so a 90 s seizure in 5 min cannot raise it
+    floor_max_mps: float = 0.06     # and never above this: a recording that starts mid-seizure still alarms
     bed_empty_after_s: float = 120.0
     rules: ClassifierConfig = field(default_factory=ClassifierConfig)
 
@@ -92,8 +97,14 @@ class Detector:
         self._next_g = None              # next grid time to fill
         self._dts = []                   # recent frame intervals, for the input rate
         self._baseline = None            # (6,) region heights of quiet windows
-        self._since = {}                 # condition -> start time
+        self._bh_base = None             # body top height of quiet windows (lying), m
+        self._hist = np.zeros((max(8, int(c.floor_history_s / c.hop_s)), N_REGIONS + 1))
+        self._hist_n = 0                 # analysis steps recorded in _hist (band RMS per region, motion)
+        self._floor_cache, self._floor_at = None, 0
+        self._acc = {}                   # condition -> leaky sustained duration, s
         self._lapse = {}                 # condition -> time it last held
+        self._last_step = None
+        self._evidence = 0.0             # accumulated alarm evidence (1 = ALARM)
         self._last_tonic = -math.inf
         self._last_occupied = None
         self._first_t = None
@@ -112,13 +123,16 @@ class Detector:
             self._last_occupied = t
         self._t_latest = t
         if not bool(getattr(s, "valid", True)) or not occupied:
-            # No body or no trustworthy signals: nothing to analyse, and not evidence of stillness
-            # either, so no Observation (the alarm machine must not auto-clear on it).
-            self._restart()
-            self._since.clear()
+            # No body or no trustworthy signals: nothing to analyse, and not evidence of stillness either,
+            # so no Observation (the alarm machine must not auto-clear on it). A short run of such frames
+            # (a glitch frame, a flicker of the body mask) is bridged like a dropped frame; a longer one
+            # restarts the window when the next good frame arrives (see max_gap_s).
             return None
         vals = np.empty(_NCH)
-        vals[_VZ] = np.nan_to_num(np.asarray(s.region_vz, dtype=np.float64), nan=0.0)
+        rv = np.asarray(s.region_vz, dtype=np.float64)
+        # A glitch frame the core let through shows as a huge one-frame speed; a region's mean surface
+        # cannot move faster than vz_clip_mps, and an unclipped spike would fill a whole window with power.
+        vals[_VZ] = np.clip(np.where(np.isfinite(rv), rv, 0.0), -self.cfg.vz_clip_mps, self.cfg.vz_clip_mps)
         vals[_H] = np.asarray(s.region_height, dtype=np.float64)
         vals[_MOTION] = _num(s.motion_mps)
         vals[_BODY_H] = _num(s.body_height_m, math.nan)
@@ -128,6 +142,9 @@ class Detector:
                 return None              # duplicate or out-of-order frame: ignore
             if dt > self.cfg.max_gap_s:
                 self._restart()
+                if dt > self.cfg.hold_s:
+                    self._acc.clear()
+                    self._evidence = 0.0
             else:
                 self._dts.append(dt)
                 if len(self._dts) > 64:
@@ -169,6 +186,20 @@ class Detector:
         """Median input frame rate over the recent frames (frames/s); NaN before two frames."""
         return 1.0 / float(np.median(self._dts)) if self._dts else math.nan
 
+    def _floor(self):
+        """Per-region band-RMS noise floor (6,) and motion floor, m/s; (None, nan) before 8 steps.
+
+        Recomputed every 10 steps (5 s): a percentile over minutes of history moves slowly anyway.
+        """
+        k = min(self._hist_n, self._hist.shape[0])
+        if k < 8:
+            return None, math.nan
+        if self._floor_cache is None or self._hist_n - self._floor_at >= 10:
+            q = np.percentile(self._hist[:k], self.cfg.floor_percentile, axis=0)
+            q = np.minimum(q, self.cfg.floor_max_mps)
+            self._floor_cache, self._floor_at = (q[:N_REGIONS], float(q[N_REGIONS])), self._hist_n
+        return self._floor_cache
+
     def _band(self):
         fps = self.input_fps()
         fps = self.cfg.analysis_fs if not fps == fps else fps
@@ -188,18 +219,32 @@ class Detector:
         c, r = self.cfg, self.cfg.rules
         w = self._window()
         band = self._band()
+        floor, motion_floor = self._floor()
         f = window_features(w[:, _VZ], w[:, _H], w[:, _MOTION], c.analysis_fs, band,
-                            height_baseline=self._baseline, min_active_mps=r.min_active_mps)
+                            height_baseline=self._baseline, min_active_mps=r.min_active_mps, floor=floor,
+                            floor_ratio=r.floor_ratio)
+        brms = f.pop("_band_rms")
+        self._hist[self._hist_n % self._hist.shape[0]] = np.r_[brms, f["motion_mps"]]
+        self._hist_n += 1
+        f["motion_floor_mps"] = motion_floor
         body_h = w[-int(c.analysis_fs):, _BODY_H]
         body_h = body_h[np.isfinite(body_h)]
         top = float(body_h.max()) if body_h.size else 0.0
         f["body_height_m"] = top
-        cond = conditions(f, r, upright=top > r.upright_m)
+        upright = self._bh_base is not None and top - self._bh_base > r.upright_rise_m
+        cond = conditions(f, r, upright=upright)
+
 
         # Region-height baseline: only quiet windows teach it, so a seizure cannot become "normal".
+        if not cond["moving"] and body_h.size:
+            a = 1.0 - math.exp(-c.hop_s / c.baseline_tau_s)
+            self._bh_base = top if self._bh_base is None else self._bh_base + a * (top - self._bh_base)
         if not cond["moving"]:
-            with np.errstate(all="ignore"):
-                cur = np.nanmedian(w[:, _H], axis=0) if np.isfinite(w[:, _H]).any() else None
+            hw = w[:, _H]
+            ok = np.isfinite(hw)
+            cnt = ok.sum(axis=0)
+            cur = np.where(cnt > 0, np.where(ok, hw, 0.0).sum(axis=0) / np.maximum(cnt, 1), np.nan) \
+                if cnt.any() else None
             if cur is not None:
                 if self._baseline is None:
                     self._baseline = cur
@@ -208,22 +253,38 @@ class Detector:
                     base = np.where(np.isfinite(self._baseline), self._baseline, cur)
                     self._baseline = np.where(np.isfinite(cur), base + a * (cur - base), base)
 
+        # Leaky duration per condition: +dt while it holds, -leak*dt while it lapses, reset after hold_s
+        # without it. One noisy window neither ends a seizure's count nor lets a flickering benign
+        # rhythm add up as fast as a steady one.
+        dt = min(t - self._last_step, 2 * c.hop_s) if self._last_step is not None else c.hop_s
+        self._last_step = t
         sustained = {}
         for name, on in cond.items():
-            # A condition may lapse for up to hold_s (one noisy window) without ending its duration.
+            acc = self._acc.get(name, 0.0)
             if on:
-                self._since.setdefault(name, t)
+                acc += dt
                 self._lapse[name] = t
-            elif name in self._since and t - self._lapse[name] > c.hold_s:
-                del self._since[name]
-            sustained[name] = t - self._since[name] if name in self._since else 0.0
-        if cond["tonic"]:
+            elif t - self._lapse.get(name, -math.inf) > c.hold_s:
+                acc = 0.0
+            else:
+                acc = max(0.0, acc - c.leak * dt)
+            self._acc[name] = acc
+            sustained[name] = acc
+        if sustained["tonic"] >= r.tonic_min_s:
             self._last_tonic = t
-        level, kind, conf, fired = decide(f, sustained, r, since_tonic_s=t - self._last_tonic)
+        boost = r.tonic_boost_factor if t - self._last_tonic <= r.tonic_boost_window_s else 1.0
+        rate = evidence_rate(cond, r, boost)
+        if rate > 0:
+            self._evidence += rate * dt
+        elif not cond["convulsive"] and sustained["convulsive"] == 0.0:
+            self._evidence = 0.0
+        else:
+            self._evidence = max(0.0, self._evidence - c.leak * dt / r.alarm_multi_s)
+        level, kind, conf, fired = decide(f, sustained, r, since_tonic_s=t - self._last_tonic,
+                                          evidence=self._evidence)
+        f["evidence"] = self._evidence
         f["duration_s"] = sustained["convulsive"]
-        f["clonic_s"] = sustained["clonic"]
-        f["hyper_s"] = sustained["hyper"]
-        f["tonic_s"] = sustained["tonic"]
+        f["upright"] = int(upright)
         obs = Observation(t=t, level=level, kind=kind, confidence=conf,
                           features={k: (round(v, 4) if isinstance(v, float) and v == v else v)
                                     for k, v in f.items()},

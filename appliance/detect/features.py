@@ -51,7 +51,8 @@ def _band_mask(nfft, fs, lo, hi):
     return (f >= lo) & (f <= hi), f
 
 
-def window_features(vz, height, motion, fs, band, height_baseline=None, min_active_mps=0.03):
+def window_features(vz, height, motion, fs, band, height_baseline=None, min_active_mps=0.03, floor=None,
+                    floor_ratio=2.5):
     """Features of one analysis window.
 
     Parameters
@@ -70,6 +71,11 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
         Pre-event region heights, m; gives the tonic ``elevation_m`` features (NaN without).
     min_active_mps : float
         Band-limited RMS speed from which a region counts as moving in the band, m/s.
+    floor : ndarray (6,) float, optional
+        Each region's band-limited RMS speed in quiet sleep (the depth noise floor), m/s; a region is
+        active only above ``floor_ratio * floor`` too, and ``snr`` is the pooled ratio to the floor.
+    floor_ratio : float
+        How far above its noise floor a region must move to count.
 
     Returns
     -------
@@ -83,7 +89,10 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
         two sides' band-passed motion within half a period), ``top_share`` (share of band power in the
         single strongest region: 1 = one limb), ``elevation_m`` (largest region rise over baseline),
         ``torso_elevation_m`` (middle row), ``reversals_hz`` (sign changes per second of the pooled
-        low-passed motion: repeated thrashing vs one roll).
+        low-passed motion: repeated thrashing vs one roll), ``snr`` (pooled band RMS over the pooled
+        noise floor; NaN without ``floor``), ``peak_snr`` (the strongest region's ratio to its own floor),
+        ``n_body_regions`` (regions holding body now);
+        ``_band_rms`` (6,) per-region band RMS, m/s (not a scalar: for the caller's floor tracking).
     """
     vz = np.asarray(vz, dtype=np.float64)
     n = vz.shape[0]
@@ -106,14 +115,29 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
     pooled_band = float(band_pow.sum())
     band_ratio = pooled_band / float(moving_pow.sum()) if moving_pow.sum() > 0 else 0.0
 
-    # Autocorrelation of the band-passed motion (Wiener-Khinchin), pooled over regions by power, so
-    # regions jerking in anti-phase (left vs right) add up instead of cancelling.
+    # Per-region participation: moving in the band above the absolute minimum and the noise floor.
+    thr = np.full(N_REGIONS, float(min_active_mps))
+    snr = peak_snr = float("nan")
+    if floor is not None:
+        fl = np.asarray(floor, dtype=np.float64)
+        thr = np.maximum(thr, floor_ratio * fl)
+        pooled_floor = math.sqrt(float(np.sum(fl ** 2)))
+        snr = math.sqrt(pooled_band * scale) / pooled_floor if pooled_floor > 0 else float("nan")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(fl > 0, band_rms / np.maximum(fl, 1e-9), 0.0)
+        peak_snr = float(ratio.max())
+    active = band_rms >= thr
+
+    # Autocorrelation of the band-passed motion (Wiener-Khinchin), pooled by power over the active
+    # regions (all regions when none is active), so regions jerking in anti-phase (left vs right) add
+    # up instead of cancelling, and the noise of still regions does not dilute one jerking limb.
     bp = np.where(inband[:, None], power, 0.0)
     ac = np.fft.irfft(bp, n=nfft, axis=0)[:n]                      # (n, 6)
     unbias = n / (n - np.arange(n, dtype=np.float64))              # lag-length correction
     ac = ac * unbias[:, None]
-    pooled = ac.sum(axis=1)
-    band_spec = np.where(inband, power.sum(axis=1), 0.0)
+    use = active if active.any() else np.ones(N_REGIONS, dtype=bool)
+    pooled = ac[:, use].sum(axis=1)
+    band_spec = np.where(inband, power[:, use].sum(axis=1), 0.0)
     rhythm, freq, period = 0.0, 0.0, 0.0
     if pooled[0] > 0 and band_spec.max() > 0:
         # Frequency from the pooled spectral peak (parabolic refinement); a jerk train's fundamental
@@ -136,15 +160,15 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
         lags = lags[(lags >= 1.5) & (lags <= n / 2)]
         if lags.size:
             rhythm = float(min(1.0, max(0.0, np.interp(lags, np.arange(n), r).max())))
-    # Per-region participation: moving in the band, and sharing the pooled rhythm.
-    active = band_rms >= min_active_mps
     rhythmic = np.zeros(N_REGIONS, dtype=bool)
     if rhythm > 0:
         ac0 = np.where(ac[0] > 0, ac[0], np.inf)
         lags = period * np.arange(1, 8)
         lags = lags[(lags >= 1.5) & (lags <= n / 2)]
-        idx = np.arange(n)
-        near = np.max([np.interp(lags, idx, ac[:, j]) for j in range(N_REGIONS)], axis=1) / ac0
+        i0 = np.floor(lags).astype(int)
+        fr = (lags - i0)[:, None]
+        at = ac[i0] * (1.0 - fr) + ac[np.minimum(i0 + 1, n - 1)] * fr     # (lags, 6) interpolated
+        near = at.max(axis=0) / ac0
         rhythmic = active & (near >= 0.35)
     sides = len(set(SIDE[rhythmic].tolist()))
     rows = len(set(ROW[rhythmic].tolist()))
@@ -156,11 +180,10 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
     left, right = bpx[:, SIDE == 0].sum(axis=1), bpx[:, SIDE == 1].sum(axis=1)
     norm = math.sqrt(float(left @ left) * float(right @ right))
     if norm > 0:
-        w = max(1, int(fs / (2.0 * max(freq, lo))))
-        best_xc = abs(float(left @ right))
-        for k in range(1, min(w, n - 1) + 1):
-            best_xc = max(best_xc, abs(float(left[k:] @ right[:-k])), abs(float(left[:-k] @ right[k:])))
-        coh = float(min(1.0, best_xc / norm))
+        w = min(n - 1, max(1, int(fs / (2.0 * max(freq, lo)))))
+        # Linear cross-correlation at lags -w..w from one zero-padded FFT pair.
+        xc = np.fft.irfft(np.fft.rfft(left, nfft) * np.conj(np.fft.rfft(right, nfft)), nfft)
+        coh = float(min(1.0, max(np.abs(xc[:w + 1]).max(), np.abs(xc[-w:]).max()) / norm))
 
     # Sign reversals of the pooled low-passed motion (< 3 Hz): one roll-over reverses once or twice;
     # thrashing keeps reversing. Counted on the sum with the sign of each region's dominant direction.
@@ -207,4 +230,8 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
         "elevation_m": elev,
         "torso_elevation_m": torso,
         "reversals_hz": reversals,
+        "snr": snr,
+        "peak_snr": peak_snr,
+        "n_body_regions": int(np.count_nonzero(np.isfinite(np.asarray(height, dtype=np.float64)[-1]))),
+        "_band_rms": band_rms,            # (6,) per region, for the detector's noise floor
     }
