@@ -78,18 +78,21 @@ def main(argv=None):
     _, rect, _ = benchmark.bed_roi()
     results = []
     header = (f"{'input':>9} {'prec':>12} {'GFLOP':>6} {'stage ms':>9} {'bare ms':>8} {'ovh %':>6} {'fps':>6} "
-              f"{'GFLOP/s':>8} {'%peak':>6} {'RSS MB':>7} {'file MB':>7} {'bed cm/px':>9} {'load':>5}")
+              f"{'GFLOP/s':>8} {'%peak':>6} {'best ms':>8} {'%pk best':>8} {'RSS MB':>7} {'file MB':>7} "
+              f"{'bed cm/px':>9} {'load':>5}")
     print(header)
     for size_name in args.sizes.split(","):
         for prec in args.precisions.split(","):
             path = ensure_model(args.workdir, size_name, prec)
             roi = (rect.x0, rect.y0, rect.x1, rect.y1) if size_name in BED_SIZES else None
-            r = benchmark.bench_model(path, threads=args.threads, frames=args.frames, roi=roi, peak=peak)
+            # Peak re-measured next to each configuration: the machine's load drifts.
+            r = benchmark.bench_model(path, threads=args.threads, frames=args.frames, roi=roi)
             r["size_name"], r["load_avg_1min"] = size_name, os.getloadavg()[0]
             results.append(r)
             print(f"{r['input']:>9} {r['precision']:>12} {r['gflops_per_frame']:6.1f} {r['ms_per_frame']:9.1f} "
                   f"{r['bare_ms_per_frame']:8.1f} {r['overhead_pct']:+6.1f} {r['frames_per_s']:6.2f} "
-                  f"{r['achieved_gflops']:8.1f} {100 * r['fraction_of_peak']:6.1f} {r['peak_rss_mb']:7.1f} "
+                  f"{r['achieved_gflops']:8.1f} {100 * r['fraction_of_peak']:6.1f} {r['best_ms_per_frame']:8.1f} "
+                  f"{100 * r['fraction_of_peak_best']:8.1f} {r['peak_rss_mb']:7.1f} "
                   f"{r['file_mb']:7.1f} {r.get('bed_cm_per_pixel', float('nan')):9.2f} {r['load_avg_1min']:5.2f}",
                   flush=True)
     by = {(r["size_name"], r["precision"]): r for r in results}

@@ -115,3 +115,27 @@ def test_disparity_to_depth_marks_invalid_and_metric_passthrough():
     np.testing.assert_allclose(z, [[2.0, 0.0, 0.0, 0.0]])
     m = metric.metric_output_to_depth(np.array([[1.5, -0.1, 25.0]], np.float32), 20.0)
     np.testing.assert_allclose(m, [[1.5, 0.0, 0.0]])
+
+
+def test_refit_scale_follows_per_frame_drift_on_a_tilted_bed():
+    rng = np.random.default_rng(4)
+    z, _, height = _bed_depth(INTR, 35.0, 2.0)
+    d0 = _disparity(z, 1.7, 0.12)
+    plane = metric.fit_disparity_plane(d0, INTR)
+    cal = metric.scale_from_distance_and_height(plane, INTR, 2.0, height)
+    bed = metric.inverse_plane(plane, cal)
+    for s_f, t_f in [(1.2, 0.3), (2.5, -0.05)]:  # the network's normalisation moved between frames
+        d = _with_body(_disparity(z, s_f, t_f), rng)
+        fit = metric.refit_scale(d, INTR, bed)
+        assert fit and fit.source == "tracked"
+        assert abs(fit.scale - s_f) / s_f < 1e-5 and abs(fit.shift - t_f) < 1e-5
+
+
+def test_refit_scale_on_a_head_on_bed_keeps_the_shift():
+    rng = np.random.default_rng(5)
+    z = np.full((INTR.height, INTR.width), 2.0)
+    bed = metric.InversePlane(0.0, 0.0, 0.5)
+    d = _with_body(_disparity(z, 0.8, 0.0), rng)
+    fit = metric.refit_scale(d, INTR, bed, shift=0.0)
+    assert fit and abs(fit.scale - 0.8) < 1e-6 and fit.shift == 0.0
+    assert not metric.refit_scale(np.zeros_like(d), INTR, bed)

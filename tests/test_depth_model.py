@@ -132,6 +132,12 @@ def test_relative_model_is_metric_after_calibration(models):
         i = res.intrinsics
         # The entered distance is reproduced where the optical axis meets the bed.
         assert abs(float(res.depth[round(i.cy), round(i.cx)]) - 2.0) < 0.01
+    # On a bed crop the scale is re-fitted per frame on the mattress (the random model sees a flat,
+    # head-on "bed", so the tracked depth is the calibrated 2 m plane).
+    stage.set_roi(Rect(40, 60, 280, 190))
+    res = stage.process(frames[1], CAM)
+    assert stage.last_scale.source == "tracked"
+    np.testing.assert_allclose(res.depth, 2.0, rtol=0.01)
 
 
 def test_metric_model_needs_no_calibration(models):

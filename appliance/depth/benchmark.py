@@ -258,6 +258,10 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None):
         "gflops_per_frame": gflops, "uncounted_nodes": unknown,
         "achieved_gflops": gflops / (bare_ms / 1e3), "peak_gflops": peak,
         "fraction_of_peak": gflops / (bare_ms / 1e3) / peak,
+        # Best frames: on a shared machine the fastest frame is the closest to an uncontended one, and the
+        # peak is a best-of too, so best/best is the like-for-like efficiency; median/best is conservative.
+        "best_ms_per_frame": float(np.min(ov["stage_ms"])), "best_bare_ms_per_frame": float(np.min(ov["bare_ms"])),
+        "fraction_of_peak_best": gflops / (float(np.min(ov["bare_ms"])) / 1e3) / peak,
         "peak_rss_mb": rs["peak_rss_mb"], "rss_before_model_mb": rs["rss_before_model_mb"],
         "file_mb": os.path.getsize(model) / 1e6,
     }

@@ -5,8 +5,10 @@ extra does). Nothing here touches the network: HF_HUB_OFFLINE is forced and mode
 objects or read from local files only.
 """
 
+import contextlib
 import logging
 import os
+import sys
 import tempfile
 
 from ..errors import ModelError, UsageError
@@ -270,7 +272,8 @@ def export_onnx(model, out_path, height, width, opset=OPSET):
     _use_eager_attention(model)
     wrapper = _Wrapper(model).eval()
     x = torch.zeros(1, 3, height, width)
-    with torch.no_grad():
+    # The exporter prints progress to stdout; keep stdout for the command's own JSON result.
+    with torch.no_grad(), contextlib.redirect_stdout(sys.stderr):
         torch.onnx.export(wrapper, (x,), os.fspath(out_path), opset_version=opset, dynamo=True,
                           external_data=False, input_names=["pixel_values"], output_names=["predicted_depth"],
                           verbose=False)

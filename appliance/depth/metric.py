@@ -37,6 +37,15 @@ does not pretend to). What the plane does give:
    scale), so z = 1/(s·d) and the entered distance is reproduced exactly at the measured pixel. The plane
    fit's residual and the resulting tilt are reported so the calibration output says what was assumed.
 
+Per-frame drift
+---------------
+A relative model normalises each inference by its content: (s, t) are not constants of the camera but of the
+frame, and drift when a sleeper moves or the crop changes. Once the bed plane is known in metres (as an
+inverse-depth plane 1/z = α·x̄ + β·ȳ + γ, independent of crop and resize because x̄, ȳ are normalised
+coordinates), each frame's (s, t) can be re-fitted robustly on the mattress pixels: `refit_scale`. For a
+tilted bed 1/z varies across the mattress and both unknowns are determined; for a bed seen straight on
+1/z is constant over it and only the scale can be re-fitted (the calibrated shift is kept).
+
 Everything here is pure: arrays and scalars in, arrays and small frozen dataclasses out.
 """
 
@@ -85,6 +94,20 @@ class DisparityScale:
     source: str
     plane_rmse: float = float("nan")
     tilt_deg: float = float("nan")
+
+
+@dataclasses.dataclass(frozen=True)
+class InversePlane:
+    """The bed in metres as inverse depth over normalised coordinates: 1/z = alpha·x̄ + beta·ȳ + gamma (1/m)."""
+
+    alpha: float
+    beta: float
+    gamma: float
+
+
+def inverse_plane(plane, scale):
+    """The metric bed plane implied by a disparity-space plane fit and its calibrated (scale, shift)."""
+    return InversePlane(scale.scale * plane.a, scale.scale * plane.b, scale.scale * plane.c + scale.shift)
 
 
 def normalized_coordinates(intrinsics):
@@ -258,6 +281,58 @@ def scale_from_references(disparities, depths_m):
     if rank < 2 or not s > 0:
         return FailedFit("references do not determine a positive scale (equal disparities?)")
     return DisparityScale(scale=float(s), shift=float(t), source=f"references:{d.size}")
+
+
+def refit_scale(disparity, intrinsics, bed, mask=None, shift=0.0, n_iter=4, trim=3.0, max_pixels=20000):
+    """This frame's (scale, shift) from the mattress pixels, given the calibrated metric bed plane.
+
+    Robust (trimmed) least squares of w_bed(u, v) ≈ s·d(u, v) + t over the pixels in `mask`; the body lies
+    above the mattress (larger inverse depth) and is trimmed as long as the mattress is the majority.
+
+    Parameters
+    ----------
+    disparity : ndarray (H, W), this frame's relative model output
+    intrinsics : Intrinsics of the (H, W) map
+    bed : InversePlane of the calibrated bed
+    mask : ndarray (H, W) bool or None (all finite positive pixels), pixels that may be mattress
+    shift : float, kept when the bed's inverse depth is too uniform to determine a shift (bed seen head-on)
+
+    Returns
+    -------
+    DisparityScale (source "tracked"), or FailedFit.
+    """
+    d = np.asarray(disparity, dtype=np.float64)
+    ok = np.isfinite(d) & (d > 0)
+    if mask is not None:
+        ok &= np.asarray(mask, dtype=bool)
+    vv, uu = np.nonzero(ok)
+    if vv.size < 50:
+        return FailedFit(f"only {vv.size} usable pixels to track the scale (need 50)")
+    step = max(1, vv.size // max_pixels)
+    vv, uu = vv[::step], uu[::step]
+    xbar, ybar = normalized_coordinates(intrinsics)
+    w = bed.alpha * xbar[uu] + bed.beta * ybar[vv] + bed.gamma
+    y = d[vv, uu]
+    # 1 % spread of inverse depth across the visible mattress is the least that separates shift from scale.
+    two = np.std(w) > 0.01 * abs(np.mean(w)) and np.std(y) > 0
+    keep = np.ones(y.size, dtype=bool)
+    s, t = 0.0, shift
+    for _ in range(max(1, n_iter)):
+        if keep.sum() < 50:
+            return FailedFit(f"only {int(keep.sum())} pixels left after trimming")
+        if two:
+            A = np.stack([y[keep], np.ones(int(keep.sum()))], axis=1)
+            (s, t), *_ = np.linalg.lstsq(A, w[keep], rcond=None)
+        else:
+            yk = y[keep]
+            s = float(yk @ (w[keep] - shift) / (yk @ yk))
+        r = s * y + t - w
+        centre = np.median(r[keep])
+        sigma = 1.4826 * np.median(np.abs(r[keep] - centre))
+        keep = np.abs(r - centre) <= max(trim * sigma, 1e-6 * abs(float(np.mean(w))))
+    if not s > 0:
+        return FailedFit(f"tracked scale {s:.3g} is not positive")
+    return DisparityScale(scale=float(s), shift=float(t), source="tracked")
 
 
 def disparity_to_depth(disparity, scale, shift=0.0, max_depth_m=20.0):

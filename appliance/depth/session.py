@@ -174,10 +174,13 @@ class DepthStage:
     narrows inference to the bed (fewer tokens, more pixels on the bed per model pixel).
     """
 
-    def __init__(self, estimator, scale=None, border_threshold=16):
+    def __init__(self, estimator, scale=None, border_threshold=16, track_scale=True):
         self.estimator = estimator
         self.scale = scale
         self.border_threshold = int(border_threshold)
+        self.track_scale = bool(track_scale)
+        self.bed_plane = None  # metric bed as an InversePlane, known after calibrate()
+        self.last_scale = scale  # the (s, t) used for the most recent frame
         self._border = None
         self._roi = None
 
@@ -212,7 +215,9 @@ class DepthStage:
         ----------
         frame, intrinsics : one camera frame of the empty or occupied bed
         distance_m : float > 0, camera-to-mattress distance along the optical axis (z at the principal point)
-        bed_mask : ndarray (h, w) bool at model output resolution, or None (robust fit over the whole crop)
+        bed_mask : ndarray (h, w) bool at model output resolution, or None (robust fit over the whole crop).
+            Because any (s, t) maps the bed plane to a plane, RANSAC on the unscaled cloud z = 1/d already
+            finds the right bed pixels: the caller can pass those inliers.
         camera_height_m : optional perpendicular camera height above the mattress; fixes the shift too
         pixel : (u, v) in the model-resolution map where `distance_m` was measured (default principal point)
 
@@ -231,7 +236,8 @@ class DepthStage:
         else:
             fit = metric.scale_from_distance(plane, out.intrinsics, distance_m, pixel)
         if fit:
-            self.scale = fit
+            self.scale = self.last_scale = fit
+            self.bed_plane = metric.inverse_plane(plane, fit)
         return fit, out
 
     def process(self, frame, intrinsics):
@@ -243,5 +249,14 @@ class DepthStage:
         if self.estimator.kind == "metric":
             depth = metric.metric_output_to_depth(out.values, self.estimator.manifest.max_depth_m)
         else:
-            depth = metric.disparity_to_depth(out.values, self.scale.scale, self.scale.shift)
+            scale = self.scale
+            if self.track_scale and self.bed_plane is not None and self._roi is not None:
+                # Inside a bed crop the mattress dominates the view: re-fit this frame's (s, t) on it, since a
+                # relative model's normalisation drifts with content. Outside a bed crop the mattress may be a
+                # minority of the pixels and the robust fit could lock onto the floor: keep the calibration.
+                fit = metric.refit_scale(out.values, out.intrinsics, self.bed_plane, shift=self.scale.shift)
+                if fit:
+                    scale = fit
+            self.last_scale = scale
+            depth = metric.disparity_to_depth(out.values, scale.scale, scale.shift)
         return DepthFrame(depth, out.intrinsics)
