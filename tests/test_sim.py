@@ -257,3 +257,23 @@ def test_gray_texture_moves_with_the_surface():
     k = sim.intrinsics
     expect = 0.03 * k.fx / (sim.renderer.camera.position[2] - 0.62)   # ~body top height
     assert abs(abs(sx) - expect) < 0.6 and abs(sy) < 0.6 and abs(sx) > 1.0
+
+
+def test_motion_truth_field_follows_the_breathing_chest():
+    sim = Simulation("quiet", seed=2, duration_s=8.0, res=(64, 48), placement="ceiling", clean=True,
+                     blanket=False, posture="supine", motion_truth=True)
+    chest_v, truth_v = [], []
+    for f in sim.frames():
+        ids = sim.renderer.ids
+        parts = [p.part for p in sim.renderer.last_prims]
+        m = ids == parts.index("chest")
+        # Topmost chest pixels (the chest top moves by the full breathing amplitude).
+        h, _ = sim.renderer.heights(f.clean)
+        top = m & (h >= np.percentile(h[m], 90))
+        chest_v.append(float(f.velocity[top][:, 2].mean()))
+        truth_v.append(f.chest_vz_mps)
+        assert np.all(f.velocity[sim.renderer.ids < 0] == 0)      # the room does not move
+    chest_v, truth_v = np.array(chest_v), np.array(truth_v)
+    assert np.abs(truth_v).max() > 0.003
+    assert np.corrcoef(chest_v, truth_v)[0, 1] > 0.95
+    assert np.abs(chest_v - truth_v).max() < 0.3 * np.abs(truth_v).max()

@@ -33,9 +33,14 @@ def add_rollover(s, t0, rng, duration=None, to=None):
 def add_reposition(s, t0, rng, duration=None, limb=None):
     """Limb repositioning, 1–3 s: one arm (onto the chest / above the head) or leg (knee up / down)."""
     dur = _u(rng, 1.0, 3.0, duration)
-    limb = limb or str(rng.choice(list(LIMBS)))
-    f, a, d = LIMBS[limb]
     now = s.keys.at(t0)
+    if limb is None:
+        # On a side, the limbs underneath are pinned by the body: mostly the upper ones move.
+        top = "r" if now["roll"] < -40 else ("l" if now["roll"] > 40 else None)
+        names = list(LIMBS)
+        w = np.array([1.0 if top is None or n.endswith(top) else 0.15 for n in names])
+        limb = str(rng.choice(names, p=w / w.sum()))
+    f, a, d = LIMBS[limb]
     if limb.startswith("arm"):
         new = {f: float(rng.uniform(20, 150)), a: float(rng.uniform(5, 40)), d: float(rng.uniform(10, 110))}
     else:

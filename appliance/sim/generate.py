@@ -36,6 +36,7 @@ class Frame:
     chest_vz_mps: float
     scale: float
     gray: object = None
+    velocity: object = None      # (H, W, 3) float32 world m/s of the surface each pixel shows (motion_truth)
 
 
 class Simulation:
@@ -55,11 +56,15 @@ class Simulation:
     noise : NoiseParams overriding the default (ignored when `clean`).
     posture, seizure, seizure_at_s : forwarded to `build_script`.
     gray : bool, also render grey/IR frames (phase 2; see render_gray).
+    light_events : with gray, names from render_gray.LIGHT_EVENTS.
+    motion_truth : bool, give each Frame the true 3-D velocity of the surface seen at every pixel (world
+        frame, z up, m/s; 0 for the room) — the truth a motion-field benchmark compares against.
     """
 
     def __init__(self, scenario="quiet", seed=0, duration_s=None, fps=10.0, res=(160, 120), placement="foot",
                  tilt_deg=0.0, roll_deg=0.0, yaw_deg=0.0, blanket=True, clean=False, noise=None, posture=None,
-                 seizure=None, seizure_at_s=None, gray=False, hfov_deg=70.0, light_events=None):
+                 seizure=None, seizure_at_s=None, gray=False, hfov_deg=70.0, light_events=None,
+                 motion_truth=False):
         if not 1.0 <= float(fps) <= 60.0:
             raise SimulationError(f"fps must be within 1..60, got {fps}")
         if placement not in PLACEMENTS:
@@ -85,12 +90,14 @@ class Simulation:
         self.noise_params = NoiseParams.clean() if clean else (noise or NoiseParams())
         self.noise = DepthNoise(self.noise_params, (self.res[1], self.res[0]), self.fps, rng=r_noise)
         self.clean = bool(clean)
+        self.motion_truth = bool(motion_truth)
         self.gray = None
         if gray:
             from .render_gray import GrayRenderer
             self.gray = GrayRenderer(self.room, self.renderer, rng=r_gray, light_events=light_events,
                                      clean=clean, fps=self.fps, duration=self.script.duration)
             self.script.events = sorted(self.script.events + self.gray.events, key=lambda e: e["start"])
+            self.noise.add_light_events(self.gray.events)
         elif light_events:
             raise SimulationError("light events change only the grey image: they need gray=True")
         self.camera_segments = [{"t_from": 0.0, **self.camera0.truth(self.room.mattress_top)}]
@@ -150,6 +157,39 @@ class Simulation:
             return 0.0
         return (b - a) / (t + h - max(t - h, 0.0))
 
+    def _velocity(self, t, prims, bf, depth, h=0.005):
+        """True world velocity (H, W, 3) m/s of the surface point seen at each pixel (central difference).
+
+        Each pixel's point is carried by its primitive's own motion (ellipsoid: fixed coordinates in its
+        scaled axes; capsule: rigid with its axis) to t-h and t+h; blanket points move vertically with the
+        height field. The renderer's id image must belong to (t, prims, bf).
+        """
+        r = self.renderer
+        ids = r.ids
+        pw = r.camera.position + r.dirs * (depth / r.cos)[..., None]
+        vel = np.zeros(pw.shape, np.float32)
+        _, pa, bfa = self.scene_at(max(t - h, 0.0))
+        _, pb, bfb = self.scene_at(t + h)
+        dt = t + h - max(t - h, 0.0)
+        if self.blanket is not None:
+            self.blanket.field(self.patient_prims(t))     # leave the blanket cache on the current frame
+        same = len(pa) == len(prims) == len(pb)
+        for i, p in enumerate(prims):
+            m = ids == i
+            if not m.any() or not same or pa[i].kind != p.kind or pb[i].kind != p.kind:
+                continue
+            q = pw[m]
+            vel[m] = (_carry(q, p, pb[i]) - _carry(q, p, pa[i])) / dt
+        if bf is not None and bfa is not None and bfb is not None:
+            from .scene import ID_BLANKET
+            m = ids == ID_BLANKET
+            if m.any():
+                x, y = pw[m][:, 0], pw[m][:, 1]
+                za = raycast.bilinear(bfa.z, bfa.x0, bfa.y0, bfa.cell, x, y)
+                zb = raycast.bilinear(bfb.z, bfb.x0, bfb.y0, bfb.cell, x, y)
+                vel[m, 2] = (zb - za) / dt
+        return vel
+
     def _update_camera(self, t):
         off = self.script.camera_offset(t)
         if off != self._offset:
@@ -173,10 +213,11 @@ class Simulation:
             self._update_camera(t_nom)
             pat, prims, bf = self.scene_at(t_nom)
             clean, label = self.renderer.render(prims, bf)
-            depth = self.noise.apply(clean)
+            depth = self.noise.apply(clean, t_nom)
             gray = self.gray.render(t_nom, prims, bf, clean, label) if self.gray is not None else None
+            vel = self._velocity(t_nom, prims, bf, clean) if self.motion_truth else None
             yield Frame(i, t, depth, clean, label, body_height_p95(self.renderer, clean, label),
-                        self._chest_vz(t_nom), self.noise.last_scale, gray)
+                        self._chest_vz(t_nom), self.noise.last_scale, gray, vel)
 
     def truth(self, frames_t, heights, vz, scales):
         """The truth.json dict (see the module docstring of appliance.sim for the schema)."""
@@ -205,6 +246,24 @@ class Simulation:
                        "chest_vz_mps": [round(float(v), 6) for v in vz],
                        "depth_scale": [round(float(s), 6) for s in scales]},
         }
+
+
+def _carry(q, p, p2):
+    """Points q (N, 3) on primitive p, moved with it to its pose p2."""
+    if p.kind == "ellipsoid":
+        loc = ((q - p.a) @ p.b) / p.c
+        return p2.a + (loc * p2.c) @ p2.b.T
+    u = (p.b - p.a) / (np.linalg.norm(p.b - p.a) + 1e-12)
+    u2 = (p2.b - p2.a) / (np.linalg.norm(p2.b - p2.a) + 1e-12)
+    k = np.cross(u, u2)
+    s, c = np.linalg.norm(k), float(u @ u2)
+    if s < 1e-12:
+        R = np.eye(3)
+    else:
+        k = k / s
+        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        R = np.eye(3) + s * K + (1 - c) * (K @ K)
+    return p2.a + (q - p.a) @ R.T
 
 
 def simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10.0, res=(160, 120), tilt_deg=0.0,

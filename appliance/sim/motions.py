@@ -116,8 +116,12 @@ class Breathing:
         """(chest rise m, abdomen rise m) at time t."""
         if self._phase is None:
             self._phase = 2 * math.pi * np.cumsum(self.rate) * self.dt
-        i = min(int(t / self.dt), len(self.t) - 1)
-        ph, dep = self._phase[i], self.depth[i]
+        # Linear interpolation: velocities (finite differences of this) must not see the sampling grid.
+        x = min(max(t / self.dt, 0.0), len(self.t) - 1.000001)
+        i = int(x)
+        w = x - i
+        ph = self._phase[i] * (1 - w) + self._phase[i + 1] * w
+        dep = self.depth[i] * (1 - w) + self.depth[i + 1] * w
         chest = dep * (0.5 - 0.5 * math.cos(ph))
         return chest, 0.7 * chest
 

@@ -53,6 +53,16 @@ class DepthNoise:
         self.drift = 0.0
         self._field = self._new_field() if params.field_sigma_m else None
         self.last_scale = 1.0
+        self.light_steps = []      # (start s, end s, scale step): a depth network re-scales when the light changes
+
+    def add_light_events(self, events):
+        """Light events (dicts with start/end) shift the depth scale by 1–3 % while they last."""
+        if self.p.is_clean:
+            return
+        for e in events:
+            if e["kind"] != "exposure":
+                self.light_steps.append((e["start"], e["end"], float(self.rng.choice([-1, 1]) *
+                                                                     self.rng.uniform(0.01, 0.03))))
 
     def _new_field(self):
         h, w = self.shape
@@ -72,8 +82,8 @@ class DepthNoise:
         j = float(np.clip(self.rng.normal(0, self.p.t_jitter_s), -0.3 / self.fps, 0.3 / self.fps))
         return max(t_nominal + j, t_prev + 1e-4, 0.0)
 
-    def apply(self, depth):
-        """Noisy copy of a clean depth frame (H, W) float32 m; 0 marks invalid pixels."""
+    def apply(self, depth, t=None):
+        """Noisy copy of a clean depth frame (H, W) float32 m at time t (s); 0 marks invalid pixels."""
         p = self.p
         rng = self.rng
         d = depth.astype(np.float32)
@@ -85,7 +95,8 @@ class DepthNoise:
         if p.drift_sigma_per_min:
             step = p.drift_sigma_per_min / np.sqrt(60.0 * self.fps)
             self.drift += rng.normal(0, step) - 0.0005 * self.drift
-        self.last_scale = float(1.0 + self.scale + self.drift)
+        light = sum(j for a, b, j in self.light_steps if t is not None and a <= t < b)
+        self.last_scale = float(1.0 + self.scale + self.drift + light)
         if p.edge_blur_px:
             blurred = cv2.GaussianBlur(d, (0, 0), p.edge_blur_px)
             grad = cv2.morphologyEx(d, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))
