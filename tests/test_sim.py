@@ -277,3 +277,16 @@ def test_motion_truth_field_follows_the_breathing_chest():
     assert np.abs(truth_v).max() > 0.003
     assert np.corrcoef(chest_v, truth_v)[0, 1] > 0.95
     assert np.abs(chest_v - truth_v).max() < 0.3 * np.abs(truth_v).max()
+
+
+def test_night_with_seizure_keeps_confounders_clear_of_it():
+    from appliance.sim.scenarios import build_script
+    s = build_script("night", 21, duration_s=3600.0, seizure="clonic", seizure_at_s=1500.0)
+    sz = [e for e in s.events if e["seizure"]]
+    assert len(sz) == 1 and sz[0]["kind"] == "clonic" and sz[0]["start"] == pytest.approx(1500.0)
+    others = [e for e in s.events if not e["seizure"]]
+    assert len({e["kind"] for e in others}) >= 5
+    for e in others:
+        assert e["end"] <= 1500.0 - 10.0 or e["start"] >= 1500.0 + 330.0 or e["kind"] == "pet", e
+    with pytest.raises(SimulationError):
+        build_script("night", 1, duration_s=600.0, seizure="gtcs", seizure_at_s=900.0)

@@ -97,7 +97,12 @@ class Breathing:
         self.t = np.arange(n) * dt
         # Natural variability: ±6 % rate and ±15 % depth, wandering over ~30 s.
         wob = np.cumsum(rng.standard_normal(n)) * math.sqrt(dt / 30.0)
-        wob -= np.convolve(wob, np.ones(min(n, 1500)) / min(n, 1500), mode="same")
+        # Remove the ~30 s moving average (cumulative sums: linear in the night's length).
+        k = min(n, 1500)
+        c = np.concatenate([[0.0], np.cumsum(wob)])
+        lo = np.clip(np.arange(n) - k // 2, 0, n)
+        hi = np.clip(np.arange(n) + (k - k // 2), 0, n)
+        wob -= (c[hi] - c[lo]) / (hi - lo)
         self.rate = rate * (1 + 0.06 * np.tanh(wob))
         self.depth = depth * (1 + 0.15 * np.tanh(wob[::-1]))
         self._phase = None
