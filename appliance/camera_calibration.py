@@ -148,8 +148,14 @@ def run(args):
     from .errors import UsageError
     from .replay import _jsonable
 
-    if args.frames < 1:
-        raise UsageError(f"--frames must be >= 1, got {args.frames}")
+    from .core import CoreParams
+
+    least = CoreParams().calib_frames  # the calibration is on a per-pixel median of this many frames
+    if args.frames < least:
+        raise UsageError(f"--frames must be >= {least} (the bed is fitted on the median of {least} frames), "
+                         f"got {args.frames}")
+    if args.preview and not str(args.preview).lower().endswith(".png"):
+        raise UsageError(f"--preview {args.preview}: the preview is a PNG file (name it *.png)")
     if not args.timeout > 0:
         raise UsageError(f"--timeout must be > 0, got {args.timeout}")
     settings = load_or_default(args.config)
