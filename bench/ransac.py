@@ -33,7 +33,7 @@ def make_cloud(n, outlier_frac, seed, noise=0.005):
     a = np.cross(normal, [1.0, 0.0, 0.0])
     a /= np.linalg.norm(a)
     b = np.cross(normal, a)
-    n_in = int(round(n * (1 - outlier_frac)))
+    n_in = round(n * (1 - outlier_frac))
     uv = rng.uniform(-1.2, 1.2, (n_in, 2))
     pts = -d * normal + uv[:, :1] * a + uv[:, 1:] * b + rng.normal(0, noise, (n_in, 1)) * normal
     out = -d * normal + rng.uniform(-1.5, 1.5, (n - n_in, 3))
@@ -111,7 +111,7 @@ def main(argv=None):
                    PYTHONPATH=str(ROOT))
         cmd = [sys.executable, __file__, "--worker", "--sizes", ",".join(map(str, args.sizes)), "--clouds",
                str(args.clouds), "--repeats", str(args.repeats), "--outliers", str(args.outliers)]
-        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800, check=False)
         if out.returncode != 0:
             print(out.stderr[-2000:])
             return 1

@@ -22,8 +22,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from appliance.core import CoreMonitor, CoreParams, angle_between_deg  # noqa: E402
-from appliance.sim import Simulation  # noqa: E402
+from appliance.core import CoreMonitor, CoreParams, angle_between_deg
+from appliance.sim import Simulation
 
 
 def render(pitch, roll, clean, args):

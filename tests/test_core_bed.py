@@ -5,9 +5,21 @@ import math
 import numpy as np
 import pytest
 
-from appliance.core import (BedCalibration, FailedFit, angle_between_deg, bed_coordinates, bed_geometry,
-                            body_mask, calibrate, height_map, median_depth, rotation_to_gravity, spatial_residual,
-                            temporal_residual, update_background)
+from appliance.core import (
+    BedCalibration,
+    FailedFit,
+    angle_between_deg,
+    bed_coordinates,
+    bed_geometry,
+    body_mask,
+    calibrate,
+    height_map,
+    median_depth,
+    rotation_to_gravity,
+    spatial_residual,
+    temporal_residual,
+    update_background,
+)
 from tests.test_core_scene import CEILING, FOOT, INTR, SIDE, look_at, plane_truth, render
 
 BOX = ((-0.2, -0.3, 0.5), (0.2, 0.3, 0.7))      # a 40 x 60 cm box, 20 cm tall, on the mattress
@@ -65,7 +77,7 @@ def test_technician_distance_sets_the_scale_of_relative_depth():
     r_wc = look_at(pos, tgt)
     z = render(pos, r_wc)
     n, d = plane_truth(pos, r_wc)
-    v, u = int(round(INTR.cy)), int(round(INTR.cx))
+    v, u = round(INTR.cy), round(INTR.cx)
     centre_dist = float(-d / n[2])            # where the optical axis meets the mattress
     cal = calibrate(z * np.float32(1.25), INTR, camera_to_mattress_m=centre_dist, rng=0)
     assert cal.scale_source == f"distance:{centre_dist:g}"

@@ -5,9 +5,21 @@ import math
 import numpy as np
 import pytest
 
-from appliance.core import (FailedFit, angle_between_deg, backproject, disparity_to_depth, extract_planes,
-                            fit_plane_ransac, lstsq_plane, pixel_rays, required_trials, rotation_to_gravity,
-                            scale_from_distance, tilt_roll_deg, valid_points)
+from appliance.core import (
+    FailedFit,
+    angle_between_deg,
+    backproject,
+    disparity_to_depth,
+    extract_planes,
+    fit_plane_ransac,
+    lstsq_plane,
+    pixel_rays,
+    required_trials,
+    rotation_to_gravity,
+    scale_from_distance,
+    tilt_roll_deg,
+    valid_points,
+)
 from appliance.core.rotation import skew
 from appliance.recording import Intrinsics
 
@@ -135,7 +147,7 @@ def _plane_cloud(n_in, outlier_frac, rng, noise=0.004, normal=(0.15, -0.8, -0.55
     b = np.cross(n, a)
     uv = rng.uniform(-1.2, 1.2, (n_in, 2))
     pts = -d * n + uv[:, :1] * a + uv[:, 1:] * b + rng.normal(0, noise, (n_in, 1)) * n
-    n_out = int(round(n_in * outlier_frac / (1 - outlier_frac)))
+    n_out = round(n_in * outlier_frac / (1 - outlier_frac))
     out = -d * n + rng.uniform(-1.5, 1.5, (n_out, 3))
     allp = np.vstack([pts, out])
     truth = np.zeros(len(allp), bool)

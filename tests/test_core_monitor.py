@@ -123,7 +123,7 @@ def test_bumped_camera_is_a_fault_then_recalibrated_never_motion():
             assert not s.valid
         if s.valid and math.isfinite(s.motion_mps):
             assert s.motion_mps < 1e-3           # the bump never shows up as motion
-    n_after, d_after = plane_truth(pos, after)
+    _, d_after = plane_truth(pos, after)
     last = [s for s in sigs if s.t > cal_t + 0.2]
     assert all(s.valid for s in last)
     assert last[-1].body_height_m == pytest.approx(0.2, abs=0.003)
@@ -176,10 +176,10 @@ def test_refinement_replaces_the_first_frames_plane():
     r_wc = look_at(pos, tgt)
     z = render(pos, r_wc)
     frames = [(i / FPS, z) for i in range(40)]
-    sigs, evs = run(CoreMonitor(INTR, CoreParams(refine_s=2.0)), frames)
+    _, evs = run(CoreMonitor(INTR, CoreParams(refine_s=2.0)), frames)
     assert [e.get("reason") for e in evs] == ["initial", "refined"]
     assert evs[1]["frames_averaged"] >= 15
-    n, d = plane_truth(pos, r_wc)
+    _, d = plane_truth(pos, r_wc)
     assert evs[1]["camera_height_above_bed_m"] == pytest.approx(d, abs=1e-3)
 
 

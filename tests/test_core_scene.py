@@ -87,7 +87,7 @@ def test_render_mattress_points_lie_on_the_true_plane():
     z = render(pos, r_wc)
     n, d = plane_truth(pos, r_wc)
     # The image centre looks at the mattress (the aim point is 5 cm above it).
-    v, u = int(round(INTR.cy)), int(round(INTR.cx))
+    v, u = round(INTR.cy), round(INTR.cx)
     p = z[v, u] * np.array([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, 1.0])
     assert abs(n @ p + d) < 1e-4
     assert np.all(np.isfinite(z)) and np.all(z > 0)
@@ -98,5 +98,5 @@ def test_render_box_top_is_at_its_height():
     r_wc = look_at(pos, tgt)
     z = render(pos, r_wc, boxes=[((-0.2, -0.3, 0.5), (0.2, 0.3, 0.7))])
     # Straight down at the box top: depth = camera height - box top.
-    v, u = int(round(INTR.cy)), int(round(INTR.cx))
+    v, u = round(INTR.cy), round(INTR.cx)
     assert abs(z[v, u] - (2.5 - 0.7)) < 0.01

@@ -193,8 +193,8 @@ def choose_bed_plane(planes, points, intrinsics, flat_index, camera_to_mattress_
         upright = tilt < STRAIGHT_DOWN_DEG or abs(roll) <= MAX_ROLL_DEG
         # A steeply looking-down camera (ceiling mount) may be rotated any way about its axis.
         steep = tilt < STEEP_DEG
-        info[i] = dict(tilt=tilt, roll=roll, area=area, upright=upright,
-                       central=int(np.count_nonzero(sel & central)))
+        info[i] = {"tilt": tilt, "roll": roll, "area": area, "upright": upright,
+                   "central": int(np.count_nonzero(sel & central))}
         if upright or steep:
             cand.append(i)
     if not cand:
@@ -361,7 +361,7 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.02, 
     n_valid = int(np.count_nonzero(valid))
     if n_valid < 100:
         return FailedFit(f"only {n_valid} valid depth pixels")
-    step = max(1, int(math.ceil(math.sqrt(n_valid / max_points))))
+    step = max(1, math.ceil(math.sqrt(n_valid / max_points)))
     pts, flat = valid_points(z, intrinsics, step=step)
     # Up to 8 planes: a wide lens sees floor, ceiling and three walls before the (smaller) mattress.
     planes = extract_planes(pts, plane_threshold_m, max_planes=8, min_inliers=max(50, len(pts) // 100), rng=rng)

@@ -176,7 +176,7 @@ def scale_from_distance(disparity, distance_m, intrinsics=None, pixel=None, shif
     h, w = disparity.shape
     if pixel is None:
         pixel = (intrinsics.cx, intrinsics.cy) if intrinsics is not None else ((w - 1) / 2.0, (h - 1) / 2.0)
-    u, v = int(round(pixel[0])), int(round(pixel[1]))
+    u, v = round(pixel[0]), round(pixel[1])
     if not (0 <= u < w and 0 <= v < h):
         raise ValueError(f"`pixel` {pixel} is outside the {w}x{h} image")
     r = int(radius_px)

@@ -143,7 +143,7 @@ def scale_correction(depth, geom, exclude=None, min_pixels=50, max_change=0.5):
     k = -geom.d / med
     if not abs(k - 1.0) <= max_change:
         return 1.0, 0
-    return k, int(len(a))
+    return k, len(a)
 
 
 def mattress_check(depth, geom, scale, exclude=None, min_pixels=50):
@@ -185,7 +185,7 @@ def mattress_check(depth, geom, scale, exclude=None, min_pixels=50):
     if len(q) < 3:
         return residual, None, frac
     q -= q.mean(axis=0)
-    evals, evecs = np.linalg.eigh(q.T @ q)
+    _, evecs = np.linalg.eigh(q.T @ q)
     n = evecs[:, 0]
     return residual, n / np.linalg.norm(n), frac
 

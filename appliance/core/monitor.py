@@ -29,8 +29,15 @@ import numpy as np
 
 from .bed import calibrate, median_depth, refit_calibration
 from .geometry import FailedFit
-from .heightmap import (bed_coordinates, bed_geometry, body_mask, fast_median, scale_correction, smooth3,
-                        update_background)
+from .heightmap import (
+    bed_coordinates,
+    bed_geometry,
+    body_mask,
+    fast_median,
+    scale_correction,
+    smooth3,
+    update_background,
+)
 from .rotation import angle_between_deg
 from .signals import FrameSignals, body_signals, smooth_surface_mask
 
@@ -359,12 +366,11 @@ class CoreMonitor:
                            motion_mask=motion_mask)
         self._prev = (t, hs, body, smooth)
         self.height, self.body = h, body
-        if p.background_tau_s > 0:
-            # A minute-scale background needs no update at frame rate: every 0.5 s is plenty and cheaper.
-            if self.background is None or t - self._bg_t >= 0.5:
-                self.background = update_background(self.background, h, t - self._bg_t if self.background
-                                                    is not None else 0.0, p.background_tau_s)
-                self._bg_t = t
+        # A minute-scale background needs no update at frame rate: every 0.5 s is plenty and cheaper.
+        if p.background_tau_s > 0 and (self.background is None or t - self._bg_t >= 0.5):
+            dt_bg = t - self._bg_t if self.background is not None else 0.0
+            self.background = update_background(self.background, h, dt_bg, p.background_tau_s)
+            self._bg_t = t
         return FrameSignals(t=t, valid=True, plane_residual_m=residual, valid_fraction=vf,
                             scale_correction=float(k), **sig), events
 

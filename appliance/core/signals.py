@@ -169,5 +169,6 @@ def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_hei
             region_vz[ra <= 0] = 0.0
         else:
             motion = 0.0
-    return dict(occupied=area >= occupied_min_area_m2, body_height_m=body_height, motion_mps=motion,
-                body_area_m2=area, region_vz=region_vz, region_height=region_height, region_area=region_area)
+    return {"occupied": area >= occupied_min_area_m2, "body_height_m": body_height, "motion_mps": motion,
+            "body_area_m2": area, "region_vz": region_vz, "region_height": region_height,
+            "region_area": region_area}
