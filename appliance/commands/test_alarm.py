@@ -66,6 +66,19 @@ def test_event(seq, state="OK"):
             "note": "TEST from nocturne test-alarm: not a seizure"}
 
 
+def next_seq(state_dir):
+    """The next event sequence number from the daemon's own sequence file (only while no daemon runs).
+
+    Consumers de-duplicate by `seq`, so a TEST must not reuse a number; without a writable state dir the
+    clock's seconds are used (far above any count the daemon reaches: it jumps ahead the same way).
+    """
+    from ..pipeline import SEQ_FILE, Sequencer
+
+    if os.path.isdir(state_dir) and os.access(state_dir, os.W_OK):
+        return Sequencer(os.path.join(state_dir, SEQ_FILE)).next()
+    return int(time.time())
+
+
 def _wait(pred, timeout, step=0.02):
     deadline = time.monotonic() + timeout
     while True:
@@ -183,13 +196,9 @@ def own_connections(settings, timeout, stream=None):
     import tempfile
 
     from ..outputs.console import format_event
-    from ..pipeline import SEQ_FILE, Sequencer
 
     state_dir = settings.general.state_dir
-    # The daemon's sequence file keeps `seq` monotonic for consumers that de-duplicate by it.
-    seq = Sequencer(os.path.join(state_dir, SEQ_FILE)).next() if os.access(state_dir, os.W_OK) \
-        else int(time.time())
-    event = test_event(seq)
+    event = test_event(next_seq(state_dir))
     results = []
     print(format_event(event), file=stream or sys.stdout, flush=True)
     results.append(result("console", CONFIRMED, "printed above"))
