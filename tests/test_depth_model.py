@@ -78,6 +78,20 @@ def _copy_model(src, dst_dir, name="m.onnx"):
     return dst
 
 
+def test_provider_choice():
+    from appliance.depth.session import choose_providers
+
+    assert choose_providers("cpu") == ["CPUExecutionProvider"]
+    avail = ["OpenVINOExecutionProvider", "AzureExecutionProvider", "CPUExecutionProvider"]
+    assert choose_providers("auto", avail) == ["OpenVINOExecutionProvider", "CPUExecutionProvider"]
+    assert choose_providers("openvino", avail) == ["OpenVINOExecutionProvider", "CPUExecutionProvider"]
+    assert choose_providers("auto", ["AzureExecutionProvider", "CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+    with pytest.raises(ModelError, match="onnxruntime-openvino"):
+        choose_providers("openvino", ["CPUExecutionProvider"])
+    with pytest.raises(ModelError, match="allowed"):
+        choose_providers("cuda", avail)
+
+
 # ----------------------------------------------------------------------------------------- export, manifest
 
 

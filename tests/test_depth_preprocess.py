@@ -113,3 +113,15 @@ def test_make_input_grey_is_replicated_and_padding_is_mean_colour():
         pp.make_input(grey.astype(np.float32), Rect(0, 0, 100, 100), 28, 28, IMAGENET_MEAN, IMAGENET_STD)
     with pytest.raises(ValueError):
         pp.make_input(grey, Rect(0, 0, 100, 100), 30, 28, IMAGENET_MEAN, IMAGENET_STD)
+
+
+def test_roi_from_bed_corners():
+    intr = Intrinsics.from_fov(640, 480, 70.0)
+    corners = np.array([[-1.0, -0.45, 2.0], [1.0, -0.45, 2.0], [1.0, 0.45, 2.0], [-1.0, 0.45, 2.0]])
+    r = pp.roi_from_points(corners, intr, margin=0.0)
+    m_per_px = 2.0 / intr.fx
+    assert abs(r.width - 2.0 / m_per_px) <= 2 and abs(r.height - 0.9 / m_per_px) <= 2
+    big = pp.roi_from_points(corners, intr, margin=0.5)
+    assert big == Rect(0, big.y0, 640, big.y1) and big.y0 < r.y0  # clipped to the image
+    with pytest.raises(ValueError):
+        pp.roi_from_points([[0.0, 0.0, -1.0]], intr)

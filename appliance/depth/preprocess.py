@@ -38,6 +38,35 @@ class Rect:
         return r
 
 
+def roi_from_points(points, intrinsics, margin=0.1):
+    """Image rectangle covering 3-D points (e.g. the calibrated bed's corners and a point above each), + margin.
+
+    Parameters
+    ----------
+    points : array (N, 3), camera frame, metres, z > 0
+    intrinsics : Intrinsics of the camera image
+    margin : fraction of the box's width/height added on each side (a sleeper's arm hangs over the edge)
+
+    Returns
+    -------
+    Rect clipped to the image, for `DepthStage.set_roi` once `[depth] crop_to_bed` applies.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if p.shape[0] == 0 or np.any(p[:, 2] <= 0):
+        raise ValueError("`points` must be a non-empty (N, 3) array in front of the camera (z > 0)")
+    u = intrinsics.fx * p[:, 0] / p[:, 2] + intrinsics.cx
+    v = intrinsics.fy * p[:, 1] / p[:, 2] + intrinsics.cy
+    du, dv = margin * (u.max() - u.min()), margin * (v.max() - v.min())
+    # Pixel centres are at integers: the pixel holding coordinate u is round(u); x1, y1 are exclusive.
+    x0 = max(0, round(u.min() - du))
+    y0 = max(0, round(v.min() - dv))
+    x1 = min(intrinsics.width, round(u.max() + du) + 1)
+    y1 = min(intrinsics.height, round(v.max() + dv) + 1)
+    if x1 - x0 < 1 or y1 - y0 < 1:
+        raise ValueError("`points` project outside the image")
+    return Rect(x0, y0, x1, y1)
+
+
 def snap_to_patch(n, patch=PATCH):
     """Nearest multiple of `patch` to `n` (at least one patch): the ViT tokenises 14×14 patches."""
     if n <= 0:
