@@ -7,8 +7,13 @@ thread        input (queue)                          heartbeat / stall timeout  
 ============  =====================================  ==========================  =========================
 capture       frame source                           every read / 5 s            source.read (1 s; V4L2
                                                                                  select 2 s)
-depth         frame_q: 2 frames, drop oldest         every get / 15 s            frame_q.get (0.5 s),
-                                                                                 model inference
+depth         frame_q: 2 frames, drop oldest         every get / 5 s             frame_q.get (0.1-0.5 s)
+              (motion field on every frame; depth
+              from the source, or keyframes handed
+              to the model thread; keeps items in
+              time order, at most 64 waiting)
+model         model_q: 1 keyframe image, drop oldest every get / 15 s            model_q.get (0.5 s),
+              (only with [depth] model)                                          one inference
 analysis      core_q: 2 depth items, drop oldest;    every get / 5 s             core_q.get (0.2 s)
               ctl_q: commands + faults (unbounded)
 bus           bus_q: events (unbounded: never drops) every get / 5 s             bus_q.get (0.5 s)
@@ -19,7 +24,8 @@ eventlog      its own unbounded queue                (an output)                
 log writer    logging QueueHandler queue             (logsetup)                  -
 ============  =====================================  ==========================  =========================
 
-Privacy: the camera image (`Frame.image`) exists only in the capture and depth threads. The depth thread
+Privacy: the camera image (`Frame.image`) exists only in the capture, depth and model threads (and in
+`frame_q` / `model_q` between them). The depth thread
 builds a `DepthItem` (depth float32 metres, intrinsics, motion field) whose constructor refuses anything that
 is not floating point, and drops the frame. `core_q`, the analyzer, event clips and every output see
 depth-derived data only.
@@ -60,7 +66,7 @@ from .outputs.base import wall_clock_iso
 from .outputs.eventlog import EventLogOutput
 from .recording import write_json_atomic
 from .sdnotify import Notifier
-from .supervisor import FaultSet, RateMeter, RestartPolicy, Stage, check_stage
+from .supervisor import FaultSet, LatencyWindow, RateMeter, RestartPolicy, Stage, check_stage
 
 logger = logging.getLogger(__name__)
 
@@ -106,41 +112,45 @@ class DepthItem:
 
 
 class DropQueue:
-    """A bounded queue whose `put` never blocks: when full, the oldest item is dropped and counted."""
+    """A bounded queue whose `put` never blocks: when full, an old item is dropped and counted.
 
-    def __init__(self, maxsize):
-        self._q = queue.Queue(maxsize=int(maxsize))
+    `expendable(item)` (optional) marks items to drop first: on `core_q` the motion-only items go before a
+    depth keyframe, since one keyframe costs a whole model call and carries the geometry.
+    """
+
+    def __init__(self, maxsize, expendable=None):
         self.maxsize = int(maxsize)
+        self.expendable = expendable
+        self._items = collections.deque()
+        self._cond = threading.Condition()
         self.drops = RateMeter(10.0)
         self.puts = RateMeter(10.0)
-        self._lock = threading.Lock()
 
     def put(self, item):
-        with self._lock:  # one put at a time, so "drop oldest then put" cannot race another producer
+        with self._cond:
             self.puts.add()
-            while True:
-                try:
-                    self._q.put_nowait(item)
-                    return
-                except queue.Full:
-                    try:
-                        self._q.get_nowait()
-                        self.drops.add()
-                    except queue.Empty:
-                        pass
+            if len(self._items) >= self.maxsize:
+                victim = 0
+                if self.expendable is not None:
+                    victim = next((k for k, it in enumerate(self._items) if self.expendable(it)), 0)
+                del self._items[victim]
+                self.drops.add()
+            self._items.append(item)
+            self._cond.notify()
 
     def get(self, timeout):
-        return self._q.get(timeout=timeout)
+        """The oldest item; `queue.Empty` after `timeout` s without one."""
+        with self._cond:
+            if not self._items and not self._cond.wait_for(lambda: bool(self._items), timeout):
+                raise queue.Empty
+            return self._items.popleft()
 
     def qsize(self):
-        return self._q.qsize()
+        return len(self._items)
 
     def clear(self):
-        while True:
-            try:
-                self._q.get_nowait()
-            except queue.Empty:
-                return
+        with self._cond:
+            self._items.clear()
 
     def snapshot(self):
         return {"size": self.qsize(), "maxsize": self.maxsize, "drops": self.drops.total,
@@ -272,7 +282,7 @@ class Pipeline:
         self.heartbeat_timeouts = dict(heartbeat_timeouts or {})
 
         self.frame_q = DropQueue(2)
-        self.core_q = DropQueue(2)
+        self.core_q = DropQueue(2, expendable=lambda item: item.depth is None)
         self.ctl_q = queue.Queue()
         self.bus_q = queue.Queue()
         self.finished = threading.Event()     # the source ended (a recording or a simulated night)
@@ -308,6 +318,14 @@ class Pipeline:
         self._flow_error = ""
         self._analyzer_ready = None
         self.overload_warmup_s = 10.0
+        self.model_q = DropQueue(1)          # keyframe images: depth thread -> model thread (privacy zone)
+        self.model_results = queue.Queue()   # (key id, depth, intrinsics): model thread -> depth thread
+        self._key_id = 0
+        self._inflight = None
+        self.keyframes_skipped = 0
+        self.keyframes_abandoned = 0
+        self.key_latency = LatencyWindow()   # capture -> decision for frames that carried depth
+        self.latency_log = None
         self.frozen = False
         self._sig = None
         self._sig_since = None
@@ -397,7 +415,11 @@ class Pipeline:
         if self.estimator is None and self.settings.depth.model:
             from .depth.session import DepthStage
             self.estimator = DepthStage.from_settings(self.settings.depth)  # ModelError: refuse to start
-        st = self._stage("depth", self._depth_body, 15.0)
+        if self.estimator is not None:
+            sm = self._stage("model", self._model_body, 15.0)
+            sm.start()
+            self._undo.append(("model", lambda budget: self._stop_stage(sm, min(budget - 2.0, 1.0))))
+        st = self._stage("depth", self._depth_body, 5.0)
         st.start()
         self._undo.append(("depth", lambda budget: self._stop_stage(st, min(budget - 2.0, 1.5))))
 
@@ -512,17 +534,27 @@ class Pipeline:
     # -------------------------------------------------------------------------------------------- depth
 
     def _depth_body(self, stage, gen):
+        """Every camera frame: motion field; keyframes: depth (from the source, or handed to the model thread).
+
+        Items reach analysis in time order: while a keyframe is with the model, the motion items that follow
+        it wait here (bounded), so the analyzer sees (t, depth, motion) in the same order `nocturne replay`
+        gives it; motion never waits for more than one model call.
+        """
         key_dt = 1.0 / self.settings.depth.keyframe_fps
-        calib_m = self.settings.calibration.camera_to_mattress_m
+        order = collections.deque()      # [t, depth, intrinsics, motion, captured, awaiting key id or None]
+        self._inflight = None
         while stage.running(gen):
             stage.beat()
+            self._collect_depth(order)
+            if not self._flush_ordered(order, stage, gen):
+                return
             try:
-                frame, captured = self.frame_q.get(timeout=0.5)
+                frame, captured = self.frame_q.get(timeout=0.1 if self._inflight else 0.5)
             except queue.Empty:
                 continue
             t0 = time.monotonic()
             t = float(frame.t)
-            depth, intr = None, frame.intrinsics
+            depth, intr, awaiting = None, frame.intrinsics, None
             motion = None if frame.motion is None else np.asarray(frame.motion, dtype=np.float32)
             if frame.image is not None:
                 motion = self._flow_field(frame.image, t)
@@ -534,18 +566,78 @@ class Pipeline:
             keyed = frame.image is not None
             due = not keyed or self.last_key_t is None or t < self.last_key_t or \
                 t - self.last_key_t >= key_dt - 0.5 / max(src_fps, 1e-3)
-            if due and self.estimator is not None and frame.image is not None:
-                depth, intr = self._infer(frame, calib_m)
+            if due and self.estimator is not None and keyed:
+                if self._inflight is None:   # the model is free: this frame is the next keyframe
+                    self._key_id += 1
+                    self._inflight = (self._key_id, time.monotonic())
+                    self.model_q.put((self._key_id, frame.image, frame.intrinsics))
+                    awaiting = self._key_id
+                    self.last_key_t = t
+                else:
+                    self.keyframes_skipped += 1   # the model is slower than keyframe_fps: it sets the pace
             elif due and frame.depth is not None:
                 depth = np.asarray(frame.depth, dtype=np.float32)
-            if due and keyed:
-                self.last_key_t = t
-            frame = None  # privacy: the camera image ends here; nothing below can reach it
-            if depth is None and motion is None:
+                if keyed:
+                    self.last_key_t = t
+            frame = None  # privacy: the camera image ends here (or in the model thread); nothing below sees it
+            if depth is None and motion is None and awaiting is None:
                 continue
+            order.append([t, depth, intr, motion, captured, awaiting])
+            if len(order) > 64:   # the model hangs: give up on its keyframe rather than hold motion back
+                self._give_up_keyframe(order)
+            if not self._flush_ordered(order, stage, gen):
+                return
+            stage.done(time.monotonic() - t0)
+
+    def _collect_depth(self, order):
+        """Fill the waiting keyframe with the model's result; give up on it after the model's stall timeout."""
+        while True:
+            try:
+                key_id, depth, intr = self.model_results.get_nowait()
+            except queue.Empty:
+                break
+            for it in order:
+                if it[5] == key_id:
+                    it[1], it[5] = depth, None
+                    if intr is not None:
+                        it[2] = intr
+            if self._inflight is not None and self._inflight[0] == key_id:
+                self._inflight = None
+        if self._inflight is not None and "model" in self.stages and \
+                time.monotonic() - self._inflight[1] > self.stages["model"].heartbeat_timeout_s:
+            self._give_up_keyframe(order)
+
+    def _give_up_keyframe(self, order):
+        for it in order:
+            it[5] = None
+        self._inflight = None
+        self.keyframes_abandoned += 1
+
+    def _flush_ordered(self, order, stage, gen):
+        """Hand the items that no longer wait for the model to analysis; False if this thread was abandoned."""
+        while order and order[0][5] is None:
             if not stage.running(gen):
-                return  # abandoned while the model hung: a newer thread owns the queue now
-            self.core_q.put(DepthItem(t, depth, intr, motion, captured))
+                return False
+            t, depth, intr, motion, captured, _ = order.popleft()
+            if depth is not None or motion is not None:
+                self.core_q.put(DepthItem(t, depth, intr, motion, captured))
+        return True
+
+    def _model_body(self, stage, gen):
+        """The depth model on keyframe images, one at a time (inside the capture->depth privacy zone)."""
+        calib_m = self.settings.calibration.camera_to_mattress_m
+        while stage.running(gen):
+            stage.beat()
+            try:
+                key_id, image, intr = self.model_q.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            t0 = time.monotonic()
+            depth, dintr = self._infer(image, intr, calib_m)
+            image = None  # privacy: the keyframe image ends here
+            if not stage.running(gen):
+                return  # abandoned while the model hung: its result is no longer awaited
+            self.model_results.put((key_id, depth, dintr))
             stage.done(time.monotonic() - t0)
 
     def _flow_field(self, image, t):
@@ -561,12 +653,12 @@ class Pipeline:
             self._flow_error = str(exc)
             return None
 
-    def _infer(self, frame, calib_m):
-        """Run the depth model on the camera image; (depth float32 m, intrinsics) or (None, None) on failure."""
+    def _infer(self, image, intrinsics, calib_m):
+        """Run the depth model on a camera image; (depth float32 m, intrinsics) or (None, None) on failure."""
         try:
             if not getattr(self.estimator, "ready", True) and calib_m > 0:
-                self.estimator.calibrate(frame.image, frame.intrinsics, calib_m)
-            out = self.estimator.process(frame.image, frame.intrinsics)
+                self.estimator.calibrate(image, intrinsics, calib_m)
+            out = self.estimator.process(image, intrinsics)
             depth = np.asarray(out.depth, dtype=np.float32)
             if depth.ndim != 2 or not (np.isfinite(depth) & (depth > 0)).any():
                 raise NocturneError(f"depth model output of shape {depth.shape} has no valid pixel")
@@ -609,6 +701,10 @@ class Pipeline:
                 done = time.monotonic()
                 self.decision_latency = done - item.captured
                 stage.done(done - item.captured)
+                if item.depth is not None:
+                    self.key_latency.add(done - item.captured)
+                if self.latency_log is not None:  # bench/soak.py keeps every figure
+                    self.latency_log.append((item.depth is not None, done - item.captured))
             now = self.media_now()
             if self.analyzer is not None and now - last_tick >= 0.5:
                 last_tick = now
@@ -859,7 +955,8 @@ class Pipeline:
             "stages": {name: st.snapshot(now) for name, st in self.stages.items()},
             "queues": {"frame": self.frame_q.snapshot(), "core": self.core_q.snapshot(),
                        "bus": {"size": self.bus_q.qsize()}, "control": {"size": self.ctl_q.qsize()}},
-            "model": {"errors": self.model_errors, "last_error": self.model_error},
+            "model": {"errors": self.model_errors, "last_error": self.model_error,
+                      "keyframes_skipped_busy": self.keyframes_skipped, "keyframes_abandoned": self.keyframes_abandoned},
             "clips": None if self.clip_writer is None else
             {"dir": str(self.clip_writer.dir), "written": self.clip_writer.written,
              "dropped_frames": self.clip_writer.dropped, "errors": self.clip_writer.errors,
@@ -868,6 +965,8 @@ class Pipeline:
             "watchdog": {"systemd": self.notifier.enabled, "pings": self.watchdog_pings,
                          "progress_ok": self.progress_ok},
             "decision_latency_ms": None if self.decision_latency is None else round(self.decision_latency * 1e3, 1),
+            "keyframe_decision_latency_ms": {k: None if v is None else round(v * 1e3, 1)
+                                             for k, v in self.key_latency.percentiles().items()},
             # the keys the HTTP status endpoint and its /metrics read
             "health": {**{h["name"]: {"ok": h["ok"], "detail": h["detail"]} for h in healths},
                        **{f"stage:{n}": {"ok": st.alive and not st.policy.failing(now)}

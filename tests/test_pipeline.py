@@ -1,6 +1,7 @@
 """The daemon in-process: alarm end to end, sequence numbers, commands, outputs, status, clips, privacy, shutdown."""
 
 import json
+import queue
 import threading
 import time
 
@@ -101,6 +102,14 @@ def test_drop_queue_drops_oldest_and_counts():
         q.put(i)
     assert [q.get(0.1), q.get(0.1)] == [3, 4]
     assert q.drops.total == 3 and q.puts.total == 5
+    with pytest.raises(queue.Empty):
+        q.get(0.05)
+    q = DropQueue(2, expendable=lambda item: item[1] is None)   # core_q: motion-only items go first
+    q.put((1, "depth"))
+    q.put((2, None))
+    q.put((3, None))
+    q.put((4, "depth"))
+    assert [q.get(0.1), q.get(0.1)] == [(1, "depth"), (4, "depth")]
 
 
 def test_depth_item_refuses_anything_but_floating_point_data():
@@ -139,6 +148,9 @@ def test_no_camera_image_passes_the_depth_stage_or_reaches_the_disk(tmp_path):
         p.stop()
     assert seen and all(isinstance(i, DepthItem) for i in seen)
     assert any(i.motion is not None for i in seen)   # the camera-rate motion channel ran on the images
+    assert any(i.depth is not None for i in seen) and any(i.depth is None for i in seen)   # keyframes only
+    ts = [i.t for i in seen]
+    assert ts == sorted(ts) and len(set(ts)) == len(ts)   # model results waited their turn: time order
 
     def arrays(obj, depth=0):
         if isinstance(obj, np.ndarray):

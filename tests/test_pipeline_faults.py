@@ -72,7 +72,7 @@ def test_camera_unplug_freeze_garbage_and_stall_raise_and_clear_in_time(tmp_path
 
 def test_model_error_and_hung_model_are_faults_that_clear(tmp_path):
     est = FailingEstimator()
-    p, src, out = _start(tmp_path, estimator=est, heartbeat_timeouts={"depth": 2.0})
+    p, src, out = _start(tmp_path, estimator=est, heartbeat_timeouts={"model": 2.0})
     try:
         time.sleep(1.5)
         est.failing = True
@@ -84,12 +84,13 @@ def test_model_error_and_hung_model_are_faults_that_clear(tmp_path):
         time.sleep(3.0)
         est.hang_s = 0.0
         deadline = time.monotonic() + 8.0
-        while p.stages["depth"].stalls == 0 and time.monotonic() < deadline:
+        while p.stages["model"].stalls == 0 and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert p.stages["depth"].stalls >= 1 and p.stages["depth"].policy.total >= 1
+        assert p.stages["model"].stalls >= 1 and p.stages["model"].policy.total >= 1
+        assert p.stages["depth"].stalls == 0     # the motion channel went on while the model hung
         n = p.stages["analysis"].rate.total
         time.sleep(1.5)
-        assert p.stages["analysis"].rate.total > n   # a fresh depth thread feeds analysis again
+        assert p.stages["analysis"].rate.total > n   # a fresh model thread feeds analysis again
     finally:
         p.stop()
 

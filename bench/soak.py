@@ -1,0 +1,226 @@
+"""Soak: the real daemon pipeline on the simulated bedroom (optionally through the ONNX depth model) for a long run.
+
+Prints (and with --json writes) RSS over time, threads, open files, queue drops, per-stage latency
+percentiles, frame-to-decision latency, CPU share, and the fault timings of an injected camera unplug and
+freeze (time to FAULT after the fault starts, time to fault_clear after the camera returns).
+
+    PYTHONPATH=. python bench/soak.py --model /tmp/dav2s-266.onnx --minutes 30
+    PYTHONPATH=. python bench/soak.py --minutes 10 --speed 4        # depth straight from the simulator
+
+With --model the simulator renders the grey camera image and the model turns it into depth at
+`[depth] keyframe_fps`; the camera-rate motion channel runs on every grey frame. Random-weights models give
+meaningless depth, so the detector mostly reports calibration trouble: this bench measures the shell
+(resources, latency, faults), not detection quality.
+"""
+
+import argparse
+import dataclasses
+import json
+import os
+import resource
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from appliance import config  # noqa: E402
+from appliance.capture import FrameSource, sim_source  # noqa: E402
+from appliance.errors import CaptureError  # noqa: E402
+from appliance.outputs.base import Output  # noqa: E402
+from appliance.pipeline import Pipeline  # noqa: E402
+
+
+class Injector(FrameSource):
+    """Wraps a source; `mode` 'unplug' makes open/read fail, 'freeze' repeats the last frame."""
+
+    def __init__(self, inner):
+        self.inner, self.mode, self._last = inner, None, None
+        self.kind = inner.kind
+
+    def open(self):
+        if self.mode == "unplug":
+            raise CaptureError("soak: camera unplugged")
+        return self.inner.open()
+
+    def read(self, timeout=1.0):
+        if self.mode == "unplug":
+            time.sleep(0.2)
+            raise CaptureError("soak: camera unplugged")
+        f = self.inner.read(timeout)
+        if f is None:
+            return None
+        if self.mode == "freeze" and self._last is not None:
+            return dataclasses.replace(self._last, t=f.t)
+        self._last = f
+        return f
+
+    def close(self):
+        self.inner.close()
+
+
+class Recorder(Output):
+    """Keeps every event with the monotonic time it reached the outputs."""
+
+    name = "soak"
+
+    def __init__(self):
+        super().__init__()
+        self.events = []
+        self.lock = threading.Lock()
+
+    def publish(self, event):
+        with self.lock:
+            self.events.append((time.monotonic(), dict(event)))
+
+    def first(self, event, kind, after):
+        with self.lock:
+            for t, e in self.events:
+                if t >= after and e["event"] == event and e["kind"] == kind:
+                    return t
+        return None
+
+
+def proc_sample():
+    with open("/proc/self/status") as fh:
+        st = dict(line.split(":", 1) for line in fh if ":" in line)
+    return {"rss_mb": int(st["VmRSS"].split()[0]) / 1024.0, "threads": int(st["Threads"]),
+            "fds": len(os.listdir("/proc/self/fd"))}
+
+
+def pct(values, q):
+    v = sorted(values)
+    return None if not v else v[min(len(v) - 1, round(q / 100.0 * (len(v) - 1)))]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", help="depth model .onnx (random weights are fine); default: depth from the sim")
+    ap.add_argument("--minutes", type=float, default=30.0, help="wall-clock length of the soak")
+    ap.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    ap.add_argument("--fps", type=float, default=10.0, help="simulated camera rate")
+    ap.add_argument("--keyframe-fps", type=float, default=3.0)
+    ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    ap.add_argument("--sample-s", type=float, default=10.0)
+    ap.add_argument("--warmup-min", type=float, default=5.0)
+    ap.add_argument("--no-faults", action="store_true", help="do not inject the unplug and freeze")
+    ap.add_argument("--json", metavar="FILE")
+    args = ap.parse_args(argv)
+
+    state = Path(tempfile.mkdtemp(prefix="nocturne-soak-"))
+    tables = {"general": {"state_dir": str(state), "log_level": "warning"}, "http": {"enabled": False},
+              "camera": {"fps": args.fps}, "depth": {"keyframe_fps": args.keyframe_fps, "threads": args.threads},
+              "clips": {"pre_s": 30.0, "post_s": 30.0}}
+    if args.model:
+        tables["depth"]["model"] = args.model
+        tables["calibration"] = {"camera_to_mattress_m": 2.0}
+    settings = config.from_dict(tables, source="<soak>")
+    from appliance.logsetup import LogSetup
+    logs = LogSetup("warning").start()
+    src = Injector(sim_source(settings, speed=args.speed, scenario="night", seed=1, loop=True,
+                              seizure="gtcs", seizure_at_s=600.0))
+    rec = Recorder()
+    pipe = Pipeline(settings, source=src, outputs=[rec], speed=args.speed)
+    pipe.latency_log = log = []
+    wall_s = args.minutes * 60.0
+    faults = [] if args.no_faults else [(0.45 * wall_s, "unplug", "camera-lost"),
+                                        (0.75 * wall_s, "freeze", "camera-frozen")]
+    fault_len_s = 20.0
+    samples, decision, key_decision = [], [], []
+    timings = []
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+    t_start = time.monotonic()
+    pipe.start()
+    print(f"soak: {args.minutes:g} min wall at speed {args.speed:g} ({args.minutes * args.speed / 60:.2f} h "
+          f"simulated), model {args.model or 'none (sim depth)'}, state {state}", flush=True)
+    next_sample = t_start
+    try:
+        while True:
+            now = time.monotonic()
+            el = now - t_start
+            if el >= wall_s:
+                break
+            if faults and el >= faults[0][0]:
+                _, mode, kind = faults.pop(0)
+                t0 = time.monotonic()
+                src.mode = mode
+                time.sleep(fault_len_s)
+                t1 = time.monotonic()
+                src.mode = None
+                deadline = time.monotonic() + 30.0
+                while time.monotonic() < deadline and rec.first("fault_clear", kind, t1) is None:
+                    time.sleep(0.1)
+                raised, cleared = rec.first("fault", kind, t0), rec.first("fault_clear", kind, t1)
+                back = None
+                n0 = pipe.stages["analysis"].rate.total
+                while time.monotonic() < deadline:
+                    if pipe.stages["analysis"].rate.total > n0:
+                        back = time.monotonic() - t1
+                        break
+                    time.sleep(0.05)
+                timings.append({"fault": mode, "kind": kind,
+                                "raised_after_s": None if raised is None else round(raised - t0, 2),
+                                "cleared_after_return_s": None if cleared is None else round(cleared - t1, 2),
+                                "analysis_resumed_after_s": None if back is None else round(back, 2)})
+                print(f"  injected {mode}: {timings[-1]}", flush=True)
+                continue
+            if now >= next_sample:
+                s = proc_sample()
+                st = pipe.stages
+                s.update({"t_min": round(el / 60.0, 2), "sim_h": round(pipe.media_now() / 3600.0, 3),
+                          "frame_drops": pipe.frame_q.drops.total, "core_drops": pipe.core_q.drops.total,
+                          "analysed": st["analysis"].rate.total, "state": pipe.state,
+                          "faults": sorted(pipe.active_faults)})
+                samples.append(s)
+                print(f"  {s['t_min']:6.1f} min  sim {s['sim_h']:5.2f} h  rss {s['rss_mb']:7.1f} MB  threads "
+                      f"{s['threads']:3d}  fds {s['fds']:3d}  drops {s['frame_drops']}/{s['core_drops']}  "
+                      f"{s['state']} {','.join(s['faults'])}", flush=True)
+                next_sample = max(next_sample + args.sample_s, now)
+            time.sleep(0.2)
+    finally:
+        t_stop = time.monotonic()
+        snap = pipe.snapshot()
+        lat = {n: s["latency_ms"] for n, s in snap["stages"].items()}
+        decision = [v for _, v in log]
+        key_decision = [v for k, v in log if k]
+        pipe.stop()
+        logs.stop()
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    wall = t_stop - t_start
+    cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
+    warm = [s for s in samples if s["t_min"] >= args.warmup_min]
+    head = warm[: max(1, len(warm) // 10)]
+    tail = warm[-max(1, len(warm) // 10):]
+    med = lambda xs, k: sorted(x[k] for x in xs)[len(xs) // 2] if xs else None  # noqa: E731
+    result = {
+        "wall_s": round(wall, 1), "simulated_h": round(pipe.media_now() / 3600.0, 3), "speed": args.speed,
+        "model": args.model, "keyframe_fps": args.keyframe_fps, "camera_fps": args.fps,
+        "cpu_share_of_one_core": round(cpu / wall, 3), "cpu_share_of_machine": round(cpu / wall / os.cpu_count(), 3),
+        "rss_mb_after_warmup": med(head, "rss_mb"), "rss_mb_end": med(tail, "rss_mb"),
+        "rss_growth_mb_after_warmup": None if not warm else round(med(tail, "rss_mb") - med(head, "rss_mb"), 2),
+        "rss_mb_max": max((s["rss_mb"] for s in samples), default=None),
+        "threads_after_warmup": med(head, "threads"), "threads_end": med(tail, "threads"),
+        "fds_after_warmup": med(head, "fds"), "fds_end": med(tail, "fds"),
+        "frame_drops": snap["queues"]["frame"]["drops"], "core_drops": snap["queues"]["core"]["drops"],
+        "frames_in": snap["queues"]["frame"]["puts"], "analysed": snap["stages"]["analysis"]["processed"],
+        "stage_latency_ms_last": lat,
+        "decision_latency_ms": {f"p{q}": None if pct(decision, q) is None else round(pct(decision, q) * 1e3, 1)
+                                for q in (50, 95, 99)},
+        "keyframe_decision_latency_ms": {f"p{q}": None if pct(key_decision, q) is None else
+                                         round(pct(key_decision, q) * 1e3, 1) for q in (50, 95, 99)},
+        "fault_timings": timings,
+        "events": sorted({(e["event"], e["kind"]) for _, e in rec.events}),
+        "model_errors": snap["model"]["errors"],
+        "samples": samples,
+    }
+    summary = {k: v for k, v in result.items() if k != "samples"}
+    print(json.dumps(summary, indent=1, default=str))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
