@@ -121,14 +121,15 @@ def run_monitor(arrays, faults, detector_config=None, alarm_config=None, timing=
     rows = arrays_to_rows(arrays)
     fq = sorted(faults, key=lambda f: f["t"])
     j, events = 0, []
-    t0 = time.perf_counter()
+    # CPU time, not wall time: the machine is shared, and the target is the cost on one core.
+    t0 = time.process_time()
     for r in rows:
         while j < len(fq) and fq[j]["t"] <= r.t:
             events += m.fault(fq[j]["kind"], fq[j]["active"], fq[j]["t"])
             j += 1
         events += m.frame(r)
     if timing is not None:
-        timing.append((time.perf_counter() - t0, len(rows)))
+        timing.append((time.process_time() - t0, len(rows)))
     return events
 
 
@@ -272,7 +273,7 @@ def main(argv=None):
         if timing:
             sec = sum(s for s, _ in timing)
             n = sum(k for _, k in timing)
-            print(f"detector + alarm machine cost: {1e3 * sec / n:.3f} ms per frame on one core ({n} frames)")
+            print(f"detector + alarm machine cost: {1e3 * sec / n:.3f} ms CPU per frame on one core ({n} frames)")
     print(f"\nstage 2 (detector over cached signals): {time.perf_counter() - t1:.1f} s wall")
     return 0
 

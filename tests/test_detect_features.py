@@ -143,5 +143,14 @@ def test_bed_empty_fault_after_configured_time():
 
 def test_config_from_settings_routes_fields():
     from appliance.config import DetectorSettings
-    cfg = DetectorConfig.from_settings(DetectorSettings(bed_empty_after_s=60.0))
-    assert cfg.bed_empty_after_s == 60.0 and cfg.rules.rhythm_min > 0
+    cfg = DetectorConfig.from_settings(DetectorSettings(bed_empty_after_s=60.0, window_s=5.0, rhythm_min=0.5,
+                                                        alarm_multi_s=12.0))
+    assert cfg.bed_empty_after_s == 60.0 and cfg.window_s == 5.0
+    assert cfg.rules.rhythm_min == 0.5 and cfg.rules.alarm_multi_s == 12.0
+
+
+def test_contradictory_durations_are_a_config_error():
+    from appliance.config import DetectorSettings
+    from appliance.errors import ConfigError
+    with pytest.raises(ConfigError, match=r"\[detector\].*alarm_strong_s"):
+        DetectorConfig.from_settings(DetectorSettings(warn_s=30.0, alarm_strong_s=5.0))

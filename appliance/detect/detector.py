@@ -58,7 +58,11 @@ class DetectorConfig:
                 kw[f.name] = v
             elif f.name in rule_names:
                 rk[f.name] = v
-        return cls(**kw, rules=ClassifierConfig(**rk).validate())
+        try:
+            return cls(**kw, rules=ClassifierConfig(**rk).validate())
+        except ValueError as exc:
+            from ..errors import ConfigError
+            raise ConfigError(f"[detector]: {exc}") from None
 
 
 @dataclass(frozen=True)
