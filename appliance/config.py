@@ -83,6 +83,31 @@ class DetectorSettings:
                                    doc="Height above the mattress from which a pixel belongs to the body.")
     bed_empty_after_s: float = opt(120.0, unit="s", gt=0.0, le=86400.0,
                                    doc="Bed empty this long raises a 'bed-empty' fault.")
+    # Seizure rules (docs/detector.md explains each; changing them changes what the validation measured).
+    window_s: float = opt(4.0, unit="s", ge=2.0, le=10.0,
+                          doc="Analysis window: at least 4 cycles of a 1 Hz clonus, short for latency.")
+    rhythm_min: float = opt(0.45, ge=0.1, le=0.95,
+                            doc="Autocorrelation peak of the 1-8 Hz motion that counts as rhythmic.")
+    snr_min: float = opt(2.0, ge=1.0, le=20.0,
+                         doc="Band motion over the quiet-sleep noise floor for the multi-region rule.")
+    single_snr_min: float = opt(2.2, ge=1.0, le=20.0,
+                                doc="One region's band motion over its own noise floor for the one-limb rule.")
+    warn_s: float = opt(2.0, unit="s", ge=0.5, le=60.0,
+                        doc="Convulsive motion sustained this long raises WARNING.")
+    alarm_strong_s: float = opt(5.0, unit="s", ge=1.0, le=120.0,
+                                doc="Bilateral, fast, multi-region rhythm sustained this long raises ALARM.")
+    alarm_multi_s: float = opt(10.0, unit="s", ge=1.0, le=120.0,
+                               doc="Multi-region rhythm (one side, or slow) sustained this long raises ALARM.")
+    alarm_single_s: float = opt(20.0, unit="s", ge=1.0, le=300.0,
+                                doc="Rhythm in one region only sustained this long raises ALARM "
+                                    "(longer than a scratching fit).")
+    hyper_min_mps: float = opt(0.08, unit="m/s", gt=0.0, le=2.0,
+                               doc="Mean body surface speed of hypermotor thrashing.")
+    hyper_alarm_s: float = opt(8.0, unit="s", ge=1.0, le=120.0,
+                               doc="Thrashing sustained this long raises ALARM (longer than a roll-over).")
+    upright_rise_m: float = opt(0.30, unit="m", gt=0.0, le=2.0,
+                                doc="Body top this far above its lying height (sitting up, a caregiver) "
+                                    "vetoes the seizure rules.")
 
 
 @dataclass(frozen=True)
