@@ -17,6 +17,7 @@ import numpy as np
 from .errors import CaptureError, ModelError
 
 DEFAULT_FRAMES = 30
+PROBE_S = 1.0  # how long the camera's real frame rate is timed before depth frames are grabbed
 
 
 class GrabbedFrames:
@@ -59,6 +60,24 @@ def _depth_of(frame, estimator, distance_m):
                      "(`nocturne model export ...`, then set [depth] model)")
 
 
+def _probe_rate(source, timeout_s, probe_s=PROBE_S):
+    """Frames per second the source delivers, timed over `probe_s` of reads with nothing else done (a slow
+    depth model in the loop would otherwise be measured instead of the camera); None if < 2 frames came."""
+    first = last = None
+    n = 0
+    end = time.monotonic() + probe_s
+    hard = end + timeout_s
+    while time.monotonic() < (end if n >= 2 else hard):
+        frame = source.read(timeout=0.5)
+        if frame is None:
+            continue
+        frame = None  # privacy: the probe only counts frames
+        last = time.monotonic()
+        first = first or last
+        n += 1
+    return round((n - 1) / (last - first), 2) if n >= 2 and last > first else None
+
+
 def grab_depth(settings, n_frames=DEFAULT_FRAMES, timeout_s=10.0, source=None, estimator=None):
     """Open the camera, grab `n_frames` frames and turn them into depth.
 
@@ -71,8 +90,8 @@ def grab_depth(settings, n_frames=DEFAULT_FRAMES, timeout_s=10.0, source=None, e
     Returns
     -------
     (GrabbedFrames, camera dict) : the depth frames and what the camera really delivered
-    {kind, name, width, height, fps (what the source reports), measured_fps, fourcc, detail, depth_from,
-    depth_width, depth_height}.
+    {kind, name, width, height, fps (what the source reports), measured_fps (timed over `PROBE_S` of plain
+    reads), fourcc, detail, depth_from, depth_width, depth_height}.
     """
     from .capture import make_source
 
@@ -83,8 +102,9 @@ def grab_depth(settings, n_frames=DEFAULT_FRAMES, timeout_s=10.0, source=None, e
         estimator = DepthStage.from_settings(settings.depth)
     source = source or make_source(settings)
     info = source.open()
-    ts, depths, arrivals, intr = [], [], [], None
+    ts, depths, intr = [], [], None
     try:
+        measured = _probe_rate(source, timeout_s)
         while len(depths) < n_frames:
             deadline = time.monotonic() + timeout_s
             frame = None
@@ -94,17 +114,15 @@ def grab_depth(settings, n_frames=DEFAULT_FRAMES, timeout_s=10.0, source=None, e
                     raise CaptureError(f"camera {info.kind} {info.name}: no frame within {timeout_s:g} s "
                                        f"({len(depths)} of {n_frames} grabbed)")
                 frame = source.read(timeout=min(1.0, left))
-            arrivals.append(time.monotonic())
             depth, intr = _depth_of(frame, estimator, settings.calibration.camera_to_mattress_m)
             ts.append(float(frame.t))
             frame = None  # privacy: the camera image goes no further
             depths.append(depth)
     finally:
         source.close()
-    span = arrivals[-1] - arrivals[0]
     camera = {"kind": info.kind, "name": info.name, "width": info.width, "height": info.height,
               "fps": round(float(info.fps), 3),
-              "measured_fps": round((len(arrivals) - 1) / span, 2) if span > 0 else None,
+              "measured_fps": measured,
               "fourcc": info.fourcc, "detail": info.detail,
               "depth_from": f"model {settings.depth.model}" if estimator is not None else f"{info.kind} source",
               "depth_width": intr.width, "depth_height": intr.height}
@@ -145,10 +163,9 @@ def run(args):
     import json
 
     from .config import load_or_default
+    from .core import CoreParams
     from .errors import UsageError
     from .replay import _jsonable
-
-    from .core import CoreParams
 
     least = CoreParams().calib_frames  # the calibration is on a per-pixel median of this many frames
     if args.frames < least:

@@ -99,8 +99,13 @@ def render_preview(depth, intrinsics, cal, lines=()):
     cv2.polylines(img, [pts], True, (0, 0, 0), 5, cv2.LINE_AA)
     cv2.polylines(img, [pts], True, (255, 255, 255), 2, cv2.LINE_AA)
     near = (pts[2, 0] + pts[3, 0]) / 2  # corners 2, 3 are on the -e_len side: the end nearer the camera
-    _text(img, "bed", (int(pts[:, 0, 0].mean()) - 14, int(pts[:, 0, 1].mean()) + 6), 0.7, thick=2)
-    _text(img, "near end", (int(near[0]) - 36, int(near[1]) + 18), 0.45)
+    H2, W2 = img.shape[:2]
+
+    def inside(x, y, width):  # keep a label on the picture even when the outline leaves it
+        return int(min(max(x, 4), W2 - width - 4)), int(min(max(y, 40), H2 - 6))
+
+    _text(img, "bed", inside(pts[:, 0, 0].mean() - 14, pts[:, 0, 1].mean() + 6, 40), 0.7, thick=2)
+    _text(img, "near end", inside(near[0] - 36, near[1] + 18, 75), 0.45)
     _text(img, "DEPTH MAP ONLY (no camera image)", (8, 22), 0.55)
 
     W = img.shape[1]
@@ -112,15 +117,15 @@ def render_preview(depth, intrinsics, cal, lines=()):
     ramp = np.linspace(HEIGHT_LO_M, HEIGHT_HI_M, W - 40, dtype=np.float32)[None, :].repeat(BAR_PX, 0)
     panel[top:top + BAR_PX, 20:W - 20] = _colour(ramp)
     for cm in (-10, 0, 10, 20, 30, 40, 50):
-        x = 20 + int(round((cm / 100 - HEIGHT_LO_M) / (HEIGHT_HI_M - HEIGHT_LO_M) * (W - 41)))
+        x = 20 + round((cm / 100 - HEIGHT_LO_M) / (HEIGHT_HI_M - HEIGHT_LO_M) * (W - 41))
         cv2.line(panel, (x, top), (x, top + BAR_PX + 3), (255, 255, 255), 1)
         label = f"{cm:+d}" if cm else "0 mattress"
         _text(panel, label, (x - (12 if cm else 4), top + BAR_PX + 17), 0.42, outline=False)
     y = top + BAR_PX + 46
-    main = [f"tilt {cal.tilt_deg:.1f} deg   roll {cal.roll_deg:.1f} deg   "
-            f"camera {cal.camera_height_above_bed_m:.2f} m above the bed",
-            f"bed {2 * cal.rect.half_length:.2f} x {2 * cal.rect.half_width:.2f} m   inliers "
-            f"{100 * cal.inlier_ratio:.0f} %   rmse {1000 * cal.rmse_m:.1f} mm   scale {cal.scale_source}"]
+    main = [(f"tilt {cal.tilt_deg:.1f} deg   roll {cal.roll_deg:.1f} deg   "
+             f"camera {cal.camera_height_above_bed_m:.2f} m above the bed"),
+            (f"bed {2 * cal.rect.half_length:.2f} x {2 * cal.rect.half_width:.2f} m   inliers "
+             f"{100 * cal.inlier_ratio:.0f} %   rmse {1000 * cal.rmse_m:.1f} mm   scale {cal.scale_source}")]
     for i, line in enumerate(main + list(lines)):
         _text(panel, str(line), (10, y + 24 * i), 0.6 if i < len(main) else 0.5,
               (255, 255, 255) if i < len(main) else (190, 190, 190), 2 if i == 0 else 1, outline=False)

@@ -95,7 +95,7 @@ def test_answers_file_full_install(site, broker, capsys):
 def test_refuses_without_a_terminal_and_without_answers(site, capsys):
     before = site["cfg"].read_text()
     proc = subprocess.run([sys.executable, "-m", "appliance", "setup", "--config", str(site["cfg"])],
-                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=30, cwd=ROOT,
+                          check=False, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=30, cwd=ROOT,
                           env=cleanup_env())
     assert proc.returncode == 64
     assert "interactive" in proc.stderr and "--answers" in proc.stderr

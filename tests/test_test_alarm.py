@@ -65,7 +65,7 @@ def test_confirms_over_a_real_broker_and_a_pty_unit(tmp_path, broker, unit, caps
         # The unit really sounded: the TEST is played with the alarm pattern.
         assert proc.wait_for("STATE", 3, since=mark, pattern="alarm")
         msgs = sub.wait_for(lambda m: any(t.endswith("/event") for t, _, _ in m), timeout=5)
-        ev = json.loads([p for t, _, p in msgs if t.endswith("/event")][0])
+        ev = json.loads(next(p for t, _, p in msgs if t.endswith("/event")))
         assert ev["event"] == "test" and ev["kind"] == "test" and ev["test"] is True
         logged = [json.loads(x) for x in (state / "events.jsonl").read_text().splitlines()]
         assert logged[-1]["event"] == "test" and logged[-1]["test"] is True and logged[-1]["seq"] == ev["seq"]

@@ -110,7 +110,8 @@ def load_answers(path):
     from ..errors import UsageError
 
     try:
-        data = json.loads(open(path, encoding="utf-8").read())
+        with open(path, encoding="utf-8") as fh:
+            data = json.loads(fh.read())
     except OSError as exc:
         raise UsageError(f"--answers {path}: cannot read: {exc.strerror}") from None
     except json.JSONDecodeError as exc:
@@ -297,7 +298,7 @@ def step_camera(asker, settings, updates, dev, timeout):
         default = _camera_default(settings.camera)
         if settings.camera.source == "sim" and cands:
             default = "1"  # a real install: the first camera rather than the simulation
-        cam = asker.ask("camera", "Camera", default, lambda t: parse_camera(t, cands))
+        cam = asker.ask("camera", "Camera", default, lambda t, c=cands: parse_camera(t, c))
         trial = _replace(settings, "camera", **cam)
         report = Report()
         check_camera(report, trial, service_identity(None), timeout, daemon_running=False)
@@ -375,7 +376,7 @@ def step_calibrate(asker, settings, timeout):
     frames = asker.ask("frames", "Frames to calibrate on", "30", check_frames)
     preview = asker.ask("preview", "Preview PNG", os.path.join(settings.general.state_dir,
                                                                   "calibration-preview.png"))
-    out, cal = calibrate_camera(settings, frames, preview=preview, timeout_s=max(timeout, 2.0))
+    out, _ = calibrate_camera(settings, frames, preview=preview, timeout_s=max(timeout, 2.0))
     cam = out["camera"]
     asker.say(f"  camera delivered {cam['width']}x{cam['height']} at {cam['measured_fps']} frames/s "
               f"(reports {cam['fps']:g}); depth {cam['depth_width']}x{cam['depth_height']} from {cam['depth_from']}")
@@ -476,7 +477,7 @@ def step_bedside(asker, settings, updates, dev, timeout):
         b = settings.bedside
         default = b.port if b.enabled and os.path.exists(b.port) else (cands[0] if cands else "none")
 
-        def check(text):
+        def check(text, cands=cands):
             if text == "none":
                 return ""
             if text.isdigit():
@@ -536,7 +537,7 @@ def run(args):
         settings, base = Settings(source=path), ""
         asker.say(f"Creating {path}.")
     try:
-        status, where, age = read_status(settings)
+        status, _, age = read_status(settings)
     except Exception:  # noqa: BLE001 - unreadable status: not running
         status, age = None, None
     if status is not None and age is not None and age <= STALE_S:

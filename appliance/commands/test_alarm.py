@@ -252,9 +252,9 @@ def ask_daemon(settings, status, timeout):
 
     enabled = {"mqtt": settings.mqtt.enabled, "bedside": settings.bedside.enabled, "eventlog": True}
     if not settings.mqtt.enabled:
-        why = ("the daemon is running (pid %s) and holds the bedside port; it takes a test command only over "
-               "MQTT and [mqtt] is disabled: stop it (`sudo systemctl stop nocturne`) and run test-alarm "
-               "again, then start it" % status.get("pid", "?"))
+        why = (f"the daemon is running (pid {status.get('pid', '?')}) and holds the bedside port; it takes a "
+               "test command only over MQTT and [mqtt] is disabled: stop it (`sudo systemctl stop nocturne`) "
+               "and run test-alarm again, then start it")
         return [result(n, NOT_CONFIRMED if on else SKIPPED, why if on else f"{n}.enabled = false")
                 for n, on in enabled.items()]
     m = settings.mqtt
