@@ -156,7 +156,7 @@ def test_clean_is_clean(tmp_path):
 
 
 def test_blanket_hides_limbs():
-    kw = dict(seed=3, res=(80, 60), placement="ceiling", clean=True, posture="supine")
+    kw = {"seed": 3, "res": (80, 60), "placement": "ceiling", "clean": True, "posture": "supine"}
     bare = Simulation("quiet", blanket=False, **kw)
     cov = Simulation("quiet", blanket=True, **kw)
     _, lab0 = bare.renderer.render(*bare.scene_at(0.0)[1:])

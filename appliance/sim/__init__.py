@@ -31,5 +31,13 @@ from .preview import preview
 from .scenarios import SCENARIOS, list_scenarios
 from .writer import SyntheticRecordingWriter
 
-__all__ = ["simulate", "Simulation", "Frame", "NoiseParams", "list_scenarios", "SCENARIOS", "preview",
-           "SyntheticRecordingWriter"]
+__all__ = [
+           "SCENARIOS",
+           "Frame",
+           "NoiseParams",
+           "Simulation",
+           "SyntheticRecordingWriter",
+           "list_scenarios",
+           "preview",
+           "simulate",
+]

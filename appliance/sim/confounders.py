@@ -4,6 +4,7 @@ Every `add_<kind>(script, t0, rng, **overrides)` appends the motion starting at 
 event dict (`kind` named as the scenario). Durations and rates follow the detector issue's facts.
 """
 
+import itertools
 import math
 
 import numpy as np
@@ -130,7 +131,7 @@ def add_cough(s, t0, rng, duration=None, freq=None):
         return {"pitch": 4.0 * g, "neck_flex": 10.0 * g, "breath": -0.004 * g, "lift": 0.004 * g}
 
     s.layer(t0, t0 + dur + 1.0, fn)
-    ev = _event("cough", t0, t0 + dur, freq_hz=f, coughs=int(len(times)))
+    ev = _event("cough", t0, t0 + dur, freq_hz=f, coughs=len(times))
     s.events.append(ev)
     return ev
 
@@ -256,7 +257,7 @@ def add_pet(s, t0, rng, stay=None, speed=None):
     pts = [(x0, y0), (0.25, y0), (float(rng.uniform(-0.25, 0.25)), float(rng.uniform(-0.8, -0.3))),
            (float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-0.9, -0.5)))]
     seg_t = [t0 + 1.0]
-    for a, b in zip(pts, pts[1:]):
+    for a, b in itertools.pairwise(pts):
         seg_t.append(seg_t[-1] + math.hypot(b[0] - a[0], b[1] - a[1]) / v)
     t_curl = seg_t[-1]
     t_end = min(t_curl + 3.0 + stay, s.duration)

@@ -17,7 +17,7 @@ from .body import body_primitives, chest_top, pet_primitives
 from .camera import PLACEMENTS, bumped, make_camera
 from .noise import DepthNoise, NoiseParams
 from .scenarios import SCENARIOS, build_script
-from .scene import (L_CAREGIVER, L_PATIENT, L_PET, Bedroom, Blanket, Renderer, body_height_p95)
+from .scene import L_CAREGIVER, L_PATIENT, L_PET, Bedroom, Blanket, Renderer, body_height_p95
 from .writer import SyntheticRecordingWriter
 
 TRUTH_FORMAT = "nocturne-sim-truth/1"
@@ -211,7 +211,7 @@ class Simulation:
             t = self.noise.timestamp(t_nom, t_prev)
             t_prev = t
             self._update_camera(t_nom)
-            pat, prims, bf = self.scene_at(t_nom)
+            _, prims, bf = self.scene_at(t_nom)
             clean, label = self.renderer.render(prims, bf)
             depth = self.noise.apply(clean, t_nom)
             gray = self.gray.render(t_nom, prims, bf, clean, label) if self.gray is not None else None

@@ -69,7 +69,7 @@ def ray_capsule(o, d, p0, p1, radius):
     oa = o - p0
     baba = ba @ ba
     bard = d @ ba
-    baoa = oa @ ba if oa.ndim == 1 else oa @ ba
+    baoa = oa @ ba
     rdoa = d @ oa if oa.ndim == 1 else np.einsum("ij,ij->i", d, oa)
     oaoa = oa @ oa if oa.ndim == 1 else np.einsum("ij,ij->i", oa, oa)
     a = baba - bard * bard

@@ -170,7 +170,7 @@ class Renderer:
         h, w = cos.shape
         d = dirs.reshape(-1, 3)
         o = camera.position
-        t, face = raycast.ray_room(o, d, np.array(self.room.room_lo), np.array(self.room.room_hi))
+        t, _ = raycast.ray_room(o, d, np.array(self.room.room_lo), np.array(self.room.room_hi))
         lab = np.full(t.shape, L_ROOM, np.uint8)
         for lo, hi, label in self.room.static_boxes() + self.extra_boxes:
             tb = raycast.ray_aabb(o, d, np.array(lo), np.array(hi))
@@ -355,4 +355,4 @@ def body_height_p95(renderer, depth, label):
     return float(np.percentile(p[over, 2] - r.room.mattress_top, 95))
 
 
-__all__ = ["Bedroom", "Blanket", "BlanketField", "Renderer", "Prim", "body_height_p95"]
+__all__ = ["Bedroom", "Blanket", "BlanketField", "Prim", "Renderer", "body_height_p95"]

@@ -108,7 +108,7 @@ def add_clonic(s, t0, rng, duration=None, f0=None, f_end=None, amp=None):
     # Breathing is irregular and shallow during the clonic phase.
     s.breath.set(t0, t0 + dur, depth=0.003, rate=0.4, ramp=2.0)
     return (t0, t0 + dur), {"clonic_f0_hz": f0, "clonic_f_end_hz": f_end, "clonic_amp": a,
-                            "clonic_jerks": int(len(times))}
+                            "clonic_jerks": len(times)}
 
 
 def add_postictal(s, t0, rng, duration=None, rate=None, depth=None):
@@ -201,5 +201,15 @@ def add_hypermotor(s, t0, rng, duration=None, intensity=None):
 
 SEIZURES = {"gtcs": add_gtcs, "gtcs-no-tonic": lambda s, t0, rng, **kw: add_gtcs(s, t0, rng, tonic=False, **kw),
             "clonic": add_clonic_seizure, "hypermotor": add_hypermotor}
-__all__ = ["SEIZURES", "add_gtcs", "add_clonic_seizure", "add_hypermotor", "add_focal", "add_tonic",
-           "add_clonic", "add_postictal", "clonic_times", "smoothstep"]
+__all__ = [
+    "SEIZURES",
+    "add_clonic",
+    "add_clonic_seizure",
+    "add_focal",
+    "add_gtcs",
+    "add_hypermotor",
+    "add_postictal",
+    "add_tonic",
+    "clonic_times",
+    "smoothstep",
+]
