@@ -58,7 +58,7 @@ def worker(args):
         clouds = [make_cloud(n, args.outliers, seed) for seed in range(args.clouds)]
         row = {"n": n}
         for name in ("ours", "open3d", "open3d_default_p"):
-            times, ang, doff = [], [], []
+            times, cpus, ang, doff = [], [], [], []
             for ci, (pts, normal, d) in enumerate(clouds):
                 if name == "ours":
                     p32 = pts.astype(np.float32)   # the core works on float32 clouds
@@ -78,13 +78,14 @@ def worker(args):
                         return m[:3] / nn, m[3] / nn
                 fit(0)
                 for r in range(args.repeats):
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     nrm, dd = fit(r + 1)
                     times.append(time.perf_counter() - t0)
+                    cpus.append(time.process_time() - c0)
                     ang.append(_angle(nrm, normal))
                     sgn = 1.0 if np.dot(nrm, normal) > 0 else -1.0
                     doff.append(abs(sgn * dd - d))
-            row[name] = {"ms": 1e3 * float(np.median(times)), "angle_mean_deg": float(np.mean(ang)),
+            row[name] = {"ms": 1e3 * float(np.median(times)), "cpu_ms": 1e3 * float(np.median(cpus)), "angle_mean_deg": float(np.mean(ang)),
                          "angle_max_deg": float(np.max(ang)), "d_err_mean_mm": 1e3 * float(np.mean(doff)),
                          "d_err_max_mm": 1e3 * float(np.max(doff))}
         res.append(row)
@@ -105,7 +106,8 @@ def main(argv=None):
         worker(args)
         return 0
     print(f"plane fit, {int(100 * args.outliers)} % outliers, 5 mm noise, threshold 2 cm, {args.clouds} clouds x "
-          f"{args.repeats} repeats; ms = median per fit")
+          f"{args.repeats} repeats; ms = median wall time per fit, cpu = median CPU time of the process (all its "
+          f"threads) per fit; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     for th in [int(t) for t in args.threads.split(",")]:
         env = dict(os.environ, OMP_NUM_THREADS=str(th), OPENBLAS_NUM_THREADS=str(th), MKL_NUM_THREADS=str(th),
                    PYTHONPATH=str(ROOT))
@@ -117,14 +119,16 @@ def main(argv=None):
             return 1
         rows = json.loads(out.stdout.strip().splitlines()[-1])
         print(f"\n== {th} thread(s) (OMP/OpenBLAS/MKL pinned)")
-        print(f"{'points':>8} | {'ours ms':>8} {'err deg':>8} {'max':>6} {'d mm':>6} | {'o3d ms':>8} {'err deg':>8} "
-              f"{'max':>6} {'d mm':>6} | {'o3d(p=1-1e-8) ms':>16} {'err deg':>8} | {'speed-up':>8}")
+        print(f"{'points':>8} | {'ours ms':>8} {'cpu':>7} {'err deg':>8} {'max':>6} {'d mm':>6} | {'o3d ms':>8} "
+              f"{'cpu':>7} {'err deg':>8} {'max':>6} {'d mm':>6} | {'o3d(p=1-1e-8) ms':>16} {'err deg':>8} | "
+              f"{'speed-up wall':>13} {'cpu':>5}")
         for r in rows:
             o, a, b = r["ours"], r["open3d"], r["open3d_default_p"]
-            print(f"{r['n']:>8} | {o['ms']:8.2f} {o['angle_mean_deg']:8.4f} {o['angle_max_deg']:6.3f} "
-                  f"{o['d_err_mean_mm']:6.2f} | {a['ms']:8.2f} {a['angle_mean_deg']:8.4f} {a['angle_max_deg']:6.3f} "
-                  f"{a['d_err_mean_mm']:6.2f} | {b['ms']:16.2f} {b['angle_mean_deg']:8.4f} | "
-                  f"{a['ms'] / o['ms']:7.1f}x")
+            print(f"{r['n']:>8} | {o['ms']:8.2f} {o['cpu_ms']:7.2f} {o['angle_mean_deg']:8.4f} "
+                  f"{o['angle_max_deg']:6.3f} {o['d_err_mean_mm']:6.2f} | {a['ms']:8.2f} {a['cpu_ms']:7.2f} "
+                  f"{a['angle_mean_deg']:8.4f} {a['angle_max_deg']:6.3f} {a['d_err_mean_mm']:6.2f} | "
+                  f"{b['ms']:16.2f} {b['angle_mean_deg']:8.4f} | {a['ms'] / o['ms']:12.1f}x "
+                  f"{a['cpu_ms'] / o['cpu_ms']:4.1f}x")
     return 0
 
 

@@ -210,3 +210,32 @@ def test_parameters_are_validated_by_name():
         CoreParams(height_weighting="volume")
     with pytest.raises(ValueError, match="`depth`"):
         CoreMonitor(INTR).step(np.zeros((10, 10), np.float32), 0.0)
+
+
+def test_simulated_camera_bump_with_network_noise():
+    """End to end on the simulator's noisy depth: a knock of ~5° is a fault and a re-calibration; the
+    frames in between are invalid and nothing valid shows the knock as motion."""
+    from appliance.sim import Simulation
+
+    sim = Simulation("camera-bump", seed=2, duration_s=26, fps=10)
+    bump = next(e for e in sim.script.events if e["kind"] == "camera-bump")
+    mon = CoreMonitor(sim.intrinsics, CoreParams(refine_s=5.0))
+    sigs, evs = [], []
+    for f in sim.frames():
+        s, ev = mon.step(f.depth, f.t)
+        sigs.append(s)
+        evs.extend(ev)
+    kinds = [(e["event"], e["kind"], e.get("reason")) for e in evs]
+    assert kinds == [("calibrated", "bed-plane", "initial"), ("calibrated", "bed-plane", "refined"),
+                     ("fault", "camera-moved", None), ("calibrated", "bed-plane", "camera-moved"),
+                     ("fault_clear", "camera-moved", None), ("calibrated", "bed-plane", "refined")]
+    t_fault, t_cal = evs[2]["t"], evs[3]["t"]
+    assert bump["start"] < t_fault < bump["end"] + 2.5
+    assert t_cal < t_fault + 5.0
+    assert evs[2]["angle_deg"] > 2.0
+    for s in sigs:
+        if bump["start"] + 0.1 <= s.t < t_cal:
+            assert not s.valid
+        if s.valid and math.isfinite(s.motion_mps):
+            assert s.motion_mps < 0.06          # the still sleeper's noise floor is ~0.015 m/s
+    assert sum(s.valid for s in sigs if s.t > t_cal) > 0.9 * sum(1 for s in sigs if s.t > t_cal)
