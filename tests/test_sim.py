@@ -290,3 +290,16 @@ def test_night_with_seizure_keeps_confounders_clear_of_it():
         assert e["end"] <= 1500.0 - 10.0 or e["start"] >= 1500.0 + 330.0 or e["kind"] == "pet", e
     with pytest.raises(SimulationError):
         build_script("night", 1, duration_s=600.0, seizure="gtcs", seizure_at_s=900.0)
+
+
+def test_motion_truth_in_truth_json_sees_clonic_rhythm(tmp_path):
+    out = simulate("clonic", tmp_path / "c", seed=8, seconds=70, fps=10, res=(48, 36), clean=True,
+                   blanket=False, motion_truth=True, posture="supine")
+    truth = json.loads((out / "truth.json").read_text())
+    fr = truth["frames"]
+    assert len(fr["motion_mps"]) == len(fr["t"]) == len(fr["region_vz_mps"])
+    ph = truth["events"][0]["phases"]["clonic"]
+    t = np.array(fr["t"])
+    mot = np.array([np.nan if m is None else m for m in fr["motion_mps"]])
+    assert np.nanmean(mot[(t > ph[0] + 1) & (t < ph[0] + 20)]) > 10 * np.nanmean(mot[t < ph[0] - 2])
+    assert all(len(r) == 6 for r in fr["region_vz_mps"])

@@ -43,6 +43,8 @@ def register(sub):
     p.add_argument("--seizure-at", type=float, metavar="MIN", help="for 'night': seizure onset (minutes)")
     p.add_argument("--light-events", default=None,
                    help="with --gray: comma list of light events (lights, headlights, ir-toggle, exposure)")
+    p.add_argument("--motion-truth", action="store_true",
+                   help="add the true per-frame motion_mps and region_vz_mps to truth.json (slower)")
     p.add_argument("--preview", action="store_true", help="also write a PNG of the middle frame and print its path")
     p.set_defaults(func=run)
 
@@ -76,7 +78,7 @@ def run(args):
                    fps=args.fps, res=args.res, tilt_deg=args.tilt_deg, roll_deg=args.roll_deg,
                    yaw_deg=args.yaw_deg, placement=args.placement, blanket=args.blanket, clean=args.clean,
                    gray=args.gray, posture=args.posture, seizure=args.seizure, seizure_at_min=args.seizure_at,
-                   light_events=lights, progress=progress)
+                   light_events=lights, progress=progress, motion_truth=args.motion_truth)
     print(out)
     if args.preview:
         print(preview(out))

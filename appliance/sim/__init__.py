@@ -21,7 +21,11 @@ camera_height_above_bed_m, bed_rect {center, e_len, e_wid (camera frame), half_l
 camera_segments [{t_from, ...camera} ...] (a camera bump starts a new segment),
 events [{kind, start, end, seizure, phases {focal|tonic|clonic|postictal: [a, b]}, params {...}}],
 frames {t, body_height_m (95th pct height of visible body pixels over the bed in the noise-free render,
-        null when none), chest_vz_mps (true vertical speed of the chest top), depth_scale (noise scale)}.
+        null when none), chest_vz_mps (true vertical speed of the chest top), depth_scale (noise scale),
+        and with motion_truth: motion_mps (mean |vz| of the visible body over the bed), region_vz_mps
+        (6 signed means per 3 x 2 bed region, index 2 * i_len + i_side, core convention; null = empty)}.
+Light events (gray only) are in `events` too, with "light": true and kinds lights | headlights |
+ir-toggle | exposure.
 World frame: z up, floor 0, mattress top 0.5 m, bed centred at x = y = 0, head toward +y.
 """
 

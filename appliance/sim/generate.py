@@ -37,6 +37,8 @@ class Frame:
     scale: float
     gray: object = None
     velocity: object = None      # (H, W, 3) float32 world m/s of the surface each pixel shows (motion_truth)
+    motion_mps: object = None    # mean |vertical speed| of the visible body over the bed (motion_truth)
+    region_vz_mps: object = None  # (6,) signed mean vertical speed per bed region, None where empty
 
 
 class Simulation:
@@ -190,6 +192,41 @@ class Simulation:
                 vel[m, 2] = (zb - za) / dt
         return vel
 
+    def bed_axes(self):
+        """(centre, e_len, e_wid) of the mattress top in the CURRENT camera frame, in the core's convention:
+        e_len along the bed oriented away from the camera (e_len[2] >= 0), e_wid = n x e_len."""
+        cam = self.renderer.camera
+        n, _ = cam.bed_plane(self.room.mattress_top)
+        centre = cam.to_camera(np.array([0.0, 0.0, self.room.mattress_top]))
+        e_len = cam.R_wc @ np.array([0.0, 1.0, 0.0])
+        if e_len[2] < 0:
+            e_len = -e_len
+        return centre, e_len, np.cross(n, e_len)
+
+    def _motion_stats(self, depth, label, vel):
+        """Truth of the core's motion signals: mean |vz| of the visible body over the bed, and the signed
+        mean vz in each of the 3 x 2 bed regions (index 2 * i_len + i_side; pixel-weighted)."""
+        from .scene import BODY_LABELS
+        r = self.renderer
+        m = np.isin(label, BODY_LABELS)
+        if not m.any():
+            return None, [None] * 6
+        pw = r.camera.position + r.dirs[m] * (depth[m] / r.cos[m])[:, None]
+        over = self.room.in_bed(pw[:, 0], pw[:, 1])
+        if not over.any():
+            return None, [None] * 6
+        vz = vel[m][over, 2]
+        centre, e_len, e_wid = self.bed_axes()
+        pc = r.camera.to_camera(pw[over]) - centre
+        L = self.room.bed_length / 2
+        i_len = np.clip(np.floor((pc @ e_len + L) * (3.0 / (2.0 * L))).astype(int), 0, 2)
+        reg = 2 * i_len + (pc @ e_wid >= 0)
+        out = []
+        for k in range(6):
+            sel = reg == k
+            out.append(float(vz[sel].mean()) if sel.any() else None)
+        return float(np.abs(vz).mean()), out
+
     def _update_camera(self, t):
         off = self.script.camera_offset(t)
         if off != self._offset:
@@ -216,16 +253,20 @@ class Simulation:
             depth = self.noise.apply(clean, t_nom)
             gray = self.gray.render(t_nom, prims, bf, clean, label) if self.gray is not None else None
             vel = self._velocity(t_nom, prims, bf, clean) if self.motion_truth else None
+            mot, reg = self._motion_stats(clean, label, vel) if vel is not None else (None, None)
             yield Frame(i, t, depth, clean, label, body_height_p95(self.renderer, clean, label),
-                        self._chest_vz(t_nom), self.noise.last_scale, gray, vel)
+                        self._chest_vz(t_nom), self.noise.last_scale, gray, vel, mot, reg)
 
-    def truth(self, frames_t, heights, vz, scales):
+    def truth(self, frames_t, heights, vz, scales, extra_frames=None):
         """The truth.json dict (see the module docstring of appliance.sim for the schema)."""
         top = self.room.mattress_top
         cam = self.camera_segments[0]
         R = np.array(cam["R_wc"])
         c_world = np.array([0.0, 0.0, top])
         center = R @ (c_world - np.array(cam["position"]))
+        e_len = R @ np.array([0.0, 1.0, 0.0])
+        e_len = -e_len if e_len[2] < 0 else e_len
+        e_wid = np.cross(np.array(cam["plane_normal"]), e_len)
         return {
             "format": TRUTH_FORMAT, "scenario": self.scenario, "seed": self.seed,
             "duration_s": self.script.duration, "fps": self.fps, "width": self.res[0], "height": self.res[1],
@@ -236,15 +277,17 @@ class Simulation:
             "bed_plane": {"normal": cam["plane_normal"], "d": cam["plane_d"],
                           "convention": "height = n·p + d, p in camera frame (m), n toward the camera"},
             "camera_height_above_bed_m": cam["camera_height_above_bed_m"],
-            "bed_rect": {"center": center.tolist(), "e_len": (R @ [0.0, 1.0, 0.0]).tolist(),
-                         "e_wid": (R @ [1.0, 0.0, 0.0]).tolist(), "half_length": self.room.bed_length / 2,
+            "bed_rect": {"center": center.tolist(), "e_len": e_len.tolist(), "e_wid": e_wid.tolist(),
+                         "convention": "camera frame; e_len away from the camera (e_len[2] >= 0), "
+                                       "e_wid = n x e_len (as appliance.core BedRect)",
+                         "half_length": self.room.bed_length / 2,
                          "half_width": self.room.bed_width / 2},
             "camera_segments": self.camera_segments,
             "events": self.script.events,
             "frames": {"t": [float(x) for x in frames_t],
                        "body_height_m": [None if h is None else round(h, 5) for h in heights],
                        "chest_vz_mps": [round(float(v), 6) for v in vz],
-                       "depth_scale": [round(float(s), 6) for s in scales]},
+                       "depth_scale": [round(float(s), 6) for s in scales], **(extra_frames or {})},
         }
 
 
@@ -268,11 +311,14 @@ def _carry(q, p, p2):
 
 def simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10.0, res=(160, 120), tilt_deg=0.0,
              roll_deg=0.0, yaw_deg=0.0, placement="foot", blanket=True, clean=False, gray=False, noise=None,
-             posture=None, seizure=None, seizure_at_min=None, light_events=None, dtype=None, progress=None):
+             posture=None, seizure=None, seizure_at_min=None, light_events=None, dtype=None, progress=None,
+             motion_truth=False):
     """Simulate `scenario` and write the recording directory `out` (+ truth.json); returns its Path.
 
     `minutes` or `seconds` set the length (default: the scenario's). `dtype` of depth defaults to float16,
     float32 for `clean` recordings (truth comparisons at sub-mm level). `progress(i, n)` is called per frame.
+    `motion_truth` adds per-frame `motion_mps` and `region_vz_mps` (the core's motion signals, true) to
+    truth.json (slower: the scene is posed three times per frame).
     """
     if minutes is not None and seconds is not None:
         raise SimulationError("give minutes or seconds, not both")
@@ -281,7 +327,7 @@ def simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10.0, res=(1
         raise SimulationError(f"scenario {scenario!r} unknown; allowed: {', '.join(SCENARIOS)}")
     sim = Simulation(scenario, seed, dur, fps, res, placement, tilt_deg, roll_deg, yaw_deg, blanket, clean,
                      noise, posture, seizure, None if seizure_at_min is None else 60.0 * seizure_at_min, gray,
-                     light_events=light_events)
+                     light_events=light_events, motion_truth=motion_truth)
     out = Path(out)
     dtype = dtype or (np.float32 if clean else np.float16)
     meta = {"simulated": True, "scenario": scenario, "seed": int(seed)}
@@ -291,7 +337,7 @@ def simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10.0, res=(1
                                           streams={"gray": (g, np.uint8)}, dtype=dtype, sync_every=1000)
     else:
         writer = RecordingWriter(out, sim.intrinsics, sim.fps, meta=meta, dtype=dtype, sync_every=1000)
-    ts, hs, vz, sc = [], [], [], []
+    ts, hs, vz, sc, mot, reg = [], [], [], [], [], []
     n = sim.n_frames
     with writer:
         for f in sim.frames():
@@ -303,9 +349,13 @@ def simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10.0, res=(1
             hs.append(f.body_height_m)
             vz.append(f.chest_vz_mps)
             sc.append(f.scale)
+            if motion_truth:
+                mot.append(None if f.motion_mps is None else round(f.motion_mps, 6))
+                reg.append([None if v is None else round(v, 6) for v in f.region_vz_mps])
             if progress is not None:
                 progress(f.index + 1, n)
         if not ts:
             raise SimulationError(f"{out}: no frame was rendered (duration {sim.script.duration} s too short)")
-        write_json_atomic(out / "truth.json", sim.truth(ts, hs, vz, sc))
+        extra = {"motion_mps": mot, "region_vz_mps": reg} if motion_truth else None
+        write_json_atomic(out / "truth.json", sim.truth(ts, hs, vz, sc, extra))
     return out
