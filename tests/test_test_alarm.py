@@ -146,6 +146,7 @@ def test_running_daemon_is_asked_over_mqtt(tmp_path, broker, unit, capsys):
         assert {n: r["status"] for n, r in res.items()} == {
             "mqtt": "CONFIRMED", "bedside": "CONFIRMED", "eventlog": "CONFIRMED"}
         assert proc.wait_for("STATE", 3, since=mark, pattern="alarm")  # the daemon's TEST reached the unit
+        assert "unit sounding" in res["bedside"]["detail"]
         logged = [json.loads(x) for x in (state / "events.jsonl").read_text().splitlines()]
         assert any(e["event"] == "test" and e.get("source") == "mqtt" for e in logged)
     finally:

@@ -20,7 +20,8 @@ Two ways, chosen by whether the daemon runs (a fresh `<state_dir>/status.json`, 
   CONFIRMED when the daemon's test event comes back from the broker to this command's subscriber (end to
   end); the bedside unit and event log are CONFIRMED from the daemon's status file: a status written at
   least one rewrite after the test event was emitted shows the output healthy with nothing unacknowledged
-  (the bedside link counts a message pending until the unit ACKs it). Without `[mqtt]` the daemon cannot be
+  (the bedside link counts a message pending until the unit ACKs it) and, for the bedside unit, the unit
+  itself reporting that it is sounding (the TEST plays the alarm pattern for 3 s). Without `[mqtt]` the daemon cannot be
   asked (its HTTP endpoint takes no test command): the command says so and fails.
 """
 
@@ -212,6 +213,8 @@ def own_connections(settings, timeout, stream=None):
         results.append(bedside_test(settings.bedside, event, timeout))
     else:
         results.append(result("bedside", SKIPPED, "bedside.enabled = false"))
+    if settings.http.enabled:
+        results.append(result("http", SKIPPED, "the HTTP endpoint serves status to pollers; it is not sent to"))
     return results
 
 
@@ -336,7 +339,10 @@ def ask_daemon(settings, status, timeout):
             elif st.get("updated") != seen_at:
                 for n in names:
                     h = _output_health(st, n)
-                    if h and h.get("ok") and not h.get("pending"):
+                    # The bedside unit reports the pattern it plays (its STATUS): "sounding" after the TEST
+                    # is the unit's own word that it took it, not just an empty queue on our side.
+                    if h and h.get("ok") and not h.get("pending") and \
+                            (n != "bedside" or "sounding" in str(h.get("detail", ""))):
                         confirmed.setdefault(n, (h, time.monotonic() - t0))
         time.sleep(0.2)
     for n in names:
