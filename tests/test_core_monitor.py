@@ -239,3 +239,31 @@ def test_simulated_camera_bump_with_network_noise():
         if s.valid and math.isfinite(s.motion_mps):
             assert s.motion_mps < 0.06          # the still sleeper's noise floor is ~0.015 m/s
     assert sum(s.valid for s in sigs if s.t > t_cal) > 0.9 * sum(1 for s in sigs if s.t > t_cal)
+
+
+def test_zero_negative_and_infinite_depth_are_invalid_pixels():
+    pos, tgt = FOOT
+    r_wc = look_at(pos, tgt)
+    z = render(pos, r_wc, [box(0.7)])
+    bad = z.copy()
+    bad[::7, ::5] = 0.0
+    bad[3::11, 2::9] = -1.0
+    bad[5::13, 1::7] = np.inf
+    mon = CoreMonitor(INTR, FAST)
+    for i in range(8):
+        s, _ = mon.step(bad, i / FPS)
+    assert s.valid and s.valid_fraction < 0.97
+    assert s.body_height_m == pytest.approx(0.2, abs=0.005)
+    assert np.all(np.isfinite(s.region_area)) and s.body_area_m2 < 0.4
+
+
+def test_someone_standing_beside_the_bed_is_reported():
+    pos, tgt = FOOT
+    r_wc = look_at(pos, tgt)
+    visitor = ((0.62, -0.3, 0.0), (0.95, 0.1, 1.7))    # a person-sized column beside the bed
+    frames = [(i / FPS, render(pos, r_wc, [box(0.7)] + ([visitor] if i >= 20 else []))) for i in range(30)]
+    sigs, evs = run(CoreMonitor(INTR, FAST), frames)
+    assert [e["event"] for e in evs] == ["calibrated"]
+    assert all(s.beside_area_m2 == 0.0 for s in sigs[5:20])
+    assert all(s.beside_area_m2 > 0.05 for s in sigs[21:])
+    assert all(s.body_height_m == pytest.approx(0.2, abs=0.005) for s in sigs[21:])

@@ -39,7 +39,7 @@ from .heightmap import (
     update_background,
 )
 from .rotation import angle_between_deg
-from .signals import FrameSignals, body_signals, smooth_surface_mask
+from .signals import FrameSignals, beside_area, body_signals, smooth_surface_mask
 
 _DILATE = np.ones((5, 5), np.uint8)
 
@@ -282,9 +282,12 @@ class CoreMonitor:
         t = float(t)
         events = []
         p = self.params
-        if np.any(depth <= 0):  # NaN compares False
-            depth = np.where(depth > 0, depth, np.float32(np.nan))
-        vf = float(np.count_nonzero(np.isfinite(depth))) / depth.size
+        ok = np.isfinite(depth)
+        ok &= depth > 0
+        n_ok = int(np.count_nonzero(ok))
+        if n_ok != depth.size and n_ok != int(np.count_nonzero(~np.isnan(depth))):
+            depth = np.where(ok, depth, np.float32(np.nan))   # 0, negative or inf -> NaN
+        vf = n_ok / depth.size
         self._frames.append((t, depth.copy()))
 
         if self.calibration is None or self.fault == "camera-moved":
@@ -364,6 +367,8 @@ class CoreMonitor:
         sig = body_signals(hs, body, s_len, s_wid, pix_area, g.half_length, prev_h, prev_b, dt,
                            p.occupied_min_area_m2, height=h, pixel_weights=p.height_weighting == "pixel",
                            motion_mask=motion_mask)
+        beside = beside_area(h, s_len, s_wid, pix_area, g.half_length, g.half_width, self.background,
+                             p.bed_margin_m)
         self._prev = (t, hs, body, smooth)
         self.height, self.body = h, body
         # A minute-scale background needs no update at frame rate: every 0.5 s is plenty and cheaper.
@@ -372,7 +377,7 @@ class CoreMonitor:
             self.background = update_background(self.background, h, dt_bg, p.background_tau_s)
             self._bg_t = t
         return FrameSignals(t=t, valid=True, plane_residual_m=residual, valid_fraction=vf,
-                            scale_correction=float(k), **sig), events
+                            scale_correction=float(k), beside_area_m2=beside, **sig), events
 
     def _ref_plane(self, pts, hr):
         """Least-squares plane (n toward the camera, d) of the reference points, or None when too few."""

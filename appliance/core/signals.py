@@ -48,6 +48,10 @@ class FrameSignals:
         (after the scale correction): ~ the depth noise when the camera has not moved.
     valid_fraction : float in [0, 1], valid depth pixels / all pixels.
     scale_correction : float, the per-frame depth scale factor applied (1 = none).
+    beside_area_m2 : float, m² (pixel footprints as if on the bed plane), of something new standing beside
+        the bed's long sides (0.3-2 m above the mattress, up to 1 m out, and 10 cm above the temporal
+        background): a caregiver leaning over, the sleeper getting up. The body mask does not exclude a
+        caregiver's arms over the bed; this lets the detector know someone else may be moving there.
     """
 
     t: float
@@ -62,6 +66,7 @@ class FrameSignals:
     plane_residual_m: float
     valid_fraction: float
     scale_correction: float
+    beside_area_m2: float = 0.0
 
     @classmethod
     def invalid(cls, t, valid_fraction=0.0, plane_residual_m=math.nan, scale_correction=1.0):
@@ -77,6 +82,17 @@ class FrameSignals:
         for k in ("region_vz", "region_height", "region_area"):
             out[k] = [float(v) for v in getattr(self, k)]
         return out
+
+
+def beside_area(height, s_len, s_wid, pixel_area, half_length, half_width, background=None, margin_m=0.10):
+    """`FrameSignals.beside_area_m2` of one frame (see there); inputs (H, W) float32 as for `body_signals`."""
+    m = (height > 0.3) & (height < 2.0)
+    aw = np.abs(s_wid)
+    m &= (aw > np.float32(half_width + margin_m)) & (aw < np.float32(half_width + 1.0))
+    m &= np.abs(s_len) < np.float32(half_length + 0.3)
+    if background is not None:
+        m &= height - background > 0.1   # NaN background (never seen) compares False: not counted
+    return float(pixel_area[m].sum(dtype=np.float64))
 
 
 def weighted_quantile(values, weights, q):
