@@ -17,6 +17,7 @@ import numpy as np
 from .errors import CaptureError, ModelError
 
 DEFAULT_FRAMES = 30
+DEFAULT_CONFIG = "/etc/nocturne/nocturne.toml"
 PROBE_S = 1.0  # how long the camera's real frame rate is timed before depth frames are grabbed
 
 
@@ -175,7 +176,11 @@ def run(args):
         raise UsageError(f"--preview {args.preview}: the preview is a PNG file (name it *.png)")
     if not args.timeout > 0:
         raise UsageError(f"--timeout must be > 0, got {args.timeout}")
-    settings = load_or_default(args.config)
+    import os
+
+    # On site the camera is the one in the installed configuration (as `nocturne doctor` reads it).
+    config = args.config or (DEFAULT_CONFIG if os.path.isfile(DEFAULT_CONFIG) else None)
+    settings = load_or_default(config)
     out, _ = calibrate_camera(settings, args.frames, preview=args.preview, timeout_s=args.timeout)
     print(json.dumps(_jsonable(out), indent=1))
     return 0 if out["ok"] else 1

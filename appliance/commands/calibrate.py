@@ -2,10 +2,11 @@
 
 
 def register(sub):
-    p = sub.add_parser("calibrate", help="fit the bed plane of a recording and print it as JSON")
+    p = sub.add_parser("calibrate", help="fit the bed plane of a recording (or the camera) and print it as JSON")
     p.add_argument("recording", metavar="REC", nargs="?", help="recording directory (nocturne-depth/1)")
     p.add_argument("--camera", action="store_true",
-                   help="calibrate from the configured camera instead of a recording (appliance.camera_calibration)")
+                   help="calibrate from the configured camera instead of a recording (config default: "
+                   "/etc/nocturne/nocturne.toml if it exists)")
     p.add_argument("--preview", metavar="PNG", help="--camera: write a depth/height-map preview PNG here")
     p.add_argument("--frames", type=int, default=30, help="--camera: frames to grab (default 30)")
     p.add_argument("--timeout", type=float, default=10.0, metavar="S",
