@@ -22,8 +22,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from appliance.depth import benchmark, export
 from appliance.depth.manifest import manifest_path
 
-# Bed-crop models: the bed + margin of the reference geometry is ~503x228 camera pixels (aspect 2.2).
-BED_SIZES = {"bed": (98, 210), "bed-small": (70, 154)}
+# Bed-crop models: the bed + margin of the reference geometry is 502x246 camera pixels (aspect 2.04); both
+# sizes stay under 1.5 cm per model pixel on the mattress (210x98: ~1.1 cm, 168x84: ~1.3 cm).
+BED_SIZES = {"bed": (98, 210), "bed-small": (84, 168)}
 
 
 def _size(name):

@@ -206,7 +206,13 @@ class DepthStage:
     def _crop(self, frame):
         if self._border is None:
             self._border = preprocess.dark_border_bbox(preprocess.luminance(frame), self.border_threshold)
-        return self._border if self._roi is None else self._border.intersect(self._roi)
+        if self._roi is None:
+            return self._border
+        try:
+            return self._border.intersect(self._roi)
+        except ValueError:
+            # The bed lies in what the first frame showed as dark border: trust the calibrated bed.
+            return self._roi
 
     def calibrate(self, frame, intrinsics, distance_m, bed_mask=None, camera_height_m=None, pixel=None):
         """Find and keep the disparity scale of a relative model from the technician's distance(s).
