@@ -107,8 +107,10 @@ class Analyzer:
 
     def command(self, cmd, now):
         """A caregiver command dict {"cmd": ack|mute|unmute|test, "duration_s"?, "source"?}."""
-        return self.monitor.command(cmd["cmd"], now, duration_s=cmd.get("duration_s"),
-                                    source=cmd.get("source", "cli"))
+        events = self.monitor.command(cmd["cmd"], now, duration_s=cmd.get("duration_s"),
+                                      source=cmd.get("source", "cli"))
+        # A test is marked as such on every output, so nobody mistakes it for a seizure.
+        return [{**e, "test": True} if e.get("event") == "test" else e for e in events]
 
     def fault(self, kind, active, now, source="supervisor"):
         """A fault raised or cleared by the shell (camera-lost, broker-unreachable, ...)."""
