@@ -21,8 +21,7 @@ class _LineFormatter(logging.Formatter):
 
     def format(self, record):
         component = record.name
-        if component.startswith("appliance."):
-            component = component[len("appliance."):]
+        component = component.removeprefix("appliance.")
         msg = record.getMessage()
         if record.exc_info:
             msg += " | " + self.formatException(record.exc_info).replace("\n", " | ")

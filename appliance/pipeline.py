@@ -647,7 +647,7 @@ class Pipeline:
                 from .motion import FlowTracker
                 self._flow = FlowTracker()
             return self._flow.update(image, t)
-        except Exception as exc:  # the motion channel failing must not stop depth
+        except Exception as exc:  # noqa: BLE001 - the motion channel failing must not stop depth
             if not self._flow_error:
                 logger.error("motion channel failed: %s", exc)
             self._flow_error = str(exc)
@@ -664,7 +664,7 @@ class Pipeline:
                 raise NocturneError(f"depth model output of shape {depth.shape} has no valid pixel")
             self.model_error = ""
             return depth, out.intrinsics
-        except Exception as exc:  # onnxruntime raises its own types: every failure is a 'model-error'
+        except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own types: every failure is a 'model-error'
             self.model_errors += 1
             if not self.model_error:
                 logger.error("depth model failed: %s", exc)
@@ -883,7 +883,7 @@ class Pipeline:
             try:
                 h = out.health()
                 ok, detail = h.ok, h.detail
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 (a thread boundary: report, never die)
                 ok, detail = False, f"health() raised {exc}"
             self._fault(OUTPUT_FAULT_KIND.get(out.name, f"{out.name}-output-failing"), not ok, detail)
 
@@ -1004,7 +1004,7 @@ class Pipeline:
 def _health(out):
     try:
         return out.health()
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 (a thread boundary: report, never die)
         from .outputs.base import OutputHealth
         return OutputHealth(getattr(out, "name", "?"), False, f"health() raised {exc}")
 

@@ -65,7 +65,7 @@ class LatencyWindow:
         v = sorted(self._v)
         if not v:
             return {f"p{q}": None for q in qs}
-        return {f"p{q}": v[min(len(v) - 1, int(round(q / 100.0 * (len(v) - 1))))] for q in qs}
+        return {f"p{q}": v[min(len(v) - 1, round(q / 100.0 * (len(v) - 1)))] for q in qs}
 
     def values(self):
         return list(self._v)

@@ -26,11 +26,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from appliance import config  # noqa: E402
-from appliance.capture import FrameSource, sim_source  # noqa: E402
-from appliance.errors import CaptureError  # noqa: E402
-from appliance.outputs.base import Output  # noqa: E402
-from appliance.pipeline import Pipeline  # noqa: E402
+from appliance import config
+from appliance.capture import FrameSource, sim_source
+from appliance.errors import CaptureError
+from appliance.outputs.base import Output
+from appliance.pipeline import Pipeline
 
 
 class Injector(FrameSource):
@@ -193,7 +193,7 @@ def main(argv=None):
     warm = [s for s in samples if s["t_min"] >= args.warmup_min]
     head = warm[: max(1, len(warm) // 10)]
     tail = warm[-max(1, len(warm) // 10):]
-    med = lambda xs, k: sorted(x[k] for x in xs)[len(xs) // 2] if xs else None  # noqa: E731
+    med = lambda xs, k: sorted(x[k] for x in xs)[len(xs) // 2] if xs else None
     result = {
         "wall_s": round(wall, 1), "simulated_h": round(pipe.media_now() / 3600.0, 3), "speed": args.speed,
         "model": args.model, "keyframe_fps": args.keyframe_fps, "camera_fps": args.fps,

@@ -10,8 +10,15 @@ import pytest
 
 from appliance.outputs.eventlog import EventLogOutput, read_events
 from appliance.pipeline import DepthItem, DropQueue, Pipeline, Sequencer
-from tests.test_pipeline_support import (INTR, BedScene, FailingEstimator, FaultySource, ListOutput,
-                                         MotionAnalyzer, settings_for)
+from tests.test_pipeline_support import (
+    INTR,
+    BedScene,
+    FailingEstimator,
+    FaultySource,
+    ListOutput,
+    MotionAnalyzer,
+    settings_for,
+)
 
 
 def _pipeline(tmp_path, scene=None, speed=4.0, outputs=None, estimator=None, **kw):

@@ -4,8 +4,14 @@ import time
 
 from appliance.pipeline import Pipeline
 from appliance.supervisor import RestartPolicy, Stage, check_stage
-from tests.test_pipeline_support import (BedScene, FailingEstimator, FaultySource, ListOutput, MotionAnalyzer,
-                                         settings_for)
+from tests.test_pipeline_support import (
+    BedScene,
+    FailingEstimator,
+    FaultySource,
+    ListOutput,
+    MotionAnalyzer,
+    settings_for,
+)
 
 
 def _start(tmp_path, estimator=None, analyzer=MotionAnalyzer, scene=None, settings=None, **kw):

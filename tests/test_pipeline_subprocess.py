@@ -6,6 +6,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -49,12 +50,18 @@ def test_daemon_on_the_simulated_bedroom_notifies_systemd_and_stops_cleanly_on_s
                             env=_env(NOTIFY_SOCKET=sock_path, WATCHDOG_USEC="2000000"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     got = []
-    try:
-        def notified():
+    done = threading.Event()
+
+    def reader():  # drain like systemd does: a unix datagram queue holds only ~10 messages
+        while not done.is_set():
             try:
                 got.append(sock.recv(4096).decode())
             except TimeoutError:
                 pass
+    th = threading.Thread(target=reader, daemon=True)
+    th.start()
+    try:
+        def notified():
             text = "\n".join(got)
             return "READY=1" in text and "WATCHDOG=1" in text and "STATUS=" in text
         assert _wait(notified, 30.0), (got, proc.poll())
@@ -74,11 +81,9 @@ def test_daemon_on_the_simulated_bedroom_notifies_systemd_and_stops_cleanly_on_s
             proc.wait(5)
     err = proc.stderr.read()
     assert rc == 0 and took < 5.0, (rc, took, err[-2000:])
-    while True:
-        try:
-            got.append(sock.recv(4096).decode())
-        except (TimeoutError, BlockingIOError):
-            break
+    time.sleep(0.5)
+    done.set()
+    th.join(2.0)
     assert "STOPPING=1" in "\n".join(got)
     assert "info pipeline: pipeline stopped" in err          # one journald-friendly line per record
     assert "Traceback" not in err

@@ -22,7 +22,7 @@ def _age_s(wall):
         then = datetime.datetime.fromisoformat(str(wall).replace("Z", "+00:00"))
     except ValueError:
         return None
-    return (datetime.datetime.now(datetime.timezone.utc) - then).total_seconds()
+    return (datetime.datetime.now(datetime.UTC) - then).total_seconds()
 
 
 def read_status(settings):
