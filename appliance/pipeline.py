@@ -126,9 +126,12 @@ class DropQueue:
         self.drops = RateMeter(10.0)
         self.puts = RateMeter(10.0)
 
-    def put(self, item):
+    def put(self, item, wait_s=0.0):
+        """Add `item`; if full, wait up to `wait_s` s for room (lossless runs), then drop an old item."""
         with self._cond:
             self.puts.add()
+            if wait_s > 0 and len(self._items) >= self.maxsize:
+                self._cond.wait_for(lambda: len(self._items) < self.maxsize, wait_s)
             if len(self._items) >= self.maxsize:
                 victim = 0
                 if self.expendable is not None:
@@ -136,14 +139,16 @@ class DropQueue:
                 del self._items[victim]
                 self.drops.add()
             self._items.append(item)
-            self._cond.notify()
+            self._cond.notify_all()
 
     def get(self, timeout):
         """The oldest item; `queue.Empty` after `timeout` s without one."""
         with self._cond:
             if not self._items and not self._cond.wait_for(lambda: bool(self._items), timeout):
                 raise queue.Empty
-            return self._items.popleft()
+            item = self._items.popleft()
+            self._cond.notify_all()   # a lossless producer may be waiting for room
+            return item
 
     def qsize(self):
         return len(self._items)
@@ -263,11 +268,13 @@ class Pipeline:
     notifier : `Notifier` (sd_notify); default from the environment.
     restart_policy : keywords of `RestartPolicy` for every stage (default 5 restarts per 60 s).
     heartbeat_timeouts : {stage name: seconds} overriding the stall timeouts in the table above.
+    lossless : for recorded/simulated sources run as fast as the CPU allows: queues make the source wait
+        (up to 1 s per frame, then drop and count) instead of dropping; the frame-rate check is off.
     """
 
     def __init__(self, settings, source=None, estimator=None, analyzer_factory=None, outputs=None, console=None,
                  speed=1.0, notifier=None, stop_timeout_s=5.0, restart_policy=None,
-                 heartbeat_timeouts=None):
+                 heartbeat_timeouts=None, lossless=False):
         self.settings = settings
         self.speed = float(speed)
         self.state_dir = Path(settings.general.state_dir)
@@ -280,6 +287,10 @@ class Pipeline:
         self.stop_timeout_s = float(stop_timeout_s)
         self.restart_policy = dict(restart_policy or {})   # RestartPolicy keywords (tests shorten it)
         self.heartbeat_timeouts = dict(heartbeat_timeouts or {})
+        # lossless: a recorded or simulated source waits for the stages instead of losing frames (the demo,
+        # accelerated runs); never for a live camera, whose frames cannot wait.
+        self.lossless = bool(lossless)
+        self.lossless_wait_s = 1.0 if lossless else 0.0
 
         self.frame_q = DropQueue(2)
         self.core_q = DropQueue(2, expendable=lambda item: item.depth is None)
@@ -514,7 +525,7 @@ class Pipeline:
             self.last_frame_mono = captured
             self.frames_in.add(now=captured)
             stage.done(time.monotonic() - captured)
-            self.frame_q.put((frame, captured))
+            self.frame_q.put((frame, captured), wait_s=self.lossless_wait_s)
             del frame  # the image lives on only in frame_q, read by the depth thread
 
     def _check_frozen(self, frame, now):
@@ -620,7 +631,7 @@ class Pipeline:
                 return False
             t, depth, intr, motion, captured, _ = order.popleft()
             if depth is not None or motion is not None:
-                self.core_q.put(DepthItem(t, depth, intr, motion, captured))
+                self.core_q.put(DepthItem(t, depth, intr, motion, captured), wait_s=self.lossless_wait_s)
         return True
 
     def _model_body(self, stage, gen):
@@ -854,7 +865,8 @@ class Pipeline:
             expected = (self.capture_info.fps if self.capture_info else c.fps) * self.speed
             rate = self.frames_in.rate(now)
             warm = self.capture_opened_mono is not None and now - self.capture_opened_mono > self.frames_in.window_s
-            self._fault("fps-collapse", warm and not lost and rate < c.fps_collapse_ratio * expected,
+            self._fault("fps-collapse", warm and not lost and not self.lossless and
+                        rate < c.fps_collapse_ratio * expected,
                         f"{rate:.1f} frames/s, expected {expected:.1f}")
         self._fault("model-error", bool(self.model_error), self.model_error)
         puts = self.frame_q.puts.count(now) + self.core_q.puts.count(now)

@@ -14,10 +14,10 @@ from tests.test_pipeline_support import ListOutput
 def test_simulated_seizure_alarms_and_its_clip_replays_to_the_same_alarm(tmp_path):
     s = config.from_dict({"general": {"state_dir": str(tmp_path / "state")}, "http": {"enabled": False},
                           "camera": {"fps": 10.0}, "clips": {"pre_s": 30.0, "post_s": 10.0}}, source="<test>")
-    speed = 3.0
+    speed = 50.0   # as fast as the CPU allows: lossless, like `nocturne demo`
     src = sim_source(s, speed=speed, scenario="gtcs", seed=0, duration_s=55.0, seizure_at_s=10.0)
     out = ListOutput()
-    p = Pipeline(s, source=src, outputs=[out], speed=speed)
+    p = Pipeline(s, source=src, outputs=[out], speed=speed, lossless=True)
     p.start()
     try:
         assert p.wait(120.0), "the simulated night did not end"
@@ -28,8 +28,8 @@ def test_simulated_seizure_alarms_and_its_clip_replays_to_the_same_alarm(tmp_pat
     assert events[0] == "calibrated" and "alarm" in events, out.events
     alarm = next(e for e in out.events if e["event"] == "alarm")
     assert 10.0 < alarm["t"] < 55.0 and alarm["kind"] == "tonic-clonic" and 0 < alarm["confidence"] <= 1
-    drops = p.frame_q.drops.total + p.core_q.drops.total      # counted, and few even on a loaded machine
-    assert drops <= 0.1 * p.frame_q.puts.total, (drops, p.frame_q.puts.total)
+    assert p.frame_q.drops.total + p.core_q.drops.total == 0   # lossless: the source waited for the stages
+    assert p.stages["analysis"].rate.total == p.frame_q.puts.total
     (clip,) = list_clips(tmp_path / "state" / "clips")
     rec = open_recording(clip["path"])
     assert rec.streams == () and rec.t[0] <= alarm["t"] <= rec.t[-1]
