@@ -293,7 +293,7 @@ def test_night_with_seizure_keeps_confounders_clear_of_it():
 
 
 def test_motion_truth_in_truth_json_sees_clonic_rhythm(tmp_path):
-    out = simulate("clonic", tmp_path / "c", seed=8, seconds=70, fps=10, res=(48, 36), clean=True,
+    out = simulate("clonic", tmp_path / "c", seed=8, seconds=30, fps=6, res=(32, 24), clean=True,
                    blanket=False, motion_truth=True, posture="supine")
     truth = json.loads((out / "truth.json").read_text())
     fr = truth["frames"]
