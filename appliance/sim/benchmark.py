@@ -1,0 +1,65 @@
+"""Simulator speed figures: `python -m appliance.sim.benchmark [--json]` prints ms per frame.
+
+Figures (best of several repeats, wall and process CPU time, so other processes on a shared machine
+inflate them less):
+full render of a still person (bare / under a blanket), a whole simulated frame of a quiet night (script,
+incremental render, truth, noise), the same with the grey/IR image, at 160x120 and 320x240.
+"""
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+
+def _best(fn, repeats, clock=time.perf_counter):
+    out = []
+    for _ in range(repeats):
+        t0 = clock()
+        fn()
+        out.append(clock() - t0)
+    return 1000.0 * min(out)
+
+
+def measure(res, repeats=15, frames=80):
+    """Dict of ms-per-frame figures at resolution `res` (width, height)."""
+    from .generate import Simulation
+    out = {}
+    for blanket in (False, True):
+        sim = Simulation("quiet", seed=1, duration_s=60, res=res, blanket=blanket, posture="supine")
+        _, prims, bf = sim.scene_at(3.0)
+        key = "blanket" if blanket else "bare"
+        fn = lambda sim=sim, prims=prims, bf=bf: sim.renderer.render(prims, bf, incremental=False)
+        out[f"full_render_{key}_ms"] = _best(fn, repeats)
+        out[f"full_render_{key}_cpu_ms"] = _best(fn, repeats, time.process_time)
+    for gray in (False, True):
+        sim = Simulation("quiet", seed=1, duration_s=frames / 10.0 + 1, res=res, blanket=True, gray=gray)
+
+        def run(sim=sim):
+            for _ in sim.frames():
+                pass
+        t0, c0 = time.perf_counter(), time.process_time()
+        run()
+        name = "sim_frame_gray" if gray else "sim_frame"
+        out[f"{name}_ms"] = 1000.0 * (time.perf_counter() - t0) / sim.n_frames
+        out[f"{name}_cpu_ms"] = 1000.0 * (time.process_time() - c0) / sim.n_frames
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    res = {f"{w}x{h}": measure((w, h)) for w, h in ((160, 120), (320, 240))}
+    if args.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(k, "  ".join(f"{name}={val:.2f}" for name, val in v.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    np.seterr(all="ignore")
+    raise SystemExit(main())
