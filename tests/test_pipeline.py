@@ -199,3 +199,23 @@ def test_status_command_reads_the_running_daemons_status(tmp_path, capsys):
         (tmp_path / "state" / "status.json").read_text().replace('"updated": "20', '"updated": "19'))
     assert main(["status", "--state-dir", str(tmp_path / "state")]) == 3   # stale: not running
     assert "NOT running" in capsys.readouterr().out
+
+
+def test_sd_notify_sends_datagrams_and_reads_the_watchdog_interval(tmp_path):
+    import os
+    import socket
+
+    from appliance.sdnotify import Notifier
+    path = str(tmp_path / "n.sock")
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    s.bind(path)
+    s.settimeout(1.0)
+    n = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "4000000", "WATCHDOG_PID": str(os.getpid())})
+    assert n.enabled and n.watchdog_interval_s == 2.0
+    assert n.ready("up") and n.watchdog() and n.status("OK; faults none") and n.stopping()
+    got = [s.recv(4096).decode() for _ in range(4)]
+    assert got == ["READY=1\nSTATUS=up", "WATCHDOG=1", "STATUS=OK; faults none", "STOPPING=1"]
+    n.close()
+    assert not Notifier({}).enabled and not Notifier({}).watchdog()     # outside systemd: a no-op
+    assert Notifier({"NOTIFY_SOCKET": "@abstract"}).address == "\0abstract"
+    assert Notifier({"NOTIFY_SOCKET": str(tmp_path / "gone.sock")}).watchdog() is False   # never raises

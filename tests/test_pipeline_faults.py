@@ -137,7 +137,12 @@ def test_hung_owner_thread_is_reported_directly_and_not_doubled(tmp_path):
         _HangingAnalyzer.hang_s = 5.0
         ev = out.wait_for("fault", "analysis-stalled", timeout=4.0)
         assert ev is not None and ev["source"] == "supervisor"
+        pings = p.watchdog_pings
+        time.sleep(1.5)
+        assert not p.progress_ok and p.watchdog_pings == pings   # no WATCHDOG=1 while the owner is stuck
         assert out.wait_for("fault_clear", "analysis-stalled", timeout=8.0)
+        time.sleep(1.5)
+        assert p.progress_ok and p.watchdog_pings > pings
         assert p.stages["analysis"].stalls == 1
         assert p.stages["analysis"].policy.total == 0   # never a second thread inside the analyzer
     finally:
