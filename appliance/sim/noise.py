@@ -20,11 +20,11 @@ class NoiseParams:
     """Noise magnitudes; `NoiseParams.clean()` turns everything off."""
 
     scale_sigma: float = 0.007        # stationary std of the per-frame scale jitter (fraction)
-    scale_rho: float = 0.9            # AR(1) coefficient per frame of the scale jitter
+    scale_tau_s: float = 1.0          # correlation time of the scale jitter (AR(1), any frame rate)
     drift_sigma_per_min: float = 0.004  # random-walk std of the slow scale drift per sqrt(minute)
     field_sigma_m: float = 0.01       # std of the spatially correlated error (m)
     field_cells: int = 8              # the error field has about this many blobs across the image
-    field_rho: float = 0.95           # AR(1) coefficient per frame of the error field
+    field_tau_s: float = 2.0          # correlation time of the error field
     edge_jump_m: float = 0.06         # depth step that counts as a discontinuity
     edge_blur_px: float = 1.5         # Gaussian sigma of the smear at discontinuities (px)
     invalid_fraction: float = 0.003   # isolated invalid pixels per frame
@@ -34,7 +34,7 @@ class NoiseParams:
 
     @classmethod
     def clean(cls):
-        return cls(0.0, 0.9, 0.0, 0.0, 8, 0.95, 0.06, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return cls(0.0, 1.0, 0.0, 0.0, 8, 2.0, 0.06, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     @property
     def is_clean(self):
@@ -49,6 +49,9 @@ class DepthNoise:
         self.shape = shape
         self.fps = float(fps)
         self.rng = np.random.default_rng(rng)
+        # Per-frame AR(1) coefficients from correlation times, so the noise spectrum does not depend on fps.
+        self._rho_s = float(np.exp(-1.0 / (self.fps * max(params.scale_tau_s, 1e-6))))
+        self._rho_f = float(np.exp(-1.0 / (self.fps * max(params.field_tau_s, 1e-6))))
         self.scale = self.rng.normal(0, params.scale_sigma) if params.scale_sigma else 0.0
         self.drift = 0.0
         self._field = self._new_field() if params.field_sigma_m else None
@@ -91,7 +94,7 @@ class DepthNoise:
             self.last_scale = 1.0
             return d
         if p.scale_sigma:
-            self.scale = p.scale_rho * self.scale + np.sqrt(1 - p.scale_rho ** 2) * rng.normal(0, p.scale_sigma)
+            self.scale = self._rho_s * self.scale + np.sqrt(1 - self._rho_s ** 2) * rng.normal(0, p.scale_sigma)
         if p.drift_sigma_per_min:
             step = p.drift_sigma_per_min / np.sqrt(60.0 * self.fps)
             self.drift += rng.normal(0, step) - 0.0005 * self.drift
@@ -104,7 +107,7 @@ class DepthNoise:
             d = np.where(edge, blurred, d)
         d = d * np.float32(self.last_scale)
         if self._field is not None:
-            rho = p.field_rho
+            rho = self._rho_f
             self._field = rho * self._field + np.sqrt(1 - rho ** 2) * self._new_field()
             d = d + np.float32(p.field_sigma_m) * self._field * (d / 2.5)
         if p.glitch_prob and rng.random() < p.glitch_prob:
