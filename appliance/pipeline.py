@@ -391,15 +391,15 @@ class Pipeline:
         self.outputs = list(self._outputs_arg) if self._outputs_arg is not None else \
             build_outputs(self.settings, self.command, self.snapshot, self._console)
         started = []
-        for out in self.outputs:
-            out.start()
-            started.append(out)
 
         def undo(budget):
             each = budget / max(1, len(started))
             for out in reversed(started):
                 out.stop(timeout=each)
-        self._undo.append(("outputs", undo))
+        self._undo.append(("outputs", undo))   # first, so a later output failing to start stops the earlier
+        for out in self.outputs:
+            out.start()
+            started.append(out)
 
     def _start_bus(self):
         st = self._stage("bus", self._bus_body, 5.0, restart_on_stall=False)
@@ -902,10 +902,12 @@ class Pipeline:
     def _analysis_watch(self, now):
         """The owner thread itself stalled: faults cannot go through it, so publish one directly."""
         st = self.stages.get("analysis")
-        bad = st is not None and (st.stalled(now) or (st.thread is not None and not st.alive))
+        bad = st is not None and (st.stalled(now) or (st.thread is not None and not st.alive)
+                                  or st.policy.failing(now))   # crash-looping owner: same, it cannot report
         if bad and "analysis-stalled" not in self.active_faults:
             self._emit(self._shell_event(self.media_now(), "fault", "analysis-stalled", "FAULT"), clip=False)
-        elif not bad and "analysis-stalled" in self.active_faults and st.beat_age(now) < 1.0:
+        elif not bad and "analysis-stalled" in self.active_faults and st.beat_age(now) < 1.0 \
+                and st.rate.count(now, 2.0) > 0:
             self._emit(self._shell_event(self.media_now(), "fault_clear", "analysis-stalled", self.state),
                        clip=False)
 
@@ -1007,6 +1009,24 @@ class Pipeline:
                 "frames": self.frames_in.total, "analysed": self.stages["analysis"].rate.total
                 if "analysis" in self.stages else 0,
                 "drops": {"frame": self.frame_q.drops.total, "core": self.core_q.drops.total}}
+
+    def run_until_finished(self, timeout_s=None):
+        """Start, run until the (finite) source ends, let the last frames reach a decision, stop; the summary.
+
+        For `nocturne demo` and tests on the simulated bedroom or a recording (use `lossless=True` to go as
+        fast as the CPU allows without losing frames).
+        """
+        self.start()
+        try:
+            self.wait(timeout_s)
+            end = time.monotonic() + 5.0
+            while time.monotonic() < end and (self.frame_q.qsize() or self.core_q.qsize() or not self.bus_q.empty()
+                                              or self._inflight is not None):
+                time.sleep(0.05)
+            time.sleep(0.2)
+        finally:
+            self.stop()
+        return self.summary()
 
     def wait(self, timeout=None):
         """Block until the source has ended (recording, simulated night) or `timeout` s; True if ended."""

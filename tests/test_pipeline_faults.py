@@ -195,3 +195,18 @@ def test_check_stage_restarts_a_crashed_thread():
     time.sleep(0.2)
     assert st.alive and runs == [1, 2]
     assert st.stop(1.0)
+
+
+def test_an_analyzer_that_cannot_be_built_is_a_fault_published_by_the_supervisor(tmp_path):
+    def broken(settings, intrinsics):
+        raise RuntimeError("analyzer bug")
+    p, _src, out = _start(tmp_path, analyzer=broken, restart_policy={"max_restarts": 3, "window_s": 20.0,
+                                                                     "base_s": 0.1, "max_backoff_s": 0.2})
+    try:
+        ev = out.wait_for("fault", "analysis-stalled", timeout=6.0)
+        assert ev is not None and ev["state"] == "FAULT" and p.stages["analysis"].crashes >= 1
+        time.sleep(3.0)
+        assert p.stages["analysis"].crashes >= 3 and p.stages["analysis"].policy.failing(time.monotonic())
+        assert out.wait_for("fault_clear", "analysis-stalled", timeout=0.1) is None   # it stays raised
+    finally:
+        p.stop()

@@ -1,7 +1,5 @@
 """The real daemon (real Analyzer) on the simulated bedroom: a seizure raises the alarm, and its clip replays to it."""
 
-import time
-
 from appliance import config
 from appliance.capture import sim_source
 from appliance.clips import list_clips
@@ -18,12 +16,9 @@ def test_simulated_seizure_alarms_and_its_clip_replays_to_the_same_alarm(tmp_pat
     src = sim_source(s, speed=speed, scenario="gtcs", seed=0, duration_s=55.0, seizure_at_s=10.0)
     out = ListOutput()
     p = Pipeline(s, source=src, outputs=[out], speed=speed, lossless=True)
-    p.start()
-    try:
-        assert p.wait(120.0), "the simulated night did not end"
-        time.sleep(0.5)
-    finally:
-        p.stop()
+    summary = p.run_until_finished(timeout_s=300.0)
+    assert p.finished.is_set(), "the simulated night did not end"
+    assert summary["alarms"] and summary["drops"] == {"frame": 0, "core": 0}
     events = [e["event"] for e in out.events]
     assert events[0] == "calibrated" and "alarm" in events, out.events
     alarm = next(e for e in out.events if e["event"] == "alarm")
