@@ -33,10 +33,17 @@ def test_constant_vertical_speed_of_a_rising_box():
     v = 0.05
     frames = [(i / FPS, render(pos, r_wc, [box(0.62 + v * i / FPS, x0=-0.3, x1=0.3, y0=-0.45, y1=0.45)]))
               for i in range(30)]
-    sigs, evs = run(CoreMonitor(INTR, FAST), frames)
+    # "surface" pixels: the true vertical speed of the box top (the default "union" also averages the
+    # outline sweeping outward as the box's image grows and the still side faces: near v, not exact).
+    sigs, evs = run(CoreMonitor(INTR, CoreParams(refine_s=0.0, motion_pixels="surface")), frames)
+    union, _ = run(CoreMonitor(INTR, FAST), frames)
     assert [e["event"] for e in evs] == ["calibrated"]
     valid = [s for s in sigs if s.valid and math.isfinite(s.motion_mps)]
     assert len(valid) >= 20
+    um = np.array([u.motion_mps for u in union[6:]])
+    assert np.median(um) == pytest.approx(v, rel=0.1)
+    # ... and spikes where the outline crosses a pixel row (a whole row flips from mattress to box top).
+    assert np.all(um < 4 * v)
     for s in valid:
         assert s.motion_mps == pytest.approx(v, rel=0.1)
         assert s.body_height_m == pytest.approx(0.12 + v * s.t, abs=0.003)
@@ -70,7 +77,7 @@ def test_oscillation_keeps_its_frequency_and_sign_and_side():
     assert reg % 2 == moving_side
     true_v = np.diff(top)[np.array(ok) - 1] * FPS
     sig = vz[:, reg]
-    assert np.corrcoef(sig, true_v)[0, 1] > 0.95
+    assert np.corrcoef(sig, true_v)[0, 1] > 0.85   # the default "union" pixels add the outline's sweep
     spec = np.abs(np.fft.rfft(sig - sig.mean()))
     freqs = np.fft.rfftfreq(len(sig), 1 / FPS)
     assert freqs[int(np.argmax(spec))] == pytest.approx(f, abs=0.15)

@@ -72,6 +72,11 @@ class CoreParams:
         over this long, then adopted ('calibrated' event, reason 'refined'); 0: no refinement.
     height_weighting : "area" (each pixel weighs its footprint on the bed, view-independent) or "pixel"
         (plain pixel percentiles, as the simulator's truth is defined).
+    motion_pixels : which pixels the speeds average: "union" (body in this or the previous frame: every
+        moving limb counts, also where it left or arrived; occlusion edges add to the speed), "both" (body in
+        both frames), "surface" (body in both and off depth edges in both: the true vertical speed of a
+        smooth surface, but a limb only a few pixels wide at 160x120 is nearly all edge and vanishes).
+        Default "union": for seizure detection a limb must never be invisible.
     seed : int, seed of the RANSAC draws (reproducible replays).
     """
 
@@ -95,6 +100,7 @@ class CoreParams:
     background_tau_s: float = 60.0
     refine_s: float = 60.0
     height_weighting: str = "area"
+    motion_pixels: str = "union"
     seed: int = 0
 
     def __post_init__(self):
@@ -104,6 +110,8 @@ class CoreParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"`{name}` must be a number > 0, got {v!r}")
+        if self.motion_pixels not in ("union", "both", "surface"):
+            raise ValueError(f"`motion_pixels` must be 'union', 'both' or 'surface', got {self.motion_pixels!r}")
         if self.height_weighting not in ("area", "pixel"):
             raise ValueError(f"`height_weighting` must be 'area' or 'pixel', got {self.height_weighting!r}")
         for name in ("camera_to_mattress_m", "moved_confirm_s", "bed_margin_m", "background_tau_s", "refine_s"):
@@ -366,7 +374,8 @@ class CoreMonitor:
                 motion_mask = smooth & self._prev[3]
         sig = body_signals(hs, body, s_len, s_wid, pix_area, g.half_length, prev_h, prev_b, dt,
                            p.occupied_min_area_m2, height=h, pixel_weights=p.height_weighting == "pixel",
-                           motion_mask=motion_mask)
+                           motion_mask=motion_mask if p.motion_pixels == "surface" else None,
+                           motion_set="union" if p.motion_pixels == "union" else "both")
         beside = beside_area(h, s_len, s_wid, pix_area, g.half_length, g.half_width, self.background,
                              p.bed_margin_m)
         self._prev = (t, hs, body, smooth)

@@ -126,7 +126,8 @@ def region_index(s_len, s_wid, half_length):
 
 
 def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_height_s=None, prev_body=None,
-                 dt_s=math.nan, occupied_min_area_m2=0.2, height=None, pixel_weights=False, motion_mask=None):
+                 dt_s=math.nan, occupied_min_area_m2=0.2, height=None, pixel_weights=False, motion_mask=None,
+                 motion_set="both"):
     """Body figures of one frame (everything of `FrameSignals` except t, validity and plane figures).
 
     Parameters
@@ -143,8 +144,10 @@ def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_hei
     height : ndarray (H, W) float32 or None, unsmoothed height for the height percentiles (default height_s).
     pixel_weights : bool, weigh every pixel 1 in the height percentile and region means instead of its
         footprint (areas stay areas).
-    motion_mask : ndarray (H, W) bool or None, pixels allowed in the speeds (the monitor passes the pixels
-        off steep edges in both frames, see `smooth_surface_mask`).
+    motion_mask : ndarray (H, W) bool or None, pixels allowed in the speeds (with motion_set "both"; the
+        monitor passes the pixels off depth edges in both frames, see `smooth_surface_mask`).
+    motion_set : "union" (body in this or the previous frame) or "both" (body in both, within
+        `motion_mask`).
 
     Returns
     -------
@@ -168,13 +171,21 @@ def body_signals(height_s, body, s_len, s_wid, pixel_area, half_length, prev_hei
 
     motion, region_vz = math.nan, _NAN6.copy()
     if prev_height_s is not None and prev_body is not None and np.isfinite(dt_s) and dt_s > 0:
-        both = prev_body if motion_mask is None else prev_body & motion_mask
-        sub = both.ravel()[bi]
-        dh = height_s.ravel()[bi[sub]] - prev_height_s.ravel()[bi[sub]]
-        good = np.isfinite(dh)
+        if motion_set == "union":
+            # Body in either frame: a limb that moved sideways counts where it arrived and where it left.
+            mi = np.flatnonzero((body | prev_body).ravel())
+            mi = mi[np.isfinite(pixel_area.ravel()[mi])]   # invalid in this frame: no position, no speed
+            wm = pixel_area.ravel()[mi].astype(np.float64)
+            rm = region_index(s_len.ravel()[mi], s_wid.ravel()[mi], half_length)
+        else:
+            both = prev_body if motion_mask is None else prev_body & motion_mask
+            sub = both.ravel()[bi]
+            mi, wm, rm = bi[sub], w[sub], reg[sub]
+        dh = height_s.ravel()[mi] - prev_height_s.ravel()[mi]
+        good = np.isfinite(dh) & np.isfinite(wm)
         dh = dh[good].astype(np.float64)
-        wm = w[sub][good]
-        rm = reg[sub][good]
+        wm = wm[good]
+        rm = rm[good]
         region_vz = np.zeros(N_REGIONS)
         if len(dh):
             vz = dh / dt_s
