@@ -114,10 +114,11 @@ def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_h
     parts.append(("e", np.array([0, 0.36 * s, 0.01 * s + lift + 0.5 * br]), np.eye(3),
                   s * np.array([0.175, 0.15, 0.10]) + np.array([0, 0, 0.5 * br]), "chest"))
     neck0 = np.array([0, 0.50 * s, -0.015 * s + lift])
-    ndir = axis_angle(ex, -q["neck_flex"]) @ np.array([0.0, 1.0, 0.0])
+    # Neck flexion tips the head toward the front (chin to chest): supine, the head rises off the pillow.
+    ndir = axis_angle(ex, q["neck_flex"]) @ np.array([0.0, 1.0, 0.0])
     ndir = axis_angle([0, 0, 1], q["neck_side"]) @ ndir
     head_axes = axis_angle(ndir, q["neck_turn"]) @ axis_angle([0, 0, 1], q["neck_side"]) \
-        @ axis_angle(ex, -q["neck_flex"])
+        @ axis_angle(ex, q["neck_flex"])
     parts.append(("c", neck0, neck0 + 0.08 * s * ndir, 0.05 * s, "neck"))
     parts.append(("e", neck0 + 0.15 * s * ndir, head_axes, s * np.array([0.075, 0.10, 0.09]), "head"))
     st = min(max(q["standing"], 0.0), 1.0)

@@ -98,6 +98,8 @@ class Simulation:
             from .render_gray import GrayRenderer
             self.gray = GrayRenderer(self.room, self.renderer, rng=r_gray, light_events=light_events,
                                      clean=clean, fps=self.fps, duration=self.script.duration)
+            from .scenarios import _clip_events
+            _clip_events(self.gray.events, self.script.duration)
             self.script.events = sorted(self.script.events + self.gray.events, key=lambda e: e["start"])
             self.noise.add_light_events(self.gray.events)
         elif light_events:

@@ -96,7 +96,19 @@ def build_script(scenario, rng, duration_s=None, posture=None, seizure=None, sei
         CONFOUNDERS[scenario](s, t0, rng, **kw)
     elif scenario == "night":
         _night(s, rng, seizure, seizure_at_s)
+    _clip_events(s.events, dur)
     return s
+
+
+def _clip_events(events, dur):
+    """Events running past the end of the recording end with it; `truncated` and `scripted_end` say so."""
+    for e in events:
+        if e["end"] > dur:
+            e["truncated"] = True
+            e["scripted_end"] = e["end"]
+            e["end"] = round(dur, 4)
+        if "phases" in e:
+            e["phases"] = {k: [a, min(b, round(dur, 4))] for k, (a, b) in e["phases"].items() if a < dur}
 
 
 def _night(s, rng, seizure, seizure_at_s):
