@@ -89,7 +89,7 @@ def test_every_scenario_writes_a_valid_recording(tmp_path, scenario):
     for e in truth["events"]:
         assert e["start"] <= e["end"] <= secs + 1e-6 and isinstance(e["seizure"], bool)
         for a, b in e.get("phases", {}).values():
-            assert e["start"] - 1e-6 <= a <= b <= e["end"] + 1e-6
+            assert e["start"] - 1e-6 <= a <= b <= secs + 1e-6     # post-ictal may outlast the event
         assert e["kind"] in ("tonic-clonic", "clonic", "hypermotor") or e["kind"] in SCENARIOS
     assert not [p for p in out.glob("*.npy") if p.stem not in ("depth", "t")]
 
