@@ -386,13 +386,20 @@ def test_serial_unplug_during_alarm_is_bedside_lost_and_a_new_unit_gets_the_stan
     assert line is not None and int(line.fields["event_seq"]) == alarm["seq"], line
     clear = wait(lambda: rig.mqtt_event("fault_clear", kind="bedside-lost"), 15, "bedside-lost cleared on MQTT")
     assert clear["state"] == "ALARM" and clear["seq"] > fault["seq"]
-    # The alarm still stands everywhere, and the new unit's button acknowledges it.
+    # The alarm still stands everywhere; the new unit's mute button acknowledges it and mutes (issue 7).
     assert rig.alarm_state() == 2 and rig.retained_state()["state"] == "ALARM"
     m2 = rig.unit.mark()
-    rig.unit.command("press ack")
-    ack = wait(lambda: (rig.log_of("ack") or [None])[0], 10, "the ack from the new unit")
-    assert ack["source"] == "bedside" and ack["kind"] == alarm["kind"]
+    rig.unit.command("press mute")
+    mute = wait(lambda: (rig.log_of("mute") or [None])[0], 10, "the mute from the new unit")
+    (ack,) = rig.log_of("ack")
+    assert ack["source"] == mute["source"] == "bedside" and ack["kind"] == alarm["kind"]
+    assert ack["seq"] < mute["seq"] and mute["state"] == "MUTED"
     assert rig.unit_sounds("off", since=m2)
+    wait(lambda: rig.mqtt_event("mute", seq=mute["seq"]) and rig.mqtt_event("ack", seq=ack["seq"]), 10,
+         "ack and mute on MQTT")
+    wait(lambda: (s := rig.retained_state()) and s["state"] == "MUTED", 10, "retained state MUTED")
+    wait(lambda: rig.alarm_state() == 6, 5, "/data MUTE")
+    assert len(rig.log_of("mute")) == 1 and len(rig.log_of("ack")) == 1
     assert_seq_ok(rig.log_events())
 
 
@@ -430,6 +437,11 @@ def test_alarm_survives_daemon_sigkill_during_broker_outage_and_seq_continues(ri
     assert got["kind"] == alarm["kind"] and got["t"] == alarm["t"]
     second = wait(lambda: [e for e in rig.log_events() if e["seq"] > last_seq], 20, "the second run's events")
     wait(lambda: rig.mqtt_event(second[0]["event"], seq=second[0]["seq"]), 20, "the second run's first event")
+    # The restarted daemon found the broker down: raised loudly, cleared when it came back.
+    lost = wait(lambda: next((e for e in rig.log_of("fault") if e["kind"] == "broker-unreachable"
+                              and e["seq"] > last_seq), None), 10, "broker-unreachable in the second run")
+    back = wait(lambda: rig.mqtt_event("fault_clear", kind="broker-unreachable"), 15, "its fault_clear on MQTT")
+    assert rig.mqtt_event("fault", seq=lost["seq"]) and back["seq"] > lost["seq"]
     rig.stop_daemon()
     log = [e["seq"] for e in rig.log_events()]
     assert log == sorted(set(log)), log                    # monotonic across the restart
@@ -438,3 +450,56 @@ def test_alarm_survives_daemon_sigkill_during_broker_outage_and_seq_continues(ri
     assert cal["seq"] in order and alarm["seq"] in order
     assert min(e["seq"] for e in second) == last_seq + 1
     print(f"sigkill: alarm seq {alarm['seq']} delivered after restart; {dups} duplicate(s)")
+
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".pnm", ".tif", ".tiff", ".webp", ".gif",
+                  ".avi", ".mp4", ".mkv", ".mjpg", ".raw", ".yuv"}
+IMAGE_MAGIC = (b"\x89PNG", b"\xff\xd8\xff", b"BM", b"GIF8", b"II*\x00", b"MM\x00*", b"RIFF")
+
+
+def privacy_violations(state_dir):
+    """Everything under a state dir that could be (or carry) a camera image; [] when clean."""
+    bad = []
+    for p in sorted(Path(state_dir).rglob("*")):
+        if not p.is_file():
+            continue
+        head = p.read_bytes()[:8]
+        if p.suffix.lower() in IMAGE_SUFFIXES or any(head.startswith(m) for m in IMAGE_MAGIC):
+            bad.append(f"{p}: an image file")
+        elif p.suffix == ".npy":
+            a = np.load(p, mmap_mode="r")
+            if a.dtype.kind != "f":
+                bad.append(f"{p}: {a.dtype} array {a.shape} (depth-derived data is floating point)")
+        elif p.name.startswith("events.jsonl"):
+            for i, line in enumerate(p.read_text().splitlines()):
+                if len(line) > 8192 or _longest_list(json.loads(line)) > 64:
+                    bad.append(f"{p}:{i + 1}: a large array in an event ({len(line)} chars)")
+    return bad
+
+
+def _longest_list(obj):
+    if isinstance(obj, dict):
+        return max((_longest_list(v) for v in obj.values()), default=0)
+    if isinstance(obj, list):
+        return max([len(obj)] + [_longest_list(v) for v in obj])
+    return 0
+
+
+def test_no_camera_image_under_any_state_dir(rig, tmp_path):
+    rig.start_daemon()
+    alarm = rig.wait_alarm()
+    from appliance.clips import list_clips
+    wait(lambda: list_clips(rig.state / "clips"), 20, "an event clip written")
+    rig.stop_daemon()
+    dirs = [rig.state, *STATE_DIRS]       # this run's and every earlier test's in this module
+    clips = [c for d in dirs for c in list_clips(d / "clips")]
+    assert clips and alarm
+    for d in dirs:
+        assert privacy_violations(d) == [], d
+    # The check itself catches what it is for.
+    planted = tmp_path / "planted"
+    (planted / "clips" / "x").mkdir(parents=True)
+    np.save(planted / "clips" / "x" / "gray.npy", np.zeros((2, 8, 8), np.uint8))
+    (planted / "snap.jpg").write_bytes(b"\xff\xd8\xff\xe0")
+    (planted / "events.jsonl").write_text(json.dumps({"event": "alarm", "features": {"d": [0.0] * 500}}) + "\n")
+    assert len(privacy_violations(planted)) == 3
