@@ -107,13 +107,16 @@ def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_h
     s = float(scale)
     ex = np.array([1.0, 0.0, 0.0])
     lift, br, ab = q["lift"], q["breath"], q["abd_breath"]
+    R = rot_z(math.radians(q["yaw"])) @ rot_x(math.radians(q["pitch"])) @ rot_y(math.radians(q["roll"]))
+    # The arch lifts the trunk straight up off the mattress whatever the posture (world up in the body frame).
+    up = R.T @ np.array([0.0, 0.0, 1.0]) * lift
     parts = []   # (kind, body-frame params..., part)
-    parts.append(("e", np.array([0, 0, 0.3 * lift]), np.eye(3), s * np.array([0.165, 0.10, 0.095]), "pelvis"))
-    parts.append(("e", np.array([0, 0.17 * s, 0.005 * s + 0.7 * lift + 0.5 * ab]), np.eye(3),
+    parts.append(("e", 0.3 * up, np.eye(3), s * np.array([0.165, 0.10, 0.095]), "pelvis"))
+    parts.append(("e", np.array([0, 0.17 * s, 0.005 * s + 0.5 * ab]) + 0.7 * up, np.eye(3),
                   s * np.array([0.145, 0.11, 0.09]) + np.array([0, 0, 0.5 * ab]), "abdomen"))
-    parts.append(("e", np.array([0, 0.36 * s, 0.01 * s + lift + 0.5 * br]), np.eye(3),
+    parts.append(("e", np.array([0, 0.36 * s, 0.01 * s + 0.5 * br]) + up, np.eye(3),
                   s * np.array([0.175, 0.15, 0.10]) + np.array([0, 0, 0.5 * br]), "chest"))
-    neck0 = np.array([0, 0.50 * s, -0.015 * s + lift])
+    neck0 = np.array([0, 0.50 * s, -0.015 * s]) + up
     # Neck flexion tips the head toward the front (chin to chest): supine, the head rises off the pillow.
     ndir = axis_angle(ex, q["neck_flex"]) @ np.array([0.0, 1.0, 0.0])
     ndir = axis_angle([0, 0, 1], q["neck_side"]) @ ndir
@@ -123,18 +126,17 @@ def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_h
     parts.append(("e", neck0 + 0.15 * s * ndir, head_axes, s * np.array([0.075, 0.10, 0.09]), "head"))
     st = min(max(q["standing"], 0.0), 1.0)
     for side, tag in ((-1, "l"), (1, "r")) if (not trunk_only or st > 0) else ():
-        sh = np.array([side * 0.19 * s, 0.45 * s, -0.035 * s + 0.9 * lift])
+        sh = np.array([side * 0.19 * s, 0.45 * s, -0.035 * s]) + 0.9 * up
         segs = _limb(sh, q[f"sh_flex_{tag}"], q[f"sh_abd_{tag}"], q[f"elb_{tag}"], side,
                      0.29 * s, 0.29 * s, 0.042 * s, 0.036 * s, leg=False)
         for (p0, p1, r), name in zip(segs, ("upper_arm", "forearm")):
             parts.append(("c", p0, p1, r, f"{name}_{tag}"))
-        hip = np.array([side * 0.09 * s, -0.04 * s, -0.02 * s + 0.3 * lift])
+        hip = np.array([side * 0.09 * s, -0.04 * s, -0.02 * s]) + 0.3 * up
         segs = _limb(hip, q[f"hip_flex_{tag}"], q[f"hip_abd_{tag}"], q[f"knee_{tag}"], side,
                      0.42 * s, 0.42 * s, 0.068 * s, 0.048 * s, leg=True, ankle=q[f"ankle_{tag}"])
         for (p0, p1, r), name in zip(segs, ("thigh", "shin", "foot")):
             parts.append(("c", p0, p1, r, f"{name}_{tag}"))
 
-    R = rot_z(math.radians(q["yaw"])) @ rot_x(math.radians(q["pitch"])) @ rot_y(math.radians(q["roll"]))
     # Support: the trunk's lowest point (without breathing and arching, so they do not move the root)
     # rests SINK_M into the mattress; standing, the feet touch the floor.
     lowest_trunk = min(_ellipsoid_lowest(R @ c0, R @ np.eye(3), rad) for c0, rad in
