@@ -137,7 +137,10 @@ class DepthEstimator:
         h, w = frame_shape[:2]
         bounds = Rect(0, 0, w, h)
         rect = bounds if roi is None else bounds.intersect(roi)
-        return preprocess.fit_rect_to_aspect(rect, self.input_hw[1] / self.input_hw[0], bounds)
+        rect = preprocess.fit_rect_to_aspect(rect, self.input_hw[1] / self.input_hw[0], bounds)
+        # A few pixels more so the shrink starts with an exact k× block average (fast path, see _resize).
+        k = preprocess.area_factor(rect.width, rect.height, *self.input_hw)
+        return preprocess.snap_rect_to_factor(rect, k)
 
     def infer(self, frame, intrinsics, roi=None):
         """Model output for one frame, on `roi` (image pixels) or the whole frame.
