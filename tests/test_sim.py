@@ -177,7 +177,7 @@ def test_camera_bump_changes_the_truth_plane(tmp_path):
     segs = truth["camera_segments"]
     ev = [e for e in truth["events"] if e["kind"] == "camera-bump"]
     assert len(segs) == 2 and len(ev) == 1
-    assert segs[1]["t_from"] == pytest.approx(math.ceil(ev[0]["start"]), abs=1.0)
+    assert segs[1]["t_from"] == pytest.approx(ev[0]["start"], abs=1e-3)
     ang = math.degrees(math.acos(np.clip(np.dot(segs[0]["plane_normal"], segs[1]["plane_normal"]), -1, 1)))
     assert ang > 0.5
     assert truth["bed_plane"]["normal"] == segs[0]["plane_normal"]

@@ -237,7 +237,9 @@ class Simulation:
             self.renderer.set_camera(cam)
             if self.gray is not None:
                 self.gray.set_camera()
-            self.camera_segments.append({"t_from": float(t), **cam.truth(self.room.mattress_top)})
+            # The segment starts at the knock itself (frames from the first one at or after it).
+            t_from = max([b[0] for b in self.script.camera_bumps if b[0] <= t] or [t])
+            self.camera_segments.append({"t_from": float(t_from), **cam.truth(self.room.mattress_top)})
 
     def frames(self):
         """Yield `Frame`s in time order (dropped frames are skipped; their index is missing)."""
