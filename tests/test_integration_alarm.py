@@ -370,12 +370,17 @@ def test_serial_unplug_during_alarm_is_bedside_lost_and_a_new_unit_gets_the_stan
     rig.start_daemon()
     alarm = rig.wait_alarm()
     assert rig.unit_sounds("alarm")
-    # Unplug the cable and swap the unit (a fresh unit knows nothing of the alarm).
-    rig.relay.unplug()
+    # The unit dies (the port stays open: the host only hears silence), then the cable is pulled and a
+    # fresh unit, which knows nothing of the alarm, is plugged in.
+    rig.unit.proc.kill()
     rig.unit.stop()
+    t0 = time.monotonic()
     fault = wait(lambda: rig.mqtt_event("fault", kind="bedside-lost"), 10,
                  f"bedside-lost on MQTT\n{rig.daemon_log()}")
+    took = time.monotonic() - t0
     assert fault["state"] == "ALARM" and fault["seq"] > alarm["seq"]
+    assert took < 2.0 + 3.0, took            # link_lost_s 2 s, plus the 1 s health poll and MQTT delivery
+    rig.relay.unplug()
     assert "bedside-lost" in rig.http("/status")["faults"] and rig.alarm_state() == 2
     time.sleep(1.0)
     rig.start_unit()
@@ -503,3 +508,22 @@ def test_no_camera_image_under_any_state_dir(rig, tmp_path):
     (planted / "snap.jpg").write_bytes(b"\xff\xd8\xff\xe0")
     (planted / "events.jsonl").write_text(json.dumps({"event": "alarm", "features": {"d": [0.0] * 500}}) + "\n")
     assert len(privacy_violations(planted)) == 3
+
+
+@pytest.mark.xfail(strict=True, reason="the alarm latch is not persisted: a restarted daemon publishes OK for an "
+                                       "unacknowledged alarm while the bedside unit still sounds it")
+def test_a_standing_alarm_stays_standing_across_a_daemon_restart(rig):
+    rig.start_daemon()
+    alarm = rig.wait_alarm()
+    wait(lambda: rig.mqtt_event("alarm", seq=alarm["seq"]), 10, "the alarm on MQTT")
+    rig.daemon.kill()                          # systemd restarts it (Restart=always)
+    rig.daemon.wait(5)
+    last_seq = max(e["seq"] for e in rig.log_events())
+    rig.start_daemon()
+    wait(lambda: [e for e in rig.log_events() if e["seq"] > last_seq], 20, "the restarted daemon's first event")
+    time.sleep(1.0)
+    # Nobody acknowledged it and the person was never seen still for auto_clear_s: it still stands.
+    sounding = rig.unit.find("BUZZER", pattern="alarm")[0]
+    assert not rig.unit.find("BUZZER", since=rig.unit.lines.index(sounding), pattern="off")
+    assert rig.retained_state()["state"] == "ALARM"
+    assert rig.alarm_state() == 2
