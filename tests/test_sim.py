@@ -104,6 +104,10 @@ def test_seizure_truth_phases_and_clonic_slowing(tmp_path):
     assert ph["tonic"][1] == pytest.approx(ph["clonic"][0])
     p = ev[0]["params"]
     assert 2 <= p["clonic_f0_hz"] <= 8 and p["clonic_f_end_hz"] < 1.3
+    jt = np.array(p["clonic_jerk_times"])
+    assert len(jt) == p["clonic_jerks"] and jt[0] == pytest.approx(ph["clonic"][0], abs=1e-3)
+    f = 1.0 / np.diff(jt)
+    assert f[:3].mean() == pytest.approx(p["clonic_f0_hz"], rel=0.15) and f[-3:].mean() < 1.5   # slowing
     # The chest really moves at the clonic rhythm: the true chest speed is large in the clonic phase only.
     tq = np.arange(1.0, ev[0]["start"] - 1, 0.1)
     tc = np.arange(ph["clonic"][0] + 0.5, ph["clonic"][1] - 0.5, 0.1)

@@ -107,8 +107,11 @@ def add_clonic(s, t0, rng, duration=None, f0=None, f_end=None, amp=None):
     s.layer(t0, t0 + dur + 0.6, fn)
     # Breathing is irregular and shallow during the clonic phase.
     s.breath.set(t0, t0 + dur, depth=0.003, rate=0.4, ramp=2.0)
+    # The jerk times themselves are truth too: the instantaneous frequency is 1 / their spacing
+    # (f(t) = f0 * (f_end / f0) ** ((t - start) / duration), ±8 % jitter per interval).
     return (t0, t0 + dur), {"clonic_f0_hz": f0, "clonic_f_end_hz": f_end, "clonic_amp": a,
-                            "clonic_jerks": len(times)}
+                            "clonic_jerks": len(times),
+                            "clonic_jerk_times": [round(float(x), 4) for x in times]}
 
 
 def add_postictal(s, t0, rng, duration=None, rate=None, depth=None):
