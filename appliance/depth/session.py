@@ -60,7 +60,7 @@ def choose_providers(provider, available=None):
 
 
 def session_options(threads):
-    """Options shared by the stage and the bench's bare session, so the overhead comparison is fair."""
+    """The stage's onnxruntime options (the bench's bare session keeps onnxruntime's defaults on purpose)."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -68,6 +68,9 @@ def session_options(threads):
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # No arena: it keeps the high-water mark of every run reserved (~10-20 MB more peak RSS at 266², against
+    # a 300 MB budget); plain malloc/free per run costs nothing measurable next to a 200 ms inference.
+    so.enable_cpu_mem_arena = False
     so.log_severity_level = 3
     return so
 
