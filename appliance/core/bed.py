@@ -74,6 +74,8 @@ class BedCalibration:
     depth_scale : float, factor applied to incoming depth (1.0 for "metric"; from the technician distance).
     mattress_mask : ndarray (H, W) bool, pixels of the mattress plane at calibration.
     image_shape : (H, W).
+    normal_source : "floor" (the bed's normal is the floor's: a level bed, see `_bed_from_floor`) or
+        "mattress" (fitted to the mattress pixels alone, when no floor is in view).
     """
 
     normal: np.ndarray
@@ -88,6 +90,7 @@ class BedCalibration:
     depth_scale: float
     mattress_mask: np.ndarray
     image_shape: tuple
+    normal_source: str = "mattress"
 
     def __bool__(self):
         return True
@@ -108,6 +111,7 @@ class BedCalibration:
             "inlier_ratio": round(float(self.inlier_ratio), 4),
             "rmse_m": round(float(self.rmse_m), 5),
             "scale_source": self.scale_source,
+            "normal_source": self.normal_source,
             "depth_scale": round(float(self.depth_scale), 6),
             "bed": {"centre_m": [round(float(v), 4) for v in r.centre],
                     "e_len": [round(float(v), 5) for v in r.e_len],
@@ -325,7 +329,7 @@ def bed_rectangle(points, normal, d):
     return BedRect(centre=centre, e_len=e_len, e_wid=e_wid, half_length=float(w) / 2, half_width=float(h) / 2)
 
 
-def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.02, camera_to_mattress_m=0.0,
+def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003, camera_to_mattress_m=0.0,
               max_points=20000, min_bed_area_m2=0.6, rng=None):
     """Find the bed plane, its gravity rotation and rectangle in one (median) depth frame.
 
@@ -334,7 +338,7 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.02, 
     depth : ndarray (H, W) float, metres along the optical axis; NaN/<= 0 invalid. Ideally the per-pixel
         median of a few frames (`median_depth`).
     intrinsics : Intrinsics matching `depth`.
-    plane_threshold_m : float > 0, metres, inlier distance to a plane.
+    plane_threshold_m : float > 0, metres, inlier distance to a plane (the planes are found at twice it).
     min_inlier_ratio : float in (0, 1], least share of valid pixels on the mattress plane.
     camera_to_mattress_m : float >= 0, technician distance at the image centre along the optical axis
         (0: depth is taken as metric). When given, depth is rescaled so that the chosen plane meets the
@@ -356,6 +360,11 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.02, 
     if not (np.isfinite(camera_to_mattress_m) and camera_to_mattress_m >= 0):
         raise ValueError(f"`camera_to_mattress_m` must be >= 0, got {camera_to_mattress_m}")
     rng = np.random.default_rng(rng)
+    # Monocular depth is not flat to 2 cm over a 2 m mattress (spatially smooth errors of ~1 cm, a blanket
+    # 2-3 cm thick over most of it): finding the planes at twice the threshold keeps the mattress one plane
+    # (the floor is 0.3-0.7 m away, the pillow top ~8 cm); the least-squares refit then uses the residuals'
+    # own spread (3 robust sigmas), so the final plane is as tight as the data allows.
+    thr = 1.0 * float(plane_threshold_m)
     z = np.asarray(depth, dtype=np.float32)
     valid = np.isfinite(z) & (z > 0)
     n_valid = int(np.count_nonzero(valid))
@@ -364,26 +373,46 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.02, 
     step = max(1, math.ceil(math.sqrt(n_valid / max_points)))
     pts, flat = valid_points(z, intrinsics, step=step)
     # Up to 8 planes: a wide lens sees floor, ceiling and three walls before the (smaller) mattress.
-    planes = extract_planes(pts, plane_threshold_m, max_planes=8, min_inliers=max(50, len(pts) // 100), rng=rng)
+    planes = extract_planes(pts, thr, max_planes=8, min_inliers=max(50, len(pts) // 100), rng=rng)
     choice = choose_bed_plane(planes, pts, intrinsics, flat, camera_to_mattress_m, min_bed_area_m2,
                               pixel_step=step)
     if not choice:
         return choice
     bed_i, _why = choice
     n, d = planes[bed_i].normal, planes[bed_i].d
-
-    # Refit on every full-resolution pixel of the plane's spatially coherent region, so the floor/wall
-    # pixels that happen to cross the plane (thin bands) do not tilt it.
     rays = pixel_rays(intrinsics)
     zz = np.where(valid, z, np.float32(np.nan))
     pts_full = rays * zz[..., None]
+    floor = _floor_partner(planes, bed_i, len(pts))
+    cand = None
+    if floor is None:
+        # Is the chosen plane itself the floor, with the bed a flat level 0.25-0.9 m above it that the
+        # plane extraction missed (a small bed in a wide view, a blanket breaking it up)?
+        above = pts @ n + d
+        lvl = above[(above > 0.25) & (above < 0.9)]
+        if lvl.size:
+            counts, _ = np.histogram(lvl, bins=np.arange(0.25, 0.9 + 1e-9, 0.01))
+            counts = np.convolve(counts, [1, 1], mode="same")
+            if counts.max() >= max(30, 0.003 * len(pts)):
+                floor, cand = bed_i, (above > 0.25) & (above < 0.9)
+    if floor is not None:
+        fit = _bed_from_floor(planes, bed_i, floor, pts, flat, zz, rays, thr, pts_full, cand,
+                              min_area_m2=0.25 * min_bed_area_m2 if cand is not None else 0.0,
+                              intrinsics=intrinsics)
+        if fit:
+            n, d, region = fit
+            return _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_mattress_m,
+                           "floor")
+
+    # Refit on every full-resolution pixel of the plane's spatially coherent region, so the floor/wall
+    # pixels that happen to cross the plane (thin bands) do not tilt it.
     # The fit uses the region's interior (one pixel in from its edges, where the bed's side faces and the
     # body's flanks graze the plane) and, within it, a threshold from the residuals' own spread (3 robust
     # sigmas, never above the RANSAC threshold): exact data then fits exactly, noisy data keeps its inliers.
     k3 = np.ones((3, 3), np.uint8)
     for _ in range(4):
         h = zz * (rays @ n.astype(np.float32)) + np.float32(d)
-        inl = valid & (np.abs(h) < plane_threshold_m)
+        inl = valid & (np.abs(h) < thr)
         region = _mattress_components(inl, pts_full)
         if np.count_nonzero(region) < 3:
             return FailedFit("bed plane has no coherent mattress region")
@@ -392,7 +421,7 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.02, 
             core = region
         hr = h[core]
         sigma = 1.4826 * float(np.median(np.abs(hr - np.median(hr))))
-        tight = core & (np.abs(h - np.median(hr)) <= min(plane_threshold_m, max(3.0 * sigma, 1e-4)))
+        tight = core & (np.abs(h - np.median(hr)) <= min(thr, max(3.0 * sigma, 1e-4)))
         if np.count_nonzero(tight) < 3:
             tight = core
         fit = lstsq_plane(rays[tight] * zz[tight][:, None])
@@ -400,7 +429,87 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.02, 
             return FailedFit(f"mattress refit failed: {fit.reason}")
         n, d = fit
     h = zz * (rays @ n.astype(np.float32)) + np.float32(d)
-    region = _mattress_components(valid & (np.abs(h) < plane_threshold_m), pts_full)
+    region = _mattress_components(valid & (np.abs(h) < thr), pts_full)
+    return _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_mattress_m, "mattress")
+
+
+def _floor_partner(planes, bed_i, n_points):
+    """Index of the floor under the bed among `planes` (parallel, 0.2-0.9 m farther, >= 2 % of the
+    points), or None."""
+    best = None
+    for j, pl in enumerate(planes):
+        if j == bed_i or np.count_nonzero(pl.inliers) < 0.02 * n_points:
+            continue
+        parallel = angle_between_deg(pl.normal, planes[bed_i].normal) < PARALLEL_DEG
+        if parallel and 0.2 <= pl.d - planes[bed_i].d <= 0.9 and \
+                (best is None or np.count_nonzero(pl.inliers) > np.count_nonzero(planes[best].inliers)):
+            best = j
+    return best
+
+
+def _bed_from_floor(planes, bed_i, floor_j, pts, flat, zz, rays, thr, pts_full, cand_points=None,
+                    min_area_m2=0.3, intrinsics=None):
+    """Bed plane with the floor's normal: (n, d, region) or FailedFit.
+
+    Why: a bed is level, so its normal is the floor's, and the floor is a large, bare plane whose normal
+    the depth noise barely tilts, while the mattress is small and mostly covered (blanket, body, pillow):
+    (`cand_points`, optional (N,) bool over `pts`, marks where to look for the bed when the bed candidate
+    turned out to be the floor itself)
+    a plane fitted to it alone can tilt by several degrees across a blanket draped over a body. With the
+    normal fixed, only the mattress level is left to find: the mode of the
+    heights above the floor within the bed candidate's region, refined to the median of the flat pixels
+    at that level.
+    """
+    fl = planes[floor_j]
+    fp = pts[fl.inliers]
+    n, d_floor = fl.normal, fl.d
+    for _ in range(2):
+        # Within 3 robust sigmas of the floor: the walls' and furniture's bands along it do not tilt it.
+        r = fp @ n + d_floor
+        med = np.median(r)
+        sigma = 1.4826 * float(np.median(np.abs(r - med)))
+        fit = lstsq_plane(fp[np.abs(r - med) <= max(3.0 * sigma, 1e-4)])
+        if not fit:
+            return fit
+        n_new, d_new = fit
+        n, d_floor = (n_new, d_new) if n_new @ n > 0 else (-n_new, -d_new)
+    nr = rays @ n.astype(np.float32)
+    above_floor = zz * nr + np.float32(d_floor)
+    cand = np.zeros(zz.shape, bool)
+    cand.ravel()[flat[planes[bed_i].inliers if cand_points is None else cand_points]] = True
+    cand = cv2.dilate(cand.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    hb = above_floor[cand]
+    hb = hb[np.isfinite(hb) & (hb > 0.15) & (hb < 1.2)]
+    if hb.size < 50:
+        return FailedFit("too few pixels above the floor in the bed region")
+    # The mattress (or the blanket on it) is the flat level: the mode of the heights above the floor in
+    # the bed region (side faces and the body spread over many heights, a flat top piles into one bin).
+    counts, edges = np.histogram(hb, bins=np.arange(0.15, 1.2 + 1e-9, 0.01))
+    counts = np.convolve(counts, [1, 2, 1], mode="same")
+    level = float(edges[int(np.argmax(counts))] + 0.005)
+    d = d_floor - level
+    region = None
+    for _ in range(3):
+        h = zz * nr + np.float32(d)
+        region = _mattress_components(np.isfinite(h) & (np.abs(h) < thr), pts_full)
+        if np.count_nonzero(region) < 20:
+            region = np.isfinite(h) & (np.abs(h) < thr) & cand   # too small to survive the opening
+        if np.count_nonzero(region) < 20:
+            return FailedFit("no flat mattress level above the floor")
+        d -= float(np.median(h[region]))
+    if intrinsics is not None and min_area_m2 > 0:
+        # Above a plane first taken for the bed, the level must be mattress-sized (its visible flat part),
+        # so a night-stand or shelf top above a mistaken "floor" is not taken for the bed.
+        area = float(np.sum((zz[region] ** 2) * footprint_coef(n, intrinsics, rays)[region]))
+        if area < min_area_m2:
+            return FailedFit(f"the flat level above the floor is only {area:.2f} m²")
+    return n, float(d), region
+
+
+def _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_mattress_m, normal_source):
+    """Ratio, rmse, technician scale, rectangle and rotation of a fitted bed plane -> BedCalibration."""
+    k3 = np.ones((3, 3), np.uint8)
+    h = zz * (rays @ n.astype(np.float32)) + np.float32(d)
     ratio = float(np.count_nonzero(region)) / n_valid
     if ratio < min_inlier_ratio:
         return FailedFit(f"the bed plane holds {100 * ratio:.1f} % of the valid pixels, below "
@@ -425,7 +534,9 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.02, 
     tilt, roll = tilt_roll_deg(n)
     return BedCalibration(normal=n, d=float(d), R=rotation_to_gravity(n), rect=rect, tilt_deg=tilt,
                           roll_deg=roll, inlier_ratio=ratio, rmse_m=rmse, scale_source=source,
-                          depth_scale=float(scale), mattress_mask=region, image_shape=z.shape)
+                          depth_scale=float(scale), mattress_mask=region, image_shape=z.shape,
+                          normal_source=normal_source)
+
 
 
 def refit_calibration(cal, normal, d):

@@ -50,8 +50,8 @@ class CoreParams:
 
     plane_threshold_m : m, RANSAC inlier distance to the bed plane.       (calibration.plane_threshold_m)
     min_inlier_ratio : share of valid pixels that must lie on the bed.     (calibration.min_inlier_ratio)
-        Default 0.02: a single bed seen from 2.5 m covers ~10 % of a 70° lens's image, ~4 % of a 100°
-        one; the real test of a mattress is its area on the plane (0.6 m², `calibrate`).
+        Default 0.003: a blanketed bed seen from a corner through a 100° lens shows < 1 % of the image
+        as flat mattress; the real test of a mattress is its area on the plane (0.6 m², `calibrate`).
     recheck_s : s, period of the bed-normal check.                         (calibration.recheck_s)
     moved_angle_deg : deg, bed-normal change meaning the camera moved.     (calibration.moved_angle_deg)
     moved_offset_m : m, bed-plane offset change meaning the camera moved.  (calibration.moved_offset_m)
@@ -81,7 +81,7 @@ class CoreParams:
     """
 
     plane_threshold_m: float = 0.02
-    min_inlier_ratio: float = 0.02
+    min_inlier_ratio: float = 0.003
     recheck_s: float = 5.0
     moved_angle_deg: float = 2.0
     moved_offset_m: float = 0.05
@@ -415,7 +415,9 @@ class CoreMonitor:
         self._refine = None
         if cnt < 3:
             return
-        n = n_sum / np.linalg.norm(n_sum)
+        # A floor-derived normal is kept: the floor is the better witness of "level", and the mattress
+        # pixels can still hold gentle blanket slopes; only the level is averaged then.
+        n = self.calibration.normal if self.calibration.normal_source == "floor" else n_sum / np.linalg.norm(n_sum)
         cal = refit_calibration(self.calibration, n, d_sum / cnt)
         events.append(self._adopt(cal, t, "refined", refine=False))
         events[-1]["frames_averaged"] = int(cnt)
