@@ -186,3 +186,22 @@ def test_temporal_background_follows_still_pixels_only():
     assert bg[0, 0] == 0.0       # a moving pixel is not absorbed into the background
     res = temporal_residual(moving, bg)
     assert res[0, 0] == pytest.approx(0.2) and np.isnan(res[1, 1])
+
+
+@pytest.mark.parametrize("placement,hfov,pitch,roll,blanket", [
+    ("foot", 70, 0, 0, True), ("side", 100, 0, 20, True), ("corner", 100, 10, -10, False),
+    ("ceiling", 70, -15, 0, True), ("corner", 70, 10, -10, True)])
+def test_calibration_on_noisy_simulated_depth_with_blanket(placement, hfov, pitch, roll, blanket):
+    """The simulator's monocular-network noise (scale jitter, ~1 cm smooth error field, edge smear) and a
+    blanket over most of the mattress: the bed is still found and level (the floor's normal)."""
+    from appliance.sim import Simulation
+
+    sim = Simulation("quiet", seed=5, duration_s=1, fps=10, placement=placement, tilt_deg=pitch, roll_deg=roll,
+                     blanket=blanket, hfov_deg=hfov)
+    frames = [f.depth for f in sim.frames()][:5]
+    cal = calibrate(median_depth(frames), sim.intrinsics, rng=0)
+    assert isinstance(cal, BedCalibration), cal
+    n, d = sim.camera0.bed_plane(sim.room.mattress_top)
+    assert angle_between_deg(cal.normal, n) < 1.0
+    assert abs(cal.d - d) / d < 0.05          # the first frames' scale jitter and the blanket's thickness
+    assert cal.normal_source == "floor"
