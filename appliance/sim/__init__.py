@@ -19,7 +19,9 @@ camera {position (world m), R_wc (3x3 world->camera), plane_normal, plane_d, cam
 bed_plane {normal (camera frame, unit, toward the camera), d}: height above the mattress top = n·p + d,
 camera_height_above_bed_m, bed_rect {center, e_len, e_wid (camera frame), half_length, half_width},
 camera_segments [{t_from, ...camera} ...] (a camera bump starts a new segment),
-events [{kind, start, end, seizure, phases {focal|tonic|clonic|postictal: [a, b]}, params {...}}],
+events [{kind, start, end, seizure, phases {focal|tonic|clonic|postictal: [a, b]}, params {...}}]
+        (an event cut by the end of the recording has truncated: true and scripted_end; clonic params
+        include clonic_jerk_times; plm params include movements [[a, b], ...]),
 frames {t, body_height_m (95th pct height of visible body pixels over the bed in the noise-free render,
         null when none), chest_vz_mps (true vertical speed of the chest top), depth_scale (noise scale),
         and with motion_truth: motion_mps (mean |vz| of the visible body over the bed), region_vz_mps
@@ -27,6 +29,7 @@ frames {t, body_height_m (95th pct height of visible body pixels over the bed in
 Light events (gray only) are in `events` too, with "light": true and kinds lights | headlights |
 ir-toggle | exposure.
 World frame: z up, floor 0, mattress top 0.5 m, bed centred at x = y = 0, head toward +y.
+Speed figures: `python -m appliance.sim.benchmark [--json]`.
 """
 
 from .generate import Frame, Simulation, simulate
