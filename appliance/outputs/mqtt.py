@@ -185,6 +185,7 @@ class MqttOutput(Output):
         self._accepted_at = {}            # n -> monotonic time publish() accepted it
         self._seen_ids = collections.OrderedDict()
         self._last_state = None
+        self._faults = set()              # fault kinds raised and not cleared, as the events told us
         self._client = None
         self._thread = None
         self._started = time.monotonic()
@@ -278,9 +279,16 @@ class MqttOutput(Output):
         since = ev["wall"] if prev is None or prev.get("state") != state else prev.get("since", ev["wall"])
         if isinstance(ev.get("since"), str):
             since = ev["since"]      # the pipeline knows when a state began, also across our restarts
+        if ev["event"] == "fault":
+            self._faults.add(ev.get("kind", ""))
+        elif ev["event"] == "fault_clear":
+            self._faults.discard(ev.get("kind", ""))
         health = ev.get("health")
         if not isinstance(health, dict):
-            health = {"ok": state != "FAULT", "detail": ev.get("kind", "") if state == "FAULT" else ""}
+            # A fault during an ALARM/WARNING/MUTED leaves the state as it is (precedence) but monitoring is
+            # still impaired: health (HA's "monitoring problem") follows the standing faults, not the state.
+            faults = sorted(self._faults) or ([ev.get("kind", "")] if state == "FAULT" else [])
+            health = {"ok": not faults, "detail": ", ".join(faults)}
         payload = {"state": state, "kind": ev.get("kind", ""), "confidence": ev.get("confidence"),
                    "since": since, "seq": ev["seq"], "event": ev["event"], "t": ev.get("t"),
                    "wall": ev["wall"], "health": health}
