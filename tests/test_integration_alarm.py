@@ -380,6 +380,9 @@ def test_serial_unplug_during_alarm_is_bedside_lost_and_a_new_unit_gets_the_stan
     took = time.monotonic() - t0
     assert fault["state"] == "ALARM" and fault["seq"] > alarm["seq"]
     assert took < 2.0 + 3.0, took            # link_lost_s 2 s, plus the 1 s health poll and MQTT delivery
+    # The retained state still says ALARM, and its health (Home Assistant's "monitoring problem") says why.
+    st = wait(lambda: (s := rig.retained_state()) and s["seq"] >= fault["seq"] and s, 10, "the state after it")
+    assert st["state"] == "ALARM" and not st["health"]["ok"] and "bedside-lost" in st["health"]["detail"], st
     rig.relay.unplug()
     assert "bedside-lost" in rig.http("/status")["faults"] and rig.alarm_state() == 2
     time.sleep(1.0)
@@ -391,6 +394,8 @@ def test_serial_unplug_during_alarm_is_bedside_lost_and_a_new_unit_gets_the_stan
     assert line is not None and int(line.fields["event_seq"]) == alarm["seq"], line
     clear = wait(lambda: rig.mqtt_event("fault_clear", kind="bedside-lost"), 15, "bedside-lost cleared on MQTT")
     assert clear["state"] == "ALARM" and clear["seq"] > fault["seq"]
+    st = wait(lambda: (s := rig.retained_state()) and s["seq"] >= clear["seq"] and s, 10, "the state after it")
+    assert st["state"] == "ALARM" and st["health"]["ok"], st
     # The alarm still stands everywhere; the new unit's mute button acknowledges it and mutes (issue 7).
     assert rig.alarm_state() == 2 and rig.retained_state()["state"] == "ALARM"
     m2 = rig.unit.mark()
