@@ -334,6 +334,18 @@ def test_nan_at_run_time_raises_model_error_and_stage_recovers(models, tmp_path)
     assert np.isfinite(stage.process(_frames(1)[0], CAM).depth).all()
 
 
+def test_garbage_frames_are_capture_errors(models):
+    from appliance.errors import CaptureError
+
+    est = DepthEstimator(models["fp32"], threads=1)
+    with pytest.raises(CaptureError, match="uint8"):
+        est.infer(np.zeros((240, 320, 3), np.float32), CAM)
+    with pytest.raises(CaptureError, match="uint8"):
+        est.infer(np.zeros((240, 320, 4), np.uint8), CAM)
+    with pytest.raises(CaptureError, match="intrinsics"):
+        est.infer(np.zeros((120, 160, 3), np.uint8), CAM)
+
+
 def test_cli_model_check_reports_errors_without_traceback(models, tmp_path, capsys):
     assert cli.main(["model", "check", models["fp32"]]) == 0
     assert "OK (relative, 112x84, fp32" in capsys.readouterr().out

@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from ..errors import ModelError
+from ..errors import CaptureError, ModelError
 from . import manifest as manifest_mod
 from . import metric, preprocess
 from .preprocess import Rect
@@ -158,9 +158,13 @@ class DepthEstimator:
         -------
         ModelOutput with values (h, w) float32 at the model's input size and their intrinsics.
         """
-        if (intrinsics.height, intrinsics.width) != tuple(np.shape(frame)[:2]):
-            raise ValueError(f"intrinsics are for {intrinsics.width}x{intrinsics.height}, frame is "
-                             f"{np.shape(frame)[1]}x{np.shape(frame)[0]}")
+        shape, dtype = np.shape(frame), getattr(frame, "dtype", None)
+        if dtype != np.uint8 or not (len(shape) == 2 or (len(shape) == 3 and shape[2] == 3)):
+            # A garbage frame is the camera's fault, not the model's: CaptureError, which the pipeline counts.
+            raise CaptureError(f"depth stage needs uint8 (H, W) grey or (H, W, 3) RGB frames, got {dtype} {shape}")
+        if (intrinsics.height, intrinsics.width) != tuple(shape[:2]):
+            raise CaptureError(f"intrinsics are for {intrinsics.width}x{intrinsics.height}, frame is "
+                               f"{shape[1]}x{shape[0]}")
         rect = self.input_rect(np.shape(frame), roi)
         values = self.run_tensor(self._tensor(frame, rect))
         v0, v1, u0, u1 = preprocess.valid_window(rect, intrinsics.width, intrinsics.height, *self.input_hw)
