@@ -415,9 +415,12 @@ class CoreMonitor:
         self._refine = None
         if cnt < 3:
             return
-        # A floor-derived normal is kept: the floor is the better witness of "level", and the mattress
-        # pixels can still hold gentle blanket slopes; only the level is averaged then.
-        n = self.calibration.normal if self.calibration.normal_source == "floor" else n_sum / np.linalg.norm(n_sum)
+        n = n_sum / np.linalg.norm(n_sum)
+        # A floor-derived normal is replaced by the mattress average only when they agree within 1°: the
+        # mattress pixels can still hold gentle blanket slopes, and the floor is the better witness of
+        # "level" when they disagree.
+        if self.calibration.normal_source == "floor" and angle_between_deg(n, self.calibration.normal) > 1.0:
+            n = self.calibration.normal
         cal = refit_calibration(self.calibration, n, d_sum / cnt)
         events.append(self._adopt(cal, t, "refined", refine=False))
         events[-1]["frames_averaged"] = int(cnt)
