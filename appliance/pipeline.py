@@ -859,7 +859,11 @@ class Pipeline:
         c, g = self.settings.camera, self.settings.general
         if not self.finished.is_set():
             ref = self.last_frame_mono or self.capture_opened_mono or self.started_mono
-            lost = now - ref > c.stall_timeout_s
+            # The first frame after the daemon opened the camera may take longer (driver start-up, the
+            # simulator building its scene): 5 s of grace then; afterwards `stall_timeout_s` holds.
+            limit = c.stall_timeout_s if self.last_frame_mono or not self.capture_opened_mono \
+                else max(c.stall_timeout_s, 5.0)
+            lost = now - ref > limit
             self._fault("camera-lost", lost, self.capture_error or "no frame")
             self._fault("camera-frozen", self.frozen and not lost, "identical or stale frames")
             expected = (self.capture_info.fps if self.capture_info else c.fps) * self.speed

@@ -106,6 +106,8 @@ def main(argv=None):
     ap.add_argument("--sample-s", type=float, default=10.0)
     ap.add_argument("--warmup-min", type=float, default=5.0)
     ap.add_argument("--no-faults", action="store_true", help="do not inject the unplug and freeze")
+    ap.add_argument("--lossless", action="store_true",
+                    help="queues make the simulator wait instead of dropping (accelerated nights: use a big --speed)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
 
@@ -122,7 +124,7 @@ def main(argv=None):
     src = Injector(sim_source(settings, speed=args.speed, scenario="night", seed=1, loop=True,
                               seizure="gtcs", seizure_at_s=600.0))
     rec = Recorder()
-    pipe = Pipeline(settings, source=src, outputs=[rec], speed=args.speed)
+    pipe = Pipeline(settings, source=src, outputs=[rec], speed=args.speed, lossless=args.lossless)
     pipe.latency_log = log = []
     wall_s = args.minutes * 60.0
     faults = [] if args.no_faults else [(0.45 * wall_s, "unplug", "camera-lost"),
@@ -196,6 +198,7 @@ def main(argv=None):
     med = lambda xs, k: sorted(x[k] for x in xs)[len(xs) // 2] if xs else None
     result = {
         "wall_s": round(wall, 1), "simulated_h": round(pipe.media_now() / 3600.0, 3), "speed": args.speed,
+        "lossless": args.lossless, "load_average": os.getloadavg(),
         "model": args.model, "keyframe_fps": args.keyframe_fps, "camera_fps": args.fps,
         "cpu_share_of_one_core": round(cpu / wall, 3), "cpu_share_of_machine": round(cpu / wall / os.cpu_count(), 3),
         "rss_mb_after_warmup": med(head, "rss_mb"), "rss_mb_end": med(tail, "rss_mb"),
