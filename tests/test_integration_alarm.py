@@ -86,7 +86,7 @@ class Sub:
             return
         args = [MOSQUITTO_SUB, *self.broker.client_args(), "-q", "1", "-F", "%t\t%r\t%p", "-i", self.client_id,
                 "-c", "-t", f"{PREFIX}/#"]
-        with open(self.path, "a") as out:  # noqa: SIM115 (the child keeps its own descriptor)
+        with open(self.path, "a") as out:
             self.proc = subprocess.Popen(args, stdout=out, stderr=subprocess.DEVNULL)
 
     def messages(self):
@@ -158,7 +158,7 @@ class Rig:
     def start_daemon(self):
         self.runs += 1
         self.stderr_path = self.tmp / f"daemon-{self.runs}.log"
-        with open(self.stderr_path, "w") as err:  # noqa: SIM115
+        with open(self.stderr_path, "w") as err:
             self.daemon = subprocess.Popen(
                 [sys.executable, "-m", "appliance", "run", "--config", str(self.cfg), "--speed", str(SPEED)],
                 cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.DEVNULL, stderr=err)
@@ -212,13 +212,16 @@ class Rig:
     def retained_state(self):
         """The retained state as a fresh subscriber sees it (one message, from the broker's store)."""
         out = subprocess.run([MOSQUITTO_SUB, *self.broker.client_args(), "-t", f"{PREFIX}/state", "-C", "1",
-                              "-W", "3"], capture_output=True, text=True, timeout=10)
+                              "-W", "3"], capture_output=True, text=True, timeout=10, check=False)
         return json.loads(out.stdout) if out.returncode == 0 and out.stdout.strip() else None
 
     def wait_alarm(self, timeout=45):
         """The daemon's first alarm, as the event log has it."""
-        return wait(lambda: (self.log_of("alarm") or [None])[0], timeout,
-                    f"an alarm in the event log; daemon log:\n{self.daemon_log()}")
+        try:
+            return wait(lambda: (self.log_of("alarm") or [None])[0], timeout, "an alarm in the event log")
+        except AssertionError as exc:
+            seen = [(e["event"], e.get("kind"), round(e["t"], 1)) for e in self.log_events()]
+            raise AssertionError(f"{exc}; events {seen}; daemon log:\n{self.daemon_log()}") from None
 
     def unit_sounds(self, pattern, since=0, timeout=10):
         return self.unit.wait_for("BUZZER", timeout, since=since, pattern=pattern)
@@ -248,7 +251,7 @@ def test_the_recording_alarms_offline(recording, tmp_path):
     """`nocturne replay` (no threads, no drops) alarms on it: a daemon test that fails is the shell's."""
     out = subprocess.run([sys.executable, "-m", "appliance", "replay", str(recording.parent / "base"), "--events",
                           str(tmp_path / "ev.jsonl")], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
-                         capture_output=True, text=True, timeout=60)
+                         capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 0, out.stderr[-2000:]
     evs = [json.loads(x) for x in (tmp_path / "ev.jsonl").read_text().splitlines()]
     alarms = [e for e in evs if e["event"] == "alarm"]
