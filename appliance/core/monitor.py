@@ -376,8 +376,9 @@ class CoreMonitor:
                            p.occupied_min_area_m2, height=h, pixel_weights=p.height_weighting == "pixel",
                            motion_mask=motion_mask if p.motion_pixels == "surface" else None,
                            motion_set="union" if p.motion_pixels == "union" else "both")
-        beside = beside_area(h, s_len, s_wid, pix_area, g.half_length, g.half_width, self.background,
-                             p.bed_margin_m)
+        # Only against a learned background: the room's static walls and furniture must not count.
+        beside = 0.0 if self.background is None else beside_area(
+            h, s_len, s_wid, pix_area, g.half_length, g.half_width, self.background, p.bed_margin_m)
         self._prev = (t, hs, body, smooth)
         self.height, self.body = h, body
         # A minute-scale background needs no update at frame rate: every 0.5 s is plenty and cheaper.

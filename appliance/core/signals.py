@@ -51,7 +51,8 @@ class FrameSignals:
     beside_area_m2 : float, m² (pixel footprints as if on the bed plane), of something new standing beside
         the bed's long sides (0.3-2 m above the mattress, up to 1 m out, and 10 cm above the temporal
         background): a caregiver leaning over, the sleeper getting up. The body mask does not exclude a
-        caregiver's arms over the bed; this lets the detector know someone else may be moving there.
+        caregiver's arms over the bed; this lets the detector know someone else may be moving there. 0 on
+        the first frame after a calibration and with `background_tau_s` = 0 (no background to compare).
     """
 
     t: float
