@@ -461,6 +461,10 @@ class MqttOutput(Output):
             self._sent_at.clear()
             self._connected = True
             client.publish(self.topics["availability"], "online", qos=1, retain=True)
+            # A broker restarted without persistence forgot our retained state: say it again, unless a newer
+            # one is queued in the outbox (that one goes out next, in order).
+            if self._last_state is not None and not any(e.key == "state" for e in self.outbox.entries()):
+                client.publish(self.topics["state"], _json(self._last_state), qos=1, retain=True)
             opts = SubscribeOptions(qos=1, noLocal=True)   # not our own retained-command clearing
             client.subscribe([(f"{self.prefix}/cmd/+", opts), (f"{self.settings.discovery_prefix}/status", opts)])
             if self.settings.discovery:
