@@ -465,6 +465,25 @@ def test_alarm_survives_daemon_sigkill_during_broker_outage_and_seq_continues(ri
     print(f"sigkill: alarm seq {alarm['seq']} delivered after restart; {dups} duplicate(s)")
 
 
+@pytest.mark.xfail(strict=True, reason="the alarm latch is not persisted: a restarted daemon publishes OK for an "
+                                       "unacknowledged alarm while the bedside unit still sounds it")
+def test_a_standing_alarm_stays_standing_across_a_daemon_restart(rig):
+    rig.start_daemon()
+    alarm = rig.wait_alarm()
+    wait(lambda: rig.mqtt_event("alarm", seq=alarm["seq"]), 10, "the alarm on MQTT")
+    rig.daemon.kill()                          # systemd restarts it (Restart=always)
+    rig.daemon.wait(5)
+    last_seq = max(e["seq"] for e in rig.log_events())
+    rig.start_daemon()
+    wait(lambda: [e for e in rig.log_events() if e["seq"] > last_seq], 20, "the restarted daemon's first event")
+    time.sleep(1.0)
+    # Nobody acknowledged it and the person was never seen still for auto_clear_s: it still stands.
+    sounding = rig.unit.find("BUZZER", pattern="alarm")[0]
+    assert not rig.unit.find("BUZZER", since=rig.unit.lines.index(sounding), pattern="off")
+    assert rig.retained_state()["state"] == "ALARM"
+    assert rig.alarm_state() == 2
+
+
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".pnm", ".tif", ".tiff", ".webp", ".gif",
                   ".avi", ".mp4", ".mkv", ".mjpg", ".raw", ".yuv"}
 IMAGE_MAGIC = (b"\x89PNG", b"\xff\xd8\xff", b"BM", b"GIF8", b"II*\x00", b"MM\x00*", b"RIFF")
@@ -516,22 +535,3 @@ def test_no_camera_image_under_any_state_dir(rig, tmp_path):
     (planted / "snap.jpg").write_bytes(b"\xff\xd8\xff\xe0")
     (planted / "events.jsonl").write_text(json.dumps({"event": "alarm", "features": {"d": [0.0] * 500}}) + "\n")
     assert len(privacy_violations(planted)) == 3
-
-
-@pytest.mark.xfail(strict=True, reason="the alarm latch is not persisted: a restarted daemon publishes OK for an "
-                                       "unacknowledged alarm while the bedside unit still sounds it")
-def test_a_standing_alarm_stays_standing_across_a_daemon_restart(rig):
-    rig.start_daemon()
-    alarm = rig.wait_alarm()
-    wait(lambda: rig.mqtt_event("alarm", seq=alarm["seq"]), 10, "the alarm on MQTT")
-    rig.daemon.kill()                          # systemd restarts it (Restart=always)
-    rig.daemon.wait(5)
-    last_seq = max(e["seq"] for e in rig.log_events())
-    rig.start_daemon()
-    wait(lambda: [e for e in rig.log_events() if e["seq"] > last_seq], 20, "the restarted daemon's first event")
-    time.sleep(1.0)
-    # Nobody acknowledged it and the person was never seen still for auto_clear_s: it still stands.
-    sounding = rig.unit.find("BUZZER", pattern="alarm")[0]
-    assert not rig.unit.find("BUZZER", since=rig.unit.lines.index(sounding), pattern="off")
-    assert rig.retained_state()["state"] == "ALARM"
-    assert rig.alarm_state() == 2
