@@ -101,6 +101,14 @@ class BedsideOutput(Output):
 
     def _on_button(self, msg):
         M = self.M
+        standing = self.alarm
+        if standing is not None and msg.event_seq != standing[1]["event_seq"]:
+            # The press silenced something else (event_seq 0: nothing was sounding, e.g. monitor-lost while the
+            # cable was out; or an older alarm): it must not acknowledge an alarm the carer never heard here.
+            # The unit has (or gets, on resync) the standing alarm and keeps sounding it.
+            logger.warning("bedside button for event_seq %d ignored: the standing alarm is event_seq %d",
+                           msg.event_seq, standing[1]["event_seq"])
+            return
         cmd = {"cmd": "ack" if msg.button == M.BUTTON_ACK else "mute", "source": "bedside",
                "action": "hold" if msg.action == M.ACTION_HOLD else "press", "alarm_seq": msg.event_seq,
                "wall": wall_clock_iso()}
