@@ -465,6 +465,29 @@ def test_alarm_survives_daemon_sigkill_during_broker_outage_and_seq_continues(ri
     print(f"sigkill: alarm seq {alarm['seq']} delivered after restart; {dups} duplicate(s)")
 
 
+
+def test_a_press_made_while_unplugged_does_not_acknowledge_an_alarm_the_unit_never_showed(rig):
+    """Cable pulled before the seizure; the unit sounds monitor-lost and the carer holds ack to silence it.
+    Meanwhile the daemon raises the alarm. After replug that queued press (event_seq 0: nothing was
+    sounding) must not acknowledge the alarm: the unit sounds it and it stands everywhere."""
+    rig.start_daemon()
+    wait(lambda: "bedside link up" in rig.daemon_log(), 15, "the bedside link up")
+    rig.relay.unplug()
+    assert rig.unit_sounds("monitor-lost", timeout=10), rig.unit.lines[-10:]
+    mark = rig.unit.mark()
+    rig.unit.command("hold ack 2.5")
+    assert rig.unit.wait_for("BUTTON", 6, since=mark, name="ack", action="hold"), rig.unit.lines[-10:]
+    alarm = rig.wait_alarm()
+    wait(lambda: rig.mqtt_event("alarm", seq=alarm["seq"]), 10, "the alarm on MQTT")
+    m2 = rig.unit.mark()
+    rig.relay.replug()
+    assert rig.unit_sounds("alarm", since=m2, timeout=10), rig.unit.lines[-10:]
+    time.sleep(3.0)       # the queued press is delivered within a second of the link coming back
+    assert not [e for e in rig.log_of("ack") if e["kind"] != "none"], rig.log_of("ack")
+    assert not rig.unit.find("BUZZER", since=m2, pattern="off"), rig.unit.lines[m2:]
+    assert rig.alarm_state() == 2 and rig.retained_state()["state"] == "ALARM"
+
+
 @pytest.mark.xfail(strict=True, reason="the alarm latch is not persisted: a restarted daemon publishes OK for an "
                                        "unacknowledged alarm while the bedside unit still sounds it")
 def test_a_standing_alarm_stays_standing_across_a_daemon_restart(rig):
