@@ -121,6 +121,29 @@ class Analyzer:
         self.monitor.alarm_state, events = alarm.step(self.monitor.alarm_state, None, float(now))
         return events
 
+    def latched(self):
+        """The standing (unacknowledged) alarm as a small dict to persist, or None.
+
+        A daemon that restarts (crash, watchdog, power cut) must not forget an alarm nobody acknowledged:
+        the shell writes this to its state directory on every change and hands it to `restore_latch`.
+        """
+        st = self.monitor.alarm_state
+        if st.alarm_kind is None:
+            return None
+        return {"kind": st.alarm_kind, "confidence": st.alarm_confidence, "since": st.alarm_since}
+
+    def restore_latch(self, latch, now):
+        """Re-raise an alarm that stood when the previous process stopped; returns the events to publish."""
+        if not latch or not latch.get("kind"):
+            return []
+        from dataclasses import replace
+
+        st = replace(self.monitor.alarm_state, alarm_kind=str(latch["kind"]),
+                     alarm_confidence=latch.get("confidence"), alarm_since=float(now), warning_kind=None)
+        self.monitor.alarm_state = alarm._settle(st)
+        return [alarm._event(float(now), "alarm", self.monitor.alarm_state, str(latch["kind"]),
+                             latch.get("confidence"), {"restored": True}) | {"restored": True}]
+
     def trace_row(self):
         """The trace CSV row of the last processed frame (DESIGN §5 columns first)."""
         s = self.last_signals
