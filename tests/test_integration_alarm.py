@@ -176,12 +176,11 @@ class Rig:
                 self.daemon.wait(5)
 
     def close(self):
+        """Stop whatever was started (also after a failed start-up: no child outlives the test)."""
         self.stop_daemon()
-        if self.unit is not None:
-            self.unit.stop()
-        self.relay.stop()
-        self.sub.close()
-        self.broker.stop()
+        for part, how in ((self.unit, "stop"), (self.relay, "stop"), (self.sub, "close"), (self.broker, "stop")):
+            if part is not None:
+                getattr(part, how)()
 
     # -- what the outputs show
     def log_events(self):
@@ -229,9 +228,13 @@ class Rig:
 
 @pytest.fixture
 def rig(tmp_path, recording):
-    r = Rig(tmp_path, recording)
-    yield r
-    r.close()
+    r = Rig.__new__(Rig)
+    r.daemon = r.unit = r.relay = r.sub = r.broker = None
+    try:
+        r.__init__(tmp_path, recording)
+        yield r
+    finally:
+        r.close()
     STATE_DIRS.append(r.state)
 
 
@@ -286,6 +289,8 @@ def test_full_path_alarm_sounds_unit_button_ack_applied_once_everywhere(rig):
     assert len([e for e in rig.sub.events() if e["event"] == "ack"]) == 1
     assert not rig.unit.find("BUZZER", since=rig.unit.lines.index(off), pattern="alarm"), "the unit re-sounded"
     assert_seq_ok(rig.log_events())
+    avail = [p for t, r, p in rig.sub.messages() if t == f"{PREFIX}/availability"]
+    assert avail and avail[-1] == "online", avail
 
 
 def test_ack_over_mqtt_is_applied_once_and_silences_the_unit(rig):
