@@ -94,7 +94,7 @@ class DetectorSettings:
                                 doc="One region's band motion over its own noise floor for the one-limb rule.")
     warn_s: float = opt(2.0, unit="s", ge=0.5, le=60.0,
                         doc="Convulsive motion sustained this long raises WARNING.")
-    alarm_strong_s: float = opt(5.0, unit="s", ge=1.0, le=120.0,
+    alarm_strong_s: float = opt(4.0, unit="s", ge=1.0, le=120.0,
                                 doc="Bilateral, fast, multi-region rhythm sustained this long raises ALARM.")
     alarm_multi_s: float = opt(10.0, unit="s", ge=1.0, le=120.0,
                                doc="Multi-region rhythm (one side, or slow) sustained this long raises ALARM.")

@@ -67,7 +67,8 @@ def signals_to_arrays(rows):
            "occupied": np.array([bool(r.occupied) for r in rows]),
            "body_height_m": np.array([r.body_height_m for r in rows], float),
            "motion_mps": np.array([r.motion_mps for r in rows], float),
-           "body_area_m2": np.array([r.body_area_m2 for r in rows], float)}
+           "body_area_m2": np.array([r.body_area_m2 for r in rows], float),
+           "beside_area_m2": np.array([getattr(r, "beside_area_m2", 0.0) for r in rows], float)}
     for k in ("region_vz", "region_height", "region_area"):
         out[k] = np.array([np.asarray(getattr(r, k), float) for r in rows]).reshape(n, 6)
     return out
@@ -75,7 +76,7 @@ def signals_to_arrays(rows):
 
 class _Row:
     __slots__ = ("t", "valid", "occupied", "body_height_m", "motion_mps", "body_area_m2", "region_vz",
-                 "region_height", "region_area")
+                 "region_height", "region_area", "beside_area_m2")
 
 
 def arrays_to_rows(a):
@@ -85,6 +86,7 @@ def arrays_to_rows(a):
         r.t, r.valid, r.occupied = float(a["t"][i]), bool(a["valid"][i]), bool(a["occupied"][i])
         r.body_height_m, r.motion_mps = float(a["body_height_m"][i]), float(a["motion_mps"][i])
         r.body_area_m2 = float(a["body_area_m2"][i])
+        r.beside_area_m2 = float(a["beside_area_m2"][i]) if "beside_area_m2" in a else 0.0
         r.region_vz, r.region_height, r.region_area = a["region_vz"][i], a["region_height"][i], a["region_area"][i]
         rows.append(r)
     return rows
@@ -92,7 +94,7 @@ def arrays_to_rows(a):
 
 def prepare(args):
     """Stage 1 for one case (runs in a worker): returns (name, seconds spent, error or None)."""
-    case, cache = args
+    case, cache, recore = args if len(args) == 3 else (*args, False)
     d = Path(cache) / case["name"]
     rec = d / "rec"
     sig = d / "signals.npz"
@@ -102,7 +104,7 @@ def prepare(args):
             d.mkdir(parents=True, exist_ok=True)
             _simulate(case, rec)
         t_sim = time.perf_counter() - t0
-        if not sig.exists():
+        if recore or not sig.exists():
             rows, faults = _core_signals(rec)
             np.savez_compressed(d / "signals.tmp.npz", **signals_to_arrays(rows))
             os.replace(d / "signals.tmp.npz", sig)
@@ -247,6 +249,8 @@ def main(argv=None):
     p.add_argument("--split", choices=("tune", "held-out", "both"), default="both")
     p.add_argument("--only", default="", help="comma-separated case names (debugging)")
     p.add_argument("--no-prepare", action="store_true", help="score the cached cases only; simulate nothing")
+    p.add_argument("--recore", action="store_true",
+                   help="re-run the core over every cached recording (after a core change), then score")
     a = p.parse_args(argv)
     splits = ("tune", "held-out") if a.split == "both" else (a.split,)
     cases = suite.cases(splits)
@@ -257,6 +261,13 @@ def main(argv=None):
     todo = [c for c in cases if not (Path(a.cache) / c["name"] / "signals.npz").exists()]
     # Tuning material first, nights (slowest) before seizures within each split.
     todo.sort(key=lambda c: (c["split"] != "tune", c["group"] != "night"))
+    if a.recore:
+        done = [c for c in cases if (Path(a.cache) / c["name"] / "rec" / "truth.json").exists()]
+        print(f"re-running the core over {len(done)} cached recordings ...", flush=True)
+        with Pool(a.workers) as pool:
+            for name, _, tc, err in pool.imap_unordered(prepare, [(c, a.cache, True) for c in done]):
+                print(f"  {name}: core {tc:.0f} s" + (f"  ERROR {err}" if err else ""), flush=True)
+        todo = []
     if todo and a.no_prepare:
         print(f"{len(todo)} of {len(cases)} cases not prepared yet; scoring the others")
     elif todo:

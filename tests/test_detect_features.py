@@ -154,3 +154,9 @@ def test_contradictory_durations_are_a_config_error():
     from appliance.errors import ConfigError
     with pytest.raises(ConfigError, match=r"\[detector\].*alarm_strong_s"):
         DetectorConfig.from_settings(DetectorSettings(warn_s=30.0, alarm_strong_s=5.0))
+
+
+def test_config_defaults_are_the_validated_thresholds():
+    # The [detector] table's defaults must be the thresholds the evaluation measured.
+    from appliance.config import Settings
+    assert DetectorConfig.from_settings(Settings().detector) == DetectorConfig()

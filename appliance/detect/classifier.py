@@ -30,11 +30,13 @@ class ClassifierConfig:
     rhythm_min: float = 0.45            # pooled autocorrelation peak that counts as rhythmic
     snr_min: float = 2.0                # pooled band RMS over the pooled noise floor (multi-region)
     single_snr_min: float = 2.2         # one region's band RMS over its floor (one-limb path)
-    clonic_min_regions: int = 2         # rhythmic regions of the multi-region path (scratching: one)
+    clonic_min_regions: int = 2         # rhythmic regions of the multi-region path (scratching: one) ...
+    extent_min: float = 0.5             # ... and at least this share of the regions the body covers
     clonic_min_band_mps: float = 0.03   # pooled band RMS speed of a clonic window
-    strong_min_freq_hz: float = 1.8     # bilateral rhythm this fast is the strong path (coughing: 1-2 Hz)
+    strong_min_freq_hz: float = 2.2     # bilateral rhythm this fast is the strong path (coughing: 1-2 Hz) ...
+    strong_snr_min: float = 3.0         # ... and this far above the noise
     warn_s: float = 2.0                 # any convulsive condition sustained this long: WARNING
-    alarm_strong_s: float = 5.0         # bilateral, fast, multi-region rhythm: ALARM
+    alarm_strong_s: float = 4.0         # bilateral, fast, multi-region rhythm: ALARM
     alarm_multi_s: float = 10.0         # multi-region rhythm (one side, or slow)
     alarm_single_s: float = 20.0        # one region only: longer than any scratching fit (<= 15 s)
     hyper_min_mps: float = 0.08         # mean surface speed of violent thrashing (absolute) ...
@@ -46,9 +48,12 @@ class ClassifierConfig:
     tonic_max_m: float = 0.25           # ... but not this far (sitting up, standing)
     tonic_max_mps: float = 0.15         # stiffening is slow; faster is a movement, not tone
     tonic_min_s: float = 4.0            # ... for this long: a tonic phase
-    tonic_boost_window_s: float = 30.0  # a tonic phase this recent shortens the clonic alarm ...
-    tonic_boost_factor: float = 0.7     # ... to this fraction of its duration
+    tonic_window_s: float = 30.0        # a tonic phase this recent makes a clonic alarm 'tonic-clonic'
+    tonic_boost_factor: float = 1.0     # and scales the rhythmic paths' durations (1: not at all; the
+    #                                     simulated tonic rise is ~1 cm of region mean, too weak to trust)
     upright_rise_m: float = 0.30        # body top this far above its lying baseline: sitting up, a caregiver
+    lying_max_m: float = 0.60           # the lying baseline learns only from body tops below this
+    beside_max_m2: float = 0.08         # someone this large standing beside the bed: a caregiver
     move_mps: float = 0.02              # "moving" for the alarm's auto-clear (and 2x the motion floor)
 
     def validate(self):
@@ -83,8 +88,8 @@ def conditions(f, cfg, upright=False):
     Returns
     -------
     dict of str -> bool
-        ``single`` (rhythmic motion well above the noise in at least one region), ``clonic`` (rhythmic
-        in >= 2 regions), ``strong`` (clonic, bilateral and fast), ``hyper`` (violent multi-region
+        ``single`` (rhythmic motion well above the noise in at least one region), ``clonic`` (rhythmic,
+        bilateral, in >= 2 regions and half the body), ``strong`` (clonic and fast), ``hyper`` (violent multi-region
         thrashing), ``convulsive`` (any of those: carries the seizure's duration), ``tonic`` (torso held
         risen, slow), ``moving``.
     """
@@ -94,8 +99,14 @@ def conditions(f, cfg, upright=False):
     rhythmic = f["rhythmicity"] >= cfg.rhythm_min and f["band_rms_mps"] >= cfg.clonic_min_band_mps \
         and not upright
     single = rhythmic and f["n_rhythmic"] >= 1 and (peak >= cfg.single_snr_min if peak == peak else loud)
-    clonic = rhythmic and f["n_rhythmic"] >= cfg.clonic_min_regions and loud
-    strong = clonic and f["bilateral"] == 1 and f["freq_hz"] >= cfg.strong_min_freq_hz
+    nb = max(1, f.get("n_body_regions", 6))
+    # Extent relative to the visible body: a whole-body clonus moves most of the regions the body covers,
+    # a scratching arm one or two of six (a person on their side, or under a blanket, may cover only 3).
+    extent = f["n_rhythmic"] / nb >= cfg.extent_min
+    # The clonic phase is bilateral; rhythm on one side only (a coughing torso seen from the side, a
+    # scratching arm, a focal seizure) has only the one-region path.
+    clonic = rhythmic and f["n_rhythmic"] >= cfg.clonic_min_regions and loud and extent and f["bilateral"] == 1
+    strong = clonic and f["freq_hz"] >= cfg.strong_min_freq_hz and (snr != snr or snr >= cfg.strong_snr_min)
     mfloor = f.get("motion_floor_mps", float("nan"))
     mfloor = mfloor if mfloor == mfloor else 0.0
     hyper = (f["motion_mps"] >= max(cfg.hyper_min_mps, cfg.hyper_floor_ratio * mfloor)
@@ -104,6 +115,9 @@ def conditions(f, cfg, upright=False):
     tonic = (cfg.tonic_min_m <= torso <= cfg.tonic_max_m and f["motion_mps"] <= cfg.tonic_max_mps
              and not upright)
     moving = f["motion_mps"] >= max(cfg.move_mps, 2.0 * mfloor) or (snr == snr and snr >= cfg.snr_min)
+    # Tone without rhythm: a torso held risen while no rhythmic or thrashing condition holds (during the
+    # clonic phase the torso bounces, which is not a tonic phase).
+    tonic = tonic and not (single or clonic or hyper)
     return {"single": single, "clonic": clonic, "strong": strong, "hyper": hyper,
             "convulsive": single or clonic or hyper, "tonic": tonic, "moving": moving}
 
@@ -138,7 +152,7 @@ def decide(f, sustained, cfg, since_tonic_s=float("inf"), evidence=0.0):
         Seconds each condition of `conditions` has held (leaky; 0 when it lapsed too long).
     cfg : ClassifierConfig
     since_tonic_s : float
-        Seconds since a tonic phase last held (inf: none seen); a recent one shortens the clonic alarm.
+        Seconds since a tonic phase last held (inf: none seen); a recent one names the kind tonic-clonic.
     evidence : float
         Accumulated `evidence_rate` (>= 1: ALARM).
 
@@ -151,20 +165,22 @@ def decide(f, sustained, cfg, since_tonic_s=float("inf"), evidence=0.0):
     g = sustained.get
     single, clon, strong, hyp, conv = g("single", 0.0), g("clonic", 0.0), g("strong", 0.0), g("hyper", 0.0), \
         g("convulsive", 0.0)
-    boost = cfg.tonic_boost_factor if since_tonic_s <= cfg.tonic_boost_window_s else 1.0
+    tonic = since_tonic_s <= cfg.tonic_window_s
     if conv <= 0 and evidence <= 0:
         return "none", None, 0.0, ()
     level = "alarm" if evidence >= 1.0 else "warning" if conv >= cfg.warn_s else "none"
     if level == "none":
         return "none", None, 0.0, ()
-    if max(single, clon) >= hyp:
-        kind = "tonic-clonic" if boost < 1.0 else "clonic"
+    # Rhythm-led unless thrashing clearly dominated: clonic jerks are intense enough to satisfy the
+    # thrashing condition too, but thrashing is rarely rhythmic for long.
+    if max(single, clon) * 2.0 >= hyp:
+        kind = "tonic-clonic" if tonic else "clonic"
         fired = ["rhythmicity", "freq_hz", "n_rhythmic", "snr" if clon > 0 else "peak_snr"]
         if strong > 0:
             fired.append("bilateral")
     else:
         kind, fired = "hypermotor", ["motion_mps", "n_active"]
-    if boost < 1.0:
+    if tonic:
         fired.append("tonic_phase")
     fired += [f"path:{p}" for p, v in (("strong", strong), ("clonic", clon), ("single", single), ("hyper", hyp))
               if v > 0] + ["duration_s"]
@@ -177,7 +193,7 @@ def decide(f, sustained, cfg, since_tonic_s=float("inf"), evidence=0.0):
     else:
         parts = [min(1.0, f["rhythmicity"]), min(1.0, f["n_rhythmic"] / 3.0), float(f["bilateral"]),
                  min(1.0, snr / (2 * cfg.snr_min)), min(1.0, conv / (2 * cfg.alarm_multi_s))]
-        if boost < 1.0:
+        if tonic:
             parts.append(1.0)
     conf = sum(parts) / len(parts)
     return level, kind, round(float(conf), 3), tuple(fired)

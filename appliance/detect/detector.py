@@ -18,12 +18,13 @@ import numpy as np
 from .classifier import ClassifierConfig, conditions, decide, evidence_rate
 from .features import N_REGIONS, resolvable_band, window_features
 
-# Grid channels: 6 region speeds, 6 region heights, motion, body height.
+# Grid channels: 6 region speeds, 6 region heights, motion, body height, area of someone beside the bed.
 _VZ = slice(0, 6)
 _H = slice(6, 12)
 _MOTION = 12
 _BODY_H = 13
-_NCH = 14
+_BESIDE = 14
+_NCH = 15
 
 
 @dataclass(frozen=True)
@@ -140,6 +141,7 @@ class Detector:
         vals[_H] = np.asarray(s.region_height, dtype=np.float64)
         vals[_MOTION] = _num(s.motion_mps)
         vals[_BODY_H] = _num(s.body_height_m, math.nan)
+        vals[_BESIDE] = _num(getattr(s, "beside_area_m2", 0.0))
         if self._prev is not None:
             dt = t - self._prev[0]
             if dt <= 0:
@@ -235,12 +237,17 @@ class Detector:
         body_h = body_h[np.isfinite(body_h)]
         top = float(body_h.max()) if body_h.size else 0.0
         f["body_height_m"] = top
-        upright = self._bh_base is not None and top - self._bh_base > r.upright_rise_m
+        beside = float(w[-int(c.analysis_fs):, _BESIDE].max())
+        f["beside_area_m2"] = beside
+        # Upright: the body top far above its lying baseline, or someone standing beside the bed (a
+        # caregiver's arms over the bed move the body mask; they are there and will see a seizure).
+        upright = (self._bh_base is not None and top - self._bh_base > r.upright_rise_m) \
+            or beside > r.beside_max_m2
         cond = conditions(f, r, upright=upright)
 
 
         # Region-height baseline: only quiet windows teach it, so a seizure cannot become "normal".
-        if not cond["moving"] and body_h.size:
+        if not cond["moving"] and body_h.size and top < r.lying_max_m:
             a = 1.0 - math.exp(-c.hop_s / c.baseline_tau_s)
             self._bh_base = top if self._bh_base is None else self._bh_base + a * (top - self._bh_base)
         if not cond["moving"]:
@@ -276,7 +283,7 @@ class Detector:
             sustained[name] = acc
         if sustained["tonic"] >= r.tonic_min_s:
             self._last_tonic = t
-        boost = r.tonic_boost_factor if t - self._last_tonic <= r.tonic_boost_window_s else 1.0
+        boost = r.tonic_boost_factor if t - self._last_tonic <= r.tonic_window_s else 1.0
         rate = evidence_rate(cond, r, boost)
         if rate > 0:
             self._evidence += rate * dt

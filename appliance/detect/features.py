@@ -202,9 +202,10 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
     if height_baseline is not None:
         h = np.asarray(height, dtype=np.float64)
         last = h[-max(1, int(fs)):]                                # the last second
-        with np.errstate(all="ignore"):
-            cur = np.nanmean(last, axis=0) if np.isfinite(last).any() else np.full(N_REGIONS, np.nan)
-            rise = cur - np.asarray(height_baseline, dtype=np.float64)
+        ok = np.isfinite(last)
+        cnt = ok.sum(axis=0)
+        cur = np.where(cnt > 0, np.where(ok, last, 0.0).sum(axis=0) / np.maximum(cnt, 1), np.nan)
+        rise = cur - np.asarray(height_baseline, dtype=np.float64)
         if np.isfinite(rise).any():
             elev = float(np.nanmax(rise))
         mid = rise[ROW == 1]
