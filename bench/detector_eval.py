@@ -18,7 +18,6 @@ what this simulator makes of seizures and sleep; docs/detector.md says what that
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -29,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench import suite  # noqa: E402
+from bench import suite
 
 MATCH_AFTER_S = 30.0      # an alarm this long after the seizure's end still counts as detecting it
 ATTRIBUTE_S = 15.0        # a false alarm is blamed on the confounders active this long before it
@@ -75,8 +74,18 @@ def signals_to_arrays(rows):
 
 
 class _Row:
-    __slots__ = ("t", "valid", "occupied", "body_height_m", "motion_mps", "body_area_m2", "region_vz",
-                 "region_height", "region_area", "beside_area_m2")
+    __slots__ = (
+        "beside_area_m2",
+        "body_area_m2",
+        "body_height_m",
+        "motion_mps",
+        "occupied",
+        "region_area",
+        "region_height",
+        "region_vz",
+        "t",
+        "valid",
+    )
 
 
 def arrays_to_rows(a):

@@ -2,7 +2,7 @@
 
 import pytest
 
-from appliance.detect.alarm import (AlarmConfig, Command, Fault, displayed, initial_state, step)
+from appliance.detect.alarm import AlarmConfig, Command, Fault, displayed, initial_state, step
 from appliance.detect.detector import Observation
 
 
@@ -70,7 +70,7 @@ def test_missing_observations_are_not_stillness():
     st, log = run(script)
     assert st.state == "ALARM" and [e[1] for e in log] == ["warning", "alarm"]
     # When observations return, stillness is counted from then on.
-    st2, log2 = run(script + still(400, 470))
+    _, log2 = run(script + still(400, 470))
     assert log2[-1] == (460.0, "clear", "OK", "clonic")
 
 

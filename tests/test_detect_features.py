@@ -98,7 +98,7 @@ def test_front_end_recovers_frequency_at_any_rate(fps, freq):
     assert len(out) >= 50                                          # 2 Hz steps after the first window
     med = float(np.median([o.features["freq_hz"] for o in out]))
     assert med == pytest.approx(freq, rel=0.06)
-    lo, hi = out[-1].resolvable_band_hz
+    _, hi = out[-1].resolvable_band_hz
     assert hi == pytest.approx(min(0.45 * fps, 7.2), rel=0.02) and freq <= hi
     assert out[-1].input_fps == pytest.approx(fps, rel=0.02)
 

@@ -19,5 +19,19 @@ from .classifier import KINDS, ClassifierConfig
 from .detector import Detector, DetectorConfig, Monitor, Observation
 from .features import resolvable_band, window_features
 
-__all__ = ["Monitor", "Detector", "DetectorConfig", "Observation", "ClassifierConfig", "KINDS", "AlarmConfig",
-           "AlarmState", "Command", "Fault", "initial_state", "step", "resolvable_band", "window_features"]
+__all__ = [
+           "KINDS",
+           "AlarmConfig",
+           "AlarmState",
+           "ClassifierConfig",
+           "Command",
+           "Detector",
+           "DetectorConfig",
+           "Fault",
+           "Monitor",
+           "Observation",
+           "initial_state",
+           "resolvable_band",
+           "step",
+           "window_features",
+]

@@ -16,6 +16,7 @@ small region, coughing is rhythmic but slow, torso-only and short, a caregiver o
 far above a lying body, a pet is small, and a bumped camera invalidates the signals altogether.
 """
 
+import math
 from dataclasses import dataclass
 
 KINDS = ("tonic-clonic", "clonic", "hypermotor")
@@ -71,7 +72,7 @@ class ClassifierConfig:
 
 
 def _finite(x, default=0.0):
-    return x if x == x else default   # NaN -> default
+    return default if math.isnan(x) else x
 
 
 def conditions(f, cfg, upright=False):
@@ -95,10 +96,10 @@ def conditions(f, cfg, upright=False):
     """
     snr = f.get("snr", float("nan"))
     peak = f.get("peak_snr", float("nan"))
-    loud = snr >= cfg.snr_min if snr == snr else f["band_rms_mps"] >= 2 * cfg.clonic_min_band_mps
+    loud = snr >= cfg.snr_min if not math.isnan(snr) else f["band_rms_mps"] >= 2 * cfg.clonic_min_band_mps
     rhythmic = f["rhythmicity"] >= cfg.rhythm_min and f["band_rms_mps"] >= cfg.clonic_min_band_mps \
         and not upright
-    single = rhythmic and f["n_rhythmic"] >= 1 and (peak >= cfg.single_snr_min if peak == peak else loud)
+    single = rhythmic and f["n_rhythmic"] >= 1 and (peak >= cfg.single_snr_min if not math.isnan(peak) else loud)
     nb = max(1, f.get("n_body_regions", 6))
     # Extent relative to the visible body: a whole-body clonus moves most of the regions the body covers,
     # a scratching arm one or two of six (a person on their side, or under a blanket, may cover only 3).
@@ -106,15 +107,15 @@ def conditions(f, cfg, upright=False):
     # The clonic phase is bilateral; rhythm on one side only (a coughing torso seen from the side, a
     # scratching arm, a focal seizure) has only the one-region path.
     clonic = rhythmic and f["n_rhythmic"] >= cfg.clonic_min_regions and loud and extent and f["bilateral"] == 1
-    strong = clonic and f["freq_hz"] >= cfg.strong_min_freq_hz and (snr != snr or snr >= cfg.strong_snr_min)
+    strong = clonic and f["freq_hz"] >= cfg.strong_min_freq_hz and (math.isnan(snr) or snr >= cfg.strong_snr_min)
     mfloor = f.get("motion_floor_mps", float("nan"))
-    mfloor = mfloor if mfloor == mfloor else 0.0
+    mfloor = 0.0 if math.isnan(mfloor) else mfloor
     hyper = (f["motion_mps"] >= max(cfg.hyper_min_mps, cfg.hyper_floor_ratio * mfloor)
-             and f["n_active"] >= cfg.hyper_min_regions and not upright)
+             and f.get("n_moving", f["n_active"]) >= cfg.hyper_min_regions and not upright)
     torso = _finite(f["torso_elevation_m"], -1.0)
     tonic = (cfg.tonic_min_m <= torso <= cfg.tonic_max_m and f["motion_mps"] <= cfg.tonic_max_mps
              and not upright)
-    moving = f["motion_mps"] >= max(cfg.move_mps, 2.0 * mfloor) or (snr == snr and snr >= cfg.snr_min)
+    moving = f["motion_mps"] >= max(cfg.move_mps, 2.0 * mfloor) or (not math.isnan(snr) and snr >= cfg.snr_min)
     # Tone without rhythm: a torso held risen while no rhythmic or thrashing condition holds (during the
     # clonic phase the torso bounces, which is not a tonic phase).
     tonic = tonic and not (single or clonic or hyper)

@@ -208,7 +208,7 @@ class Detector:
 
     def _band(self):
         fps = self.input_fps()
-        fps = self.cfg.analysis_fs if not fps == fps else fps
+        fps = self.cfg.analysis_fs if math.isnan(fps) else fps
         return resolvable_band(fps, self.cfg.band_lo_hz, self.cfg.band_hi_hz, self.cfg.analysis_fs)
 
     @property
@@ -297,7 +297,7 @@ class Detector:
         f["duration_s"] = sustained["convulsive"]
         f["upright"] = int(upright)
         obs = Observation(t=t, level=level, kind=kind, confidence=conf,
-                          features={k: (round(v, 4) if isinstance(v, float) and v == v else v)
+                          features={k: (round(v, 4) if isinstance(v, float) and not math.isnan(v) else v)
                                     for k, v in f.items()},
                           fired=fired, moving=cond["moving"], resolvable_band_hz=band,
                           input_fps=self.input_fps())

@@ -84,7 +84,8 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
         ``freq_hz`` (dominant rhythm), ``band_ratio`` (share of motion power inside the band),
         ``band_rms_mps`` (pooled band-limited RMS speed), ``rms_mps`` (pooled RMS speed, all
         frequencies), ``motion_mps`` (window mean of the core's motion signal), ``n_active``,
-        ``n_rhythmic``, ``n_rows`` (rows along the bed with rhythmic motion), ``sides`` (0, 1 or 2 sides
+        ``n_moving`` (regions moving above breathing at all, any frequency), ``n_rhythmic``,
+        ``n_rows`` (rows along the bed with rhythmic motion), ``sides`` (0, 1 or 2 sides
         with rhythmic motion), ``bilateral`` (0/1), ``side_coherence`` (0..1, |cross-correlation| of the
         two sides' band-passed motion within half a period), ``top_share`` (share of band power in the
         single strongest region: 1 = one limb), ``elevation_m`` (largest region rise over baseline),
@@ -127,6 +128,10 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
             ratio = np.where(fl > 0, band_rms / np.maximum(fl, 1e-9), 0.0)
         peak_snr = float(ratio.max())
     active = band_rms >= thr
+    # Broadband participation (everything above breathing): jerks faster than the frame rate can
+    # resolve alias out of the band, but a region moving at all still shows here.
+    move_rms = np.sqrt(np.maximum(2.0 * power[above_breath].sum(axis=0) * scale, 0.0))
+    moving = move_rms >= thr
 
     # Autocorrelation of the band-passed motion (Wiener-Khinchin), pooled by power over the active
     # regions (all regions when none is active), so regions jerking in anti-phase (left vs right) add
@@ -222,6 +227,7 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
         "rms_mps": float(math.sqrt(max(float(full.sum()) * scale, 0.0))),
         "motion_mps": float(m.mean()) if m.size else 0.0,
         "n_active": int(np.count_nonzero(active)),
+        "n_moving": int(np.count_nonzero(moving)),
         "n_rhythmic": int(np.count_nonzero(rhythmic)),
         "n_rows": rows,
         "sides": sides,
