@@ -67,9 +67,10 @@ class CalibrationSettings:
         doc="Technician-measured distance from the camera to the mattress centre along the optical axis. "
             "Needed for relative (disparity) depth models; 0 with a metric model.")
     plane_threshold_m: float = opt(0.02, unit="m", gt=0.0, le=0.2, doc="RANSAC inlier distance to the bed plane.")
-    min_inlier_ratio: float = opt(0.05, ge=0.01, le=1.0,
-                                  doc="Least fraction of valid pixels on the bed plane for a calibration "
-                                      "(a single bed seen from 2.5 m with a 70 degree lens fills ~10 %).")
+    min_inlier_ratio: float = opt(0.003, ge=0.001, le=1.0,
+                                  doc="Least fraction of valid pixels on the bed plane for a calibration. Kept "
+                                      "low on purpose: a bed seen from a side wall can fill under 5 % of the "
+                                      "image; the mattress-area check (>= 0.6 m2) is the real guard.")
     recheck_s: float = opt(5.0, unit="s", gt=0.0, le=600.0, doc="How often the bed plane is re-verified.")
     moved_angle_deg: float = opt(2.0, unit="deg", gt=0.0, le=45.0,
                                  doc="Bed normal change that means the camera was moved.")

@@ -72,6 +72,8 @@ logger = logging.getLogger(__name__)
 
 STATUS_FILE = "status.json"
 SEQ_FILE = "seq.json"
+# The standing, unacknowledged alarm: a restarted daemon raises it again instead of showing OK.
+LATCH_FILE = "alarm-latch.json"
 EVENTLOG_FILE = "events.jsonl"
 OUTPUT_FAULT_KIND = {"mqtt": "broker-unreachable", "bedside": "bedside-lost"}
 
@@ -303,6 +305,7 @@ class Pipeline:
         self.started_mono = None
 
         self.analyzer = None
+        self._latch = None                    # the standing alarm as last persisted (LATCH_FILE)
         self.sequencer = None
         self.clip_writer = None
         self.clips = None
@@ -738,6 +741,7 @@ class Pipeline:
                 self._emit_all([e for e in evs if not (e.get("event") == "fault" and e.get("kind") in
                                                        self._announced)])
             self._announced.clear()
+            self._restore_latch(now)
         self._media = (item.t, time.monotonic())
         self._media_last = max(self._media_last, item.t)
         if item.depth is not None and self.clips is not None:
@@ -827,6 +831,40 @@ class Pipeline:
         if clip and self.clips is not None:  # the clip recorder belongs to the analysis thread
             self.clips.on_event(ev, float(ev.get("t", self.media_now())))
         self.bus_q.put(ev)
+        self._persist_latch()
+
+    def _restore_latch(self, now):
+        """Raise again the alarm that stood, unacknowledged, when the previous process stopped."""
+        path = self.state_dir / LATCH_FILE
+        try:
+            latch = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            return
+        except (OSError, ValueError) as exc:
+            logger.error("cannot read %s (%s): a standing alarm may have been forgotten", path, exc)
+            return
+        restore = getattr(self.analyzer, "restore_latch", None)
+        if restore is not None and isinstance(latch, dict):
+            logger.warning("restoring the alarm that stood before the restart: %s", latch.get("kind"))
+            self._latch = latch
+            self._emit_all(restore(latch, now))
+
+    def _persist_latch(self):
+        latched = getattr(self.analyzer, "latched", None)
+        if latched is None:
+            return
+        latch = latched()
+        if (latch or {}).get("kind") == (self._latch or {}).get("kind"):
+            return
+        self._latch = latch
+        path = self.state_dir / LATCH_FILE
+        try:
+            if latch:
+                write_json_atomic(path, latch)
+            else:
+                path.unlink(missing_ok=True)
+        except OSError as exc:  # the alarm itself went out; only its survival of a restart is at risk
+            logger.error("cannot persist the standing alarm in %s: %s", path, exc)
 
     # ---------------------------------------------------------------------------------------------- bus
 

@@ -493,8 +493,6 @@ def test_a_press_made_while_unplugged_does_not_acknowledge_an_alarm_the_unit_nev
     assert rig.alarm_state() == 2 and rig.retained_state()["state"] == "ALARM"
 
 
-@pytest.mark.xfail(strict=True, reason="the alarm latch is not persisted: a restarted daemon publishes OK for an "
-                                       "unacknowledged alarm while the bedside unit still sounds it")
 def test_a_standing_alarm_stays_standing_across_a_daemon_restart(rig):
     rig.start_daemon()
     alarm = rig.wait_alarm()
