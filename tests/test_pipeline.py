@@ -134,9 +134,9 @@ def test_no_camera_image_passes_the_depth_stage_or_reaches_the_disk(tmp_path):
     seen = []
     real_put = p.core_q.put
 
-    def spy(item):  # observe (not replace) what crosses depth -> analysis
+    def spy(item, **kw):  # observe (not replace) what crosses depth -> analysis
         seen.append(item)
-        real_put(item)
+        real_put(item, **kw)
     p.core_q.put = spy
     images = []
     real_render = scene.__call__
@@ -149,7 +149,8 @@ def test_no_camera_image_passes_the_depth_stage_or_reaches_the_disk(tmp_path):
     src.inner.render = Tap()
     p.start()
     try:
-        assert out.wait_for("alarm", timeout=15.0), "the model path must still detect the seizure"
+        assert out.wait_for("alarm", timeout=15.0), ("the model path must still detect the seizure",
+                                                 p.stages["depth"].last_error)
         time.sleep(2.0)
     finally:
         p.stop()

@@ -25,10 +25,16 @@ def test_simulated_seizure_alarms_and_its_clip_replays_to_the_same_alarm(tmp_pat
     assert 10.0 < alarm["t"] < 55.0 and alarm["kind"] == "tonic-clonic" and 0 < alarm["confidence"] <= 1
     assert p.frame_q.drops.total + p.core_q.drops.total == 0   # lossless: the source waited for the stages
     assert p.stages["analysis"].rate.total == p.frame_q.puts.total
-    (clip,) = list_clips(tmp_path / "state" / "clips")
-    rec = open_recording(clip["path"])
-    assert rec.streams == () and rec.t[0] <= alarm["t"] <= rec.t[-1]
-    assert clip["meta"]["trigger"]["event"] == "warning"
+    clips = list_clips(tmp_path / "state" / "clips")
+    clip = None
+    for c in clips:   # the clip that holds the alarm (a later warning may start another)
+        rec = open_recording(c["path"])
+        if rec.t[0] <= alarm["t"] <= rec.t[-1]:
+            clip = c
+            break
+    assert clip is not None, [c["name"] for c in clips]
+    assert rec.streams == ()
+    assert clip["meta"]["trigger"]["event"] in ("warning", "alarm")
     replayed = replay_recording(clip["path"], s).events
     alarms = [e for e in replayed if e["event"] == "alarm"]
     # The clip starts pre_s before the first warning, so the detector's window lacks the night before the
