@@ -180,7 +180,7 @@ def decide(f, sustained, cfg, since_tonic_s=float("inf"), evidence=0.0):
         if strong > 0:
             fired.append("bilateral")
     else:
-        kind, fired = "hypermotor", ["motion_mps", "n_active"]
+        kind, fired = "hypermotor", ["motion_mps", "n_moving"]
     if tonic:
         fired.append("tonic_phase")
     fired += [f"path:{p}" for p, v in (("strong", strong), ("clonic", clon), ("single", single), ("hyper", hyp))
