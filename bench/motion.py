@@ -124,50 +124,63 @@ def _sim(cache, name, **kw):
 
 
 def part_a_sim(cache, quick=False):
-    """Dominant clonic frequency of the lifted torso speed vs the simulator's chest truth, per 3 s window."""
+    """Lifted per-region vertical speed against the simulator's per-region truth on clonic seizures.
+
+    The truth (`--motion-truth`) is the mean true vertical velocity of each region's visible body pixels at
+    each frame, in the core's region convention; the flow measures the mean over the interval between two
+    frames, so the truth is averaged over consecutive frames before comparing. Figures for the region with
+    the most true motion: RMSE as a share of its speed amplitude (sqrt(2)·std), and the dominant frequency of
+    both signals in 3 s windows of the clonic phase.
+    """
     from appliance.analysis import Analyzer
     from appliance.config import Settings
     from appliance.recording import open_recording
     from appliance.replay import keyframe_indices
 
-    print("(a2) simulated clonic seizures: dominant frequency of lifted speed vs chest truth (3 s windows)")
-    print(f"{'placement':>9} {'tilt':>5} {'windows':>8} {'median |df|':>12} {'p90 |df|':>9} {'max |df|':>9}")
+    print("(a2) simulated clonic seizures, depth 3 fps + flow 25 fps: lifted region speed vs per-region truth")
+    print(f"{'placement':>9} {'tilt':>5} {'region':>6} {'RMSE/ampl':>10} {'corr':>6} {'windows':>8} "
+          f"{'median |df|':>12} {'p90 |df|':>9}")
     cases = [("foot", 0.0), ("side", 10.0), ("corner", -10.0)] if not quick else [("foot", 0.0)]
     res = {}
     for placement, tilt in cases:
-        rec_p = _sim(cache, f"clonic-{placement}-{tilt:+.0f}", scenario="clonic", seed=11, fps=25.0,
-                     placement=placement, tilt_deg=tilt, gray=True, blanket=False)
+        rec_p = _sim(cache, f"clonic-mt-{placement}-{tilt:+.0f}", scenario="clonic", seed=11, fps=25.0,
+                     placement=placement, tilt_deg=tilt, gray=True, blanket=False, motion_truth=True)
         rec = open_recording(rec_p)
         truth = rec.truth()
-        tt = np.array(truth["frames"]["t"])
-        cz = np.array([np.nan if v is None else v for v in truth["frames"]["chest_vz_mps"]], float)
+        tv = np.array([[np.nan if v is None else v for v in row] for row in truth["frames"]["region_vz_mps"]],
+                      float)
+        tv = np.vstack([tv[:1], 0.5 * (tv[1:] + tv[:-1])])
         ev = [e for e in truth["events"] if e.get("seizure")][0]
         c0, c1 = ev["phases"]["clonic"]
         an = Analyzer(Settings(), rec.intrinsics)
         keys = set(keyframe_indices(rec.t, 3.0))
         tr = FlowTracker()
         gray = rec.stream("gray")
-        ts, vzs = [], []
+        est = np.full((len(rec), 6), np.nan)
         for i in range(len(rec)):
             t = float(rec.t[i])
             an.process(t, rec.frame(i) if i in keys else None, motion=tr.update(np.asarray(gray[i]), t))
             s = an.last_signals
-            ts.append(t)
-            # Torso: the middle row of regions (2, 3), both sides.
-            vzs.append(np.nanmean(s.region_vz[2:4]) if s is not None and s.valid else np.nan)
-        ts, vzs = np.array(ts), np.array(vzs)
+            if s is not None and s.valid and an.motion_active:
+                est[i] = s.region_vz
+        ts = np.asarray(rec.t)
+        clonic = (ts >= c0) & (ts < c1)
+        r = int(np.nanargmax(np.nanstd(np.where(clonic[:, None], tv, np.nan), axis=0)))
+        ok = clonic & np.isfinite(est[:, r]) & np.isfinite(tv[:, r])
+        e, g = est[ok, r], tv[ok, r]
+        rel = float(np.sqrt(np.mean((e - g) ** 2)) / (np.sqrt(2) * np.std(g)))
+        corr = float(np.corrcoef(e, g)[0, 1])
         dfs = []
-        w = 3.0
-        for a in np.arange(c0, c1 - w, 1.0):
-            sel = (ts >= a) & (ts < a + w)
-            tsel = (tt >= a) & (tt < a + w)
-            fe, ft = dominant_hz(vzs[sel], 25.0), dominant_hz(cz[tsel], 25.0)
-            if math.isfinite(fe) and math.isfinite(ft):
+        for a in np.arange(c0, c1 - 3.0, 1.0):
+            sel = ok & (ts >= a) & (ts < a + 3.0)
+            if np.count_nonzero(sel) > 40:
+                fe, ft = dominant_hz(est[sel, r], 25.0, lo=0.8), dominant_hz(tv[sel, r], 25.0, lo=0.8)
                 dfs.append(abs(fe - ft))
         dfs = np.array(dfs)
-        print(f"{placement:>9} {tilt:5.0f} {len(dfs):8d} {np.median(dfs):12.2f} {np.percentile(dfs, 90):9.2f} "
-              f"{dfs.max():9.2f}")
-        res[f"{placement}{tilt:+.0f}"] = {"median_df_hz": float(np.median(dfs)),
+        print(f"{placement:>9} {tilt:5.0f} {r:6d} {rel:10.3f} {corr:6.2f} {len(dfs):8d} {np.median(dfs):12.2f} "
+              f"{np.percentile(dfs, 90):9.2f}")
+        res[f"{placement}{tilt:+.0f}"] = {"region": r, "rmse_rel": rel, "corr": corr,
+                                          "median_df_hz": float(np.median(dfs)),
                                           "p90_df_hz": float(np.percentile(dfs, 90))}
     return res
 
