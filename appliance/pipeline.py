@@ -634,7 +634,10 @@ class Pipeline:
                 return False
             t, depth, intr, motion, captured, _ = order.popleft()
             if depth is not None or motion is not None:
-                self.core_q.put(DepthItem(t, depth, intr, motion, captured), wait_s=self.lossless_wait_s)
+                # After a model call the motion items that waited for it leave in a burst: give analysis
+                # (milliseconds per item) a moment to take them rather than drop them from a 2-slot queue.
+                self.core_q.put(DepthItem(t, depth, intr, motion, captured),
+                                wait_s=max(self.lossless_wait_s, 0.25))
         return True
 
     def _model_body(self, stage, gen):
