@@ -83,7 +83,7 @@ def test_replay_of_missing_recording_is_a_clear_error(tmp_path):
 def test_demo_raises_the_alarm_and_writes_a_timeline(tmp_path):
     r = nocturne("demo", "--out", tmp_path / "d", "--minutes", 2.5, "--seizure-at", 0.5)
     assert r.returncode == 0, r.stderr
-    assert "*** ALARM" in r.stdout
+    assert "!!! ALARM" in r.stdout and "ALARM raised" in r.stdout
     png = tmp_path / "d" / "timeline.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert str(png) in r.stdout

@@ -21,34 +21,23 @@ def _clock(t):
     return f"{int(t // 60):02d}:{t % 60:04.1f}"
 
 
-def _say(ev):
-    e = ev["event"]
-    if e == "alarm":
-        fired = ", ".join(ev.get("features", {}).get("fired", [])) or "-"
-        return (f"[{_clock(ev['t'])}] *** ALARM: suspected {ev['kind']} seizure (confidence "
-                f"{ev.get('confidence') or 0:.2f}; fired: {fired}) ***")
-    if e == "warning":
-        return f"[{_clock(ev['t'])}] WARNING: possible {ev['kind']} seizure (confidence {ev.get('confidence') or 0:.2f})"
-    if e == "clear":
-        return f"[{_clock(ev['t'])}] clear: {ev.get('kind', '')} -> {ev.get('state', 'OK')}"
-    if e in ("fault", "fault_clear"):
-        return f"[{_clock(ev['t'])}] {'FAULT' if e == 'fault' else 'fault cleared'}: {ev['kind']}"
-    if e == "calibrated":
-        return (f"[{_clock(ev['t'])}] calibrated: camera {ev.get('camera_height_above_bed_m', 0):.2f} m above the "
-                f"bed, tilt {ev.get('tilt_deg', 0):.1f} deg, roll {ev.get('roll_deg', 0):.1f} deg")
-    return None
-
-
 def run(args):
+    import dataclasses
     import json
+    import math
     import sys
     import tempfile
     from pathlib import Path
 
+    from ..analysis import Analyzer
+    from ..capture import sim_source
     from ..config import load_or_default
     from ..errors import UsageError
-    from ..replay import replay_recording, write_events, write_trace
-    from ..sim import simulate
+    from ..logsetup import LogSetup
+    from ..outputs.console import ConsoleOutput
+    from ..pipeline import Pipeline
+    from ..replay import write_events, write_trace
+    from ..sim import Simulation
     from ..timeline import render_timeline
 
     if not args.minutes >= 1.0:
@@ -56,60 +45,73 @@ def run(args):
     settings = load_or_default(args.config)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="nocturne-demo-"))
     out.mkdir(parents=True, exist_ok=True)
-    rec = out / "night"
-    if rec.exists():
-        raise UsageError(f"{rec} exists; choose another --out")
+    # The demo's daemon keeps its state (event log, clips, sequence) in the demo directory, never in
+    # /var/lib; its local HTTP endpoint stays off so two demos never fight over a port.
+    settings = dataclasses.replace(
+        settings, general=dataclasses.replace(settings.general, state_dir=str(out / "state")),
+        http=dataclasses.replace(settings.http, enabled=False))
     seizure = _SIM_SEIZURE[args.seizure]
     at = min(args.seizure_at, max(0.5, args.minutes - 1.5))
-    print(f"Simulating a {args.minutes:g}-minute night in a bedroom (camera at the foot of the bed, blanket on)"
-          + (f", {args.seizure} seizure at {at:g} min" if seizure else ", no seizure") + " ...", flush=True)
+    sim_kw = {"seizure": seizure, "seizure_at_s": at * 60.0} if seizure else {}
+    truth = Simulation("night", seed=args.seed, duration_s=args.minutes * 60.0, fps=settings.camera.fps,
+                       **sim_kw).script.events
+    print(f"Nocturne demo: the real daemon (capture -> depth -> core -> detector -> alarm outputs) on a simulated "
+          f"{args.minutes:g}-minute night (camera at the foot of the bed, blanket on)"
+          + (f", {args.seizure} seizure at {at:g} min" if seizure else ", no seizure")
+          + ", played as fast as the CPU allows.", flush=True)
 
-    def progress(i, n):
-        if sys.stdout.isatty() and (i % 100 == 0 or i == n):
-            sys.stdout.write(f"\r  rendered {i}/{n} depth frames")
-            sys.stdout.flush()
+    rows = []
 
-    simulate("night", rec, seed=args.seed, minutes=args.minutes, seizure=seizure, seizure_at_min=at if seizure
-             else None, progress=progress)
-    if sys.stdout.isatty():
-        print()
-    print("Monitoring (depth only: geometry core -> seizure detector -> alarm state machine):", flush=True)
+    class TracingAnalyzer(Analyzer):
+        """The daemon's analyzer, keeping the per-frame trace for the timeline picture."""
 
-    def show(ev):
-        line = _say(ev)
-        if line:
-            print("  " + line, flush=True)
+        def process(self, t, depth, motion=None):
+            events = super().process(t, depth, motion)
+            if self.last_signals is not None:
+                rows.append(self.trace_row())
+            return events
 
-    res = replay_recording(rec, settings, on_event=show, progress=False)
-    write_events(res.events, out / "events.jsonl")
-    write_trace(res.trace, out / "trace.csv")
-    truth = json.loads((rec / "truth.json").read_text())
-    seizures = [e for e in truth["events"] if e.get("seizure")]
-    alarms = [e for e in res.events if e["event"] == "alarm"]
+    logs = LogSetup("error").start()  # the console output shows the events; keep the log for errors
+    try:
+        speed = 50.0
+        src = sim_source(settings, speed=speed, scenario="night", seed=args.seed, duration_s=args.minutes * 60.0,
+                         **sim_kw)
+        console = ConsoleOutput(events=("warning", "alarm", "clear", "fault", "fault_clear", "calibrated"))
+        pipeline = Pipeline(settings, source=src, console=console, speed=speed, lossless=True,
+                            analyzer_factory=TracingAnalyzer)
+        summary = pipeline.run_until_finished(timeout_s=max(600.0, args.minutes * 300.0))
+        events = list(pipeline.history)
+    finally:
+        logs.stop()
+    write_events(events, out / "events.jsonl")
+    write_trace(rows, out / "trace.csv")
 
     def num(row, key):
         v = row.get(key, "")
-        return float(v) if v != "" else float("nan")
+        return float(v) if v != "" else math.nan
 
-    png = render_timeline([r["t"] for r in res.trace], [num(r, "body_height_m") for r in res.trace],
-                          [num(r, "motion_mps") for r in res.trace], [r["state"] for r in res.trace], res.events,
+    png = render_timeline([r["t"] for r in rows], [num(r, "body_height_m") for r in rows],
+                          [num(r, "motion_mps") for r in rows], [r["state"] for r in rows], events,
                           out / "timeline.png", title=f"nocturne demo: simulated night, seed {args.seed}",
-                          truth_events=truth["events"])
+                          truth_events=truth)
+    seizures = [e for e in truth if e.get("seizure")]
+    alarms = [e for e in events if e["event"] == "alarm"]
     print("Summary:")
-    print(f"  {res.frames} depth frames ({res.recording.duration_s / 60:.1f} min) analysed in {res.cpu_s:.1f} s CPU")
+    print(f"  {summary.get('analysed', len(rows))} frames analysed of {summary.get('frames', '?')}; "
+          f"drops {json.dumps(summary.get('drops', {}))}; final state {summary.get('state')}")
     for s in seizures:
-        onset = s["start"]
         clonic = s.get("phases", {}).get("clonic", [None])[0]
         hit = [a for a in alarms if s["start"] - 5 <= a["t"] <= s["end"] + 30]
         if hit:
-            lat = hit[0]["t"] - onset
             extra = f", {hit[0]['t'] - clonic:.1f} s after clonic onset" if clonic is not None else ""
-            print(f"  seizure ({s['kind']}) at {_clock(onset)}: ALARM raised {lat:.1f} s after onset{extra}")
+            print(f"  seizure ({s['kind']}) at {_clock(s['start'])}: ALARM raised {hit[0]['t'] - s['start']:.1f} s "
+                  f"after onset{extra}")
         else:
-            print(f"  seizure ({s['kind']}) at {_clock(onset)}: NOT alarmed")
+            print(f"  seizure ({s['kind']}) at {_clock(s['start'])}: NOT alarmed")
     false = [a for a in alarms if not any(s["start"] - 5 <= a["t"] <= s["end"] + 30 for s in seizures)]
     print(f"  alarms: {len(alarms)} ({len(false)} outside any seizure)")
     print(f"  events:   {out / 'events.jsonl'}")
     print(f"  trace:    {out / 'trace.csv'}")
     print(f"  timeline: {png}")
+    sys.stdout.flush()
     return 0
