@@ -75,11 +75,13 @@ def render_timeline(t, body_height_m, motion_mps, states, events, path, title=""
         cv2.rectangle(img, (x0, 470), (max(x0, x1), 500), STATE_COLOURS.get(states[i] if i < len(states) else "",
                                                                             (245, 245, 245)), -1)
     cv2.putText(img, "state", (5, 490), cv2.FONT_HERSHEY_PLAIN, 1.0, (0, 0, 0), 1)
-    for ev in events:
+    shown = [ev for ev in events if ev.get("t") is not None]
+    for i, ev in enumerate(shown):
         colour = EVENT_COLOURS.get(ev.get("event"), (0, 0, 0))
         x = x_of(float(ev["t"]))
         cv2.line(img, (x, 50), (x, 505), colour, 2 if ev.get("event") == "alarm" else 1)
-        cv2.putText(img, f"{ev.get('event')}:{ev.get('kind', '')}"[:28], (x + 3, 520 + 12 * (ev.get("event") == "clear")),
+        # Alternate label rows so events close in time (a warning and its alarm) stay readable.
+        cv2.putText(img, f"{ev.get('event')}:{ev.get('kind', '')}"[:28], (x + 3, 518 + 13 * (i % 2)),
                     cv2.FONT_HERSHEY_PLAIN, 0.9, colour, 1)
     # Time axis in minutes.
     span = t1 - t0
