@@ -1,7 +1,7 @@
 """Synthetic per-frame signal streams for detector tests (no rendering): known rhythms, jerks, slow waves.
 
-Each stream is a list of `SyntheticSignals` with the attributes the detector reads from
-`appliance.core.FrameSignals`. Events are added to a quiet, breathing baseline:
+Each stream is a list of `appliance.core.FrameSignals`, as the core would emit them. Events are added to a
+quiet, breathing baseline:
 
 - ``("clonic", start_s, dur_s, f0_hz, f1_hz, regions, amp_mps)``: jerks whose rate slides from f0 to f1;
 - ``("sine", start_s, dur_s, f_hz, regions, amp_mps)``: a steady sinusoidal speed;
@@ -12,25 +12,9 @@ Each stream is a list of `SyntheticSignals` with the attributes the detector rea
 - ``("empty", start_s, dur_s)`` / ``("invalid", start_s, dur_s)``: no body / invalid frames.
 """
 
-from dataclasses import dataclass
-
 import numpy as np
 
-
-@dataclass
-class SyntheticSignals:
-    t: float
-    valid: bool
-    occupied: bool
-    body_height_m: float
-    motion_mps: float
-    body_area_m2: float
-    region_vz: np.ndarray
-    region_height: np.ndarray
-    region_area: np.ndarray
-    plane_residual_m: float = 0.005
-    valid_fraction: float = 0.98
-    scale_correction: float = 1.0
+from ..core.signals import FrameSignals
 
 
 def _times(duration_s, fps, jitter, drop, rng):
@@ -45,7 +29,7 @@ def _times(duration_s, fps, jitter, drop, rng):
 
 
 def stream(duration_s, fps, events=(), seed=0, noise_mps=0.004, jitter=0.0, drop=0.0):
-    """A list of `SyntheticSignals` at ``fps`` (± ``jitter`` frame periods, ``drop`` fraction dropped).
+    """A list of `FrameSignals` at ``fps`` (± ``jitter`` frame periods, ``drop`` fraction dropped).
 
     Parameters
     ----------
@@ -121,10 +105,11 @@ def stream(duration_s, fps, events=(), seed=0, noise_mps=0.004, jitter=0.0, drop
     for i in range(n):
         occ = bool(occupied[i])
         rv = vz[i] if occ else np.zeros(6)
-        out.append(SyntheticSignals(
+        out.append(FrameSignals(
             t=float(t[i]), valid=bool(valid[i]), occupied=occ,
             body_height_m=float(height[i].max() + 0.05) if occ else float("nan"),
             motion_mps=float(np.abs(rv).mean()), body_area_m2=0.6 if occ else 0.0,
             region_vz=rv.copy(), region_height=height[i].copy() if occ else np.full(6, np.nan),
-            region_area=np.full(6, 0.1 if occ else 0.0)))
+            region_area=np.full(6, 0.1 if occ else 0.0), plane_residual_m=0.005, valid_fraction=0.98,
+            scale_correction=1.0))
     return out
