@@ -123,6 +123,11 @@ def test_discovery_is_retained_and_resent_when_home_assistant_restarts(tmp_path)
                          reconnect_min_s=0.1, reconnect_max_s=0.5)
         out = MqttOutput(s, state_dir=tmp_path / "st", room="Room 2")
         out.start()
+        # Let the configs reach the broker first: a subscriber that connects before they are published gets
+        # them live (retain flag clear), which is not what this test is about.
+        early = Subscriber(broker, ["hass/#"], client_id="ha-early")
+        early.wait_for(lambda m: len(m) >= 7)
+        early.close()
         late = Subscriber(broker, ["hass/#"], client_id="ha-late")
         msgs = late.wait_for(lambda m: len(m) >= 7)
         assert all(r for _, r, _ in msgs), "discovery configs must be retained"
