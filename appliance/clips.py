@@ -1,16 +1,19 @@
-"""Event clips: depth (and motion field) from `pre_s` before to `post_s` after every warning/alarm, as recordings.
+"""Event clips: depth and the camera-rate motion field from `pre_s` before to `post_s` after every warning/alarm.
 
-The analysis thread owns a `ClipRecorder`: it keeps a ring buffer of recent depth frames at float16 (half the
-memory; 0.5 mm resolution at 1 m, far below the model's noise) and, on a warning or alarm, hands the buffered
-frames and then each new frame to a `ClipWriter` thread through a bounded queue. `push` and `on_event` never
-block and never touch the disk; if the writer falls behind, frames of the clip are dropped and counted
-(analysis must not wait for an SD card). Clips are `nocturne-depth/1` recordings (depth only, never images:
-`RecordingWriter` refuses image streams) with the triggering events in `meta.json`, so `nocturne replay` of a
-clip shows a clinician exactly what the detector saw. Retention deletes clips older than `max_age_days` and
-the oldest beyond `max_total_mb`.
+The analysis thread owns a `ClipRecorder`: it keeps ring buffers of recent depth frames at float16 (half the
+memory; 0.5 mm resolution at 1 m, far below the model's noise) and of the camera-rate motion fields
+(`FlowField`, flow as float16), and, on a warning or alarm, hands the buffered frames and then each new frame
+to a `ClipWriter` thread through a bounded queue. `push`, `push_motion` and `on_event` never block and never
+touch the disk; if the writer falls behind, frames of the clip are dropped and counted (analysis must not wait
+for an SD card). Clips are `nocturne-depth/1` recordings (depth-derived data only, never images:
+`RecordingWriter` refuses image streams; the motion field is depth-stage output) with the triggering events in
+`meta.json` and the motion fields in `motion/` (docs/recording-format.md), so `nocturne replay` of a clip
+feeds the detector exactly what it saw. A change of depth geometry inside a clip continues it in a new part
+(`ClipWriter`). Retention deletes clips older than `max_age_days` and the oldest beyond `max_total_mb`.
 """
 
 import collections
+import dataclasses
 import errno
 import json
 import logging
@@ -38,28 +41,35 @@ def _clip_name(event):
 
 
 class ClipRecorder:
-    """Ring buffer + clip triggering, called only from the analysis (owner) thread; never blocks.
+    """Ring buffers + clip triggering, called only from the analysis (owner) thread; never blocks.
 
     Parameters
     ----------
     writer : `ClipWriter` whose queue receives the clip jobs.
-    pre_s, post_s : seconds of depth before and after the trigger event.
+    pre_s, post_s : seconds of depth and motion before and after the trigger event.
     fps : nominal depth frame rate (written to meta.json).
+
+    A clip holds every depth frame (`push`) and every camera-rate motion field (`push_motion`) with a time in
+    [trigger - pre_s, last trigger + post_s]; the first frame of either kind after that window closes it.
     """
 
     def __init__(self, writer, pre_s, post_s, fps):
         self.writer, self.pre_s, self.post_s, self.fps = writer, float(pre_s), float(post_s), float(fps)
-        self.ring = collections.deque()
+        self.ring = collections.deque()         # (t, depth float16, per-frame motion array or None, intrinsics)
+        self.motion_ring = collections.deque()  # (t, FlowField with float16 flow, grid intrinsics or None)
         self.active = None      # {"id", "end_t", "events"} while a clip is being recorded
         self._next_id = 0
         self.intrinsics = None
         self.motion_shape = None
 
     def push(self, t, depth, intrinsics, motion=None):
-        """Add one depth frame (float32 m, NaN invalid) at source time `t` s."""
-        if self.intrinsics is not None and intrinsics != self.intrinsics:
-            self._finish()  # a clip holds one pinhole; a new intrinsics (re-crop) starts a new ring
-            self.ring.clear()
+        """Add one depth frame (float32 m, NaN invalid) at source time `t` s, with its `intrinsics`.
+
+        `motion` is an optional per-depth-frame array (a recording's `motion.npy` row), kept beside depth.
+        Depth of new intrinsics or shape (the model switched to a bed crop) is kept: the writer continues the
+        clip in a new part (see `ClipWriter`).
+        """
+        t = float(t)
         self.intrinsics = intrinsics
         d16 = np.asarray(depth, dtype=np.float16)
         m = None if motion is None else np.asarray(motion, dtype=np.float16)
@@ -69,13 +79,35 @@ class ClipRecorder:
             self.motion_shape = m.shape
         if self.motion_shape is not None and m is None:
             m = np.zeros(self.motion_shape, np.float16)  # keep the stream aligned with depth
-        self.ring.append((float(t), d16, m))
+        self.ring.append((t, d16, m, intrinsics))
         while self.ring and self.ring[0][0] < t - self.pre_s:
             self.ring.popleft()
-        if self.active is not None:
-            self.writer.submit(("frame", self.active["id"], float(t), d16, m))
-            if t >= self.active["end_t"]:
-                self._finish()
+        if self._in_window(t):
+            self.writer.submit(("frame", self.active["id"], t, d16, m, intrinsics))
+
+    def push_motion(self, t, field, grid_intrinsics=None):
+        """Add one camera-rate motion field (`appliance.motion.FlowField`) at source time `t` s.
+
+        The field is kept with its flow as float16 (half the memory and disk; relative error <= 2^-11,
+        far below the flow's own noise); every other attribute unchanged. `grid_intrinsics` (optional)
+        are the flow grid's, written to the clip's meta.json.
+        """
+        t = float(t)
+        compact = _compact(field)
+        self.motion_ring.append((t, compact, grid_intrinsics))
+        while self.motion_ring and self.motion_ring[0][0] < t - self.pre_s:
+            self.motion_ring.popleft()
+        if self._in_window(t):
+            self.writer.submit(("motion", self.active["id"], t, compact, grid_intrinsics))
+
+    def _in_window(self, t):
+        """True if a clip is being recorded and `t` is inside it; closes the clip at the first frame after it."""
+        if self.active is None:
+            return False
+        if t > self.active["end_t"]:
+            self._finish()
+            return False
+        return True
 
     def on_event(self, event, t):
         """A stamped event at source time `t`; warnings/alarms start (or extend) a clip."""
@@ -83,16 +115,18 @@ class ClipRecorder:
             self.active["events"].append(event)
             if event.get("event") in TRIGGERS:
                 self.active["end_t"] = max(self.active["end_t"], t + self.post_s)
-                self.writer.submit(("event", self.active["id"], event))
+            self.writer.submit(("event", self.active["id"], event))
             return
         if event.get("event") not in TRIGGERS or self.intrinsics is None:
             return
         self._next_id += 1
         self.active = {"id": self._next_id, "end_t": t + self.post_s, "events": [event]}
         meta = {"clip": True, "trigger": event, "pre_s": self.pre_s, "post_s": self.post_s}
-        frames = list(self.ring)
-        self.writer.submit(("open", self._next_id, _clip_name(event), self.intrinsics, self.fps, meta,
-                            self.motion_shape, frames))
+        t0 = t - self.pre_s
+        items = [("frame", ti, d, m, intr) for ti, d, m, intr in self.ring if ti >= t0] + \
+                [("motion", ti, f, gi) for ti, f, gi in self.motion_ring if ti >= t0]
+        items.sort(key=lambda it: (it[1], it[0] == "motion"))
+        self.writer.submit(("open", self._next_id, _clip_name(event), self.fps, meta, self.motion_shape, items))
 
     def _finish(self):
         if self.active is not None:
@@ -105,14 +139,32 @@ class ClipRecorder:
 
     @property
     def buffered_bytes(self):
-        return sum(d.nbytes + (0 if m is None else m.nbytes) for _, d, m in self.ring)
+        return sum(d.nbytes + (0 if m is None else m.nbytes) for _, d, m, _ in self.ring) + \
+            sum(f.flow.nbytes for _, f, _ in self.motion_ring)
+
+
+def _compact(field):
+    """The FlowField with its flow as float16 (what the clip stores); the field itself if that fails."""
+    flow = getattr(field, "flow", None)
+    if isinstance(flow, np.ndarray) and flow.dtype != np.float16:
+        try:
+            return dataclasses.replace(field, flow=flow.astype(np.float16))
+        except (TypeError, ValueError):
+            return field
+    return field
 
 
 class ClipWriter:
     """Background thread writing clip jobs to disk, then applying retention; never blocks the submitter.
 
     `errors` counts failed writes; `disk_full` is True while the last write failed for lack of space
-    (the supervisor turns that into a 'disk-full' fault).
+    (the supervisor turns that into a 'disk-full' fault). `dropped` counts jobs refused by a full queue,
+    `lost` frames that reached the thread but could not be placed in a clip (logged).
+
+    A clip is one `nocturne-depth/1` recording, unless the depth intrinsics/shape or the flow grid change
+    inside it (the model switched to a bed crop): then the recording is closed with `"next_part"` in its
+    meta.json and the clip continues in `<name>_part2` (`"clip_part": 2`, `"previous_part"`), and so on.
+    Every part is a valid recording that `nocturne replay` takes as it is; no frame is resampled or lost.
     """
 
     def __init__(self, directory, max_age_days=30.0, max_total_mb=2000.0, queue_frames=4096):
@@ -124,6 +176,7 @@ class ClipWriter:
         self._thread = None
         self._open = {}
         self.dropped = 0
+        self.lost = 0
         self.errors = 0
         self.written = 0
         self.disk_full = False
@@ -161,50 +214,109 @@ class ClipWriter:
 
     def _abandon(self, clip_id):
         c = self._open.pop(clip_id, None)
-        if c is not None:
+        if c is not None and c["w"] is not None:
             try:
-                c["w"].close({"aborted": True})
+                c["w"].close({"aborted": True, "events": c["events"]})
             except (OSError, RecordingError):
                 pass
 
     def _do(self, job):
         kind, clip_id = job[0], job[1]
         if kind == "open":
-            _, _, name, intr, fps, meta, motion_shape, frames = job
-            streams = {"motion": (motion_shape, np.float16)} if motion_shape is not None else None
-            w = RecordingWriter(self.dir / name, intr, fps, meta=meta, streams=streams, dtype=np.float16,
-                                sync_every=50)
-            c = self._open[clip_id] = {"w": w, "first_t": None, "motion": motion_shape is not None}
-            for t, d, m in frames:
-                self._append(c, t, d, m)
-            logger.info("event clip %s started (%d frames before the event)", name, len(frames))
-        elif kind == "frame":
-            c = self._open.get(clip_id)
-            if c is not None:
-                self._append(c, *job[2:])
+            _, _, name, fps, meta, motion_shape, items = job
+            c = self._open[clip_id] = {"w": None, "name": name, "fps": fps, "meta": meta, "part": 0,
+                                       "parts": [], "first_t": None, "legacy": motion_shape,
+                                       "pending": [], "events": [meta.get("trigger", {})]}
+            for it in items:
+                self._item(c, it)
+            logger.info("event clip %s started (%d frames before the event)", name, len(items))
+            return
+        c = self._open.get(clip_id)
+        if c is None:
+            return
+        if kind in ("frame", "motion"):
+            self._item(c, (kind, *job[2:]))
         elif kind == "event":
-            pass  # the full event list is written at close
+            c["events"].append(job[2])
         elif kind == "close":
-            c = self._open.pop(clip_id, None)
-            if c is not None:
-                w = c["w"]
-                w.close({"events": job[2], "duration_s": float(w.last_t - (c["first_t"] or w.last_t))})
-                self.written += 1
-                self.disk_full = False
-                logger.info("event clip %s written: %d frames", w.path.name, len(w))
-                self.apply_retention()
+            self._open.pop(clip_id, None)
+            c["events"] = job[2]
+            if c["pending"]:
+                self._lose(c, len(c["pending"]), "motion fields with no depth frame after them")
+            if c["w"] is not None:
+                self._close_part(c, {})
+            self.written += 1
+            self.disk_full = False
+            logger.info("event clip %s written: %s", c["name"], ", ".join(c["parts"]) or "no frames")
+            self.apply_retention()
 
-    @staticmethod
-    def _append(c, t, d, m):
+    def _lose(self, c, n, why):
+        self.lost += n
+        logger.warning("event clip %s: %d frame(s) not written: %s", c["name"], n, why)
+
+    def _item(self, c, it):
+        if it[0] == "frame":
+            _, t, d, m, intr = it
+            w = c["w"]
+            if w is not None and (intr != w.intrinsics or d.shape != (w.intrinsics.height, w.intrinsics.width)):
+                self._next_part(c)   # a new depth geometry (bed crop): the clip goes on in a new part
+            if c["w"] is None:
+                self._open_part(c, intr)
+            self._append_depth(c, t, d, m)
+        else:
+            _, t, field, grid = it
+            w = c["w"]
+            if w is not None and w.motion_shape is not None and np.shape(field.flow) != w.motion_shape:
+                self._next_part(c)   # a new flow grid: its fields start a new part at the next depth frame
+            if c["w"] is None:
+                c["pending"].append((t, field, grid))   # a part needs a depth frame (its intrinsics) first
+                return
+            self._append_motion(c, t, field, grid)
+
+    def _open_part(self, c, intr):
+        c["part"] += 1
+        k = c["part"]
+        name = c["name"] if k == 1 else f"{c['name']}_part{k}"
+        meta = dict(c["meta"])
+        if k > 1:
+            meta.update(clip_part=k, previous_part=c["parts"][-1])
+        streams = {"motion": (c["legacy"], np.float16)} if c["legacy"] is not None else None
+        c["w"] = RecordingWriter(self.dir / name, intr, c["fps"], meta=meta, streams=streams, dtype=np.float16,
+                                 sync_every=50)
+        c["first_t"] = None
+        c["parts"].append(name)
+        pending, c["pending"] = c["pending"], []
+        for t, field, grid in pending:
+            self._append_motion(c, t, field, grid)
+
+    def _next_part(self, c):
+        nxt = f"{c['name']}_part{c['part'] + 1}"
+        self._close_part(c, {"next_part": nxt})
+        logger.info("event clip %s: depth or flow geometry changed; continuing in %s", c["name"], nxt)
+
+    def _close_part(self, c, extra):
+        w = c["w"]
+        w.close({"events": c["events"], "duration_s": float(w.last_t - (c["first_t"] or w.last_t)), **extra})
+        c["w"] = None
+
+    def _append_depth(self, c, t, d, m):
         w = c["w"]
         if t <= w.last_t:
+            self._lose(c, 1, f"depth at t={t} not after t={w.last_t}")
             return
         if c["first_t"] is None:
             c["first_t"] = t
-        if c["motion"]:
+        if c["legacy"] is not None:
             w.append(t, d, motion=m)
         else:
             w.append(t, d)
+
+    def _append_motion(self, c, t, field, grid):
+        w = c["w"]
+        if w._motion is not None and t <= w._motion.last_t:
+            self._lose(c, 1, f"motion at t={t} not after t={w._motion.last_t}")
+            return
+        w.append_motion(t, field, grid_intrinsics=grid)
 
     def apply_retention(self, now=None):
         """Delete clips older than the age limit, then the oldest until the total fits; returns deleted names."""
@@ -213,7 +325,7 @@ class ClipWriter:
         deleted = []
         total = sum(c["bytes"] for c in clips)
         for c in clips:
-            if c["path"].name in {o["w"].path.name for o in self._open.values()}:
+            if c["path"].name in {n for o in self._open.values() for n in o["parts"][-1:]}:
                 continue
             if now - c["mtime"] > self.max_age_s or total > self.max_total_bytes:
                 shutil.rmtree(c["path"], ignore_errors=True)
@@ -237,7 +349,7 @@ class ClipWriter:
 
 
 def _dir_bytes(path):
-    return sum(p.stat().st_size for p in path.iterdir() if p.is_file())
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())  # motion/ is inside
 
 
 def list_clips(directory):
@@ -258,8 +370,10 @@ def list_clips(directory):
             continue
         if not meta.get("clip"):
             continue
+        motion = meta.get("motion") if isinstance(meta.get("motion"), dict) else {}
         out.append({"path": p, "name": p.name, "meta": meta, "bytes": size, "mtime": mtime,
                     "frames": meta.get("frames"), "trigger": meta.get("trigger", {}),
-                    "complete": bool(meta.get("complete"))})
+                    "complete": bool(meta.get("complete")), "part": int(meta.get("clip_part", 1)),
+                    "motion_frames": motion.get("frames")})
     out.sort(key=lambda c: c["name"])
     return out

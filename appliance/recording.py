@@ -2,7 +2,10 @@
 
 Layout (DESIGN §4, a contract): a directory with `meta.json`, `depth.npy` (T, H, W) float16/float32 metres
 along the optical axis (0 or NaN = invalid) and `t.npy` (T,) float64 seconds, strictly increasing. Optional
-streams (`motion.npy`, and `gray.npy` in synthetic recordings only) have T as their first axis too.
+top-level streams (a per-depth-frame `motion.npy` array, and `gray.npy` in synthetic recordings only) have T as
+their first axis too. The optional camera-rate motion stream (the FlowFields the detector saw, N frames on
+their own times) lives in the sub-directory `motion/`, described by `meta.json` key "motion"; readers that do
+not know it never look into a sub-directory (docs/recording-format.md).
 
 Why the writer survives a kill at any moment: each `.npy` file is written with a fixed-size, padded header
 and frames are appended after it; the header's frame count is rewritten in place after each append, and
@@ -26,6 +29,10 @@ FORMAT = "nocturne-depth/1"
 _HEADER_LEN = 256          # bytes, npy v1.0; room for a shape of any realistic length
 _MAGIC = b"\x93NUMPY\x01\x00"
 IMAGE_STREAMS = frozenset({"gray"})
+MOTION_DIR = "motion"
+MOTION_FORMAT = "nocturne-motion/1"
+FLOW_DTYPES = (np.dtype(np.float16), np.dtype(np.float32))
+REASON_BYTES = 64          # fixed-width UTF-8 for string fields (a FlowField's `reason`); longer is cut
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,6 +157,96 @@ def write_json_atomic(path, obj):
         pass
 
 
+# ------------------------------------------------------------------------------------ motion stream (writer)
+
+
+def _field_storage(name, value):
+    """(dtype, per-frame shape) a FlowField attribute is stored with, or RecordingError if it cannot be."""
+    if isinstance(value, (bool, np.bool_)):
+        return np.dtype(bool), ()
+    if isinstance(value, (int, np.integer)):
+        return np.dtype("<i8"), ()
+    if isinstance(value, (float, np.floating)):
+        return np.dtype("<f8"), ()
+    if isinstance(value, str):
+        return np.dtype(f"S{REASON_BYTES}"), ()
+    if isinstance(value, np.ndarray) and value.dtype.kind == "f":
+        return value.dtype.newbyteorder("<") if value.dtype.byteorder == ">" else value.dtype, value.shape
+    # Privacy: an integer array in a motion frame could be a picture; only floating-point fields are stored.
+    raise RecordingError(f"motion field {name!r}: {type(value).__name__} {getattr(value, 'dtype', '')} "
+                         "cannot be stored (allowed: bool, int, float, str, floating-point array)")
+
+
+def _encode(name, value, dtype):
+    if dtype.kind == "S":
+        if not isinstance(value, str):
+            raise RecordingError(f"motion field {name!r}: {value!r} is not a string")
+        return np.array(value.encode("utf-8")[:dtype.itemsize], dtype=dtype)
+    arr = np.asarray(value)
+    if dtype.kind == "f" and arr.dtype.kind not in "fiub" or dtype.kind in "bi" and arr.dtype.kind not in "biu":
+        raise RecordingError(f"motion field {name!r}: {value!r} does not fit the stream's dtype {dtype}")
+    return arr.astype(dtype)
+
+
+class _MotionWriter:
+    """The `motion/` sub-directory: one .npy per FlowField attribute, `t.npy` last (see `RecordingWriter`)."""
+
+    def __init__(self, directory, field, flow_dtype):
+        flow = np.asarray(field.flow)
+        if flow.ndim != 3 or flow.shape[2] != 2 or flow.dtype.kind != "f":
+            raise RecordingError(f"{directory}: a motion field's flow must be a floating-point (h, w, 2) array, "
+                                 f"got {flow.dtype} {flow.shape}")
+        self.dir = Path(directory)
+        self.shape = flow.shape
+        self.fields = {}
+        for f in dataclasses.fields(field):
+            if f.name not in ("t", "flow"):
+                self.fields[f.name] = _field_storage(f.name, getattr(field, f.name))
+        self.dir.mkdir()
+        self.streams = {"flow": _Stream(self.dir / "flow.npy", flow_dtype, self.shape)}
+        for name, (dtype, shape) in self.fields.items():
+            self.streams[name] = _Stream(self.dir / f"{name}.npy", dtype, shape)
+        self.streams["t"] = _Stream(self.dir / "t.npy", np.float64, ())  # appended last: marks a whole frame
+        self.last_t = -math.inf
+
+    def append(self, t, field):
+        flow = np.asarray(field.flow)
+        if flow.shape != self.shape or flow.dtype.kind != "f":
+            raise RecordingError(f"{self.dir / 'flow.npy'}: motion field {flow.dtype} {flow.shape}, the stream "
+                                 f"holds floating-point {self.shape} (a new flow grid needs a new recording)")
+        if not t > self.last_t:
+            raise RecordingError(f"{self.dir / 't.npy'}: t={t} is not after the previous motion frame's "
+                                 f"t={self.last_t}")
+        # Encode everything before writing anything, so a bad value cannot leave the files misaligned.
+        values = {}
+        for name, (dtype, shape) in self.fields.items():
+            if not hasattr(field, name):
+                raise RecordingError(f"{self.dir}: motion frame at t={t} lacks field {name!r}")
+            v = _encode(name, getattr(field, name), dtype)
+            if v.shape != shape:
+                raise RecordingError(f"{self.dir / (name + '.npy')}: field {name!r} of shape {v.shape}, "
+                                     f"expected {shape}")
+            values[name] = v
+        self.streams["flow"].append(flow)
+        for name, v in values.items():
+            self.streams[name].append(v)
+        self.streams["t"].append(t)
+        for st in self.streams.values():
+            st.commit_header()
+        self.last_t = t
+
+    def __len__(self):
+        return self.streams["t"].n
+
+    def sync(self):
+        for st in self.streams.values():
+            st.sync()
+
+    def close(self):
+        for st in self.streams.values():
+            st.close()
+
+
 # ------------------------------------------------------------------------------------------------ writer
 
 
@@ -164,12 +261,16 @@ class RecordingWriter:
     meta : extra `meta.json` keys (must not override the contract keys).
     streams : optional extra per-frame streams, ``{name: (frame_shape, dtype)}``; image streams are refused.
     dtype : depth dtype, float16 (half the disk) or float32.
-    sync_every : fsync after this many frames (a power cut loses at most that many).
+    sync_every : fsync after this many frames (a power cut loses at most that many); the same count of
+        motion frames for the motion stream.
+    flow_dtype : dtype of the stored flow of the camera-rate motion stream (`append_motion`), float16
+        (relative error <= 2^-11, half the disk) or float32 (bit-exact).
     """
 
     allows_images = False
 
-    def __init__(self, path, intrinsics, fps, meta=None, streams=None, dtype=np.float16, sync_every=10):
+    def __init__(self, path, intrinsics, fps, meta=None, streams=None, dtype=np.float16, sync_every=10,
+                 flow_dtype=np.float16):
         self.path = Path(path)
         if self.path.exists() and any(self.path.iterdir()):
             raise RecordingError(f"{self.path}: exists and is not empty; refusing to overwrite a recording")
@@ -182,6 +283,10 @@ class RecordingWriter:
                 raise RecordingError(f"{self.path}: stream name {name!r} is reserved")
         if np.dtype(dtype) not in (np.float16, np.float32):
             raise RecordingError(f"{self.path}: depth dtype must be float16 or float32, got {dtype}")
+        if np.dtype(flow_dtype) not in FLOW_DTYPES:
+            raise RecordingError(f"{self.path}: flow dtype must be float16 or float32, got {flow_dtype}")
+        self.flow_dtype = np.dtype(flow_dtype)
+        self._motion = None
         self.path.mkdir(parents=True, exist_ok=True)
         self.intrinsics = intrinsics
         self.meta = {**(meta or {}), "format": FORMAT, "fps": float(fps), "width": int(intrinsics.width),
@@ -228,12 +333,75 @@ class RecordingWriter:
             for s in self._streams.values():
                 s.sync()
 
+    @property
+    def motion_frames(self):
+        """Camera-rate motion frames appended so far (0 without a motion stream)."""
+        return 0 if self._motion is None else len(self._motion)
+
+    @property
+    def motion_shape(self):
+        """(h, w, 2) of the motion stream's flow grid, or None before the first `append_motion`."""
+        return None if self._motion is None else self._motion.shape
+
+    def append_motion(self, t, field, grid_intrinsics=None, fps=None):
+        """Append one camera-rate motion field at time `t` (s, the clock of `t.npy`; strictly increasing).
+
+        Parameters
+        ----------
+        t : float, seconds; replaces `field.t` (in the daemon they are the same number).
+        field : `appliance.motion.FlowField` (any frozen dataclass with a floating (h, w, 2) `flow` in
+            flow-grid px/s and scalar attributes: bool, int, float, str; floating-point arrays).
+        grid_intrinsics : optional `Intrinsics` of the flow grid (first call only: written to meta.json).
+        fps : optional nominal camera rate, frames/s (first call only: written to meta.json).
+
+        The first call fixes the stream's flow grid and fields; a field of another grid is refused
+        (`RecordingError`: a new grid needs a new recording). Crash safety as for depth: every file of the
+        frame is appended, `motion/t.npy` last, then the headers are rewritten.
+        """
+        if self.closed:
+            raise RecordingError(f"{self.path}: writer is closed")
+        t = float(t)
+        if self._motion is None:
+            # meta.json describes the stream before its files exist, so a reader of a writer killed in
+            # between finds a described stream with no whole frame, never undescribed files.
+            if not dataclasses.is_dataclass(field) or isinstance(field, type):
+                raise RecordingError(f"{self.path / MOTION_DIR}: a motion frame must be a FlowField, "
+                                     f"got {type(field).__name__}")
+            flow = np.asarray(getattr(field, "flow", None))
+            if flow.ndim != 3 or flow.shape[2] != 2 or flow.dtype.kind != "f":
+                raise RecordingError(f"{self.path / MOTION_DIR}: a motion field's flow must be a floating-point "
+                                     f"(h, w, 2) array, got {flow.dtype} {flow.shape}")
+            h, w = flow.shape[:2]
+            scale = float(getattr(field, "scale", math.nan))
+            desc = {"format": MOTION_FORMAT, "dir": MOTION_DIR, "width": int(w), "height": int(h),
+                    "units": "px/s", "dtype": self.flow_dtype.name, "frames": 0}
+            if math.isfinite(scale) and scale > 0:
+                desc.update(scale=scale, camera_width=int(round(w / scale)), camera_height=int(round(h / scale)))
+            if grid_intrinsics is not None:
+                desc["intrinsics"] = {"fx": float(grid_intrinsics.fx), "fy": float(grid_intrinsics.fy),
+                                      "cx": float(grid_intrinsics.cx), "cy": float(grid_intrinsics.cy)}
+            if fps is not None:
+                desc["fps"] = float(fps)
+            mw_fields = {f.name: _field_storage(f.name, getattr(field, f.name)) for f in dataclasses.fields(field)
+                         if f.name not in ("t", "flow")}
+            desc["fields"] = {name: {"dtype": np.lib.format.dtype_to_descr(dt), "shape": list(sh)}
+                              for name, (dt, sh) in mw_fields.items()}
+            self.meta["motion"] = desc
+            write_json_atomic(self.path / "meta.json", self.meta)
+            self._motion = _MotionWriter(self.path / MOTION_DIR, field, self.flow_dtype)
+        self._motion.append(t, field)
+        if len(self._motion) % self.sync_every == 0:
+            self._motion.sync()
+
     def close(self, extra_meta=None):
         """Finish the recording: final headers, fsync, `meta.json` with `complete: true`."""
         if self.closed:
             return
         for s in self._streams.values():
             s.close()
+        if self._motion is not None:
+            self._motion.close()
+            self.meta["motion"]["frames"] = len(self._motion)
         self.meta.update(extra_meta or {})
         self.meta["complete"] = True
         self.meta["frames"] = len(self)
@@ -293,6 +461,7 @@ class Recording:
     t : ndarray (T,) float64, seconds.
     depth : memory-mapped ndarray (T, H, W) float16/float32, metres; 0/NaN invalid.
     complete : False for a recording whose writer was killed (whole frames recovered).
+    motion : `MotionStream` (camera-rate FlowFields on their own times) or None.
     """
 
     def __init__(self, path):
@@ -324,6 +493,8 @@ class Recording:
         self.t = np.asarray(self._maps["t"], dtype=np.float64)
         self.depth = self._maps["depth"]
         self._validate()
+        # The camera-rate motion stream: in a sub-directory, on its own clock (None when absent).
+        self.motion = MotionStream(self.path, m["motion"], self.complete) if "motion" in m else None
 
     def _frame_count(self, heads):
         dpath = self.path / "depth.npy"
@@ -419,6 +590,182 @@ class Recording:
             return json.loads(p.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError) as exc:
             raise RecordingError(f"{p}: unreadable: {exc}") from None
+
+
+# ------------------------------------------------------------------------------------ motion stream (reader)
+
+
+def _decode(raw, dtype):
+    if dtype.kind == "S":
+        return bytes(raw).decode("utf-8", "ignore")
+    if dtype.kind == "b":
+        return bool(raw)
+    if dtype.kind in "iu":
+        return int(raw)
+    if dtype.kind == "f" and np.ndim(raw) == 0:
+        return float(raw)
+    return np.array(raw)
+
+
+class MotionStream:
+    """The camera-rate motion stream of a recording (`motion/`), memory-mapped.
+
+    Attributes
+    ----------
+    path : Path of the `motion/` directory.
+    meta : dict, the recording's `meta.json` "motion" description.
+    t : ndarray (N,) float64, seconds on the clock of the recording's `t.npy`, strictly increasing.
+    flow : memory-mapped ndarray (N, h, w, 2) float16/float32, flow-grid pixels per second (u right, v down);
+        NaN where the frame was gated.
+    fields : {name: memory-mapped ndarray (N, ...)}, the FlowField's other attributes per frame.
+    width, height : flow-grid size in pixels; scale : flow-grid pixels per camera pixel (None if unknown).
+    intrinsics : `Intrinsics` of the flow grid when the writer knew them, else None.
+    """
+
+    def __init__(self, rec_path, desc, complete):
+        self.path = Path(rec_path) / MOTION_DIR
+        mpath = Path(rec_path) / "meta.json"
+        self.meta = desc
+        if not isinstance(desc, dict):
+            raise RecordingError(f"{mpath}: field 'motion' is {desc!r}, expected an object")
+        if desc.get("format") != MOTION_FORMAT:
+            raise RecordingError(f"{mpath}: field 'motion.format' is {desc.get('format')!r}, expected "
+                                 f"{MOTION_FORMAT!r}")
+        if desc.get("dir", MOTION_DIR) != MOTION_DIR:
+            raise RecordingError(f"{mpath}: field 'motion.dir' is {desc.get('dir')!r}, expected {MOTION_DIR!r}")
+        for key in ("width", "height"):
+            v = desc.get(key)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise RecordingError(f"{mpath}: field 'motion.{key}' is {v!r}, expected an integer > 0")
+        self.width, self.height = desc["width"], desc["height"]
+        scale = desc.get("scale")
+        if scale is not None and (isinstance(scale, bool) or not isinstance(scale, (int, float)) or
+                                  not math.isfinite(scale) or scale <= 0):
+            raise RecordingError(f"{mpath}: field 'motion.scale' is {scale!r}, expected a number > 0")
+        self.scale = None if scale is None else float(scale)
+        intr = desc.get("intrinsics")
+        self.intrinsics = None
+        if intr is not None:
+            try:
+                self.intrinsics = Intrinsics(float(intr["fx"]), float(intr["fy"]), float(intr["cx"]),
+                                             float(intr["cy"]), self.width, self.height)
+            except (KeyError, TypeError, ValueError):
+                raise RecordingError(f"{mpath}: field 'motion.intrinsics' is {intr!r}, expected "
+                                     "{fx, fy, cx, cy} numbers") from None
+        fields = desc.get("fields", {})
+        if not isinstance(fields, dict):
+            raise RecordingError(f"{mpath}: field 'motion.fields' is {fields!r}, expected an object")
+        want = {"flow": None, "t": (np.dtype(np.float64), ())}
+        for name, spec in fields.items():
+            try:
+                want[name] = (np.dtype(spec["dtype"]), tuple(int(x) for x in spec.get("shape", ())))
+            except (KeyError, TypeError, ValueError):
+                raise RecordingError(f"{mpath}: field 'motion.fields.{name}' is {spec!r}, expected "
+                                     "{\"dtype\": descr, \"shape\": [...]}") from None
+            if name in ("flow", "t") or not name.isidentifier():
+                raise RecordingError(f"{mpath}: field 'motion.fields' names {name!r}, which is reserved or not "
+                                     "a name")
+        self.complete = complete
+        self._maps = {}
+        if not self.path.is_dir():
+            if complete:
+                raise RecordingError(f"{self.path}: missing (meta.json describes a motion stream)")
+            n, heads = 0, {}     # the writer was killed between describing the stream and creating it
+        else:
+            heads = {}
+            for name in want:
+                p = self.path / f"{name}.npy"
+                try:
+                    if not p.exists():
+                        raise RecordingError(f"{p}: missing (meta.json 'motion.fields' lists it)")
+                    heads[name] = _read_npy_header(p)
+                except RecordingError:
+                    if complete:
+                        raise
+                    heads = {}   # killed while creating the files: the stream has no whole frame yet
+                    break
+            n = self._frame_count(heads, want) if heads else 0
+        for name in want:
+            if name in heads:
+                dtype, shape, offset = heads[name]
+                self._maps[name] = np.memmap(self.path / f"{name}.npy", dtype=dtype, mode="r", offset=offset,
+                                             shape=(n, *shape[1:])) if n else np.zeros((0, *shape[1:]), dtype)
+            else:
+                dtype, shape = (np.dtype(np.float16), (self.height, self.width, 2)) if name == "flow" else want[name]
+                self._maps[name] = np.zeros((0, *shape), dtype)
+        self.t = np.asarray(self._maps["t"], dtype=np.float64)
+        self.flow = self._maps["flow"]
+        self.fields = {k: v for k, v in self._maps.items() if k not in ("t", "flow")}
+        tpath = self.path / "t.npy"
+        if not np.all(np.isfinite(self.t)):
+            i = int(np.flatnonzero(~np.isfinite(self.t))[0])
+            raise RecordingError(f"{tpath}: t[{i}] = {self.t[i]} is not finite")
+        bad = np.flatnonzero(np.diff(self.t) <= 0)
+        if bad.size:
+            i = int(bad[0]) + 1
+            raise RecordingError(f"{tpath}: t is not strictly increasing: t[{i}] = {self.t[i]!r} after "
+                                 f"t[{i - 1}] = {self.t[i - 1]!r}")
+
+    def _frame_count(self, heads, want):
+        for name, (dtype, shape, _) in heads.items():
+            p = self.path / f"{name}.npy"
+            if name == "flow":
+                if shape[1:] != (self.height, self.width, 2):
+                    raise RecordingError(f"{p}: shape {shape}, expected (N, {self.height}, {self.width}, 2) "
+                                         "(meta.json 'motion.height', 'motion.width')")
+                if dtype not in FLOW_DTYPES:
+                    raise RecordingError(f"{p}: dtype {dtype}, expected float16 or float32")
+            elif (dtype, tuple(shape[1:])) != want[name]:
+                raise RecordingError(f"{p}: dtype {dtype} frames {tuple(shape[1:])}, but meta.json "
+                                     f"'motion.fields.{name}' says {want[name][0]} {want[name][1]}")
+        counts = {}
+        for name, (dtype, shape, offset) in heads.items():
+            p = self.path / f"{name}.npy"
+            frame_bytes = int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize
+            whole = (p.stat().st_size - offset) // frame_bytes if frame_bytes else shape[0]
+            if self.complete and whole < shape[0]:
+                raise RecordingError(f"{p}: header says {shape[0]} frames but the file holds only {whole} "
+                                     "(truncated file)")
+            counts[name] = shape[0] if self.complete else whole
+        if self.complete:
+            for name, c in counts.items():
+                if c != counts["t"]:
+                    raise RecordingError(f"{self.path / (name + '.npy')}: {c} frames, motion/t.npy has "
+                                         f"{counts['t']} (shape mismatch)")
+            frames = self.meta.get("frames")
+            if frames is not None and frames != counts["t"]:
+                raise RecordingError(f"{self.path / 't.npy'}: {counts['t']} frames, meta.json 'motion.frames' "
+                                     f"says {frames!r}")
+        return min(counts.values())
+
+    def __len__(self):
+        return len(self.t)
+
+    def field(self, i):
+        """Motion frame `i` rebuilt as the `appliance.motion.FlowField` the writer was given.
+
+        `t` comes from `t.npy`, `flow` is float32; attributes the stored stream lacks take the class's
+        defaults (a `RecordingError` if it has none); stored attributes the class does not know are ignored.
+        """
+        from .motion.flow import FlowField
+
+        kw = {"t": float(self.t[i]), "flow": np.asarray(self.flow[i], dtype=np.float32)}
+        for f in dataclasses.fields(FlowField):
+            if f.name in kw:
+                continue
+            if f.name in self.fields:
+                arr = self.fields[f.name]
+                kw[f.name] = _decode(arr[i], arr.dtype)
+            elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise RecordingError(f"{self.path}: the stream has no field {f.name!r}, which a FlowField needs "
+                                     f"(stored: {', '.join(sorted(self.fields)) or 'none'})")
+        return FlowField(**kw)
+
+    def iter_fields(self, start=0, stop=None):
+        """Yield (index, t, FlowField), streaming from disk."""
+        stop = len(self) if stop is None else min(stop, len(self))
+        for i in range(start, stop):
+            yield i, float(self.t[i]), self.field(i)
 
 
 def open_recording(path):

@@ -3,6 +3,11 @@
 This is the batch twin of the daemon's analysis thread: the same `Analyzer`, fed from a memory-mapped
 recording as fast as the CPU allows. `--keyframe-fps F` keeps only the depth frames a small CPU's depth
 model would deliver (at most F per second), to show what the detector sees on the target box.
+
+Motion, in order of preference: the recording's stored camera-rate motion stream (`motion/`, what the daemon's
+detector saw: an event clip), else flow computed from `gray.npy` (synthetic recordings), else none (the core's
+depth-difference speeds). Depth and motion are merged on the recording's clock; a depth frame and a motion
+frame with the same time go to the Analyzer in one call, as the daemon's DepthItem carries them.
 """
 
 import dataclasses
@@ -68,7 +73,53 @@ class _Progress:
         sys.stderr.flush()
 
 
-def replay_recording(path, settings=None, keyframe_fps=None, on_event=None, progress=None, use_gray=True):
+def merged_order(depth_t, motion_t):
+    """Time-ordered (depth index or None, motion index or None) pairs; equal times pair up.
+
+    depth_t : (K,) seconds of the depth frames to use; motion_t : (N,) seconds of the motion frames.
+    Both strictly increasing. Ties are exact: the daemon stamps a keyframe and its flow field with one time.
+    """
+    out, i, j = [], 0, 0
+    while i < len(depth_t) or j < len(motion_t):
+        td = depth_t[i] if i < len(depth_t) else math.inf
+        tm = motion_t[j] if j < len(motion_t) else math.inf
+        if td == tm:
+            out.append((i, j))
+            i, j = i + 1, j + 1
+        elif td < tm:
+            out.append((i, None))
+            i += 1
+        else:
+            out.append((None, j))
+            j += 1
+    return out
+
+
+def _replay_motion(rec, analyzer, idx, on_event, bar_enabled):
+    """Depth keyframes `idx` and the stored motion stream, merged on the recording's clock."""
+    mot = rec.motion
+    keys = list(idx)
+    order = merged_order(rec.t[keys], mot.t)
+    bar = _Progress(len(order), bar_enabled)
+    events, trace = [], []
+    for n, (a, b) in enumerate(order):
+        depth = rec.frame(keys[a]) if a is not None else None
+        field = mot.field(b) if b is not None else None
+        t = float(rec.t[keys[a]]) if a is not None else float(mot.t[b])
+        evs = analyzer.process(t, depth, motion=field) if field is not None else analyzer.process(t, depth)
+        for ev in evs:
+            events.append(ev)
+            if on_event:
+                on_event(ev)
+        if analyzer.last_signals is not None:
+            trace.append(analyzer.trace_row())
+        bar.update(n)
+    bar.update(len(order), force=True)
+    return events, trace, len(order)
+
+
+def replay_recording(path, settings=None, keyframe_fps=None, on_event=None, progress=None, use_gray=True,
+                     use_motion=True):
     """Replay the recording at `path`; returns a `ReplayResult`.
 
     Parameters
@@ -78,12 +129,19 @@ def replay_recording(path, settings=None, keyframe_fps=None, on_event=None, prog
     keyframe_fps : keep at most this many depth frames per second (None: every frame).
     on_event : optional callable(event dict), called as events happen (the CLI prints alarms with it).
     progress : True/False to force the terminal progress bar on or off (None: on when stderr is a tty).
-    use_gray : drive the motion channel from `gray.npy` when a synthetic recording has one.
+    use_gray : drive the motion channel from `gray.npy` when a synthetic recording has one (and no stored
+        motion stream is used).
+    use_motion : drive the motion channel from the recording's stored motion stream (`motion/`) when it
+        has one; False replays depth (and gray) only, as a recording without the stream.
     """
     settings = settings or Settings()
     rec = open_recording(path)
     analyzer = Analyzer(settings, rec.intrinsics)
     idx = keyframe_indices(rec.t, keyframe_fps)
+    if use_motion and rec.motion is not None and len(rec.motion):
+        cpu0 = time.process_time()
+        events, trace, n = _replay_motion(rec, analyzer, idx, on_event, progress)
+        return ReplayResult(events, trace, n, time.process_time() - cpu0, rec)
     # Synthetic recordings with grey frames drive the camera-rate motion channel at every frame; depth is
     # used only at the keyframes. Depth-only recordings are replayed keyframe by keyframe.
     gray = rec.stream("gray") if (use_gray and "gray" in rec.streams) else None
