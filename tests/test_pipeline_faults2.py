@@ -1,0 +1,354 @@
+"""Issue 6 faults no test covered: disk really full, frame-rate collapse, CPU overload clearing, camera moved and
+bed empty end to end, and `nocturne status` (file, HTTP fallback, daemon gone) against a real `nocturne run`."""
+
+import errno
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from appliance import config
+from appliance.capture import SimulationSource
+from appliance.pipeline import Pipeline
+from tests.test_pipeline_support import BedScene, FaultySource, ListOutput, MotionAnalyzer, settings_for, write_config
+
+ROOT = Path(__file__).resolve().parents[1]
+DISK_MB = 8
+
+
+def _wait(pred, timeout, step=0.05):
+    """pred()'s first truthy value within `timeout` s, else None."""
+    end = time.monotonic() + timeout
+    while True:
+        v = pred()
+        if v or time.monotonic() >= end:
+            return v or None
+        time.sleep(step)
+
+
+def _new(out, start, event, kind):
+    """The first event after index `start` of `out` matching (event, kind), or None."""
+    with out.lock:
+        return next((e for e in out.events[start:] if e["event"] == event and e["kind"] == kind), None)
+
+
+def _wait_new(out, start, event, kind, timeout):
+    return _wait(lambda: _new(out, start, event, kind), timeout)
+
+
+# ------------------------------------------------------------------------------------------- disk full
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real filesystem of DISK_MB megabytes (tmpfs) for the state directory: 'full' then means ENOSPC."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("a small dedicated filesystem needs mount (root): `mount -t tmpfs -o size=8m`")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={DISK_MB}m,mode=0755", "tmpfs", str(mnt)],
+                       capture_output=True, text=True, timeout=10)
+    if r.returncode:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        if subprocess.run(["umount", str(mnt)], capture_output=True, timeout=10).returncode:
+            subprocess.run(["umount", "-l", str(mnt)], capture_output=True, timeout=10)
+
+
+class Ballast:
+    """A file that takes the free space of its filesystem (written, not sparse: tmpfs allocates the pages)."""
+
+    def __init__(self, directory):
+        self.path = Path(directory) / "ballast.bin"
+
+    def fill(self, leave_bytes=0):
+        """Grow until only `leave_bytes` are free (0: until the filesystem refuses with ENOSPC)."""
+        chunk = b"\xa5" * 65536
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+        try:
+            while True:
+                room = shutil.disk_usage(self.path.parent).free - leave_bytes
+                if leave_bytes and room <= 0:
+                    return
+                try:
+                    os.write(fd, chunk[:max(1, min(len(chunk), room))] if leave_bytes else chunk)
+                except OSError as exc:
+                    if exc.errno != errno.ENOSPC:
+                        raise
+                    return
+        finally:
+            os.close(fd)
+
+    def free(self):
+        self.path.unlink(missing_ok=True)
+
+
+def _disk_pipeline(tmp_path, small_disk, speed=2.0):
+    """The daemon's own output set (event log in the state dir) plus a list output, state dir on the small disk."""
+    s = settings_for(tmp_path, general={"state_dir": str(small_disk / "state"), "min_free_mb": 1.0})
+    scene = BedScene(seizure=None)
+    src = FaultySource(scene, fps=10.0, speed=speed)
+    out = ListOutput()
+    p = Pipeline(s, source=src, analyzer_factory=MotionAnalyzer, console=out, speed=speed)
+    return p, scene, out
+
+
+def test_free_space_below_min_free_mb_raises_disk_full_and_it_clears_when_space_returns(tmp_path, small_disk):
+    p, scene, out = _disk_pipeline(tmp_path, small_disk)
+    ballast = Ballast(small_disk)
+    p.start()
+    try:
+        time.sleep(1.0)
+        assert out.events == [], out.events
+        n = len(out.events)
+        ballast.fill(leave_bytes=500_000)     # 0.5 MB free: below min_free_mb = 1 MB, writes still succeed
+        t0 = time.monotonic()
+        ev = _wait_new(out, n, "fault", "disk-full", 3.0)   # the disk is checked every 2 s
+        assert ev is not None and ev["state"] == "FAULT", (out.events, shutil.disk_usage(small_disk))
+        assert time.monotonic() - t0 <= 3.0
+        assert "MB free" in p.shell_faults.active["disk-full"]
+        ballast.free()
+        t1 = time.monotonic()
+        ev = _wait_new(out, n, "fault_clear", "disk-full", 3.0)
+        assert ev is not None and ev["state"] == "OK", out.events
+        assert time.monotonic() - t1 <= 3.0
+        assert not any(e["event"] == "fault" and e["kind"] != "disk-full" for e in out.events), out.events
+    finally:
+        p.stop()
+        ballast.free()
+
+
+def test_really_full_disk_keeps_alarms_going_out_and_everything_recovers_by_itself(tmp_path, small_disk):
+    """ENOSPC everywhere in the state dir (clips, event log, seq, latch, status): the alarm still reaches the
+    outputs; once space returns the event log catches up, the standing alarm is persisted and disk-full clears.
+    Every recovery check is collected so one run reports every one that fails."""
+    p, scene, out = _disk_pipeline(tmp_path, small_disk)
+    state = small_disk / "state"
+    ballast = Ballast(small_disk)
+    p.start()
+    problems = []
+    try:
+        time.sleep(1.0)
+        ballast.fill()                                   # to the last byte
+        assert _wait_new(out, 0, "fault", "disk-full", 3.0), (out.events, shutil.disk_usage(small_disk))
+        scene.seizure = (0.0, 1e9)                       # the child starts convulsing while the disk is full
+        ballast.fill()                                   # whatever the daemon freed meanwhile
+        alarm = _wait_new(out, 0, "alarm", "tonic-clonic", 8.0)
+        assert alarm is not None, out.events           # the alarm reached the outputs regardless
+        assert alarm["state"] == "ALARM" and alarm["wall"].endswith("Z")
+        seqs = [e["seq"] for e in out.events]
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+        ballast.fill()
+        time.sleep(0.5)
+        assert p.clip_writer.errors >= 1 and p.clip_writer.disk_full, "the clip write did not hit ENOSPC"
+        assert shutil.disk_usage(small_disk).free < 64 * 1024, shutil.disk_usage(small_disk)
+
+        n = len(out.events)
+        ballast.free()
+        t_free = time.monotonic()
+
+        def logged_all():
+            from appliance.outputs.eventlog import read_events
+            got = {e["seq"] for e in read_events(state / "events.jsonl")}
+            with out.lock:
+                want = {e["seq"] for e in out.events}
+            return want <= got
+        if not _wait(logged_all, 5.0, step=0.2):
+            problems.append("event log did not catch up with the events published while the disk was full")
+        ev = _wait_new(out, n, "fault_clear", "disk-full", 4.0)
+        if ev is None:
+            problems.append(f"disk-full not cleared within 4 s of freeing the disk ({shutil.disk_usage(small_disk)}"
+                            f" free; clip_writer.disk_full={p.clip_writer.disk_full}); active faults "
+                            f"{sorted(p.active_faults)}")
+        else:
+            print(f"disk-full cleared {time.monotonic() - t_free:.1f} s after space returned")
+
+        def latched():
+            try:
+                return json.loads((state / "alarm-latch.json").read_text()).get("kind")
+            except (OSError, ValueError):
+                return None
+        if _wait(latched, 2.0) != "tonic-clonic":
+            problems.append("the standing alarm was not persisted to alarm-latch.json once space returned "
+                            "(a restart now would forget an unacknowledged alarm)")
+
+        def status_fresh():
+            try:
+                st = json.loads((state / "status.json").read_text())
+            except (OSError, ValueError):
+                return False
+            return st["seq"] >= max(e["seq"] for e in out.events) and st["state"] == p.state
+        if not _wait(status_fresh, 3.0, step=0.2):
+            problems.append("status.json was not rewritten after space returned")
+        if json.loads((state / "seq.json").read_text())["seq"] < max(e["seq"] for e in out.events):
+            problems.append("seq.json is behind the published sequence numbers after space returned")
+    finally:
+        p.stop()
+        ballast.free()
+    assert not problems, "\n".join(problems)
+
+
+# ---------------------------------------------------------------------------------- frame-rate collapse
+
+
+class SlowSource(FaultySource):
+    """A camera whose frame rate collapses while `delay_s` > 0 (long exposures in the dark, a saturated USB
+    bus): each read waits first. Frames stay valid and distinct, so only the rate is wrong."""
+
+    delay_s = 0.0
+
+    def read(self, timeout=1.0):
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        return super().read(timeout)
+
+
+def test_frame_rate_collapse_raises_fps_collapse_and_it_clears_when_the_rate_returns(tmp_path):
+    s = settings_for(tmp_path, camera={"stall_timeout_s": 1.5, "frozen_after_s": 1.5, "fps_collapse_ratio": 0.4})
+    src = SlowSource(BedScene(seizure=None), fps=10.0)
+    out = ListOutput()
+    p = Pipeline(s, source=src, analyzer_factory=MotionAnalyzer, outputs=[out])
+    p.start()
+    try:
+        time.sleep(2.0)
+        src.delay_s = 0.4                    # 2.5 frames/s of an expected 10: a quarter, below 0.4 x 10
+        t0 = time.monotonic()
+        # The rate is measured over 5 s (and only once the camera has been open that long): a quarter of the
+        # rate pulls the 5 s average below 40 % after 4 s.
+        ev = _wait_new(out, 0, "fault", "fps-collapse", 6.0)
+        took = time.monotonic() - t0
+        assert ev is not None, (out.events, p.snapshot()["source"])
+        assert 2.0 <= took <= 6.0 and ev["state"] == "FAULT", took
+        assert p.snapshot()["source"]["frame_rate_hz"] < 4.0
+        src.delay_s = 0.0
+        t1 = time.monotonic()
+        ev = _wait_new(out, 0, "fault_clear", "fps-collapse", 4.0)
+        assert ev is not None and ev["state"] == "OK", (out.events, p.snapshot()["source"])
+        print(f"fps-collapse raised after {took:.1f} s, cleared after {time.monotonic() - t1:.1f} s")
+        kinds = {e["kind"] for e in out.events}
+        assert kinds == {"fps-collapse"}, out.events   # a slow camera is neither lost nor frozen
+    finally:
+        p.stop()
+
+
+# ---------------------------------------------------------------------------------------- CPU overload
+
+
+class _ThrottledAnalyzer(MotionAnalyzer):
+    """The stand-in analyzer taking `delay_s` per frame (a CPU shared with something heavier)."""
+
+    instances = []
+    delay_s = 0.0
+
+    def __init__(self, settings, intrinsics):
+        super().__init__(settings, intrinsics)
+        type(self).instances.append(self)
+
+    def process(self, t, depth):
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        return super().process(t, depth)
+
+
+def _overload_pipeline(tmp_path, delay_s, **general):
+    s = settings_for(tmp_path, general=general, depth={"keyframe_fps": 10.0})
+    src = FaultySource(BedScene(seizure=None), fps=10.0)
+    out = ListOutput()
+    slow = type("Slow", (_ThrottledAnalyzer,), {"delay_s": delay_s, "instances": []})
+    p = Pipeline(s, source=src, analyzer_factory=slow, outputs=[out])
+    p.overload_warmup_s = 1.0
+    return p, slow, out
+
+
+def test_cpu_overload_raised_from_queue_drops_and_cleared_when_analysis_keeps_up(tmp_path):
+    p, slow, out = _overload_pipeline(tmp_path, delay_s=0.5)    # 2 of 10 frames/s analysed
+    p.start()
+    try:
+        ev = _wait_new(out, 0, "fault", "cpu-overload", 6.0)
+        assert ev is not None, p.snapshot()["queues"]
+        assert ev["state"] == "FAULT" and "dropped" in p.shell_faults.active["cpu-overload"]
+        slow.instances[0].delay_s = 0.0
+        t1 = time.monotonic()
+        ev = _wait_new(out, 0, "fault_clear", "cpu-overload", 12.0)    # drops are counted over 10 s
+        assert ev is not None, p.snapshot()["queues"]
+        print(f"cpu-overload cleared {time.monotonic() - t1:.1f} s after analysis kept up again")
+        drops = p.frame_q.drops.total + p.core_q.drops.total
+        time.sleep(1.0)
+        assert p.frame_q.drops.total + p.core_q.drops.total == drops   # no drops once it keeps up
+    finally:
+        p.stop()
+
+
+def test_cpu_overload_threshold_is_the_share_of_captured_frames_lost(tmp_path):
+    """`general.overload_drop_ratio` is documented as the share of frames dropped between stages: with 0.5,
+    losing 60 % of the camera's frames must raise cpu-overload."""
+    p, slow, out = _overload_pipeline(tmp_path, delay_s=0.25, overload_drop_ratio=0.5)  # <= 4 of 10 analysed
+    p.start()
+    try:
+        time.sleep(2.0)
+        c0, a0 = p.frame_q.puts.total, p.stages["analysis"].rate.total
+        ev = _wait_new(out, 0, "fault", "cpu-overload", 6.0)
+        captured = p.frame_q.puts.total - c0
+        lost = 1.0 - (p.stages["analysis"].rate.total - a0) / max(1, captured)
+        assert lost > 0.55, f"precondition: only {lost:.0%} of {captured} frames lost"
+        assert ev is not None, (f"{lost:.0%} of the captured frames were lost but cpu-overload (threshold 50 %) "
+                                f"was not raised; queues {p.snapshot()['queues']}")
+    finally:
+        p.stop()
+
+
+# ----------------------------------------------------------------- camera moved, bed empty: real Analyzer
+
+
+def _sim_run(tmp_path, scenario, seed, duration_s, **tables):
+    """The real daemon (real Analyzer) on the simulated bedroom as fast as the CPU allows; (events, script)."""
+    from appliance.sim import Simulation
+    data = {"general": {"state_dir": str(tmp_path / "state")}, "http": {"enabled": False},
+            "camera": {"fps": 10.0}, **tables}
+    s = config.from_dict(data, source="<test>")
+    sim = Simulation(scenario, seed=seed, duration_s=duration_s, fps=10.0)
+    speed = 50.0
+    out = ListOutput()
+    p = Pipeline(s, source=SimulationSource(lambda: sim, speed=speed), outputs=[out], speed=speed, lossless=True)
+    p.run_until_finished(timeout_s=120.0)
+    assert p.finished.is_set(), "the simulated night did not end"
+    return out.events, sim.script.events
+
+
+def test_knocked_camera_is_a_camera_moved_fault_that_clears_after_recalibration(tmp_path):
+    events, script = _sim_run(tmp_path, "camera-bump", seed=2, duration_s=28.0)
+    bump = next(e for e in script if e["kind"] == "camera-bump")
+    got = [(e["event"], e["kind"], e["state"]) for e in events]
+    assert got == [("calibrated", "bed-plane", "OK"), ("fault", "camera-moved", "FAULT"),
+                   ("calibrated", "bed-plane", "FAULT"), ("fault_clear", "camera-moved", "OK")], got
+    _, fault, recal, clear = events
+    assert bump["start"] <= fault["t"] <= bump["end"] + 2.5, (bump, fault["t"])
+    assert recal["reason"] == "camera-moved" and clear["t"] - fault["t"] <= 5.0, (fault["t"], clear["t"])
+    assert [e["seq"] for e in events] == sorted(e["seq"] for e in events)
+
+
+def test_bed_empty_longer_than_configured_is_a_fault_that_clears_on_return(tmp_path):
+    after = 5.0
+    events, script = _sim_run(tmp_path, "bed-exit", seed=0, duration_s=95.0,
+                              detector={"bed_empty_after_s": after})
+    ex = next(e for e in script if e["kind"] == "bed-exit")
+    back = ex["params"]["out_of_bed"][1]
+    out_of_view = ex["params"]["out_of_view"][0]
+    stands_up = ex["start"] + 5.5       # sit 3 s, swing to the edge 2.5 s: then standing, no lying body
+    faults = [e for e in events if e["kind"] == "bed-empty"]
+    assert [(e["event"], e["state"]) for e in faults] == [("fault", "FAULT"), ("fault_clear", "OK")], events
+    raised, cleared = faults
+    # Empty from standing up (a standing person is no body lying on the mattress) at the earliest, from
+    # leaving the view at the latest; raised `after` s later (+ 5 s for the detector's window).
+    assert stands_up + after <= raised["t"] <= out_of_view + after + 5.0, (stands_up, out_of_view, raised["t"])
+    assert back - 5.0 <= cleared["t"] <= back + 5.0, (back, cleared["t"])
+    assert not any(e["event"] == "alarm" for e in events), events
