@@ -5,6 +5,7 @@ export -> quantise -> load -> infer -> metric depth; manifest and start-up check
 
 import gc
 import json
+import logging
 import os
 import shutil
 import sys
@@ -33,6 +34,26 @@ def _export(out, *extra, size=f"{W}x{H}"):
     return os.fspath(out)
 
 
+EXPORT_LOG = []  # what the exporter logged while the session fixture exported the static model
+
+
+class _ListHandler(logging.Handler):
+    def emit(self, record):
+        EXPORT_LOG.append(record.getMessage())
+
+
+def _export_logged(out, *extra):
+    log = logging.getLogger("appliance.depth.export")
+    handler, level = _ListHandler(), log.level
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    try:
+        return _export(out, *extra)
+    finally:
+        log.removeHandler(handler)
+        log.setLevel(level)
+
+
 @pytest.fixture(scope="session")
 def models(tmp_path_factory):
     """The tiny models, exported once per test session through `nocturne model export`."""
@@ -40,7 +61,7 @@ def models(tmp_path_factory):
     return {
         "fp32": _export(d / "tiny.onnx"),
         "dynamic": _export(d / "tiny-dyn.onnx", "--quantize", "dynamic"),
-        "static": _export(d / "tiny-static.onnx", "--quantize", "static", "--calibration-frames", "3"),
+        "static": _export_logged(d / "tiny-static.onnx", "--quantize", "static", "--calibration-frames", "3"),
         # Square on purpose: a 4:3 frame on it exercises the padding path.
         "metric": _export(d / "tiny-metric.onnx", "--kind", "metric", "--optimize", size=f"{SQ}"),
     }
@@ -121,6 +142,14 @@ def test_infer_gives_finite_map_of_model_size_with_adjusted_intrinsics(models, p
     assert np.isfinite(out.values).all() and (out.values > 0).all()
     assert (out.intrinsics.width, out.intrinsics.height) == (W, H)
     assert abs(out.intrinsics.fx - CAM.fx * W / 320) < 1e-9  # 320x240 -> 112x84, same aspect: pure scale
+
+
+def test_static_export_is_calibrated_on_simulator_renders(models):
+    # `nocturne model export --quantize static --calibration-frames 3` took its ranges from three grey/IR
+    # renders of the simulated bedroom (the renders themselves are tested in test_depth_quantize.py).
+    msg = next(m for m in EXPORT_LOG if "activation ranges" in m)
+    assert "from 3 simulator renders" in msg
+    assert "quiet/foot/" in msg and "rollover/side/" in msg and "quiet/corner/lights/" in msg
 
 
 def test_quantised_models_agree_with_fp32(models):

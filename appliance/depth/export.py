@@ -328,6 +328,8 @@ def export_model(out_path, height, width, *, checkpoint=None, random_arch=None, 
         elif quantize == "static":
             q = os.path.join(tmp, "int8.onnx")
             frames = quant.calibration_frames(calibration_frames, seed=seed)
+            logger.info("static int8: activation ranges from %d simulator renders (full view and bed crop "
+                        "each): %s", len(frames), ", ".join(f.scene for f in frames))
             quant.quantize_static_model(current, q, frames, height, width, tmp)
             current, precision = q, "int8-static"
         os.replace(current, out_path)

@@ -197,6 +197,27 @@ def snap_rect_to_factor(rect, k):
     return Rect(x0, y0, x0 + w, y0 + h)
 
 
+def model_rect(frame_shape, roi, out_height, out_width):
+    """The crop a model of (out_height, out_width) sees: `roi` (or the whole frame) grown to the model's aspect.
+
+    Parameters
+    ----------
+    frame_shape : (H, W[, C]) of the camera frame
+    roi : Rect in frame pixels, or None for the whole frame
+    out_height, out_width : int, the model's input size
+
+    Returns
+    -------
+    Rect, possibly reaching beyond the frame (padded by make_input), a few pixels larger than the aspect fit
+    so that the shrink starts with an exact k× block average (fast path of _resize).
+    """
+    h, w = frame_shape[:2]
+    bounds = Rect(0, 0, w, h)
+    rect = bounds if roi is None else bounds.intersect(roi)
+    rect = fit_rect_to_aspect(rect, out_width / out_height, bounds)
+    return snap_rect_to_factor(rect, area_factor(rect.width, rect.height, out_height, out_width))
+
+
 def _resize(crop, out_height, out_width):
     """Area-average shrink without aliasing, fast: exact k× block average, then bilinear for the rest (< 2×).
 

@@ -1,10 +1,12 @@
-"""int8 quantisation of an exported depth model: dynamic (weights only) and static QDQ with calibration frames.
+"""int8 quantisation of an exported depth model: dynamic (weights only) and static QDQ calibrated on simulator renders.
 
-On this x86 box without VNNI int8 is not faster than fp32 (the issue measured 1655 vs 1637 ms at 518²),
-but it shrinks the file about 3× and is faster on ARM dot-product and VNNI CPUs, which is where a small
-appliance is likely to run.
+Whether int8 is faster than fp32 depends on the CPU's int8 dot-product instructions (ARM dotprod, x86
+VNNI/AMX): the issue's first box had none (1655 vs 1637 ms at 518²); the development box has VNNI and AMX.
+It always shrinks the file about 3×. Static activation ranges come from grey/IR renders of the simulated
+bedroom (appliance.sim), full frame and bed crop, pre-processed exactly as the depth stage does.
 """
 
+import dataclasses
 import os
 
 import numpy as np
@@ -25,40 +27,95 @@ def quantize_dynamic_model(in_path, out_path):
                      per_channel=True, op_types_to_quantize=["MatMul", "Gemm"])
 
 
-def calibration_frames(n, height=480, width=640, seed=0):
-    """`n` synthetic bedroom-like RGB frames (uint8, (height, width, 3)) for static-quantisation ranges.
+# Calibration scenes: a sleeper in bed (quiet breathing, a roll-over, a caregiver or a cat in view), seen from
+# every supported camera placement, with the IR lamp alone or the room light on. All from appliance.sim.
+CALIBRATION_SCENARIOS = ("quiet", "rollover", "quiet", "caregiver", "quiet", "pet")
+CALIBRATION_PLACEMENTS = ("foot", "side", "corner", "ceiling")
+CALIBRATION_LIGHTS = (None, None, "lights")
 
-    Dark room, a lit rectangle (the bed), a few blobs (pillow, body), sensor noise: enough to span the
-    activation ranges a night scene produces. Quantisation needs ranges, not realistic depth. A renderer
-    from appliance.sim can replace this when it can draw grey frames.
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationFrame:
+    """One simulator render for static-quantisation ranges, and where the bed lies in it.
+
+    image : (height, width, 3) uint8, the grey/IR render replicated to 3 channels (as the model sees a grey camera)
+    bed_roi : Rect, the mattress corners projected into the image plus the runtime's margin (the bed crop)
+    scene : str, how it was made (scenario/placement/lights/seed), for the log and the tests
     """
+
+    image: np.ndarray
+    bed_roi: preprocess.Rect
+    scene: str
+
+
+def calibration_frames(n, height=480, width=640, seed=0, hfov_deg=70.0):
+    """`n` grey/IR renders of the simulated bedroom with a sleeper, for static-quantisation activation ranges.
+
+    Frame i cycles through the camera placements, sleeper scenarios and lighting (IR lamp only, room light
+    on), each with its own seed, a small random tilt/yaw, and a few seconds of script so that the renderer's
+    auto-exposure has settled, as a real camera's has. Synthetic noise images would calibrate the ranges of
+    inputs the model never sees at night; the renders hold the same dark room, bright lamp-lit bed, skin,
+    blanket texture and shot noise as an IR camera's frames.
+
+    Returns
+    -------
+    list of CalibrationFrame (image (height, width, 3) uint8, its bed ROI in pixels).
+    """
+    from ..sim.generate import Simulation
+
     rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-    frames = []
-    for _ in range(int(n)):
-        base = rng.uniform(10, 60) + rng.uniform(-20, 20) * (xx / width) + rng.uniform(-20, 20) * (yy / height)
-        img = np.repeat(base[:, :, None], 3, axis=2)
-        x0, y0 = rng.integers(0, width // 3), rng.integers(0, height // 3)
-        x1, y1 = x0 + rng.integers(width // 3, width // 2), y0 + rng.integers(height // 4, height // 2)
-        img[y0:y1, x0:x1] += rng.uniform(40, 120, size=3)
-        for _ in range(3):
-            cx, cy, r = rng.uniform(0, width), rng.uniform(0, height), rng.uniform(20, 80)
-            img += (rng.uniform(20, 80, size=3) * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * r * r))[:, :, None])
-        img += rng.normal(0, 4, size=img.shape)
-        frames.append(np.clip(img, 0, 255).astype(np.uint8))
-    return frames
+    out = []
+    for i in range(int(n)):
+        scenario = CALIBRATION_SCENARIOS[i % len(CALIBRATION_SCENARIOS)]
+        placement = CALIBRATION_PLACEMENTS[i % len(CALIBRATION_PLACEMENTS)]
+        light = CALIBRATION_LIGHTS[i % len(CALIBRATION_LIGHTS)]
+        sim_seed = int(rng.integers(0, 2 ** 31))
+        tilt, yaw = (float(v) for v in rng.uniform(-4.0, 4.0, size=2))
+        # 4 s at 2 frames/s: a 'lights' event starts within 0.6..2.4 s and lasts >= 10 s, so the last frame
+        # is lit; eight frames let auto-exposure (x1.25 per frame at most) converge.
+        sim = Simulation(scenario, seed=sim_seed, duration_s=4.0, fps=2.0, res=(width, height),
+                         placement=placement, tilt_deg=tilt, yaw_deg=yaw, gray=True, hfov_deg=hfov_deg,
+                         light_events=[light] if light else None)
+        grey = None
+        for frame in sim.frames():
+            grey = frame.gray
+        cam, room = sim.renderer.camera, sim.room
+        lo, hi = room.bed_lo, room.bed_hi
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (room.mattress_top, room.mattress_top + 0.3)])
+        roi = preprocess.roi_from_points(cam.to_camera(corners), sim.intrinsics, margin=0.1)
+        # The camera path hands the model a grey frame as three equal channels (make_input does the same).
+        image = np.repeat(grey[:, :, None], 3, axis=2)
+        out.append(CalibrationFrame(image, roi, f"{scenario}/{placement}/{light or 'ir'}/seed={sim_seed}"))
+    return out
+
+
+def calibration_tensors(frames, height, width, border_threshold=16):
+    """Model inputs (1, 3, height, width) float32 for each CalibrationFrame: its full view and its bed crop.
+
+    The depth stage feeds a model both (the full frame until the bed is calibrated, then the bed crop when
+    `[depth] crop_to_bed`), so the activation ranges must cover both. The crop follows the stage exactly:
+    dark border removed, grown to the model's aspect (padded beyond the image), snapped for the block shrink.
+    """
+    out = []
+    for f in frames:
+        border = preprocess.dark_border_bbox(preprocess.luminance(f.image), border_threshold)
+        try:
+            bed = border.intersect(f.bed_roi)
+        except ValueError:
+            bed = f.bed_roi
+        for roi in (border, bed):
+            rect = preprocess.model_rect(f.image.shape, roi, height, width)
+            out.append(preprocess.make_input(f.image, rect, height, width, manifest_mod.IMAGENET_MEAN,
+                                             manifest_mod.IMAGENET_STD))
+    return out
 
 
 class _Reader:
-    """onnxruntime CalibrationDataReader over frames pre-processed exactly as the runtime does."""
+    """onnxruntime CalibrationDataReader over prepared input tensors."""
 
-    def __init__(self, frames, height, width, input_name):
-        self._tensors = []
-        for f in frames:
-            rect = preprocess.fit_rect_to_aspect(preprocess.Rect(0, 0, f.shape[1], f.shape[0]), width / height,
-                                                 preprocess.Rect(0, 0, f.shape[1], f.shape[0]))
-            self._tensors.append(preprocess.make_input(f, rect, height, width, manifest_mod.IMAGENET_MEAN,
-                                                       manifest_mod.IMAGENET_STD))
+    def __init__(self, tensors, input_name):
+        self._tensors = list(tensors)
         self._name = input_name
         self._i = 0
 
@@ -75,7 +132,8 @@ class _Reader:
 def quantize_static_model(in_path, out_path, frames, height, width, work_dir, input_name="pixel_values"):
     """Static int8 in QDQ format (portable: every runtime that reads QDQ can fuse it), per-channel weights.
 
-    Activation ranges by MinMax over the calibration frames. `work_dir` receives the pre-processed model
+    Activation ranges by MinMax over `frames` (CalibrationFrame list, see calibration_frames), each used as
+    a full view and as a bed crop. `work_dir` receives the pre-processed model
     (shape inference) and onnxruntime's augmented calibration graph.
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -88,7 +146,7 @@ def quantize_static_model(in_path, out_path, frames, height, width, work_dir, in
         # Symbolic shape inference chokes on some exporter outputs; plain ONNX shape inference suffices for
         # fixed-size graphs.
         quant_pre_process(os.fspath(in_path), prepped, skip_symbolic_shape=True)
-    quantize_static(prepped, os.fspath(out_path), _Reader(frames, height, width, input_name),
+    quantize_static(prepped, os.fspath(out_path), _Reader(calibration_tensors(frames, height, width), input_name),
                     quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                     per_channel=True, calibrate_method=CalibrationMethod.MinMax,
                     op_types_to_quantize=["MatMul", "Gemm", "Conv"],

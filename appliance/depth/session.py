@@ -137,13 +137,7 @@ class DepthEstimator:
 
     def input_rect(self, frame_shape, roi=None):
         """The crop the model will see: `roi` (or the whole frame), grown to the model's aspect ratio (may pad)."""
-        h, w = frame_shape[:2]
-        bounds = Rect(0, 0, w, h)
-        rect = bounds if roi is None else bounds.intersect(roi)
-        rect = preprocess.fit_rect_to_aspect(rect, self.input_hw[1] / self.input_hw[0], bounds)
-        # A few pixels more so the shrink starts with an exact k× block average (fast path, see _resize).
-        k = preprocess.area_factor(rect.width, rect.height, *self.input_hw)
-        return preprocess.snap_rect_to_factor(rect, k)
+        return preprocess.model_rect(frame_shape, roi, *self.input_hw)
 
     def infer(self, frame, intrinsics, roi=None):
         """Model output for one frame, on `roi` (image pixels) or the whole frame.

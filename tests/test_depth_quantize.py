@@ -1,0 +1,77 @@
+"""Static int8 calibration: the frames are the simulator's grey/IR bedroom renders, pre-processed as the stage does."""
+
+import numpy as np
+import pytest
+
+from appliance.depth import quantize
+from appliance.depth import manifest as mf
+from appliance.depth import preprocess
+from appliance.sim.generate import Simulation
+from appliance.sim.scene import L_MATTRESS
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return quantize.calibration_frames(4, height=240, width=320, seed=3)
+
+
+def test_calibration_frames_are_simulator_renders(frames):
+    assert len(frames) == 4
+    for f in frames:
+        assert f.image.shape == (240, 320, 3) and f.image.dtype == np.uint8
+        # A grey camera: three identical channels.
+        assert np.array_equal(f.image[:, :, 0], f.image[:, :, 1])
+        assert np.array_equal(f.image[:, :, 0], f.image[:, :, 2])
+    # Re-render the first scene from its recorded recipe: the calibration frame is exactly that render.
+    f = frames[0]
+    scenario, placement, light, seed = f.scene.split("/")
+    assert (scenario, placement, light) == ("quiet", "foot", "ir")
+    rng = np.random.default_rng(3)
+    sim_seed = int(rng.integers(0, 2 ** 31))
+    tilt, yaw = (float(v) for v in rng.uniform(-4.0, 4.0, size=2))
+    assert seed == f"seed={sim_seed}"
+    sim = Simulation(scenario, seed=sim_seed, duration_s=4.0, fps=2.0, res=(320, 240), placement=placement,
+                     tilt_deg=tilt, yaw_deg=yaw, gray=True)
+    last = list(sim.frames())[-1]
+    assert np.array_equal(f.image[:, :, 0], last.gray)
+    # The bed ROI holds the mattress the renderer drew (its label image), with a margin.
+    v, u = np.nonzero(last.label == L_MATTRESS)
+    r = f.bed_roi
+    assert r.x0 <= u.min() and u.max() < r.x1 and r.y0 <= v.min() and v.max() < r.y1
+    assert r.width * r.height < 0.9 * 320 * 240
+
+
+def test_calibration_covers_placements_lights_and_sleeper_scenes():
+    scenes = [f.scene.split("/") for f in quantize.calibration_frames(6, height=120, width=160, seed=0)]
+    assert {s[1] for s in scenes} == {"foot", "side", "corner", "ceiling"}
+    assert {s[2] for s in scenes} == {"ir", "lights"}
+    assert {"quiet", "rollover", "caregiver", "pet"} <= {s[0] for s in scenes}
+    assert len({s[3] for s in scenes}) == 6  # each render its own seed
+
+
+def test_calibration_tensors_are_the_stage_inputs_for_full_view_and_bed_crop(frames):
+    h, w = 42, 84
+    tensors = quantize.calibration_tensors(frames, h, w)
+    assert len(tensors) == 2 * len(frames)
+    differ = 0
+    for i, f in enumerate(frames):
+        full, bed = tensors[2 * i], tensors[2 * i + 1]
+        border = preprocess.dark_border_bbox(preprocess.luminance(f.image), 16)
+        want_full = preprocess.make_input(f.image, preprocess.model_rect(f.image.shape, border, h, w), h, w,
+                                          mf.IMAGENET_MEAN, mf.IMAGENET_STD)
+        assert np.array_equal(full, want_full)
+        want_bed = preprocess.make_input(f.image, preprocess.model_rect(f.image.shape, border.intersect(f.bed_roi),
+                                                                        h, w), h, w, mf.IMAGENET_MEAN, mf.IMAGENET_STD)
+        assert np.array_equal(bed, want_bed)
+        assert full.shape == bed.shape == (1, 3, h, w)
+        differ += not np.array_equal(full, bed)
+        # Grey input: inside the image (padding aside) the three channels are one picture under the
+        # per-channel mean/std.
+        rect = preprocess.model_rect(f.image.shape, border, h, w)
+        v0, v1, u0, u1 = preprocess.valid_window(rect, f.image.shape[1], f.image.shape[0], h, w)
+        g = (full[0] * np.array(mf.IMAGENET_STD, np.float32)[:, None, None]
+             + np.array(mf.IMAGENET_MEAN, np.float32)[:, None, None])[:, v0:v1, u0:u1]
+        assert g.size > 0.5 * 3 * h * w
+        assert np.allclose(g[0], g[1], atol=1e-5) and np.allclose(g[0], g[2], atol=1e-5)
+    # A 2:1 model on a side camera may see the same crop both ways (the bed spans the image); not on all.
+    assert differ >= len(frames) // 2
