@@ -26,7 +26,8 @@ import math
 import cv2
 import numpy as np
 
-from .geometry import FailedFit, _check_depth, _check_intrinsics, pixel_rays, valid_points
+from .geometry import (FailedFit, _check_depth, _check_intrinsics, facing_cosine, pixel_rays, plan_connected,
+                       valid_points)
 from .ransac import extract_planes, lstsq_plane
 from .rotation import angle_between_deg, rotation_to_gravity, tilt_roll_deg
 
@@ -35,6 +36,18 @@ STRAIGHT_DOWN_DEG = 8.0      # below this tilt the image roll of gravity is unde
 STEEP_DEG = 40.0             # a camera this close to looking straight down may be rotated any way (ceiling)
 PARALLEL_DEG = 12.0          # planes within this angle belong to one orientation family
 DISTANCE_PRIOR_TOL = 0.25    # relative tolerance on the technician distance
+# The bed's outline (see `bed_outline`): what lies on a mattress stays within this band of heights above
+# the fitted level. Low end: the bare mattress is ~3 cm below a blanket the level may have been fitted to
+# (plus depth noise); the floor is >= 0.25 m down. High end: a lying adult's hip under a blanket is
+# ~0.35 m; a headboard's top (~0.45 m) and a sitting person are above.
+BAND_LOW_M, BAND_HIGH_M = -0.05, 0.40
+UP_FACING_COS = 0.7          # surfaces within 45° of the bed normal: mattress, blanket, pillow, body tops
+OUTLINE_CELL_M = 0.025       # plan-view grid of the outline (a night-stand 13 cm from the bed stays apart)
+# Without a technician-entered size, an end of the bed that the camera cannot see (out of the image, or
+# hidden behind what lies on the bed) is extended to a standard mattress (EU single 90 x 200 cm; US twin
+# 99 x 191 cm): a bed is never shorter than a lying person, and the regions are thirds of the whole bed.
+DEFAULT_BED_LENGTH_M, DEFAULT_BED_WIDTH_M = 2.0, 0.9
+PROBE_OUT_M = 0.08           # edge probes lie this far outside the rectangle (past a blanket's drape)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -287,6 +300,166 @@ def _mattress_components(mask, points=None, min_fraction=0.25, max_offset_m=1.2)
     return grown.astype(bool) & mask
 
 
+def _plane_basis(n):
+    """In-plane orthonormal (a, b): a = the optical axis projected on the plane (x when looking straight
+    down), b = n x a."""
+    a = np.array([0.0, 0.0, 1.0]) - n[2] * n
+    if np.linalg.norm(a) < 1e-6:
+        a = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    a /= np.linalg.norm(a)
+    return a, np.cross(n, a)
+
+
+def bed_outline(points, normal, d, region, intrinsics):
+    """The bed as seen from above: the flat mattress region plus what lies on it, (H, W) bool.
+
+    Why: the flat level the plane is fitted to is only part of the mattress. A blanket 2-3 cm thick
+    makes the covered part one level and the bare head end another, and the fit keeps one of them; the
+    sleeper, the pillow and the blanket over the body cover the rest. From the side or a corner the body
+    also hides the mattress behind it. The bed's extent is the mattress *with* its load: every pixel
+    within the band of heights a lying person, pillow and blanket occupy above the mattress
+    (`BAND_LOW_M`..`BAND_HIGH_M`), on a surface facing up (so the headboard's face, walls, the bed's side
+    faces and a night-stand's sides drop out), and connected on the floor plan to the flat region
+    (`plan_connected`: a night-stand top 13 cm from the bed is not bed).
+
+    Parameters
+    ----------
+    points : ndarray (H, W, 3) float32, metres, camera frame (depth_scale applied); NaN invalid.
+    normal, d : the bed plane (normal unit, toward the camera), metres.
+    region : ndarray (H, W) bool, the flat mattress pixels (always part of the outline).
+    intrinsics : Intrinsics of the image (the plan-view sample spacing).
+    """
+    n = np.asarray(normal, dtype=np.float64)
+    h = points @ n.astype(np.float32) + np.float32(d)
+    with np.errstate(invalid="ignore"):
+        band = (h > BAND_LOW_M) & (h < BAND_HIGH_M) & (facing_cosine(points, n) > UP_FACING_COS)
+    band |= region
+    p = points[band].astype(np.float64)
+    a, b = _plane_basis(n)
+    uv = np.stack([p @ a, p @ b], axis=1)
+    # Sample spacing on the plane along the grazing direction: z |ray|² / (f |n · ray|) for ray = p / z.
+    # The closing must bridge it, or a bed seen at a grazing angle falls apart into strips of samples.
+    z = p[:, 2]
+    ray = p / z[:, None]
+    spacing = z * np.sum(ray * ray, axis=1) / (min(intrinsics.fx, intrinsics.fy) * np.maximum(np.abs(ray @ n), 1e-3))
+    radius = 1 if np.percentile(spacing, 90) <= 2 * OUTLINE_CELL_M else 2
+    keep = plan_connected(uv, region[band], OUTLINE_CELL_M, radius)
+    out = np.zeros(region.shape, bool)
+    out[band] = keep
+    return out
+
+
+def extend_along_bed(rect, points, margin_m=0.05):
+    """The flat region's rectangle stretched along the bed to the outline points lying across it.
+
+    Why only along: the flat region gives the bed's direction and, in most views, its width well (the
+    mattress or blanket shows on both sides of the sleeper), but only part of its length (a blanket or the
+    bare head end is a different level; the sleeper and pillow cover the rest). The outline (`bed_outline`)
+    gives the length; across the bed it would also take in what stands beside it at mattress height (a
+    night-stand, or the ramp a depth network smears between the sleeper's head and the furniture behind),
+    so only outline points within the rectangle's width (plus `margin_m`) count. A far long side hidden
+    behind the sleeper is `complete_rect`'s job.
+
+    Parameters
+    ----------
+    rect : BedRect of the flat region.
+    points : ndarray (N, 3) metres, camera frame, the outline's points.
+    margin_m : float, metres.
+    """
+    p = np.asarray(points, dtype=np.float64) - rect.centre
+    sel = np.abs(p @ rect.e_wid) <= rect.half_width + margin_m
+    if np.count_nonzero(sel) < 20:
+        return rect
+    s = p[sel] @ rect.e_len
+    # The outermost 0.5 % are trimmed, as in `bed_rectangle`.
+    lo, hi = np.percentile(s, [0.5, 99.5])
+    lo, hi = min(float(lo), -rect.half_length), max(float(hi), rect.half_length)
+    return BedRect(centre=rect.centre + 0.5 * (lo + hi) * rect.e_len, e_len=rect.e_len, e_wid=rect.e_wid,
+                   half_length=0.5 * (hi - lo), half_width=rect.half_width)
+
+
+def _edge_open(rect, points, normal, d, intrinsics, axis, sign):
+    """Whether the camera cannot see where the bed ends on one side of `rect` (True: the bed may go on).
+
+    Probes on the plane `PROBE_OUT_M` beyond the edge vote, each by what its pixel shows: outside the image,
+    or the bed's own level there (the outline missed it), or something nearer that lies inside the
+    rectangle (the sleeper seen in front of the far edge) -> open; the floor (farther than the probe), or
+    something nearer standing at or beyond the edge (a headboard, a wall, furniture) -> closed.
+    """
+    n = np.asarray(normal, dtype=np.float64)
+    if axis == 0:
+        e, h, e2, h2 = rect.e_len, rect.half_length, rect.e_wid, rect.half_width
+    else:
+        e, h, e2, h2 = rect.e_wid, rect.half_width, rect.e_len, rect.half_length
+    votes = [0, 0]
+    for t in np.linspace(-0.8 * h2, 0.8 * h2, 9):
+        q = rect.centre + sign * (h + PROBE_OUT_M) * e + t * e2
+        if q[2] <= 0.05:
+            votes[1] += 1
+            continue
+        u = round(intrinsics.fx * q[0] / q[2] + intrinsics.cx)
+        v = round(intrinsics.fy * q[1] / q[2] + intrinsics.cy)
+        if not (0 <= u < intrinsics.width and 0 <= v < intrinsics.height):
+            votes[1] += 1
+            continue
+        m = points[v, u].astype(np.float64)
+        if not np.all(np.isfinite(m)):
+            continue
+        if m[2] > q[2] + 0.03:
+            votes[0] += 1
+        elif m[2] >= q[2] - 0.03:
+            votes[1] += 1
+        else:
+            beyond = sign * ((m - (m @ n + d) * n - rect.centre) @ e) - h
+            votes[0 if beyond >= -0.03 else 1] += 1
+    return votes[1] > votes[0]
+
+
+def complete_rect(rect, points, normal, d, intrinsics, bed_length_m=0.0, bed_width_m=0.0):
+    """The whole mattress from its visible outline: known sizes, or unseen ends extended.
+
+    For each axis, the target size is the technician's (`bed_length_m` / `bed_width_m` > 0); without it,
+    the visible size, raised to a standard mattress (`DEFAULT_BED_LENGTH_M`, `DEFAULT_BED_WIDTH_M`) when an
+    end is not seen (`_edge_open`). The rectangle grows or shrinks on the open side and keeps a closed
+    (seen) end in place; with both ends open or both closed it keeps its centre.
+
+    Parameters
+    ----------
+    rect : BedRect from `bed_rectangle` of the outline.
+    points : ndarray (H, W, 3) float32, metres, camera frame (depth_scale applied); NaN invalid.
+    normal, d : the bed plane.
+    intrinsics : Intrinsics of the image.
+    bed_length_m, bed_width_m : float, metres, 0 for unknown.
+
+    Returns
+    -------
+    BedRect.
+    """
+    centre = np.asarray(rect.centre, dtype=np.float64)
+    halves = [rect.half_length, rect.half_width]
+    for axis, (known, default) in enumerate(((bed_length_m, DEFAULT_BED_LENGTH_M),
+                                             (bed_width_m, DEFAULT_BED_WIDTH_M))):
+        lo = _edge_open(rect, points, normal, d, intrinsics, axis, -1)
+        hi = _edge_open(rect, points, normal, d, intrinsics, axis, +1)
+        h = halves[axis]
+        if known > 0:
+            target = known / 2
+        elif (lo or hi) and 2 * h < default:
+            target = default / 2
+        else:
+            continue
+        shift = (target - h) * (1.0 if hi and not lo else -1.0 if lo and not hi else 0.0)
+        centre = centre + shift * (rect.e_len if axis == 0 else rect.e_wid)
+        halves[axis] = float(target)
+    if halves[1] > halves[0]:
+        # A known width above the fitted length means the fit took the bed's width for its length.
+        return BedRect(centre=centre, e_len=rect.e_wid if rect.e_wid[2] >= 0 else -rect.e_wid,
+                       e_wid=np.cross(normal, rect.e_wid if rect.e_wid[2] >= 0 else -rect.e_wid),
+                       half_length=halves[1], half_width=halves[0])
+    return BedRect(centre=centre, e_len=rect.e_len, e_wid=rect.e_wid, half_length=halves[0],
+                   half_width=halves[1])
+
+
 def bed_rectangle(points, normal, d):
     """Minimum-area rectangle of mattress points in the bed plane.
 
@@ -303,12 +476,7 @@ def bed_rectangle(points, normal, d):
     if len(p) < 3:
         return FailedFit(f"bed rectangle needs >= 3 mattress points, got {len(p)}")
     n = np.asarray(normal, dtype=np.float64)
-    # In-plane basis: a = the optical axis projected on the plane (or x when looking straight down).
-    a = np.array([0.0, 0.0, 1.0]) - n[2] * n
-    if np.linalg.norm(a) < 1e-6:
-        a = np.array([1.0, 0.0, 0.0]) - n[0] * n
-    a /= np.linalg.norm(a)
-    b = np.cross(n, a)
+    a, b = _plane_basis(n)
     proj = p - np.outer(p @ n + d, n)
     uv = np.stack([proj @ a, proj @ b], axis=1)
     # Trim the outermost 0.5 % on each axis: stray inliers (a blanket edge, depth bleeding) should not
@@ -330,7 +498,7 @@ def bed_rectangle(points, normal, d):
 
 
 def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003, camera_to_mattress_m=0.0,
-              max_points=20000, min_bed_area_m2=0.6, rng=None):
+              max_points=20000, min_bed_area_m2=0.6, rng=None, bed_length_m=0.0, bed_width_m=0.0):
     """Find the bed plane, its gravity rotation and rectangle in one (median) depth frame.
 
     Parameters
@@ -346,6 +514,8 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003,
     max_points : int, the plane extraction runs on at most about this many pixels (regular decimation).
     min_bed_area_m2 : float, least visible mattress area.
     rng : None, int or Generator.
+    bed_length_m, bed_width_m : float >= 0, metres, the mattress size if the technician measured it (0:
+        unknown). It then replaces the visible extent (see `complete_rect`).
 
     Returns
     -------
@@ -359,6 +529,12 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003,
         raise ValueError(f"`min_inlier_ratio` must be in (0, 1], got {min_inlier_ratio}")
     if not (np.isfinite(camera_to_mattress_m) and camera_to_mattress_m >= 0):
         raise ValueError(f"`camera_to_mattress_m` must be >= 0, got {camera_to_mattress_m}")
+    for name, v in (("bed_length_m", bed_length_m), ("bed_width_m", bed_width_m)):
+        if not (np.isfinite(v) and (v == 0 or 0.3 <= v <= 4.0)):
+            raise ValueError(f"`{name}` must be 0 (unknown) or within 0.3..4 m, got {v}")
+    if 0 < bed_length_m < bed_width_m:
+        raise ValueError(f"`bed_length_m` ({bed_length_m}) must be >= `bed_width_m` ({bed_width_m})")
+    size = (float(bed_length_m), float(bed_width_m), intrinsics)
     rng = np.random.default_rng(rng)
     # Monocular depth is not flat to 2 cm over a 2 m mattress (spatially smooth errors of ~1 cm, a blanket
     # 2-3 cm thick over most of it): finding the planes at twice the threshold keeps the mattress one plane
@@ -402,7 +578,7 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003,
         if fit:
             n, d, region = fit
             return _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_mattress_m,
-                           "floor")
+                           "floor", size)
 
     # Refit on every full-resolution pixel of the plane's spatially coherent region, so the floor/wall
     # pixels that happen to cross the plane (thin bands) do not tilt it.
@@ -430,7 +606,7 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003,
         n, d = fit
     h = zz * (rays @ n.astype(np.float32)) + np.float32(d)
     region = _mattress_components(valid & (np.abs(h) < thr), pts_full)
-    return _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_mattress_m, "mattress")
+    return _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_mattress_m, "mattress", size)
 
 
 def _floor_partner(planes, bed_i, n_points):
@@ -506,8 +682,10 @@ def _bed_from_floor(planes, bed_i, floor_j, pts, flat, zz, rays, thr, pts_full, 
     return n, float(d), region
 
 
-def _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_mattress_m, normal_source):
-    """Ratio, rmse, technician scale, rectangle and rotation of a fitted bed plane -> BedCalibration."""
+def _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_mattress_m, normal_source, size):
+    """Ratio, rmse, technician scale, rectangle and rotation of a fitted bed plane -> BedCalibration.
+
+    `size` is (bed_length_m, bed_width_m, intrinsics) for `complete_rect`."""
     k3 = np.ones((3, 3), np.uint8)
     h = zz * (rays @ n.astype(np.float32)) + np.float32(d)
     ratio = float(np.count_nonzero(region)) / n_valid
@@ -527,10 +705,12 @@ def _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_matt
         source = f"distance:{camera_to_mattress_m:g}"
         d = d * scale
         rmse *= scale
-    pts_bed = rays[region] * (zz[region] * np.float32(scale))[:, None]
-    rect = bed_rectangle(pts_bed, n, d)
+    pts = rays * (zz * np.float32(scale))[..., None]
+    rect = bed_rectangle(pts[region], n, d)
     if not rect:
         return rect
+    rect = extend_along_bed(rect, pts[bed_outline(pts, n, d, region, size[2])])
+    rect = complete_rect(rect, pts, n, d, size[2], size[0], size[1])
     tilt, roll = tilt_roll_deg(n)
     return BedCalibration(normal=n, d=float(d), R=rotation_to_gravity(n), rect=rect, tilt_deg=tilt,
                           roll_deg=roll, inlier_ratio=ratio, rmse_m=rmse, scale_source=source,

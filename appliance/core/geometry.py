@@ -188,3 +188,89 @@ def scale_from_distance(disparity, distance_m, intrinsics=None, pixel=None, shif
     if not scale > 0:
         return FailedFit(f"`shift` {shift} leaves a non-positive scale ({scale}) at distance {distance_m} m")
     return float(scale)
+
+
+def facing_cosine(points, normal):
+    """|cos| of the angle between each pixel's local surface normal and `normal`, (H, W) float32.
+
+    The local normal is taken four times, from the one-sided differences toward each pair of neighbours
+    (right/down, left/up, right/up, left/down), and the least |cos| is returned: a pixel at a depth
+    discontinuity (the foot of a wall just past the mattress edge) has one pair spanning the jump, which
+    makes a bogus, often "up-facing" normal, and another pair on its own surface, which tells the truth.
+    NaN where a neighbour is invalid and on the 1-px image rim.
+
+    Parameters
+    ----------
+    points : ndarray (H, W, 3) float, metres, camera frame; NaN invalid.
+    normal : array-like (3,), unit.
+    """
+    p = np.asarray(points, dtype=np.float32)
+    if p.ndim != 3 or p.shape[2] != 3:
+        raise ValueError(f"`points` must have shape (H, W, 3), got {p.shape}")
+    out = np.full(p.shape[:2], np.nan, np.float32)
+    if p.shape[0] < 3 or p.shape[1] < 3:
+        return out
+    n = np.asarray(normal, dtype=np.float32)
+    c0 = p[1:-1, 1:-1]
+    right, left = p[1:-1, 2:] - c0, c0 - p[1:-1, :-2]
+    down, up = p[2:, 1:-1] - c0, c0 - p[:-2, 1:-1]
+    worst = None
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for du, dv in ((right, down), (left, up), (right, up), (left, down)):
+            c = np.cross(du, dv)
+            cos = np.abs(c @ n) / np.linalg.norm(c, axis=-1)
+            worst = cos if worst is None else np.minimum(worst, cos)   # NaN (invalid neighbour) stays NaN
+    out[1:-1, 1:-1] = worst
+    return out
+
+
+def plan_connected(uv, seed, cell_m, radius_cells=1, max_extent_m=4.0):
+    """Which in-plane points are connected, on an occupancy grid, to the `seed` points.
+
+    Why a plan-view grid and not pixel adjacency: two surfaces that touch in the image (a night-stand top
+    seen just past the far edge of the bed) can be far apart on the floor plan, and one surface seen at a
+    grazing angle is a sparse strip of samples; on the plan the gap between bed and furniture is metric.
+
+    Parameters
+    ----------
+    uv : ndarray (N, 2) float, metres, in-plane coordinates.
+    seed : ndarray (N,) bool, points known to belong (the flat mattress).
+    cell_m : float > 0, metres, grid cell.
+    radius_cells : int >= 0, morphological closing radius (bridges gaps up to 2 * radius cells: the sample
+        spacing of a grazing view).
+    max_extent_m : float, metres: points farther than this from the seeds' median are never connected
+        (bounds the grid).
+
+    Returns
+    -------
+    keep : ndarray (N,) bool (always includes `seed`).
+    """
+    import cv2
+
+    uv = np.asarray(uv, dtype=np.float64)
+    seed = np.asarray(seed, dtype=bool)
+    if not cell_m > 0:
+        raise ValueError(f"`cell_m` must be > 0, got {cell_m}")
+    if int(radius_cells) != radius_cells or radius_cells < 0:
+        raise ValueError(f"`radius_cells` must be an integer >= 0, got {radius_cells}")
+    if uv.ndim != 2 or uv.shape[1] != 2 or seed.shape != (len(uv),):
+        raise ValueError(f"`uv` must be (N, 2) and `seed` (N,), got {uv.shape} and {seed.shape}")
+    keep = seed.copy()
+    if not seed.any():
+        return keep
+    c0 = np.median(uv[seed], axis=0)
+    near = np.all(np.abs(uv - c0) <= max_extent_m, axis=1)
+    r = int(radius_cells)
+    idx = np.floor((uv[near] - (c0 - max_extent_m)) / cell_m).astype(np.int64) + r
+    shape = tuple(int(s) for s in idx.max(axis=0) + r + 1)
+    occ = np.zeros(shape, np.uint8)
+    occ[idx[:, 0], idx[:, 1]] = 1
+    if r:
+        k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+        occ = cv2.morphologyEx(occ, cv2.MORPH_CLOSE, k)
+    _, lab = cv2.connectedComponents(occ, connectivity=8)
+    pl = lab[idx[:, 0], idx[:, 1]]
+    seeds = np.unique(pl[seed[near]])
+    seeds = seeds[seeds > 0]
+    keep[np.flatnonzero(near)[np.isin(pl, seeds)]] = True
+    return keep
