@@ -352,3 +352,110 @@ def test_bed_empty_longer_than_configured_is_a_fault_that_clears_on_return(tmp_p
     assert stands_up + after <= raised["t"] <= out_of_view + after + 5.0, (stands_up, out_of_view, raised["t"])
     assert back - 5.0 <= cleared["t"] <= back + 5.0, (back, cleared["t"])
     assert not any(e["event"] == "alarm" for e in events), events
+
+
+# ------------------------------------------------------------------ `nocturne status` against `nocturne run`
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cli(*args, timeout=30):
+    return subprocess.run([sys.executable, "-m", "appliance", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def _status_json(*args):
+    r = _cli("status", *args, "--json")
+    assert "Traceback" not in r.stderr, r.stderr
+    return r.returncode, json.loads(r.stdout)
+
+
+def test_status_reads_the_file_falls_back_to_http_and_says_why_when_the_daemon_is_gone(tmp_path):
+    port = _free_port()
+    token = tmp_path / "token"
+    token.write_text("correct-horse-battery\n")
+    cfg = write_config(tmp_path, camera={"source": "sim"},
+                       http={"enabled": True, "port": port, "token_file": str(token)})
+    wrong = tmp_path / "wrong-token"
+    wrong.write_text("not-the-daemons-token\n")
+    (tmp_path / "w").mkdir()
+    (tmp_path / "off").mkdir()
+    cfg_wrong = write_config(tmp_path / "w", camera={"source": "sim"},
+                             http={"enabled": True, "port": port, "token_file": str(wrong)})
+    cfg_off = write_config(tmp_path / "off", camera={"source": "sim"})   # [http] enabled = false
+    state = tmp_path / "state"
+    elsewhere = tmp_path / "elsewhere"     # a state dir the daemon does not write: the file path fails
+    elsewhere.mkdir()
+    url = f"http://127.0.0.1:{port}/status"
+    log = open(tmp_path / "daemon.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "appliance", "run", "--config", str(cfg)], cwd=ROOT,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        def calibrated():
+            try:
+                st = json.loads((state / "status.json").read_text())
+            except (OSError, ValueError):
+                return None
+            return st if st.get("last_event") and st["last_event"]["event"] == "calibrated" else None
+        assert _wait(calibrated, 40.0, step=0.2), (proc.poll(), (tmp_path / "daemon.log").read_text()[-2000:])
+
+        # 1. The status file (fresh): text and JSON.
+        r = _cli("status", "--config", str(cfg))
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "state      OK" in r.stdout and "faults     none" in r.stdout and "last alarm none" in r.stdout
+        assert "capture" in r.stdout and "drops      frame queue" in r.stdout and "(live status from" not in r.stdout
+        rc, js = _status_json("--config", str(cfg))
+        assert rc == 0 and js["running"] and js["from"] == str(state / "status.json") and js["problems"] == []
+        st = js["status"]
+        assert st["pid"] == proc.pid and st["state"] == "OK" and st["faults"] == []
+        assert st["stages"]["analysis"]["rate_hz"] > 0 and st["stages"]["capture"]["latency_ms"]["p50"] is not None
+        assert "drops" in st["queues"]["frame"] and st["last_alarm"] is None
+
+        # 2. No status file where it looks: the HTTP endpoint (with the token), text and JSON.
+        rc, js = _status_json("--config", str(cfg), "--state-dir", str(elsewhere))
+        assert rc == 0 and js["running"] and js["from"] == url, js
+        assert js["status"]["pid"] == proc.pid and js["status"]["state"] == "OK"
+        assert js["status"]["stages"]["analysis"]["alive"]
+        assert js["problems"] == [f"no status file at {elsewhere / 'status.json'}"]
+        stale = json.loads((state / "status.json").read_text())
+        stale["updated"] = "2026-01-01T00:00:00.000Z"           # a daemon that stopped updating its file
+        (elsewhere / "status.json").write_text(json.dumps(stale))
+        r = _cli("status", "--config", str(cfg), "--state-dir", str(elsewhere))
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert r.stdout.startswith(f"(live status from {url}: {elsewhere / 'status.json'} is ") and \
+            "state      OK" in r.stdout, r.stdout
+
+        # 3. The endpoint answers, but refuses our token: the daemon runs, its state cannot be read (4).
+        r = _cli("status", "--config", str(cfg_wrong), "--state-dir", str(elsewhere))
+        assert r.returncode == 4 and "UNKNOWN" in r.stdout and "HTTP 401" in r.stdout and "token" in r.stdout, \
+            r.stdout + r.stderr
+
+        # 4. SIGTERM: the daemon's last status file is seconds old, yet nothing is running (3), at once.
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        r = _cli("status", "--config", str(cfg))
+        assert r.returncode == 3, r.stdout + r.stderr
+        first = r.stdout.splitlines()[0]
+        assert first.startswith("nocturne is NOT running") and f"pid {proc.pid}, which is no longer running" in \
+            first and f"{url}: connection refused" in first, first
+        assert "last known status" in first and "state      OK" in r.stdout
+        rc, js = _status_json("--config", str(cfg), "--state-dir", str(elsewhere))
+        assert rc == 3 and not js["running"] and js["exit_code"] == 3
+        assert js["problems"][1] == f"{url}: connection refused (nothing listens there)", js["problems"]
+        # 5. No file and no endpoint configured: says both.
+        empty = tmp_path / "empty"
+        empty.mkdir()
+        r = _cli("status", "--config", str(cfg_off), "--state-dir", str(empty))
+        assert r.returncode == 3 and r.stdout.strip() == (
+            f"nocturne is not running: no status file at {empty / 'status.json'}; the HTTP endpoint is disabled "
+            "(http.enabled = false)"), r.stdout + r.stderr
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        log.close()
+    assert "Traceback" not in (tmp_path / "daemon.log").read_text()

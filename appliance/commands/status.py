@@ -9,7 +9,9 @@ def register(sub):
     p = sub.add_parser("status", help="show the running monitor's state (local)",
                        description="Reads <state_dir>/status.json, which the daemon rewrites every second; "
                                    "falls back to the local HTTP endpoint when it is enabled. Exit 0 when the "
-                                   "daemon is running, 3 when it is not.")
+                                   "daemon is running, 3 when it is not, 4 when its state cannot be read (the "
+                                   "endpoint answered an error, or the daemon's process is alive but its status "
+                                   "file is stale).")
     p.add_argument("--config", metavar="FILE")
     p.add_argument("--state-dir", metavar="DIR", help="override general.state_dir")
     p.add_argument("--json", action="store_true", help="print the status as one JSON object")
@@ -20,40 +22,147 @@ def _age_s(wall):
     import datetime
     try:
         then = datetime.datetime.fromisoformat(str(wall).replace("Z", "+00:00"))
-    except ValueError:
+        if then.tzinfo is None:   # a naive time cannot be compared with now: treat as unknown
+            return None
+        return (datetime.datetime.now(datetime.UTC) - then).total_seconds()
+    except (ValueError, TypeError, OverflowError):
         return None
-    return (datetime.datetime.now(datetime.UTC) - then).total_seconds()
+
+
+def _pid_alive(pid, strict=False):
+    """True / False whether process `pid` exists, None when that cannot be told.
+
+    `strict` (for an old file, which may predate a reboot): a recycled pid whose command line is not
+    nocturne's does not count.
+    """
+    import os
+    try:
+        pid = int(pid)
+        if pid <= 0:
+            return None
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass            # another user's process (the daemon runs as 'nocturne'): it exists
+    except (OSError, ValueError, TypeError, OverflowError):
+        return None
+    if not strict:
+        return True
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            cmd = fh.read()
+        return b"nocturne" in cmd or b"appliance" in cmd
+    except OSError:
+        return True
+
+
+def _read_file(path, check_pid=True):
+    """(status dict or None, age s or None, writer pid alive or None, why it is not a live status or '')."""
+    try:
+        st = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None, None, None, f"no status file at {path}"
+    except OSError as exc:
+        return None, None, None, f"cannot read {path}: {exc.strerror or exc}"
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None, None, None, f"{path} is not a status file (torn or corrupt JSON)"
+    if not isinstance(st, dict):
+        return None, None, None, f"{path} is not a status file (a JSON {type(st).__name__})"
+    age = _age_s(st.get("updated"))
+    alive = _pid_alive(st.get("pid"), strict=age is None or age > STALE_S) if check_pid else None
+    if age is None:
+        return st, None, alive, f"{path} has no valid 'updated' time ({st.get('updated')!r})"
+    if alive is False:
+        return st, age, alive, f"{path} was written by pid {st.get('pid')}, which is no longer running"
+    if age > STALE_S:
+        return st, age, alive, f"{path} is {age:.0f} s old (the daemon rewrites it every second)"
+    return st, age, alive, ""
+
+
+def _status_url(settings):
+    h = settings.http
+    host = h.bind
+    if host in ("0.0.0.0", ""):
+        host = "127.0.0.1"
+    elif host == "::":
+        host = "::1"
+    if ":" in host:
+        host = f"[{host}]"
+    return f"http://{host}:{h.port}/status"
+
+
+def _read_http(settings):
+    """(status dict or None, url or None, why not / '', the endpoint answered at all)."""
+    from pathlib import Path
+    if not settings.http.enabled:
+        return None, None, "the HTTP endpoint is disabled (http.enabled = false)", False
+    import urllib.error
+    import urllib.request
+    url = _status_url(settings)
+    req = urllib.request.Request(url)
+    note = ""
+    if settings.http.token_file:
+        try:
+            token = Path(settings.http.token_file).read_text(encoding="utf-8").strip()
+            req.add_header("Authorization", f"Bearer {token}")
+        except (OSError, UnicodeDecodeError) as exc:
+            note = f" (http.token_file {settings.http.token_file}: {getattr(exc, 'strerror', None) or exc})"
+    try:
+        with urllib.request.urlopen(req, timeout=2.0) as resp:
+            st = json.loads(resp.read().decode("utf-8"))
+    except urllib.error.HTTPError as exc:
+        hint = ": wrong or missing token (http.token_file)" if exc.code == 401 else ""
+        return None, url, f"{url} answered HTTP {exc.code}{hint}{note}", True
+    except urllib.error.URLError as exc:
+        reason = exc.reason
+        if isinstance(reason, ConnectionRefusedError):
+            why = "connection refused (nothing listens there)"
+        elif isinstance(reason, TimeoutError) or "timed out" in str(reason):
+            why = "no answer within 2 s"
+        else:
+            why = str(getattr(reason, "strerror", None) or reason)
+        return None, url, f"{url}: {why}", False
+    except TimeoutError:
+        return None, url, f"{url}: no answer within 2 s", False
+    except OSError as exc:
+        return None, url, f"{url}: {exc.strerror or exc}", False
+    except (json.JSONDecodeError, UnicodeDecodeError, ValueError):
+        return None, url, f"{url} answered something that is not JSON", True
+    if not isinstance(st, dict):
+        return None, url, f"{url} answered a JSON {type(st).__name__}, not a status", True
+    return st, url, "", True
+
+
+def probe_status(settings, check_pid=True):
+    """Every way to the daemon's status, in order, and why each failed.
+
+    Returns a dict: ``status`` (the live status, else the last known one from the file, else None),
+    ``where`` (file path or URL it came from), ``age_s``, ``live`` (True: the daemon is running and this is its
+    current status), ``unknown`` (True: there is a sign of a running daemon but no readable status: the
+    endpoint answered an error or the file's process is alive), ``problems`` (why each source failed).
+    `check_pid`: a file whose writer process is gone is not live, however recent (a daemon just stopped).
+    """
+    from pathlib import Path
+    path = Path(settings.general.state_dir) / "status.json"
+    st, age, alive, why = _read_file(path, check_pid)
+    if not why:
+        return {"status": st, "where": str(path), "age_s": age, "live": True, "unknown": False, "problems": []}
+    hst, url, hwhy, answered = _read_http(settings)
+    if not hwhy:
+        return {"status": hst, "where": url, "age_s": 0.0, "live": True, "unknown": False, "problems": [why]}
+    unknown = answered or (alive is True and st is not None)
+    return {"status": st, "where": str(path), "age_s": age, "live": False, "unknown": unknown,
+            "problems": [why, hwhy]}
 
 
 def read_status(settings):
-    """(status dict or None, where it came from, age in s or None)."""
-    from pathlib import Path
-    path = Path(settings.general.state_dir) / "status.json"
-    try:
-        st = json.loads(path.read_text(encoding="utf-8"))
-        age = _age_s(st.get("updated"))
-        if age is not None and age <= STALE_S:
-            return st, str(path), age
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
-        st, age = None, None
-    if settings.http.enabled:
-        import urllib.error
-        import urllib.request
-        host = "127.0.0.1" if settings.http.bind in ("0.0.0.0", "") else settings.http.bind
-        url = f"http://{host}:{settings.http.port}/status"
-        req = urllib.request.Request(url)
-        if settings.http.token_file:
-            try:
-                token = Path(settings.http.token_file).read_text(encoding="utf-8").strip()
-                req.add_header("Authorization", f"Bearer {token}")
-            except OSError:
-                pass
-        try:
-            with urllib.request.urlopen(req, timeout=2.0) as resp:
-                return json.loads(resp.read().decode("utf-8")), url, 0.0
-        except (OSError, urllib.error.URLError, json.JSONDecodeError, ValueError):
-            pass
-    return st, str(path), age
+    """(status dict or None, where it came from, age in s or None): running = age is not None and <= STALE_S.
+
+    For doctor, setup and test-alarm: by the file's age alone (as before), then the HTTP endpoint.
+    """
+    r = probe_status(settings, check_pid=False)
+    return r["status"], r["where"], r["age_s"]
 
 
 def _ms(v):
@@ -100,15 +209,26 @@ def format_status(st):
 def run(args):
     from .run import settings_from_args
     settings = settings_from_args(args)
-    st, where, age = read_status(settings)
-    running = st is not None and age is not None and age <= STALE_S
+    r = probe_status(settings)
+    st, where, age = r["status"], r["where"], r["age_s"]
+    code = 0 if r["live"] else 4 if r["unknown"] else 3
     if args.json:
-        print(json.dumps({"running": running, "from": where, "age_s": age, "status": st}, indent=1,
-                         default=str))
-    elif st is None:
-        print(f"nocturne is not running (no status at {where})")
-    else:
-        if not running:
-            print(f"nocturne is NOT running: {where} is {age:.0f} s old; last known status:")
+        print(json.dumps({"running": r["live"], "from": where, "age_s": age, "status": st,
+                          "problems": r["problems"], "exit_code": code}, indent=1, default=str))
+        return code
+    why = "; ".join(r["problems"])
+    if r["live"]:
+        if r["problems"]:
+            print(f"(live status from {where}: {why})")
         print(format_status(st))
-    return 0 if running else 3
+    elif r["unknown"]:
+        print(f"nocturne's state is UNKNOWN: {why}")
+        if st is not None:
+            print("last known status:")
+            print(format_status(st))
+    elif st is None:
+        print(f"nocturne is not running: {why}")
+    else:
+        print(f"nocturne is NOT running: {why}; last known status:")
+        print(format_status(st))
+    return code
