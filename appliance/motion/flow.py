@@ -57,13 +57,22 @@ class FlowTracker:
         `changed_level` (relative) beyond which the frame is a photometric jump unless flow explains it.
     max_dt_s : float, a longer gap gives no flow (the next frame starts afresh).
     texture_grad : float, grey levels per pixel of gradient from which a pixel counts as textured.
-    preset : "ultrafast" | "fast" | "medium", the DIS preset (accuracy against cost; see bench/motion.py).
+    preset : "fine" | "ultrafast" | "fast" | "medium", the DIS configuration (accuracy against cost; see
+        bench/motion.py). "fine" (default) estimates the flow on the full 160-px grid (finest pyramid
+        scale 0, 8-px patches every 6 px, 12 gradient-descent steps, no variational refinement). OpenCV's
+        own presets stop at scale 2 or 1, i.e. the flow of a 40x30 or 80x60 image: an 8-px patch there
+        spans 32 grid pixels, more than a forearm or a calf at 2 m, so a jerking limb's motion is averaged
+        with the still mattress around it. On the simulator's clonic seizures the "fast" preset recovered
+        16 % of the true image motion of body pixels from a foot camera and 1-3 % from a side or corner
+        camera; "fine" 71 %, 18 % and 51 % (bench/motion.py --part a, the flow-accuracy table).
     """
 
-    PRESETS = ("ultrafast", "fast", "medium")
+    PRESETS = ("fine", "ultrafast", "fast", "medium")
+    # (finest scale, patch size, patch stride, gradient-descent iterations, variational refinement iterations)
+    _FINE = (0, 8, 6, 12, 0)
 
     def __init__(self, width=160, jump_log_ratio=0.15, changed_fraction=0.5, changed_level=0.12, max_dt_s=0.5,
-                 texture_grad=2.0, preset="fast"):
+                 texture_grad=2.0, preset="fine"):
         import cv2
 
         if not width >= 32:
@@ -77,7 +86,18 @@ class FlowTracker:
         self._cv2 = cv2
         if preset not in self.PRESETS:
             raise ValueError(f"`preset` must be one of {self.PRESETS}, got {preset!r}")
-        self._dis = cv2.DISOpticalFlow_create(getattr(cv2, f"DISOPTICAL_FLOW_PRESET_{preset.upper()}"))
+        self.preset = preset
+        if preset == "fine":
+            self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+            fs, ps, st, gd, vr = self._FINE
+            self._dis.setFinestScale(fs)
+            self._dis.setPatchSize(ps)
+            self._dis.setPatchStride(st)
+            self._dis.setGradientDescentIterations(gd)
+            self._dis.setVariationalRefinementIterations(vr)
+        else:
+            self._dis = cv2.DISOpticalFlow_create(getattr(cv2, f"DISOPTICAL_FLOW_PRESET_{preset.upper()}"))
+        self._grid = None  # pixel coordinate grids of the flow image (for the brightness-constancy warp)
         self._prev = None
         self._prev_t = None
         self.scale = None
@@ -133,7 +153,8 @@ class FlowTracker:
         ok = (sel_a > 4) & (sel_b > 4)  # black pixels carry no brightness information
         if np.count_nonzero(ok) < 50:
             return invalid("too dark")
-        gain = float(np.median(sel_b[ok] / sel_a[ok]))
+        # Robust global gain; every 4th pixel is plenty for a median and a quarter of the cost.
+        gain = float(np.median(sel_b[ok][::4] / sel_a[ok][::4]))
         gx = cv2.Sobel(b, cv2.CV_32F, 1, 0, ksize=3) / 8.0
         gy = cv2.Sobel(b, cv2.CV_32F, 0, 1, ksize=3) / 8.0
         grad = np.hypot(gx, gy)
@@ -145,7 +166,9 @@ class FlowTracker:
         flow = self._dis.calc(a_n, g, None)
         # Brightness constancy check: warp the older frame with the flow and compare.
         hh, ww = g.shape
-        xs, ys = np.meshgrid(np.arange(ww, dtype=np.float32), np.arange(hh, dtype=np.float32))
+        if self._grid is None or self._grid[0].shape != g.shape:
+            self._grid = np.meshgrid(np.arange(ww, dtype=np.float32), np.arange(hh, dtype=np.float32))
+        xs, ys = self._grid
         warped = cv2.remap(a_n, xs - flow[..., 0], ys - flow[..., 1], cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
         rel = np.abs(b - warped) / np.maximum(b, 16.0)
