@@ -3,6 +3,10 @@
 `Analyzer` is what both `nocturne replay` and the daemon's analysis thread call, so a recording replayed
 gives exactly the events the daemon would have raised. It holds no threads and does no I/O; it maps the
 configuration onto the core's and the detector's plain parameters once, at construction.
+
+The daemon's depth maps may change intrinsics mid-run (the model narrowed to the bed once calibrated, widened
+again after the camera moved): `set_intrinsics` hands that to the core (3-D calibration kept, per-pixel state
+re-initialised) and leaves the detector's windows and the alarm state alone.
 """
 
 import math
@@ -29,7 +33,7 @@ class Analyzer:
     Parameters
     ----------
     settings : appliance.config.Settings.
-    intrinsics : appliance.recording.Intrinsics of the depth frames.
+    intrinsics : appliance.recording.Intrinsics of the depth frames (see `set_intrinsics` for a change).
 
     Every method returns the list of event dicts to publish (docs/ARCHITECTURE.md, "Alarm events"), without
     `seq` and `wall`, which the caller stamps.
@@ -46,6 +50,34 @@ class Analyzer:
         self.motion = MotionChannel(max_keyframe_age_s=max(3.0, 3.0 / settings.depth.keyframe_fps))
         self.motion_active = False  # set once a flow field arrives: the detector then takes camera-rate samples
         self.motion_samples = 0
+        # The camera image's intrinsics, of which the flow grid is a resized copy. Only the daemon's model path
+        # knows them; a recording's grey frames share the depth's view (None: use the depth's intrinsics).
+        self.camera_intrinsics = None
+        self.intrinsics_changes = 0
+
+    def set_intrinsics(self, intrinsics, camera_intrinsics=None):
+        """Depth frames from now on have `intrinsics`; `camera_intrinsics` are those of the camera image.
+
+        A depth model run on a crop of the camera image (the bed) gives depth of another view and size than
+        on the whole frame. The core keeps its 3-D calibration and re-initialises its per-pixel state; the
+        detector, its windows and the alarm state (latches, mute, faults) are not touched; the motion
+        channel keeps its keyframe (it lives on the flow grid of the camera image) until the next one.
+        """
+        if camera_intrinsics is not None:
+            self.camera_intrinsics = camera_intrinsics
+        if intrinsics is None or intrinsics == self.intrinsics:
+            return
+        self.intrinsics = intrinsics
+        self.core.set_intrinsics(intrinsics)
+        self.intrinsics_changes += 1
+
+    def bed_box_points(self, above_m=0.5):
+        """(8, 3) camera-frame corners of the calibrated bed and `above_m` above them, or None (see CoreMonitor)."""
+        return self.core.bed_box_points(above_m)
+
+    def bed_inverse_plane(self):
+        """(a, b, c): the bed as 1/z = a·x̄ + b·ȳ + c of the incoming depth, or None (see CoreMonitor)."""
+        return self.core.bed_inverse_plane()
 
     @property
     def state(self):
@@ -98,11 +130,17 @@ class Analyzer:
                 self.motion.invalidate()
             return
         shape = field.flow.shape[:2] if field is not None else self.motion.keyframe.region.shape
-        grid = grid_intrinsics(self.intrinsics, shape[1], shape[0])
+        # The flow grid is the camera image resized: its intrinsics follow from the camera's, not the depth's
+        # (the depth may cover a bed crop, or a padded square around the frame).
+        grid = grid_intrinsics(self.camera_intrinsics or self.intrinsics, shape[1], shape[0])
         s_len, s_wid = bed_coordinates(np.where(np.isfinite(depth), depth, 0).astype(np.float32), core.geom,
                                        signals.scale_correction)
         region = region_index(s_len.ravel(), s_wid.ravel(), core.geom.half_length).reshape(depth.shape)
-        self.motion.update_keyframe(t, depth, self.intrinsics, grid, core.calibration.normal, core.body, region,
+        # The lifting's sensitivity goes as 1/z: use depth in the calibration's metres (per-frame scale
+        # correction and technician scale applied), as the heights are.
+        k = float(signals.scale_correction) * float(core.calibration.depth_scale)
+        zk = depth if k == 1.0 or not math.isfinite(k) else depth * np.float32(k)
+        self.motion.update_keyframe(t, zk, self.intrinsics, grid, core.calibration.normal, core.body, region,
                                     signals)
 
     def command(self, cmd, now):

@@ -30,6 +30,15 @@ builds a `DepthItem` (depth float32 metres, intrinsics, motion field) whose cons
 is not floating point, and drops the frame. `core_q`, the analyzer, event clips and every output see
 depth-derived data only.
 
+Bed crop (`[depth] crop_to_bed`): once the core has calibrated, the analysis thread projects the bed box (the
+mattress corners and points `crop_above_bed_m` above them) into the camera image and publishes the rectangle,
+the bed as an inverse-depth plane and the box outline in one lock-guarded slot (`_roi_slot`, with a generation
+number). Before each inference the model thread applies a new generation to the depth stage (`set_roi`, and
+the plane it tracks its scale against); the depth thread gives the outline to the flow tracker as its bed
+mask. No calibration (none yet, camera moved): the slot holds the whole frame. The analyzer is never shared:
+only these plain values cross, and each depth item carries its own intrinsics, so the analyzer follows the
+change (`Analyzer.set_intrinsics`) from the first cropped frame on.
+
 Ownership: the analysis thread is the one owner of the analyzer (core + detector + alarm state machine).
 Commands from outputs and faults from the supervisor reach it through `ctl_q`; it stamps each event with a
 sequence number (persisted in `state_dir/seq.json`, so it is monotonic across restarts) and wall time, then
@@ -84,7 +93,8 @@ class DepthItem:
 
     t : source time, s. depth : (H, W) float32 metres (NaN invalid) or None (motion-only item).
     intrinsics : `Intrinsics` of depth. motion : optional floating-point motion field. captured : monotonic
-    time the frame left the source (for frame-to-decision latency).
+    time the frame left the source (for frame-to-decision latency). camera : `Intrinsics` of the camera image
+    the depth model saw (its whole frame; the depth may cover a crop of it), None for depth sources.
     """
 
     t: float
@@ -92,6 +102,7 @@ class DepthItem:
     intrinsics: object
     motion: object = None
     captured: float = 0.0
+    camera: object = None
 
     def __post_init__(self):
         d = self.depth
@@ -340,6 +351,13 @@ class Pipeline:
         self.keyframes_abandoned = 0
         self.key_latency = LatencyWindow()   # capture -> decision for frames that carried depth
         self.latency_log = None
+        # The bed crop handoff (module docstring): (generation, Rect | None, (a, b, c) | None, outline | None)
+        # written by the analysis thread, read by the model and depth threads.
+        self._roi_lock = threading.Lock()
+        self._roi_slot = (0, None, None, None)
+        self._roi_model_gen = 0      # the generation the model thread applied (model thread only)
+        self._roi_flow_gen = 0       # the generation the flow tracker has (depth thread only)
+        self.roi_changes = 0
         self.frozen = False
         self._sig = None
         self._sig_since = None
@@ -555,7 +573,7 @@ class Pipeline:
         gives it; motion never waits for more than one model call.
         """
         key_dt = 1.0 / self.settings.depth.keyframe_fps
-        order = collections.deque()      # [t, depth, intrinsics, motion, captured, awaiting key id or None]
+        order = collections.deque()  # [t, depth, intrinsics, motion, captured, awaiting key id or None, camera]
         self._inflight = None
         while stage.running(gen):
             stage.beat()
@@ -568,10 +586,11 @@ class Pipeline:
                 continue
             t0 = time.monotonic()
             t = float(frame.t)
-            depth, intr, awaiting = None, frame.intrinsics, None
+            depth, intr, awaiting, camera = None, frame.intrinsics, None, None
             motion = None if frame.motion is None else np.asarray(frame.motion, dtype=np.float32)
             if frame.image is not None:
                 motion = self._flow_field(frame.image, t)
+                self._apply_flow_roi(motion)
             src_fps = self.capture_info.fps if self.capture_info else self.settings.camera.fps
             # Depth at <= keyframe_fps whenever a camera image drives the camera-rate motion channel (what a
             # small CPU's model delivers); the test is on the source clock, so an accelerated replay sees the
@@ -585,7 +604,7 @@ class Pipeline:
                     self._key_id += 1
                     self._inflight = (self._key_id, time.monotonic())
                     self.model_q.put((self._key_id, frame.image, frame.intrinsics))
-                    awaiting = self._key_id
+                    awaiting, camera = self._key_id, frame.intrinsics
                     self.last_key_t = t
                 else:
                     self.keyframes_skipped += 1   # the model is slower than keyframe_fps: it sets the pace
@@ -596,7 +615,7 @@ class Pipeline:
             frame = None  # privacy: the camera image ends here (or in the model thread); nothing below sees it
             if depth is None and motion is None and awaiting is None:
                 continue
-            order.append([t, depth, intr, motion, captured, awaiting])
+            order.append([t, depth, intr, motion, captured, awaiting, camera])
             if len(order) > 64:   # the model hangs: give up on its keyframe rather than hold motion back
                 self._give_up_keyframe(order)
             if not self._flush_ordered(order, stage, gen):
@@ -632,11 +651,11 @@ class Pipeline:
         while order and order[0][5] is None:
             if not stage.running(gen):
                 return False
-            t, depth, intr, motion, captured, _ = order.popleft()
+            t, depth, intr, motion, captured, _, camera = order.popleft()
             if depth is not None or motion is not None:
                 # After a model call the motion items that waited for it leave in a burst: give analysis
                 # (milliseconds per item) a moment to take them rather than drop them from a 2-slot queue.
-                self.core_q.put(DepthItem(t, depth, intr, motion, captured),
+                self.core_q.put(DepthItem(t, depth, intr, motion, captured, camera if depth is not None else None),
                                 wait_s=max(self.lossless_wait_s, 0.25))
         return True
 
@@ -650,6 +669,7 @@ class Pipeline:
             except queue.Empty:
                 continue
             t0 = time.monotonic()
+            self._apply_model_roi()
             depth, dintr = self._infer(image, intr, calib_m)
             image = None  # privacy: the keyframe image ends here
             if not stage.running(gen):
@@ -669,6 +689,70 @@ class Pipeline:
                 logger.error("motion channel failed: %s", exc)
             self._flow_error = str(exc)
             return None
+
+    def _roi(self):
+        with self._roi_lock:
+            return self._roi_slot
+
+    def _apply_model_roi(self):
+        """Model thread: hand a newly published bed crop (or the whole frame) to the depth stage."""
+        gen, rect, plane, _ = self._roi()
+        if gen == self._roi_model_gen:
+            return
+        self._roi_model_gen = gen
+        set_roi = getattr(self.estimator, "set_roi", None)
+        if set_roi is None:
+            return
+        if plane is not None and getattr(self.estimator, "bed_plane", None) is not None:
+            # A relative model re-fits its per-frame scale inside the crop against its bed plane; the core's
+            # calibrated plane (a RANSAC fit of the mattress itself, refined over time) is a better one
+            # than the stage's start-up fit over the whole frame, where the floor may outweigh the bed.
+            from .depth.metric import InversePlane
+            self.estimator.bed_plane = InversePlane(*plane)
+        set_roi(rect)
+        logger.info("depth model now runs on %s", "the whole frame" if rect is None else
+                    f"the bed crop x {rect.x0}..{rect.x1}, y {rect.y0}..{rect.y1}")
+
+    def _apply_flow_roi(self, field):
+        """Depth thread: give the flow tracker the bed outline on its grid (its light gating looks there)."""
+        if field is None or self._flow is None or not hasattr(self._flow, "set_roi"):
+            return
+        gen, _, _, outline = self._roi()
+        shape = field.flow.shape[:2]
+        mask = getattr(self._flow, "roi", None)
+        if gen == self._roi_flow_gen and (outline is None or (mask is not None and mask.shape == shape)):
+            return
+        self._roi_flow_gen = gen
+        self._flow.set_roi(None if outline is None else _outline_mask(outline, field.scale, shape))
+
+    def _publish_roi(self, item):
+        """Analysis thread: after a depth frame, the bed crop the calibration implies (or the whole frame)."""
+        ds = self.settings.depth
+        if not ds.crop_to_bed or self.estimator is None or item.camera is None:
+            return
+        box = getattr(self.analyzer, "bed_box_points", None)
+        pts = box(ds.crop_above_bed_m) if box is not None else None
+        rect = outline = plane = None
+        if pts is not None:
+            try:
+                from .depth.preprocess import roi_from_points
+                rect = roi_from_points(pts, item.camera, ds.crop_margin)
+                outline = _project_outline(pts, item.camera, ds.crop_margin)
+            except ValueError as exc:   # the box reaches behind the camera or outside the image
+                logger.warning("bed crop not applied: %s", exc)
+                rect = outline = None
+        cam = item.camera
+        if rect is not None and rect.width * rect.height >= 0.9 * cam.width * cam.height:
+            rect = None   # the bed fills the view: cropping would save nothing
+        gen, cur, _, _ = self._roi()
+        if not _roi_changed(cur, rect, cam):
+            return
+        if rect is not None:
+            inv = getattr(self.analyzer, "bed_inverse_plane", None)
+            plane = inv() if inv is not None else None
+        with self._roi_lock:
+            self._roi_slot = (gen + 1, rect, plane, outline if rect is not None else None)
+        self.roi_changes += 1
 
     def _infer(self, image, intrinsics, calib_m):
         """Run the depth model on a camera image; (depth float32 m, intrinsics) or (None, None) on failure."""
@@ -755,6 +839,10 @@ class Pipeline:
             # then (see docs); a motion array that comes with each depth frame is kept beside it.
             self.clips.push(item.t, item.depth, item.intrinsics,
                             item.motion if isinstance(item.motion, np.ndarray) else None)
+        if item.depth is not None:
+            set_intr = getattr(self.analyzer, "set_intrinsics", None)
+            if set_intr is not None:   # the bed crop switched on or off: new depth intrinsics (module docstring)
+                set_intr(item.intrinsics, item.camera)
         if item.motion is not None and self._accepts_motion():
             events = self.analyzer.process(item.t, item.depth, motion=item.motion)
         elif item.depth is not None:
@@ -762,6 +850,8 @@ class Pipeline:
         else:
             events = []
         self._emit_all(events)
+        if item.depth is not None:
+            self._publish_roi(item)
 
     def _accepts_motion(self):
         if self._motion_ok is None:
@@ -1015,7 +1105,8 @@ class Pipeline:
             "queues": {"frame": self.frame_q.snapshot(), "core": self.core_q.snapshot(),
                        "bus": {"size": self.bus_q.qsize()}, "control": {"size": self.ctl_q.qsize()}},
             "model": {"errors": self.model_errors, "last_error": self.model_error,
-                      "keyframes_skipped_busy": self.keyframes_skipped, "keyframes_abandoned": self.keyframes_abandoned},
+                      "keyframes_skipped_busy": self.keyframes_skipped, "keyframes_abandoned": self.keyframes_abandoned,
+                      "roi": _rect_list(self._roi()[1]), "roi_changes": self.roi_changes},
             "clips": None if self.clip_writer is None else
             {"dir": str(self.clip_writer.dir), "written": self.clip_writer.written,
              "dropped_frames": self.clip_writer.dropped, "errors": self.clip_writer.errors,
@@ -1076,6 +1167,43 @@ class Pipeline:
     def wait(self, timeout=None):
         """Block until the source has ended (recording, simulated night) or `timeout` s; True if ended."""
         return self.finished.wait(timeout)
+
+
+def _roi_changed(cur, new, cam):
+    """Whether a new bed crop differs enough from the current one to switch (each switch resets per-pixel
+    state downstream, so a calibration refined by a pixel or two keeps the crop it has)."""
+    if cur is None or new is None:
+        return (cur is None) != (new is None)
+    tol = max(4, round(0.03 * max(cam.width, cam.height)))
+    return max(abs(cur.x0 - new.x0), abs(cur.y0 - new.y0), abs(cur.x1 - new.x1), abs(cur.y1 - new.y1)) > tol
+
+
+def _project_outline(points, intrinsics, margin):
+    """Convex outline (K, 2) float, camera pixels, of 3-D points (N, 3), grown by `margin` about its centre."""
+    import cv2
+
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if np.any(p[:, 2] <= 0):
+        raise ValueError("bed box points must lie in front of the camera (z > 0)")
+    uv = np.stack([intrinsics.fx * p[:, 0] / p[:, 2] + intrinsics.cx,
+                   intrinsics.fy * p[:, 1] / p[:, 2] + intrinsics.cy], axis=1)
+    hull = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+    c = hull.mean(axis=0)
+    return c + (hull - c) * (1.0 + 2.0 * float(margin))
+
+
+def _outline_mask(outline, scale, shape):
+    """(h, w) bool mask of an outline (camera pixels) on a grid that is the camera image resized by `scale`."""
+    import cv2
+
+    pts = (np.asarray(outline, dtype=np.float64) + 0.5) * float(scale) - 0.5
+    mask = np.zeros(shape, np.uint8)
+    cv2.fillConvexPoly(mask, np.round(pts).astype(np.int32), 1)
+    return mask.astype(bool)
+
+
+def _rect_list(rect):
+    return None if rect is None else [rect.x0, rect.y0, rect.x1, rect.y1]
 
 
 def _health(out):

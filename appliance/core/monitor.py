@@ -18,6 +18,15 @@ the thresholds) or none -> fault 'camera-moved'; then re-calibration until two c
 'calibrated' + 'fault_clear'. The same plane -> the mattress reference is refreshed quietly (a blanket
 spread over the bed, a pillow moved), no fault. Body movement cannot trigger it: body pixels are excluded
 and every statistic is a median over the mattress around the body.
+
+Change of intrinsics. The daemon's depth stage narrows the model to the bed once calibrated (and widens it
+again when the camera moved): the depth maps then show another part of the same camera's view, at another
+resolution. `set_intrinsics` keeps everything 3-D (plane, rotation, bed rectangle, refinement sums, the slow
+scale average) and re-initialises what is indexed by pixel (previous frame, background, body, the frames
+kept for re-calibration; the mattress reference mask is re-projected). A network's depth scale changes with
+its view, so the first frame at the new intrinsics measures the factor `depth_unit` that brings its depth
+back to the calibration's units (the scale correction on the mattress against the slow average); without
+it the step would look like the camera moving along the bed normal.
 """
 
 import dataclasses
@@ -216,6 +225,80 @@ class CoreMonitor:
         self._bg_t = -math.inf
         self._refine = None
         self._refine_until = math.inf
+        self.depth_unit = 1.0       # incoming depth x depth_unit = depth in the calibration's units
+        self._unit_since = None     # t of the intrinsics change whose unit is still to be measured (or -inf)
+
+    # ------------------------------------------------------------------ intrinsics change
+    def set_intrinsics(self, intrinsics):
+        """The depth frames from now on have `intrinsics` (same camera centre and axes, another crop/size).
+
+        3-D state is kept: calibration (plane, rotation, rectangle), refinement sums, slow scale average,
+        standing fault. Per-pixel state is re-initialised: previous frame, body, height, background, the
+        frames kept for (re-)calibration; the mattress reference mask is re-projected onto the new pixels.
+        The next frame measures `depth_unit` (see the module docstring).
+        """
+        if intrinsics == self.intrinsics:
+            return
+        old, self.intrinsics = self.intrinsics, intrinsics
+        self.shape = (intrinsics.height, intrinsics.width)
+        self._frames.clear()
+        self._candidate = None
+        self._suspect_since = None
+        self._prev = None
+        self.height = self.body = self.background = None
+        self._pixel_area = None
+        self._bg_t = -math.inf
+        self._next_normal_check = -math.inf   # verify the normal (scale-free) on the first new frame
+        self._unit_since = -math.inf          # measure the new unit on the next frame
+        if self.calibration is not None:
+            mask = _reproject_mask(self.calibration.mattress_mask, old, intrinsics)
+            self.calibration = dataclasses.replace(self.calibration, mattress_mask=mask, image_shape=self.shape)
+            self.geom = bed_geometry(self.calibration, intrinsics, rng=self.params.seed)
+
+    def _measure_unit(self, depth, t, vf):
+        """After an intrinsics change: the factor to the calibration's depth units, or None to wait a frame."""
+        if self._unit_since == -math.inf:
+            self._unit_since = t
+        if self.calibration is None or self.fault is not None:
+            return 1.0   # no plane to measure against: a fresh calibration will define the units
+        if vf >= self.params.min_valid_fraction:
+            k, n_used = scale_correction(depth, self.geom, None)
+            if n_used > 0:
+                # With this unit the frame's own scale correction equals the slow average before the change.
+                ref = self._k_slow if self._k_slow is not None else 1.0
+                return k / ref
+        if t - self._unit_since < self.params.moved_confirm_s:
+            return None
+        # The mattress stays unseen: hand the frames to the camera-moved watch with the old unit.
+        return self.depth_unit
+
+    def bed_box_points(self, above_m=0.5):
+        """The mattress corners and the same corners `above_m` higher: (8, 3) camera frame, calibration units.
+
+        None while no calibration holds (none yet, no plane, camera moved): the caller then watches the
+        whole view. The box is what a bed crop must keep (someone sitting up, an arm raised).
+        """
+        cal = self.calibration
+        if cal is None or self.fault is not None:
+            return None
+        r = cal.rect
+        c = np.array([r.centre + a * r.half_length * r.e_len + b * r.half_width * r.e_wid
+                      for a in (-1.0, 1.0) for b in (-1.0, 1.0)])
+        return np.concatenate([c, c + float(above_m) * cal.normal])
+
+    def bed_inverse_plane(self):
+        """The bed as inverse depth of the *incoming* depth: 1/z = a·x̄ + b·ȳ + c (1/m), or None.
+
+        For a relative depth model that tracks its scale against the bed (`DepthStage.bed_plane`): the
+        calibrated plane n·p + d = 0 holds for p = k0·z·(x̄, ȳ, 1) with k0 = depth_scale · depth_unit, so
+        1/z = -(k0 / d)·(n · (x̄, ȳ, 1)).
+        """
+        cal = self.calibration
+        if cal is None or self.fault is not None or not cal.d > 0:
+            return None
+        k0 = cal.depth_scale * self.depth_unit
+        a, b, c = (-k0 / cal.d) * np.asarray(cal.normal, dtype=np.float64)
+        return float(a), float(b), float(c)
 
     # ------------------------------------------------------------------ calibration
     def _adopt(self, cal, t, reason, refine=True):
@@ -296,6 +379,13 @@ class CoreMonitor:
         if n_ok != depth.size and n_ok != int(np.count_nonzero(~np.isnan(depth))):
             depth = np.where(ok, depth, np.float32(np.nan))   # 0, negative or inf -> NaN
         vf = n_ok / depth.size
+        if self._unit_since is not None:
+            unit = self._measure_unit(depth, t, vf)
+            if unit is None:
+                return FrameSignals.invalid(t, vf, math.nan, self.depth_unit), events
+            self.depth_unit, self._unit_since = float(unit), None
+        if self.depth_unit != 1.0:
+            depth = depth * np.float32(self.depth_unit)   # a new array: the caller's frame is not touched
         self._frames.append((t, depth.copy()))
 
         if self.calibration is None or self.fault == "camera-moved":
@@ -346,11 +436,11 @@ class CoreMonitor:
             self._prev = None
             if t - self._suspect_since >= p.moved_confirm_s:
                 self._confirm_moved(t, events)
-            return FrameSignals.invalid(t, vf, residual, k), events
+            return FrameSignals.invalid(t, vf, residual, k * self.depth_unit), events
         self._suspect_since = None
         if self._refine is not None and t >= self._refine_until:
             self._finish_refine(t, events)
-            return FrameSignals.invalid(t, vf, residual, k), events
+            return FrameSignals.invalid(t, vf, residual, k * self.depth_unit), events
         if p.scale_correction:
             a = min(1.0, 0.05 if self._k_slow is not None else 1.0)
             self._k_slow = k if self._k_slow is None else (1 - a) * self._k_slow + a * k
@@ -387,7 +477,7 @@ class CoreMonitor:
             self.background = update_background(self.background, h, dt_bg, p.background_tau_s)
             self._bg_t = t
         return FrameSignals(t=t, valid=True, plane_residual_m=residual, valid_fraction=vf,
-                            scale_correction=float(k), beside_area_m2=beside, **sig), events
+                            scale_correction=float(k * self.depth_unit), beside_area_m2=beside, **sig), events
 
     def _ref_plane(self, pts, hr):
         """Least-squares plane (n toward the camera, d) of the reference points, or None when too few."""
@@ -446,3 +536,22 @@ class CoreMonitor:
         self._suspect_since = None
         self.body = None
         self._prev = None
+
+
+def _reproject_mask(mask, src, dst):
+    """A per-pixel mask of intrinsics `src` on the pixels of `dst` (same camera; nearest pixel; False outside).
+
+    The source mask is eroded by one pixel first when it keeps enough pixels, so that the finer pixels of a
+    crop do not pick up the rim of a coarse mask (bed edge, blanket folds) as mattress.
+    """
+    m = np.asarray(mask, dtype=np.uint8)
+    eroded = cv2.erode(m, np.ones((3, 3), np.uint8))
+    if np.count_nonzero(eroded) >= 100:
+        m = eroded
+    u = np.rint((np.arange(dst.width) - dst.cx) / dst.fx * src.fx + src.cx).astype(np.int64)
+    v = np.rint((np.arange(dst.height) - dst.cy) / dst.fy * src.fy + src.cy).astype(np.int64)
+    ok_u = (u >= 0) & (u < src.width)
+    ok_v = (v >= 0) & (v < src.height)
+    out = m[np.clip(v, 0, src.height - 1)[:, None], np.clip(u, 0, src.width - 1)[None, :]].astype(bool)
+    out &= ok_v[:, None] & ok_u[None, :]
+    return out

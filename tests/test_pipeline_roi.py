@@ -1,0 +1,267 @@
+"""The bed crop: after calibration the depth model runs on the bed only, and everything downstream follows.
+
+Two layers. The Analyzer alone, fed with the simulator's depth rendered first at the camera's intrinsics and
+then at a bed crop's (with the depth scale a network shows on a zoomed view): no spurious event, heights
+continue, a seizure after the switch is alarmed. Then the real daemon in-process on the simulated bedroom with
+a tiny random DAV2 exported by the project's exporter: the crop reaches the model, depth intrinsics change,
+the analyzer runs on without a fault, an alarm stands through a camera knock (which widens the view again),
+and the crop comes back after re-calibration.
+"""
+
+import collections
+import dataclasses
+import math
+import os
+
+import numpy as np
+import pytest
+
+from appliance import cli, config
+from appliance.analysis import Analyzer
+from appliance.capture import FrameSource, SimulationSource
+from appliance.depth import preprocess as pp
+from appliance.depth.session import DepthEstimator, DepthFrame, DepthStage
+from appliance.motion import resample
+from appliance.pipeline import Pipeline
+from appliance.sim import Simulation
+from appliance.sim.camera import Camera
+from appliance.sim.noise import DepthNoise
+from appliance.sim.scene import Renderer
+from tests.test_pipeline_support import ListOutput
+
+MW, MH = 112, 84          # the tiny model's input (4:3, as the simulated camera)
+CROP_UNIT = 1.08          # a network's depth scale on a zoomed view differs from the whole frame's
+
+
+# ------------------------------------------------------------------------------------------- Analyzer alone
+
+
+def _crop_intrinsics(analyzer, cam):
+    """The depth intrinsics the depth stage gives on the bed crop the daemon would ask for."""
+    rect = pp.roi_from_points(analyzer.bed_box_points(0.5), cam, 0.1)
+    rect = pp.fit_rect_to_aspect(rect, MW / MH, pp.Rect(0, 0, cam.width, cam.height))
+    return rect, pp.crop_intrinsics(cam, rect, MH, MW)
+
+
+def _run_switching(switch_at, back_at=None, unit=CROP_UNIT, seizure_at=20.0, duration=42.0):
+    """Analyzer on simulated depth: whole view, bed crop from `switch_at`, whole view again from `back_at`."""
+    s = config.from_dict({}, source="<test>")
+    sim = Simulation("gtcs", seed=0, duration_s=duration, fps=10.0, res=(160, 120), seizure_at_s=seizure_at)
+    cam = sim.intrinsics
+    an = Analyzer(s, cam)
+    events, rows, crop, renderer, noise = [], [], None, None, None
+    for f in sim.frames():
+        depth, intr = f.depth, cam
+        if crop is None and f.t >= switch_at:
+            rect, crop = _crop_intrinsics(an, cam)
+            cc = sim.renderer.camera
+            # The simulator renders the same bedroom at any intrinsics: the crop's own pixels, own noise.
+            renderer = Renderer(sim.room, Camera(cc.position, cc.R_wc, crop), sim.blanket.drape_boxes())
+            noise = DepthNoise(sim.noise_params, (MH, MW), sim.fps, rng=np.random.default_rng(5))
+        if crop is not None and (back_at is None or f.t < back_at):
+            _, prims, blanket = sim.scene_at(f.index / sim.fps)
+            clean, _ = renderer.render(prims, blanket)
+            depth, intr = noise.apply(clean, f.index / sim.fps) * np.float32(unit), crop
+        an.set_intrinsics(intr, cam)
+        evs = an.process(f.t, depth)
+        events += evs
+        rows.append((f.t, an.last_signals, an.state, an.latched()))
+    return an, events, rows, rect
+
+
+def test_analyzer_follows_a_change_of_intrinsics_without_spurious_events_and_alarms_after_it():
+    an, events, rows, rect = _run_switching(switch_at=8.0)
+    assert rect.width < 160 and rect.height < 120
+    assert an.intrinsics_changes == 1 and an.intrinsics.width == MW
+    # The first cropped frame measured the network's new scale: the depth units are the calibration's again.
+    assert an.core.depth_unit == pytest.approx(1.0 / CROP_UNIT, rel=0.02)
+    kinds = [(e["event"], e.get("kind")) for e in events]
+    assert kinds[0] == ("calibrated", "bed-plane")
+    assert all(ev in ("warning", "alarm") for ev, _ in kinds[1:]), kinds   # no fault, no re-calibration
+    alarm = next(e for e in events if e["event"] == "alarm")
+    assert alarm["t"] > 20.0 and alarm["kind"] == "tonic-clonic", alarm
+    # Heights go on where they were: the quiet second before and after the switch.
+    before = [r[1].body_height_m for r in rows if 6.0 <= r[0] < 8.0 and r[1].valid]
+    after = [r[1].body_height_m for r in rows if 8.0 <= r[0] < 10.0 and r[1].valid]
+    assert len(before) > 15 and len(after) > 15
+    assert abs(np.median(after) - np.median(before)) < 0.02, (np.median(before), np.median(after))
+    # Every frame after the first cropped one is analysed (no spell of invalid frames).
+    assert all(r[1].valid for r in rows if 8.15 <= r[0] < 20.0)
+
+
+def test_alarm_and_latch_survive_the_crop_switching_off_again():
+    an, events, rows, _ = _run_switching(switch_at=3.0, back_at=38.0, duration=42.0)
+    alarm = next(e for e in events if e["event"] == "alarm")
+    assert alarm["t"] < 38.0
+    assert an.intrinsics_changes == 2 and an.intrinsics.width == 160
+    after = [r for r in rows if r[0] >= 38.0]
+    assert all(r[2] == "ALARM" and r[3] and r[3]["kind"] == alarm["kind"] for r in after), after[:3]
+    assert not [e for e in events if e["t"] >= 38.0 and e["event"] in ("clear", "fault", "calibrated")]
+
+
+def test_without_the_unit_measurement_the_crop_would_look_like_a_moved_camera():
+    """The check above can fail: the same depth with the unit left at 1 raises a false 'camera-moved'."""
+    s = config.from_dict({}, source="<test>")
+    sim = Simulation("quiet", seed=1, duration_s=14.0, fps=10.0, res=(160, 120))
+    cam = sim.intrinsics
+    an = Analyzer(s, cam)
+    events, crop = [], None
+    for f in sim.frames():
+        depth, intr = f.depth, cam
+        if crop is None and f.t >= 4.0:
+            _, crop = _crop_intrinsics(an, cam)
+            cc = sim.renderer.camera
+            renderer = Renderer(sim.room, Camera(cc.position, cc.R_wc, crop), sim.blanket.drape_boxes())
+        if crop is not None:
+            _, prims, blanket = sim.scene_at(f.index / sim.fps)
+            depth, intr = renderer.render(prims, blanket)[0] * np.float32(CROP_UNIT), crop
+            if an.intrinsics != intr:
+                an.set_intrinsics(intr, cam)
+                an.core._unit_since = None   # what the core did before it measured the unit
+        events += an.process(f.t, depth)
+    assert ("fault", "camera-moved") in [(e["event"], e.get("kind")) for e in events]
+
+
+# ------------------------------------------------------------------------------------------ the real daemon
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    out = tmp_path_factory.mktemp("roi-model") / "tiny.onnx"
+    assert cli.main(["model", "export", "--random-weights", "--config", "tiny", "--size", f"{MW}x{MH}",
+                     "--out", os.fspath(out)]) == 0
+    return os.fspath(out)
+
+
+class Remember(FrameSource):
+    """The simulated camera, keeping each recent frame's rendered depth for `TruthStage` (test side only)."""
+
+    def __init__(self, inner):
+        self.inner, self.kind = inner, inner.kind
+        self.truth = collections.OrderedDict()
+
+    def open(self):
+        return self.inner.open()
+
+    def read(self, timeout=1.0):
+        f = self.inner.read(timeout)
+        if f is not None and f.image is not None:
+            self.truth[id(f.image)] = (f.image, f.depth, f.intrinsics)   # holding the image keeps its id unique
+            while len(self.truth) > 64:
+                self.truth.popitem(last=False)
+        return f
+
+    def close(self):
+        self.inner.close()
+
+
+class TruthStage(DepthStage):
+    """The project's depth stage on a tiny random DAV2, with the simulator's depth in place of its values.
+
+    Random weights see nothing, so the daemon could never calibrate on them. Everything else is the real
+    stage: the network runs on the crop the daemon asked for (input rect, resize, padding) and the intrinsics
+    it returns are the stage's own; only the values are the simulated bedroom's depth, resampled to exactly
+    those intrinsics, times CROP_UNIT while cropped (a network's scale changes with its view).
+    """
+
+    def __init__(self, estimator, truth):
+        super().__init__(estimator)
+        self.truth = truth
+        self.rois = []           # every set_roi the daemon made, in order
+        self.input_rects = []    # the camera rectangle the network saw, per inference
+        self.roi = None
+
+    def set_roi(self, roi):
+        self.rois.append(roi)
+        self.roi = roi
+        super().set_roi(roi)
+
+    def process(self, frame, intrinsics):
+        out = super().process(frame, intrinsics)
+        self.input_rects.append(self.estimator.input_rect(np.shape(frame), self.roi))
+        _, depth, cam = self.truth[id(frame)]
+        z = resample(np.where(depth > 0, depth, np.nan).astype(np.float32), cam, out.intrinsics, nearest=True)
+        z = np.where(np.isfinite(z), z, 0.0).astype(np.float32)
+        return DepthFrame(z * np.float32(CROP_UNIT if self.roi is not None else 1.0), out.intrinsics)
+
+
+def _daemon(tmp_path, model, crop=True, bump_at=None, duration=60.0):
+    probe = Simulation("gtcs", seed=0, duration_s=1.0, fps=10.0)
+    n, d = probe.camera0.bed_plane(probe.room.mattress_top)
+    s = config.from_dict({"general": {"state_dir": str(tmp_path / "state")}, "http": {"enabled": False},
+                          "camera": {"fps": 10.0}, "clips": {"enabled": False},
+                          "depth": {"model": model, "threads": 1, "crop_to_bed": crop},
+                          # the technician's distance: where the optical axis meets the mattress
+                          "calibration": {"camera_to_mattress_m": round(-d / n[2], 3)}}, source="<test>")
+
+    def make():
+        # gtcs: the seizure starts at 30 % of the night, its clonic phase some 13 s later.
+        sim = Simulation("gtcs", seed=0, duration_s=duration, fps=10.0, res=(160, 120), gray=True)
+        if bump_at is not None:
+            sim.script.camera_bumps.append((bump_at, 4.0, 0.0, 1.0))   # knocked: 4° of pitch, 1° of roll
+        return sim
+    src = Remember(SimulationSource(make, speed=20.0))
+    stage = TruthStage(DepthEstimator(model, threads=1), src.truth)
+    out = ListOutput()
+    p = Pipeline(s, source=src, estimator=stage, outputs=[out], speed=20.0, lossless=True)
+    seen = []
+
+    class Tap:  # observe (not replace) what the analysis thread is handed
+        def __init__(self, real):
+            self.real = real
+
+        def put(self, item, **kw):
+            if item.depth is not None:
+                seen.append((item.t, item.intrinsics, item.camera))
+            self.real.put(item, **kw)
+
+        def __getattr__(self, name):
+            return getattr(self.real, name)
+    p.core_q = Tap(p.core_q)
+    return p, stage, out, seen
+
+
+def test_daemon_crops_to_the_bed_keeps_the_alarm_through_a_camera_knock_and_crops_again(tmp_path, tiny_model):
+    p, stage, out, seen = _daemon(tmp_path, tiny_model, bump_at=47.0)
+    p.run_until_finished(timeout_s=240.0)
+    assert p.finished.is_set()
+    ev = [(e["t"], e["event"], e.get("kind")) for e in out.events]
+    cam = seen[0][2]
+    full = seen[0][1]
+    # 1. After the first calibration the model runs on the bed: a crop smaller than the frame.
+    assert ev[0][1:] == ("calibrated", "bed-plane"), ev
+    roi = stage.rois[0]
+    assert roi is not None and roi.width < cam.width and roi.height < cam.height, stage.rois
+    assert any(r.width < cam.width and r.height < cam.height for r in stage.input_rects)
+    # 2. The depth intrinsics changed (finer pixels on the bed) and the analyzer followed them.
+    cropped = [it for _, it, _ in seen if it != full]
+    assert cropped and cropped[0].fx > full.fx * 1.2
+    assert p.analyzer.intrinsics_changes >= 3    # crop, whole frame after the knock, crop again
+    # 3. No fault and no re-calibration until the knock; the seizure after the switch is alarmed.
+    before = [e for e in ev if e[0] < 47.0]
+    assert all(e[1] in ("calibrated", "warning", "alarm") for e in before), ev
+    assert [e for e in before if e[1] == "calibrated"] == [before[0]], ev
+    alarm = next(e for e in ev if e[1] == "alarm")
+    assert 18.0 < alarm[0] < 47.0, ev
+    # 4. The knock is noticed: camera moved, the view widens to the whole frame, re-calibration, crop again.
+    moved = next(e for e in ev if e[1:] == ("fault", "camera-moved"))
+    assert 47.0 <= moved[0] < 51.0, ev
+    assert None in stage.rois[1:], stage.rois
+    last = stage.rois[-1]
+    assert last is not None and last != roi, stage.rois   # the bed now sits elsewhere in the image
+    assert ("fault_clear", "camera-moved") in [e[1:] for e in ev]
+    # 5. The alarm stood through it all: never cleared, still latched.
+    assert not [e for e in ev if e[1] == "clear"], ev
+    assert p.analyzer.latched() and p.analyzer.latched()["kind"] == alarm[2]
+    # The flow tracker watches the bed for light changes (on its own grid).
+    mask = p._flow.roi
+    assert mask is not None and 0.1 < mask.mean() < 0.95
+    assert p.snapshot()["model"]["roi"] == [last.x0, last.y0, last.x1, last.y1]
+
+
+def test_crop_to_bed_off_keeps_the_whole_frame(tmp_path, tiny_model):
+    p, stage, out, seen = _daemon(tmp_path, tiny_model, crop=False, duration=8.0)
+    p.run_until_finished(timeout_s=120.0)
+    assert ("calibrated", "bed-plane") in [(e["event"], e.get("kind")) for e in out.events]
+    assert stage.rois == [] and len({it for _, it, _ in seen}) == 1
+    assert p.analyzer.intrinsics_changes == 0 and p.snapshot()["model"]["roi"] is None
