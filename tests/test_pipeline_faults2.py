@@ -92,13 +92,23 @@ class Ballast:
         self.path.unlink(missing_ok=True)
 
 
+class _LatchingAnalyzer(MotionAnalyzer):
+    """The stand-in with the real Analyzer's `latched()`, so the daemon persists a standing alarm."""
+
+    def latched(self):
+        st = self.st
+        if st.alarm_kind is None:
+            return None
+        return {"kind": st.alarm_kind, "confidence": st.alarm_confidence, "since": st.alarm_since}
+
+
 def _disk_pipeline(tmp_path, small_disk, speed=2.0):
     """The daemon's own output set (event log in the state dir) plus a list output, state dir on the small disk."""
     s = settings_for(tmp_path, general={"state_dir": str(small_disk / "state"), "min_free_mb": 1.0})
     scene = BedScene(seizure=None)
     src = FaultySource(scene, fps=10.0, speed=speed)
     out = ListOutput()
-    p = Pipeline(s, source=src, analyzer_factory=MotionAnalyzer, console=out, speed=speed)
+    p = Pipeline(s, source=src, analyzer_factory=_LatchingAnalyzer, console=out, speed=speed)
     return p, scene, out
 
 
