@@ -57,7 +57,13 @@ class DepthSettings:
     provider: str = opt("cpu", doc="Execution provider.", choices=("cpu", "openvino", "auto"))
     keyframe_fps: float = opt(3.0, unit="frames/s", gt=0.0, le=60.0,
                               doc="Most depth frames per second; the camera-rate motion channel fills in.")
-    crop_to_bed: bool = opt(True, doc="Once calibrated, run the model on the bed region only (fewer tokens).")
+    crop_to_bed: bool = opt(True, doc="Once calibrated, run the model on the bed region only (fewer tokens). "
+                                      "Back to the whole frame while the camera is being re-calibrated.")
+    crop_margin: float = opt(0.1, ge=0.0, le=1.0,
+                             doc="Bed crop: share of the bed box's width and height added on each side.")
+    crop_above_bed_m: float = opt(0.5, unit="m", ge=0.0, le=2.0,
+                                  doc="Bed crop: also keep what rises this high above the mattress (someone "
+                                      "sitting up, a raised arm).")
 
 
 @dataclass(frozen=True)
