@@ -60,17 +60,21 @@ class ClipRecorder:
         self.active = None      # {"id", "end_t", "events"} while a clip is being recorded
         self._next_id = 0
         self.intrinsics = None
+        self.camera = None      # intrinsics of the camera image, when the caller knows them
         self.motion_shape = None
 
-    def push(self, t, depth, intrinsics, motion=None):
+    def push(self, t, depth, intrinsics, motion=None, camera=None):
         """Add one depth frame (float32 m, NaN invalid) at source time `t` s, with its `intrinsics`.
 
         `motion` is an optional per-depth-frame array (a recording's `motion.npy` row), kept beside depth.
+        `camera` (optional) are the camera image's intrinsics: the flow grid's are derived from them.
         Depth of new intrinsics or shape (the model switched to a bed crop) is kept: the writer continues the
         clip in a new part (see `ClipWriter`).
         """
         t = float(t)
         self.intrinsics = intrinsics
+        if camera is not None:
+            self.camera = camera
         d16 = np.asarray(depth, dtype=np.float16)
         m = None if motion is None else np.asarray(motion, dtype=np.float16)
         if m is not None and self.motion_shape is not None and m.shape != self.motion_shape:
@@ -94,6 +98,10 @@ class ClipRecorder:
         """
         t = float(t)
         compact = _compact(field)
+        if grid_intrinsics is None and self.camera is not None:
+            # The flow grid is the camera image resized by `scale` (FlowTracker); keep the camera's pinhole.
+            g = self.camera.scaled(float(field.scale))
+            grid_intrinsics = g if (g.height, g.width) == tuple(np.shape(field.flow)[:2]) else None
         self.motion_ring.append((t, compact, grid_intrinsics))
         while self.motion_ring and self.motion_ring[0][0] < t - self.pre_s:
             self.motion_ring.popleft()

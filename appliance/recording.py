@@ -376,7 +376,7 @@ class RecordingWriter:
             desc = {"format": MOTION_FORMAT, "dir": MOTION_DIR, "width": int(w), "height": int(h),
                     "units": "px/s", "dtype": self.flow_dtype.name, "frames": 0}
             if math.isfinite(scale) and scale > 0:
-                desc.update(scale=scale, camera_width=int(round(w / scale)), camera_height=int(round(h / scale)))
+                desc.update(scale=scale, camera_width=round(w / scale), camera_height=round(h / scale))
             if grid_intrinsics is not None:
                 desc["intrinsics"] = {"fx": float(grid_intrinsics.fx), "fy": float(grid_intrinsics.fy),
                                       "cx": float(grid_intrinsics.cx), "cy": float(grid_intrinsics.cy)}
@@ -685,13 +685,13 @@ class MotionStream:
                     heads = {}   # killed while creating the files: the stream has no whole frame yet
                     break
             n = self._frame_count(heads, want) if heads else 0
-        for name in want:
+        for name, spec in want.items():
             if name in heads:
                 dtype, shape, offset = heads[name]
                 self._maps[name] = np.memmap(self.path / f"{name}.npy", dtype=dtype, mode="r", offset=offset,
                                              shape=(n, *shape[1:])) if n else np.zeros((0, *shape[1:]), dtype)
             else:
-                dtype, shape = (np.dtype(np.float16), (self.height, self.width, 2)) if name == "flow" else want[name]
+                dtype, shape = (np.dtype(np.float16), (self.height, self.width, 2)) if name == "flow" else spec
                 self._maps[name] = np.zeros((0, *shape), dtype)
         self.t = np.asarray(self._maps["t"], dtype=np.float64)
         self.flow = self._maps["flow"]

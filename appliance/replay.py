@@ -18,8 +18,8 @@ import time
 import numpy as np
 
 from .analysis import Analyzer
-from .motion import FlowTracker
 from .config import Settings
+from .motion import FlowTracker
 from .recording import open_recording
 
 TRACE_HEAD = ("t", "state", "body_height_m", "motion_mps")

@@ -23,6 +23,7 @@ from tests.test_pipeline_support import INTR, BedScene
 from .conftest import ROOT
 
 CAMERA_FPS, KEYFRAME_FPS, PRE_S, POST_S = 25.0, 3.0, 15.0, 10.0
+CAMERA = INTR.scaled(4.0)     # a 256x192 camera image whose flow grid (scale 0.25) is 64x48
 
 
 def digest(f):
@@ -110,7 +111,7 @@ def test_replay_of_the_clip_reproduces_the_alarm_and_depth_at_3fps_does_not(seiz
     (live_alarm,) = [e for e in seizure_clip["events"] if e["event"] == "alarm"]
     out = tmp_path / "events.jsonl"
     r = subprocess.run([sys.executable, "-m", "appliance", "replay", str(clip["path"]), "--events", str(out),
-                        "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                        "--quiet"], check=False, cwd=ROOT, capture_output=True, text=True, timeout=120,
                        env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert r.returncode == 0, r.stderr
     replayed = [json.loads(line) for line in out.read_text().splitlines()]
@@ -130,7 +131,7 @@ def test_replay_of_the_clip_reproduces_the_alarm_and_depth_at_3fps_does_not(seiz
 # ------------------------------------------------------------------------------ geometry changes mid-clip
 
 
-def _flow(t, shape=(12, 16)):
+def _flow(t, shape=(48, 64)):
     return FlowField(t, 0.04, np.full((*shape, 2), t, np.float32), 0.25, True, "", 1.0, 0.5)
 
 
@@ -143,11 +144,11 @@ def _run(rec, t_from, t_to, events, crop_at=None, grid_at=None):
         if i % 5 == 0:
             d = scene(t)[0]
             if crop_at is not None and t >= crop_at:
-                rec.push(t, d[8:40, 8:56], crop)
+                rec.push(t, d[8:40, 8:56], crop, camera=CAMERA)
             else:
-                rec.push(t, d, INTR)
+                rec.push(t, d, INTR, camera=CAMERA)
             pushed["depth"].append(t)
-        rec.push_motion(t, _flow(t, (24, 32) if grid_at is not None and t >= grid_at else (12, 16)))
+        rec.push_motion(t, _flow(t, (24, 32) if grid_at is not None and t >= grid_at else (48, 64)))
         pushed["motion"].append(t)
         if i in events:
             rec.on_event(events[i], t)
@@ -178,6 +179,8 @@ def test_depth_crop_mid_clip_continues_in_a_second_part_with_every_frame(tmp_pat
     assert list(np.r_[r1.motion.t, r2.motion.t]) == mwin              # every motion frame, once
     assert r1.motion.t[-1] < r2.t[0]                                  # motion before the crop stays in part 1
     assert np.allclose(r2.motion.field(0).flow, r2.motion.t[0], rtol=1e-3)
+    assert r1.motion.intrinsics == r2.motion.intrinsics == CAMERA.scaled(0.25)   # the grid's pinhole
+    assert r1.motion.scale == 0.25 and r1.meta["motion"]["camera_width"] == 256
     assert w.lost == 0 and w.dropped == 0 and w.errors == 0
 
 
@@ -188,8 +191,9 @@ def test_new_flow_grid_mid_clip_starts_a_part_at_the_next_depth_frame(tmp_path):
     pushed = _run(rec, 0.0, 6.0, {50: {"event": "warning", "kind": "k", "seq": 1}}, grid_at=2.5)
     _wait_written(w, 1)
     w.stop()
-    (c1, r1), (c2, r2) = _parts(tmp_path / "clips")
-    assert r1.motion.flow.shape[1:3] == (12, 16) and r2.motion.flow.shape[1:3] == (24, 32)
+    (_, r1), (_, r2) = _parts(tmp_path / "clips")
+    assert r1.motion.flow.shape[1:3] == (48, 64) and r2.motion.flow.shape[1:3] == (24, 32)
+    assert r1.motion.intrinsics == CAMERA.scaled(0.25) and r2.motion.intrinsics is None   # not the camera's grid
     assert r2.intrinsics == INTR and r1.t[-1] < 2.5
     assert r2.motion.t[0] == 2.52 < r2.t[0] == 2.6                   # fields wait for a depth frame to start
     assert list(np.r_[r1.motion.t, r2.motion.t]) == [t for t in pushed["motion"] if 1.0 <= t <= 4.0]
@@ -203,7 +207,7 @@ def test_motion_ring_holds_pre_s_and_counts_in_the_buffer(tmp_path):
     ts = [t for t, _, _ in rec.motion_ring]
     assert ts[-1] == 9.96 and ts[0] >= 9.96 - 2.0 and len(ts) == 50     # 9.96 - 2.0 rounds above 7.96
     assert rec.motion_ring[0][1].flow.dtype == np.float16 and isinstance(rec.motion_ring[0][1], FlowField)
-    assert rec.buffered_bytes == len(rec.ring) * 48 * 64 * 2 + 50 * 12 * 16 * 2 * 2 and len(rec.ring) == 10
+    assert rec.buffered_bytes == len(rec.ring) * 48 * 64 * 2 + 50 * 48 * 64 * 2 * 2 and len(rec.ring) == 10
 
 
 def test_a_full_queue_drops_motion_without_blocking(tmp_path):

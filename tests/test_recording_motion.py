@@ -101,8 +101,8 @@ def test_recording_without_motion_reads_as_before(tmp_path):
 
 def _old_reader(tmp_path):
     """`appliance/recording.py` as it was before the motion stream existed (from git history)."""
-    out = subprocess.run(["git", "show", f"{PRE_MOTION_COMMIT}:appliance/recording.py"], cwd=ROOT,
-                         capture_output=True, timeout=30)
+    out = subprocess.run(["git", "show", f"{PRE_MOTION_COMMIT}:appliance/recording.py"], check=False,
+                         cwd=ROOT, capture_output=True, timeout=30)
     if out.returncode != 0:
         pytest.skip(f"needs the git history (commit {PRE_MOTION_COMMIT}): {out.stderr.decode()[:200]}")
     src = tmp_path / "recording_old.py"
