@@ -58,7 +58,10 @@ class BedRect:
     ----------
     centre : ndarray (3,) float64, metres, camera frame, on the plane.
     e_len : ndarray (3,), unit, along the bed's long side; oriented away from the camera along the optical
-        axis (``e_len[2] >= 0``), so region 0 is the end nearer the camera.
+        axis (``e_len[2] >= 0``), so region 0 is the end nearer the camera. When the bed lies across the
+        view (``|e_len[2]| < ACROSS_VIEW``: a side or ceiling camera) neither end is nearer and that sign
+        would flip with a fraction of a degree of fit noise; then e_len points to the image's left or top,
+        whichever its larger image component is (``orient_e_len``), as the simulator's truth does.
     e_wid : ndarray (3,), unit, ``normal x e_len`` (across the bed).
     half_length, half_width : float, metres.
     """
@@ -236,8 +239,11 @@ def choose_bed_plane(planes, points, intrinsics, flat_index, camera_to_mattress_
     # (the floor, >= 0.3 m² visible) 0.2-0.9 m farther from the camera. Walls have no parallel partner
     # that close. Orientation alone cannot tell a wall seen by a camera pitched 17° below the horizon from
     # a bed seen by a ceiling camera rotated 180°; this signature can.
-    paired = [i for i in big if any(0.2 <= planes[j].d - planes[i].d <= 0.9 and info[j]["area"] >= 0.3
-                                    for j in _family(planes, i) if j != i)]
+    def over_floor(i):
+        return any(0.2 <= planes[j].d - planes[i].d <= 0.9 and info[j]["area"] >= 0.3
+                   for j in _family(planes, i) if j != i)
+
+    paired = [i for i in big if over_floor(i)]
     if paired:
         bed = max(paired, key=lambda i: info[i]["central"] + 1e-9 * info[i]["area"])
         family = [j for j in _family(planes, bed) if j in big]
@@ -251,6 +257,18 @@ def choose_bed_plane(planes, points, intrinsics, flat_index, camera_to_mattress_
         lead = max(pool, key=lambda i: info[i]["central"] + 1e-9 * info[i]["area"])
         family = [j for j in _family(planes, lead) if j in big]
         bed = min(family, key=lambda j: planes[j].d)
+        # A bed is level: the choice should have the floor under it. If it has none, but a smaller plane
+        # does (half the area floor: a blanket over a sleeper can leave a side view only ~0.5 m² of flat
+        # mattress), that one is the bed; the other was a plane slicing obliquely through bed, blanket and
+        # wall (large, but 20-30° off the floor).
+        # (A choice parallel to such a plane is the floor under it: `calibrate` then finds the bed's level
+        # above it, and it stands.)
+        small = [i for i in cand if info[i]["area"] >= 0.5 * min_bed_area_m2 and over_floor(i)
+                 and angle_between_deg(planes[i].normal, planes[bed].normal) >= PARALLEL_DEG]
+        if small and _floor_partner(planes, bed, len(points)) is None:
+            paired = small
+            bed = max(small, key=lambda i: info[i]["central"] + 1e-9 * info[i]["area"])
+            family = [j for j in _family(planes, bed) if j in big]
     others = [j for j in family if j != bed]
     why = (f"mattress-sized plane with the floor {min(planes[j].d for j in _family(planes, bed) if j != bed) - planes[bed].d:.2f} m below"
            if paired else f"nearest of {len(family)} parallel horizontal plane(s) of >= {min_bed_area_m2} m² "
@@ -298,6 +316,18 @@ def _mattress_components(mask, points=None, min_fraction=0.25, max_offset_m=1.2)
         keep.append(i)
     grown = cv2.dilate(np.isin(lab, keep).astype(np.uint8), k3)
     return grown.astype(bool) & mask
+
+
+ACROSS_VIEW = 0.1            # |e_len[2]| below this: the bed lies across the view (within ~6°)
+
+
+def orient_e_len(e_len):
+    """The sign convention of `BedRect.e_len` (see there): (3,) -> (3,) float64."""
+    e = np.asarray(e_len, dtype=np.float64)
+    if abs(e[2]) >= ACROSS_VIEW:
+        return e if e[2] >= 0 else -e
+    k = 0 if abs(e[0]) >= abs(e[1]) else 1
+    return e if e[k] <= 0 else -e
 
 
 def _plane_basis(n):
@@ -378,6 +408,50 @@ def extend_along_bed(rect, points, margin_m=0.05):
                    half_length=0.5 * (hi - lo), half_width=rect.half_width)
 
 
+COVER_CELL_M = (0.02, 0.10)  # (across, along) cells of the cover profile
+MIN_COVER = 0.3              # share of the bed's length a strip across must be covered to be bed
+
+
+def extend_across_bed(rect, points):
+    """The rectangle widened to the strips along the bed that the outline covers over most of its length.
+
+    Why: the flat level can be one strip beside the sleeper (the body and the blanket on it are not flat),
+    so its width is not the bed's. Across the bed, the outline's strips (2 cm wide, along the whole
+    length) are bed while each is covered over >= `MIN_COVER` of the length (the sleeper's body covers
+    ~85 %, the mattress and blanket all of it); the first strip outward that is not ends the bed. What
+    stands beside the bed at mattress height is short along it (a night-stand: ~0.4 m of 2 m) and apart
+    (the floor between, or only the few points a depth network smears across the gap): it is not taken in.
+
+    Parameters
+    ----------
+    rect : BedRect (its length already stretched along the bed, `extend_along_bed`).
+    points : ndarray (N, 3) metres, camera frame, the outline's points.
+    """
+    p = np.asarray(points, dtype=np.float64) - rect.centre
+    s_len, s_wid = p @ rect.e_len, p @ rect.e_wid
+    sel = (np.abs(s_len) <= rect.half_length) & (np.abs(s_wid) <= 2.0)
+    if np.count_nonzero(sel) < 20:
+        return rect
+    cw, cl = COVER_CELL_M
+    n_len = max(1, int(math.ceil(2 * rect.half_length / cl)))
+    iw = np.floor((s_wid[sel] + 2.0) / cw).astype(np.int64)
+    il = np.clip(np.floor((s_len[sel] + rect.half_length) / cl).astype(np.int64), 0, n_len - 1)
+    n_wid = int(math.ceil(4.0 / cw)) + 1
+    occ = np.zeros((n_wid, n_len), bool)
+    occ[iw, il] = True
+    cover = occ.mean(axis=1)
+    lo = int(np.floor((2.0 - rect.half_width) / cw))
+    hi = int(np.floor((2.0 + rect.half_width) / cw))
+    while lo > 0 and cover[lo - 1] >= MIN_COVER:
+        lo -= 1
+    while hi < n_wid - 1 and cover[hi + 1] >= MIN_COVER:
+        hi += 1
+    w_lo = min(lo * cw - 2.0, -rect.half_width)
+    w_hi = max((hi + 1) * cw - 2.0, rect.half_width)
+    return BedRect(centre=rect.centre + 0.5 * (w_lo + w_hi) * rect.e_wid, e_len=rect.e_len, e_wid=rect.e_wid,
+                   half_length=rect.half_length, half_width=0.5 * (w_hi - w_lo))
+
+
 def _edge_open(rect, points, normal, d, intrinsics, axis, sign):
     """Whether the camera cannot see where the bed ends on one side of `rect` (True: the bed may go on).
 
@@ -435,6 +509,9 @@ def complete_rect(rect, points, normal, d, intrinsics, bed_length_m=0.0, bed_wid
     -------
     BedRect.
     """
+    if 0 < bed_length_m < bed_width_m:
+        # Entered the wrong way round: the length of a bed is its longer side.
+        bed_length_m, bed_width_m = bed_width_m, bed_length_m
     centre = np.asarray(rect.centre, dtype=np.float64)
     halves = [rect.half_length, rect.half_width]
     for axis, (known, default) in enumerate(((bed_length_m, DEFAULT_BED_LENGTH_M),
@@ -453,9 +530,9 @@ def complete_rect(rect, points, normal, d, intrinsics, bed_length_m=0.0, bed_wid
         halves[axis] = float(target)
     if halves[1] > halves[0]:
         # A known width above the fitted length means the fit took the bed's width for its length.
-        return BedRect(centre=centre, e_len=rect.e_wid if rect.e_wid[2] >= 0 else -rect.e_wid,
-                       e_wid=np.cross(normal, rect.e_wid if rect.e_wid[2] >= 0 else -rect.e_wid),
-                       half_length=halves[1], half_width=halves[0])
+        e_len = orient_e_len(rect.e_wid)
+        return BedRect(centre=centre, e_len=e_len, e_wid=np.cross(normal, e_len), half_length=halves[1],
+                       half_width=halves[0])
     return BedRect(centre=centre, e_len=rect.e_len, e_wid=rect.e_wid, half_length=halves[0],
                    half_width=halves[1])
 
@@ -489,9 +566,7 @@ def bed_rectangle(points, normal, d):
     ax2 = np.array([-math.sin(ang), math.cos(ang)])
     if h > w:
         ax1, ax2, w, h = ax2, ax1, h, w
-    e_len = ax1[0] * a + ax1[1] * b
-    if e_len[2] < 0:
-        e_len = -e_len
+    e_len = orient_e_len(ax1[0] * a + ax1[1] * b)
     e_wid = np.cross(n, e_len)
     centre = cu * a + cv * b - d * n
     return BedRect(centre=centre, e_len=e_len, e_wid=e_wid, half_length=float(w) / 2, half_width=float(h) / 2)
@@ -530,10 +605,8 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003,
     if not (np.isfinite(camera_to_mattress_m) and camera_to_mattress_m >= 0):
         raise ValueError(f"`camera_to_mattress_m` must be >= 0, got {camera_to_mattress_m}")
     for name, v in (("bed_length_m", bed_length_m), ("bed_width_m", bed_width_m)):
-        if not (np.isfinite(v) and (v == 0 or 0.3 <= v <= 4.0)):
-            raise ValueError(f"`{name}` must be 0 (unknown) or within 0.3..4 m, got {v}")
-    if 0 < bed_length_m < bed_width_m:
-        raise ValueError(f"`bed_length_m` ({bed_length_m}) must be >= `bed_width_m` ({bed_width_m})")
+        if not (np.isfinite(v) and 0 <= v <= 4.0):
+            raise ValueError(f"`{name}` must be 0 (unknown) or a size in metres up to 4, got {v}")
     size = (float(bed_length_m), float(bed_width_m), intrinsics)
     rng = np.random.default_rng(rng)
     # Monocular depth is not flat to 2 cm over a 2 m mattress (spatially smooth errors of ~1 cm, a blanket
@@ -709,7 +782,8 @@ def _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_matt
     rect = bed_rectangle(pts[region], n, d)
     if not rect:
         return rect
-    rect = extend_along_bed(rect, pts[bed_outline(pts, n, d, region, size[2])])
+    outline = pts[bed_outline(pts, n, d, region, size[2])]
+    rect = extend_along_bed(extend_across_bed(extend_along_bed(rect, outline), outline), outline)
     rect = complete_rect(rect, pts, n, d, size[2], size[0], size[1])
     tilt, roll = tilt_roll_deg(n)
     return BedCalibration(normal=n, d=float(d), R=rotation_to_gravity(n), rect=rect, tilt_deg=tilt,
