@@ -4,10 +4,11 @@
       vertically at 1–8 Hz, rendered exactly by ray casting, seen by cameras pitched 25°/45°/65° (RMSE as a
       share of the true speed amplitude; dominant-frequency error), and real simulated clonic seizures
       (dominant frequency of the lifted torso speed against the simulator's chest truth);
-  (b) cost per frame of flow + lifting at 160x120 and 320x240 on one core;
+      and the image motion DIS finds on the body against the true image motion (per DIS configuration);
+  (b) cost per frame of flow + lifting at 160x120 and 320x240 on one core (CPU time; presets interleaved);
   (c) detector on simulated seizures and confounders with depth keyframes at 3 fps + flow at 15 and 25 fps,
       against depth only at 3 fps and 10 fps; and a light-event suite (lights, headlights, IR toggles,
-      exposure steps during quiet sleep) counting false alarms.
+      exposure steps during quiet sleep) counting warnings and alarms, and two simulated 30-min nights.
 
 Usage: python bench/motion.py [--quick] [--part a|b|c|all] [--cache DIR]
 """
@@ -185,11 +186,82 @@ def part_a_sim(cache, quick=False):
     return res
 
 
+# ------------------------------------------------------------------------------------------ (a3) flow
+
+
+def _sim_flow_frames(placement, blanket, n, offset_s, seed=11, fps=25.0):
+    """n consecutive simulated grey frames from `offset_s` into a clonic phase, with the true image motion.
+
+    Returns a list of (grey (H, W) uint8, true image motion (H, W, 2) px/frame, body mask (H, W)).
+    """
+    from appliance.sim.generate import Simulation
+    from appliance.sim.scene import BODY_LABELS
+
+    sim = Simulation("clonic", seed=seed, fps=fps, placement=placement, gray=True, motion_truth=True,
+                     blanket=blanket)
+    c0 = [e for e in sim.script.events if e.get("seizure")][0]["phases"]["clonic"][0]
+    R = np.array(sim.camera_segments[0]["R_wc"])
+    K = sim.intrinsics
+    xs = (np.arange(K.width) - K.cx) / K.fx
+    ys = (np.arange(K.height) - K.cy) / K.fy
+    out = []
+    for i in range(int((c0 + offset_s) * fps), int((c0 + offset_s) * fps) + n):
+        t = i / fps
+        sim._update_camera(t)
+        _, prims, bf = sim.scene_at(t)
+        d, label = sim.renderer.render(prims, bf)
+        gray = sim.gray.render(t, prims, bf, d, label)
+        vc = sim._velocity(t, prims, bf, d) @ R.T          # camera-frame velocity of each pixel's point
+        X, Y = xs[None, :] * d, ys[:, None] * d
+        fu = K.fx * (vc[..., 0] / d - X * vc[..., 2] / d ** 2)
+        fv = K.fy * (vc[..., 1] / d - Y * vc[..., 2] / d ** 2)
+        out.append((gray, np.stack([fu, fv], -1) / fps, np.isin(label, BODY_LABELS)))
+    return out
+
+
+def part_a_flow(quick=False):
+    """Image motion DIS finds on the body's pixels against the simulator's true image motion.
+
+    Per placement: the least-squares gain of the estimated on the true motion (1 = unbiased; a smoothed
+    flow that mixes a jerking limb with the still mattress around it gives << 1) and the correlation.
+    """
+    print("(a3) DIS flow on the simulator's clonic body pixels vs true image motion (25 fps, 160x120)")
+    cases = [("foot", False, 3.0), ("side", True, 10.0), ("corner", False, 6.0)]
+    n = 25 if quick else 50
+    data = [(pl, _sim_flow_frames(pl, bl, n, off)) for pl, bl, off in cases]
+    print(f"{'preset':>10} " + " ".join(f"{pl + ' gain':>12} {'corr':>5}" for pl, _ in data))
+    res = {}
+    for preset in ("fast", "fine"):
+        line = f"{preset:>10} "
+        for pl, fr in data:
+            tr = FlowTracker(preset=preset)
+            est, true = [], []
+            for k, (g, f_true, body) in enumerate(fr):
+                fld = tr.update(g, k / 25.0)
+                if fld.valid:
+                    m = body & fr[k - 1][2]
+                    est.append(fld.flow[m] / 25.0)
+                    true.append(0.5 * (f_true + fr[k - 1][1])[m])
+            e, g = np.concatenate(est), np.concatenate(true)
+            gain = float(np.sum(e * g) / np.sum(g * g))
+            corr = float(np.corrcoef(e.ravel(), g.ravel())[0, 1])
+            res[f"{preset}_{pl}"] = {"gain": gain, "corr": corr}
+            line += f"{gain:12.2f} {corr:5.2f} "
+        print(line)
+    return res
+
+
 # ------------------------------------------------------------------------------------------ (b) cost
 
 
 def part_b():
-    print("(b) cost per frame, one core: DIS flow + photometric checks + lifting + region speeds")
+    """CPU time per frame (one thread) of FlowTracker.update + region_speeds, presets interleaved.
+
+    CPU time, not wall time: the machine is shared, and the presets are timed in alternating rounds so a
+    load change affects both alike; the ratio is the robust figure.
+    """
+    print(f"(b) cost per frame, one core (CPU time): DIS flow + photometric checks + lifting + region speeds; "
+          f"load average {os.getloadavg()[0]:.1f}")
     tex = _texture()
     out = {}
     for w, h in ((160, 120), (320, 240)):
@@ -199,20 +271,24 @@ def part_b():
         _, z = render_slab(K, up, 1.5, 0.0, tex)
         sens = vertical_sensitivity(z, K.fx, K.fy, K.cx, K.cy, up)
         region = np.zeros((h, w), int)
-        tr = FlowTracker(width=w)
-        tr.update(imgs[0], 0.0)
-        n, t0 = 0, time.perf_counter()
+        cpu = {p: 0.0 for p in ("fast", "fine")}
+        n = {p: 0 for p in cpu}
         for rep in range(5):
-            for i, img in enumerate(imgs[1:], 1):
-                f = tr.update(img, rep * 2.0 + i * 0.04)
-                if f.valid:
-                    region_speeds(f.flow, sens, region)
-                n += 1
-            tr.reset()
-            tr.update(imgs[0], rep * 2.0 + 1.9)
-        ms = (time.perf_counter() - t0) / n * 1000
-        print(f"  {w}x{h}: {ms:.2f} ms/frame (target <= 4 ms at 160x120)")
-        out[f"{w}x{h}_ms"] = ms
+            for preset in cpu:
+                tr = FlowTracker(width=w, preset=preset)
+                tr.update(imgs[0], 0.0)
+                t0 = time.process_time()
+                for i, img in enumerate(imgs[1:], 1):
+                    f = tr.update(img, i * 0.04)
+                    if f.valid:
+                        region_speeds(f.flow, sens, region)
+                    n[preset] += 1
+                cpu[preset] += time.process_time() - t0
+        ms = {p: cpu[p] / n[p] * 1000 for p in cpu}
+        print(f"  {w}x{h}: fine (default) {ms['fine']:.2f} ms/frame, fast {ms['fast']:.2f} ms/frame, "
+              f"ratio {ms['fine'] / ms['fast']:.2f}" + ("  (target <= 4 ms at 160x120)" if w == 160 else ""))
+        out[f"{w}x{h}_ms"] = ms["fine"]
+        out[f"{w}x{h}_fast_ms"] = ms["fast"]
     return out
 
 
@@ -227,50 +303,91 @@ def _replay(rec_p, keyframe_fps, use_gray, stride=1):
     raise ValueError(stride)
 
 
+NIGHTS = ((61, "foot"), (62, "corner"))   # 30-min simulated nights with the simulator's confounder mix
+
+
 def part_c(cache, quick=False):
+    """Detector on seizures, confounders, a light-event suite and nights, per input configuration.
+
+    A seizure counts as detected by an alarm in [start - 5 s, end + 30 s]; latency from the clonic onset
+    (hypermotor: its onset), for the alarm and the first warning. Every alarm in a confounder recording
+    or a night is a false alarm. The light suite (quiet sleep with lights switched, headlights, IR
+    toggles, exposure steps) counts warnings and alarms separately; it needs grey frames, so it is not
+    run for depth-only inputs.
+    """
     print("(c) detector: depth keyframes 3 fps + flow 15/25 fps vs depth only 3/10 fps")
     seizures = [("gtcs", 21), ("gtcs", 22), ("clonic", 23), ("hypermotor", 24), ("gtcs-no-tonic", 25)]
     confounders = ["rollover", "scratch", "cough", "plm", "hypnic-jerk", "reposition"]
     lights = [("quiet", "lights"), ("quiet", "headlights"), ("quiet", "ir-toggle"), ("quiet", "exposure"),
               ("quiet", "lights,headlights,ir-toggle,exposure")]
+    nights = NIGHTS
     if quick:
-        seizures, confounders, lights = seizures[:2], confounders[:2], lights[-1:]
+        seizures, confounders, lights, nights = seizures[:2], confounders[:2], lights[-1:], ()
     modes = [("flow25+depth3", 25, 3.0, True), ("flow15+depth3", 15, 3.0, True),
              ("depth3", 25, 3.0, False), ("depth10", 10, None, False)]
     rows = {}
     for label, fps, kf, use_gray in modes:
-        det, lat_clonic, lat_onset, fa = 0, [], [], 0
+        t_mode = time.time()
+        per_kind, lat, warn = {}, [], []
         for scen, seed in seizures:
             rp = _sim(cache, f"{scen}-{seed}-{fps}", scenario=scen, seed=seed, fps=float(fps), gray=use_gray or
                       fps != 10, placement=("foot", "side", "corner")[seed % 3], blanket=seed % 2 == 0)
             r = _replay(rp, kf, use_gray)
             ev = [e for e in json.loads((Path(rp) / "truth.json").read_text())["events"] if e.get("seizure")][0]
-            alarms = [e["t"] for e in r.events if e["event"] == "alarm" and ev["start"] - 5 <= e["t"] <= ev["end"] + 30]
+            win = (ev["start"] - 5, ev["end"] + 30)
+            alarms = [e["t"] for e in r.events if e["event"] == "alarm" and win[0] <= e["t"] <= win[1]]
+            warns = [e["t"] for e in r.events if e["event"] == "warning" and win[0] <= e["t"] <= win[1]]
+            ref = ev["phases"].get("clonic", [ev["start"]])[0] if ev["kind"] != "hypermotor" else ev["start"]
+            k = per_kind.setdefault(scen, [0, 0])
+            k[1] += 1
             if alarms:
-                det += 1
-                ref = ev["phases"].get("clonic", [ev["start"]])[0] if ev["kind"] != "hypermotor" else ev["start"]
-                lat_clonic.append(alarms[0] - ref)
-                lat_onset.append(alarms[0] - ev["start"])
+                k[0] += 1
+                lat.append(alarms[0] - ref)
+            if warns:
+                warn.append(warns[0] - ref)
+        fa, conf_s = 0, 0.0
         for scen in confounders:
             rp = _sim(cache, f"{scen}-31-{fps}", scenario=scen, seed=31, fps=float(fps), gray=use_gray or fps != 10,
                       blanket=True)
             r = _replay(rp, kf, use_gray)
             fa += sum(1 for e in r.events if e["event"] == "alarm")
-        lfa = 0
+            conf_s += float(r.recording.t[-1] - r.recording.t[0])
+        night_fa, night_warn, night_h = 0, 0, 0.0
+        for seed, placement in nights:
+            rp = _sim(cache, f"night-{seed}-{fps}", scenario="night", seed=seed, fps=float(fps), gray=fps != 10,
+                      placement=placement, blanket=True, seconds=1800)
+            r = _replay(rp, kf, use_gray)
+            night_fa += sum(1 for e in r.events if e["event"] == "alarm")
+            night_warn += sum(1 for e in r.events if e["event"] == "warning")
+            night_h += float(r.recording.t[-1] - r.recording.t[0]) / 3600.0
+        lw = la = 0
         if use_gray:
             for scen, le in lights:
                 rp = _sim(cache, f"light-{le.replace(',', '+')}-{fps}", scenario=scen, seed=41, fps=float(fps),
                           gray=True, seconds=90, light_events=le.split(","))
                 r = _replay(rp, kf, use_gray)
-                lfa += sum(1 for e in r.events if e["event"] in ("alarm", "warning"))
-        rows[label] = {"sensitivity": det / len(seizures), "median_latency_from_clonic_s":
-                       float(np.median(lat_clonic)) if lat_clonic else None,
-                       "max_latency_from_clonic_s": float(np.max(lat_clonic)) if lat_clonic else None,
-                       "confounder_alarms": fa, "light_suite_warnings_or_alarms": lfa if use_gray else None}
-        print(f"  {label:>14}: sensitivity {det}/{len(seizures)}, latency from clonic onset median "
-              f"{rows[label]['median_latency_from_clonic_s']} s max {rows[label]['max_latency_from_clonic_s']} s, "
-              f"confounder alarms {fa}/{len(confounders)}" +
-              (f", light-suite warnings+alarms {lfa}/{len(lights)}" if use_gray else ""))
+                lw += sum(1 for e in r.events if e["event"] == "warning")
+                la += sum(1 for e in r.events if e["event"] == "alarm")
+        med = lambda v: round(float(np.median(v)), 1) if v else None  # noqa: E731
+        mx = lambda v: round(float(np.max(v)), 1) if v else None  # noqa: E731
+        rows[label] = {"sensitivity": {k: f"{a}/{n}" for k, (a, n) in per_kind.items()},
+                       "latency_from_clonic_median_s": med(lat), "latency_from_clonic_max_s": mx(lat),
+                       "warning_from_clonic_median_s": med(warn), "warning_from_clonic_max_s": mx(warn),
+                       "confounder_alarms": fa, "confounder_minutes": round(conf_s / 60.0, 1),
+                       "night_alarms": night_fa, "night_warnings": night_warn, "nights": len(nights),
+                       "night_hours": round(night_h, 2),
+                       "false_alarms_per_night": round(night_fa / len(nights), 2) if nights else None,
+                       "light_warnings": lw if use_gray else None, "light_alarms": la if use_gray else None,
+                       "wall_s": round(time.time() - t_mode)}
+        rr = rows[label]
+        print(f"  {label:>14}: sensitivity " + ", ".join(f"{k} {v}" for k, v in rr["sensitivity"].items()) +
+              f"; alarm latency from clonic onset median {rr['latency_from_clonic_median_s']} s max "
+              f"{rr['latency_from_clonic_max_s']} s; warning median {rr['warning_from_clonic_median_s']} s max "
+              f"{rr['warning_from_clonic_max_s']} s; confounder alarms {fa} in {len(confounders)} recordings "
+              f"({rr['confounder_minutes']} min); nights: {night_fa} alarms, {night_warn} warnings in "
+              f"{len(nights)} nights ({rr['night_hours']} h)" +
+              (f"; light suite: {lw} warnings, {la} alarms in {len(lights)} recordings" if use_gray else ""),
+              flush=True)
     return rows
 
 
@@ -285,6 +402,7 @@ def main():
     if args.part in ("a", "all"):
         out["a_slab"] = part_a_slab(args.quick)
         out["a_sim"] = part_a_sim(args.cache, args.quick)
+        out["a_flow"] = part_a_flow(args.quick)
     if args.part in ("b", "all"):
         out["b"] = part_b()
     if args.part in ("c", "all"):

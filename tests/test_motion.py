@@ -35,6 +35,42 @@ def test_flow_recovers_a_known_shift_in_pixels_per_second():
     assert np.median(inner[..., 1]) * 0.04 == pytest.approx(-0.75, abs=0.15)
 
 
+def test_a_thin_limb_jerking_over_a_still_mattress_is_not_averaged_away():
+    # A forearm at 2 m is ~6 grid pixels wide. Flow estimated on a coarse pyramid level (OpenCV's presets
+    # stop at 1/4 resolution) mixes it with the still surroundings: the "fast" preset recovered 7 % of
+    # this motion. The default tracker works on the full grid and must recover most of it.
+    rng = np.random.default_rng(4)
+    tex = [cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 1.2) for _ in range(2)]
+    bg, limb = [(t - t.min()) / (t.max() - t.min()) * 180 + 40 for t in tex]
+    mask = np.zeros((120, 160), np.float32)
+    mask[50:56, 40:110] = 1
+
+    def frame(dy):
+        m = np.float32([[1, 0, 0], [0, 1, dy]])
+        lt = cv2.warpAffine(limb, m, (160, 120), borderMode=cv2.BORDER_REFLECT)
+        mk = cv2.warpAffine(mask, m, (160, 120))
+        return np.clip(bg * (1 - mk) + lt * mk, 0, 255).astype(np.uint8), mk > 0.5
+
+    tr = FlowTracker(width=160)
+    est, true, prev = [], [], 0.0
+    for k in range(12):
+        dy = 0.4 * math.sin(2 * math.pi * k / 6)  # a 4 Hz jerk of +-0.4 px at 25 fps
+        img, inside = frame(dy)
+        f = tr.update(img, k * 0.04)
+        if f.valid:
+            est.append(np.median(f.flow[inside][:, 1]) * 0.04)
+            true.append(dy - prev)
+        prev = dy
+    est, true = np.array(est), np.array(true)
+    gain = float(est @ true / (true @ true))
+    assert 0.6 <= gain <= 1.2
+
+
+def test_unknown_preset_is_refused():
+    with pytest.raises(ValueError, match="preset"):
+        FlowTracker(preset="slow")
+
+
 def test_still_scene_with_exposure_drift_gives_no_motion():
     tr = FlowTracker(width=160)
     img = texture(120, 160, 1).astype(np.float32)
