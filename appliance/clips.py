@@ -98,15 +98,14 @@ class ClipRecorder:
         """
         t = float(t)
         compact = _compact(field)
-        if grid_intrinsics is None and self.camera is not None:
-            # The flow grid is the camera image resized by `scale` (FlowTracker); keep the camera's pinhole.
-            g = self.camera.scaled(float(field.scale))
-            grid_intrinsics = g if (g.height, g.width) == tuple(np.shape(field.flow)[:2]) else None
-        self.motion_ring.append((t, compact, grid_intrinsics))
+        # The flow grid is the camera image resized (FlowTracker): the camera's pinhole goes with the field,
+        # so a replay maps the grid onto (cropped) depth as the daemon's Analyzer did.
+        geo = (grid_intrinsics, self.camera)
+        self.motion_ring.append((t, compact, geo))
         while self.motion_ring and self.motion_ring[0][0] < t - self.pre_s:
             self.motion_ring.popleft()
         if self._in_window(t):
-            self.writer.submit(("motion", self.active["id"], t, compact, grid_intrinsics))
+            self.writer.submit(("motion", self.active["id"], t, compact, geo))
 
     def _in_window(self, t):
         """True if a clip is being recorded and `t` is inside it; closes the clip at the first frame after it."""
@@ -319,12 +318,17 @@ class ClipWriter:
         else:
             w.append(t, d)
 
-    def _append_motion(self, c, t, field, grid):
+    def _append_motion(self, c, t, field, geo):
         w = c["w"]
         if w._motion is not None and t <= w._motion.last_t:
             self._lose(c, 1, f"motion at t={t} not after t={w._motion.last_t}")
             return
-        w.append_motion(t, field, grid_intrinsics=grid)
+        grid, camera = geo
+        if camera is not None and w._motion is None:
+            g = camera.scaled(float(field.scale))   # a camera whose resized image is not this grid: not its pinhole
+            if (g.height, g.width) != tuple(np.shape(field.flow)[:2]):
+                camera = None
+        w.append_motion(t, field, grid_intrinsics=grid, camera_intrinsics=camera)
 
     def apply_retention(self, now=None):
         """Delete clips older than the age limit, then the oldest until the total fits; returns deleted names."""

@@ -343,7 +343,7 @@ class RecordingWriter:
         """(h, w, 2) of the motion stream's flow grid, or None before the first `append_motion`."""
         return None if self._motion is None else self._motion.shape
 
-    def append_motion(self, t, field, grid_intrinsics=None, fps=None):
+    def append_motion(self, t, field, grid_intrinsics=None, fps=None, camera_intrinsics=None):
         """Append one camera-rate motion field at time `t` (s, the clock of `t.npy`; strictly increasing).
 
         Parameters
@@ -353,6 +353,9 @@ class RecordingWriter:
             flow-grid px/s and scalar attributes: bool, int, float, str; floating-point arrays).
         grid_intrinsics : optional `Intrinsics` of the flow grid (first call only: written to meta.json).
         fps : optional nominal camera rate, frames/s (first call only: written to meta.json).
+        camera_intrinsics : optional `Intrinsics` of the camera image the flow grid was resized from (first
+            call only: written to meta.json; the grid's follow from them when `grid_intrinsics` is None, as
+            the Analyzer derives them).
 
         The first call fixes the stream's flow grid and fields; a field of another grid is refused
         (`RecordingError`: a new grid needs a new recording). Crash safety as for depth: every file of the
@@ -377,6 +380,14 @@ class RecordingWriter:
                     "units": "px/s", "dtype": self.flow_dtype.name, "frames": 0}
             if math.isfinite(scale) and scale > 0:
                 desc.update(scale=scale, camera_width=round(w / scale), camera_height=round(h / scale))
+            if camera_intrinsics is not None:
+                c = camera_intrinsics
+                desc["camera"] = {"fx": float(c.fx), "fy": float(c.fy), "cx": float(c.cx), "cy": float(c.cy),
+                                  "width": int(c.width), "height": int(c.height)}
+                if grid_intrinsics is None:
+                    from .motion.channel import grid_intrinsics as _grid
+
+                    grid_intrinsics = _grid(c, w, h)
             if grid_intrinsics is not None:
                 desc["intrinsics"] = {"fx": float(grid_intrinsics.fx), "fy": float(grid_intrinsics.fy),
                                       "cx": float(grid_intrinsics.cx), "cy": float(grid_intrinsics.cy)}
@@ -620,6 +631,7 @@ class MotionStream:
     fields : {name: memory-mapped ndarray (N, ...)}, the FlowField's other attributes per frame.
     width, height : flow-grid size in pixels; scale : flow-grid pixels per camera pixel (None if unknown).
     intrinsics : `Intrinsics` of the flow grid when the writer knew them, else None.
+    camera_intrinsics : `Intrinsics` of the camera image the grid was resized from, when known, else None.
     """
 
     def __init__(self, rec_path, desc, complete):
@@ -643,15 +655,8 @@ class MotionStream:
                                   not math.isfinite(scale) or scale <= 0):
             raise RecordingError(f"{mpath}: field 'motion.scale' is {scale!r}, expected a number > 0")
         self.scale = None if scale is None else float(scale)
-        intr = desc.get("intrinsics")
-        self.intrinsics = None
-        if intr is not None:
-            try:
-                self.intrinsics = Intrinsics(float(intr["fx"]), float(intr["fy"]), float(intr["cx"]),
-                                             float(intr["cy"]), self.width, self.height)
-            except (KeyError, TypeError, ValueError):
-                raise RecordingError(f"{mpath}: field 'motion.intrinsics' is {intr!r}, expected "
-                                     "{fx, fy, cx, cy} numbers") from None
+        self.intrinsics = self._intrinsics(mpath, "intrinsics", (self.width, self.height))
+        self.camera_intrinsics = self._intrinsics(mpath, "camera", None)
         fields = desc.get("fields", {})
         if not isinstance(fields, dict):
             raise RecordingError(f"{mpath}: field 'motion.fields' is {fields!r}, expected an object")
@@ -705,6 +710,20 @@ class MotionStream:
             i = int(bad[0]) + 1
             raise RecordingError(f"{tpath}: t is not strictly increasing: t[{i}] = {self.t[i]!r} after "
                                  f"t[{i - 1}] = {self.t[i - 1]!r}")
+
+    def _intrinsics(self, mpath, key, size):
+        v = self.meta.get(key)
+        if v is None:
+            return None
+        try:
+            w, h = size if size is not None else (v["width"], v["height"])
+            nums = [float(v[k]) for k in ("fx", "fy", "cx", "cy")]
+            if not all(math.isfinite(x) for x in nums) or not (nums[0] > 0 and nums[1] > 0 and w > 0 and h > 0):
+                raise ValueError
+            return Intrinsics(*nums, int(w), int(h))
+        except (KeyError, TypeError, ValueError):
+            want = "fx, fy, cx, cy" + ("" if size is not None else ", width, height")
+            raise RecordingError(f"{mpath}: field 'motion.{key}' is {v!r}, expected {{{want}}} numbers") from None
 
     def _frame_count(self, heads, want):
         for name, (dtype, shape, _) in heads.items():

@@ -98,6 +98,13 @@ def merged_order(depth_t, motion_t):
 def _replay_motion(rec, analyzer, idx, on_event, bar_enabled):
     """Depth keyframes `idx` and the stored motion stream, merged on the recording's clock."""
     mot = rec.motion
+    # The flow grid is the camera image resized; the depth may cover a bed crop or a padded square. The
+    # daemon's Analyzer knows the camera's intrinsics; give the replay's the same (the grid's when only they
+    # were stored: the grid of a grid is itself).
+    camera = mot.camera_intrinsics or mot.intrinsics
+    set_intr = getattr(analyzer, "set_intrinsics", None)
+    if camera is not None and set_intr is not None:
+        set_intr(rec.intrinsics, camera)
     keys = list(idx)
     order = merged_order(rec.t[keys], mot.t)
     bar = _Progress(len(order), bar_enabled)

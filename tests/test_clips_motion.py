@@ -49,6 +49,9 @@ def seizure_clip(tmp_path_factory):
     sim = Simulation("clonic", seed=23, duration_s=60.0, fps=CAMERA_FPS, gray=True)
     settings = Settings()
     live, live16 = Analyzer(settings, sim.intrinsics), Analyzer(settings, sim.intrinsics)
+    for a in (live, live16):   # the daemon's model path tells the analyzer the camera's intrinsics
+        if hasattr(a, "set_intrinsics"):
+            a.set_intrinsics(sim.intrinsics, sim.intrinsics)
     tracker = FlowTracker()
     writer = ClipWriter(out)
     writer.start()
@@ -60,7 +63,7 @@ def seizure_clip(tmp_path_factory):
         depth = None
         if last_key is None or f.t - last_key >= 1.0 / KEYFRAME_FPS - 0.5 / CAMERA_FPS:
             depth, last_key = f.depth.astype(np.float32), f.t
-            clips.push(f.t, depth, sim.intrinsics)
+            clips.push(f.t, depth, sim.intrinsics, camera=sim.intrinsics)   # grey and depth: one view
             depth16[f.t] = depth.astype(np.float16)
         clips.push_motion(f.t, field)            # the line the pipeline adds
         seen[f.t] = digest(field)
@@ -95,6 +98,7 @@ def test_clip_holds_every_motion_field_and_depth_frame_the_detector_saw(seizure_
     for i, t, d in rec.iter_frames():
         assert np.array_equal(rec.depth[i], seizure_clip["depth16"][t])
     assert clip["motion_frames"] == len(m) and clip["bytes"] > m.flow.nbytes   # retention counts motion/
+    assert m.camera_intrinsics == rec.intrinsics and m.intrinsics == rec.intrinsics   # the grid is 160x120
     # Privacy: nothing in the clip is an image; only depth-derived floats, flags and reasons.
     kinds = {p.relative_to(clip["path"]).as_posix(): np.load(p, mmap_mode="r").dtype.kind
              for p in clip["path"].rglob("*.npy")}
@@ -180,6 +184,7 @@ def test_depth_crop_mid_clip_continues_in_a_second_part_with_every_frame(tmp_pat
     assert r1.motion.t[-1] < r2.t[0]                                  # motion before the crop stays in part 1
     assert np.allclose(r2.motion.field(0).flow, r2.motion.t[0], rtol=1e-3)
     assert r1.motion.intrinsics == r2.motion.intrinsics == CAMERA.scaled(0.25)   # the grid's pinhole
+    assert r1.motion.camera_intrinsics == r2.motion.camera_intrinsics == CAMERA
     assert r1.motion.scale == 0.25 and r1.meta["motion"]["camera_width"] == 256
     assert w.lost == 0 and w.dropped == 0 and w.errors == 0
 

@@ -84,6 +84,21 @@ def test_round_trip_rebuilds_the_flow_fields(tmp_path, flow_dtype, exact):
     assert rec.streams == ()           # not a per-depth-frame stream
 
 
+def test_camera_intrinsics_give_the_grid_intrinsics(tmp_path):
+    from appliance.motion import grid_intrinsics
+
+    cam = Intrinsics.from_fov(64, 48, 70.0)
+    w = RecordingWriter(tmp_path / "r", INTR, 3.0)
+    w.append(0.0, np.full((24, 32), 2.0))
+    w.append_motion(0.0, field(0, np.random.default_rng(0)), camera_intrinsics=cam)
+    w.close()
+    m = open_recording(tmp_path / "r").motion
+    assert m.camera_intrinsics == cam and m.intrinsics == grid_intrinsics(cam, 16, 12)
+    _edit_meta(tmp_path / "r", lambda d: d["camera"].pop("width"))
+    with pytest.raises(RecordingError, match=r"'motion.camera'.*width, height"):
+        open_recording(tmp_path / "r")
+
+
 def test_merged_order_pairs_equal_times_like_the_daemon():
     assert merged_order(np.array([0.0, 0.32]), np.array([0.0, 0.04, 0.32, 0.36])) == \
         [(0, 0), (None, 1), (1, 2), (None, 3)]
