@@ -95,38 +95,8 @@ def merged_order(depth_t, motion_t):
     return out
 
 
-def _replay_motion(rec, analyzer, idx, on_event, bar_enabled):
-    """Depth keyframes `idx` and the stored motion stream, merged on the recording's clock."""
-    mot = rec.motion
-    # The flow grid is the camera image resized; the depth may cover a bed crop or a padded square. The
-    # daemon's Analyzer knows the camera's intrinsics; give the replay's the same (the grid's when only they
-    # were stored: the grid of a grid is itself).
-    camera = mot.camera_intrinsics or mot.intrinsics
-    set_intr = getattr(analyzer, "set_intrinsics", None)
-    if camera is not None and set_intr is not None:
-        set_intr(rec.intrinsics, camera)
-    keys = list(idx)
-    order = merged_order(rec.t[keys], mot.t)
-    bar = _Progress(len(order), bar_enabled)
-    events, trace = [], []
-    for n, (a, b) in enumerate(order):
-        depth = rec.frame(keys[a]) if a is not None else None
-        field = mot.field(b) if b is not None else None
-        t = float(rec.t[keys[a]]) if a is not None else float(mot.t[b])
-        evs = analyzer.process(t, depth, motion=field) if field is not None else analyzer.process(t, depth)
-        for ev in evs:
-            events.append(ev)
-            if on_event:
-                on_event(ev)
-        if analyzer.last_signals is not None:
-            trace.append(analyzer.trace_row())
-        bar.update(n)
-    bar.update(len(order), force=True)
-    return events, trace, len(order)
-
-
 def replay_recording(path, settings=None, keyframe_fps=None, on_event=None, progress=None, use_gray=True,
-                     use_motion=True):
+                     use_motion=True, follow_parts=True):
     """Replay the recording at `path`; returns a `ReplayResult`.
 
     Parameters
@@ -140,37 +110,88 @@ def replay_recording(path, settings=None, keyframe_fps=None, on_event=None, prog
         motion stream is used).
     use_motion : drive the motion channel from the recording's stored motion stream (`motion/`) when it
         has one; False replays depth (and gray) only, as a recording without the stream.
+    follow_parts : an event clip continued in further parts (`meta.json` "next_part": the depth geometry
+        changed mid-clip) is replayed part after part through one Analyzer, told each part's intrinsics as
+        the daemon's was (needs `Analyzer.set_intrinsics`; without it only the first part is replayed).
     """
     settings = settings or Settings()
     rec = open_recording(path)
     analyzer = Analyzer(settings, rec.intrinsics)
+    parts = [rec]
+    while follow_parts and hasattr(analyzer, "set_intrinsics") and parts[-1].meta.get("next_part"):
+        nxt = parts[-1].path.parent / str(parts[-1].meta["next_part"])
+        if not nxt.is_dir():
+            break   # retention deleted it, or it was never finished: replay what exists
+        parts.append(open_recording(nxt))
+    bar = _Progress(sum(_steps(r, keyframe_fps, use_gray, use_motion) for r in parts), progress)
+    events, trace, frames = [], [], 0
+    cpu0 = time.process_time()
+    for k, part in enumerate(parts):
+        if k:
+            analyzer.set_intrinsics(part.intrinsics)
+        frames = _replay_part(part, analyzer, keyframe_fps, use_gray, use_motion, on_event, bar, events, trace,
+                              frames)
+    bar.update(frames, force=True)
+    return ReplayResult(events, trace, frames, time.process_time() - cpu0, rec)
+
+
+def _steps(rec, keyframe_fps, use_gray, use_motion):
     idx = keyframe_indices(rec.t, keyframe_fps)
     if use_motion and rec.motion is not None and len(rec.motion):
-        cpu0 = time.process_time()
-        events, trace, n = _replay_motion(rec, analyzer, idx, on_event, progress)
-        return ReplayResult(events, trace, n, time.process_time() - cpu0, rec)
-    # Synthetic recordings with grey frames drive the camera-rate motion channel at every frame; depth is
-    # used only at the keyframes. Depth-only recordings are replayed keyframe by keyframe.
-    gray = rec.stream("gray") if (use_gray and "gray" in rec.streams) else None
-    tracker = FlowTracker() if gray is not None else None
-    order = range(len(rec)) if gray is not None else idx
-    keys = set(idx)
-    bar = _Progress(len(order), progress)
-    events, trace = [], []
-    cpu0 = time.process_time()
-    for n, i in enumerate(order):
-        t = float(rec.t[i])
-        depth = rec.frame(i) if i in keys else None
-        field = tracker.update(np.asarray(gray[i]), t) if tracker is not None else None
+        return len(merged_order(rec.t[list(idx)], rec.motion.t))
+    return len(rec) if use_gray and "gray" in rec.streams else len(idx)
+
+
+def _replay_part(rec, analyzer, keyframe_fps, use_gray, use_motion, on_event, bar, events, trace, n0):
+    """Feed one recording to `analyzer`, appending to `events` and `trace`; returns the running step count."""
+    idx = keyframe_indices(rec.t, keyframe_fps)
+    if use_motion and rec.motion is not None and len(rec.motion):
+        steps = _motion_steps(rec, analyzer, idx)
+    else:
+        steps = _depth_steps(rec, idx, use_gray)
+    n = n0
+    for t, depth, field in steps:
         for ev in analyzer.process(t, depth, motion=field) if field is not None else analyzer.process(t, depth):
             events.append(ev)
             if on_event:
                 on_event(ev)
         if analyzer.last_signals is not None:
             trace.append(analyzer.trace_row())
+        n += 1
         bar.update(n)
-    bar.update(len(order), force=True)
-    return ReplayResult(events, trace, len(order), time.process_time() - cpu0, rec)
+    return n
+
+
+def _motion_steps(rec, analyzer, idx):
+    """(t, depth or None, FlowField or None): depth keyframes `idx` and the stored motion stream, merged."""
+    mot = rec.motion
+    # The flow grid is the camera image resized; the depth may cover a bed crop or a padded square. The
+    # daemon's Analyzer knows the camera's intrinsics; give the replay's the same (the grid's when only they
+    # were stored: the grid of a grid is itself).
+    camera = mot.camera_intrinsics or mot.intrinsics
+    set_intr = getattr(analyzer, "set_intrinsics", None)
+    if camera is not None and set_intr is not None:
+        set_intr(rec.intrinsics, camera)
+    keys = list(idx)
+    for a, b in merged_order(rec.t[keys], mot.t):
+        depth = rec.frame(keys[a]) if a is not None else None
+        field = mot.field(b) if b is not None else None
+        yield (float(rec.t[keys[a]]) if a is not None else float(mot.t[b])), depth, field
+
+
+def _depth_steps(rec, idx, use_gray):
+    """(t, depth or None, FlowField or None) from depth keyframes, with flow from `gray.npy` when used."""
+    # Synthetic recordings with grey frames drive the camera-rate motion channel at every frame; depth is
+    # used only at the keyframes. Depth-only recordings are replayed keyframe by keyframe.
+    gray = rec.stream("gray") if (use_gray and "gray" in rec.streams) else None
+    tracker = FlowTracker() if gray is not None else None
+    order = range(len(rec)) if gray is not None else idx
+    keys = set(idx)
+    for i in order:
+        t = float(rec.t[i])
+        depth = rec.frame(i) if i in keys else None
+        field = tracker.update(np.asarray(gray[i]), t) if tracker is not None else None
+        yield t, depth, field
 
 
 def _jsonable(v):

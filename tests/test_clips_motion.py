@@ -189,6 +189,23 @@ def test_depth_crop_mid_clip_continues_in_a_second_part_with_every_frame(tmp_pat
     assert w.lost == 0 and w.dropped == 0 and w.errors == 0
 
 
+def test_replay_follows_the_parts_of_a_clip_through_one_analyzer(tmp_path):
+    w = ClipWriter(tmp_path / "clips")
+    w.start()
+    rec = ClipRecorder(w, pre_s=1.0, post_s=3.0, fps=5.0)
+    _run(rec, 0.0, 8.0, {50: {"event": "warning", "kind": "k", "seq": 1}}, crop_at=3.0)
+    _wait_written(w, 1)
+    w.stop()
+    (c1, r1), (_, r2) = _parts(tmp_path / "clips")
+    steps = [len(set(r.t) | set(r.motion.t)) for r in (r1, r2)]   # a keyframe shares its field's time
+    both = replay_recording(c1["path"], progress=False)
+    first = replay_recording(c1["path"], progress=False, follow_parts=False)
+    assert first.frames == steps[0] and both.frames == sum(steps) == 101
+    ts = [row["t"] for row in both.trace]
+    assert ts[-1] == r2.motion.t[-1] and all(b >= a for a, b in zip(ts, ts[1:])) and max(ts) == 5.0
+    assert [row["t"] for row in first.trace] == ts[:len(first.trace)]
+
+
 def test_new_flow_grid_mid_clip_starts_a_part_at_the_next_depth_frame(tmp_path):
     w = ClipWriter(tmp_path / "clips")
     w.start()
