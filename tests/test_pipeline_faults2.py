@@ -102,7 +102,7 @@ class _LatchingAnalyzer(MotionAnalyzer):
         return {"kind": st.alarm_kind, "confidence": st.alarm_confidence, "since": st.alarm_since}
 
 
-def _disk_pipeline(tmp_path, small_disk, speed=2.0):
+def _disk_pipeline(tmp_path, small_disk, speed=4.0):
     """The daemon's own output set (event log in the state dir) plus a list output, state dir on the small disk."""
     s = settings_for(tmp_path, general={"state_dir": str(small_disk / "state"), "min_free_mb": 1.0})
     scene = BedScene(seizure=None)
@@ -152,7 +152,7 @@ def test_really_full_disk_keeps_alarms_going_out_and_everything_recovers_by_itse
         assert _wait_new(out, 0, "fault", "disk-full", 3.0), (out.events, shutil.disk_usage(small_disk))
         scene.seizure = (0.0, 1e9)                       # the child starts convulsing while the disk is full
         ballast.fill()                                   # whatever the daemon freed meanwhile
-        alarm = _wait_new(out, 0, "alarm", "tonic-clonic", 8.0)
+        alarm = _wait_new(out, 0, "alarm", "tonic-clonic", 6.0)
         assert alarm is not None, out.events           # the alarm reached the outputs regardless
         assert alarm["state"] == "ALARM" and alarm["wall"].endswith("Z")
         seqs = [e["seq"] for e in out.events]
@@ -229,7 +229,7 @@ def test_frame_rate_collapse_raises_fps_collapse_and_it_clears_when_the_rate_ret
     p = Pipeline(s, source=src, analyzer_factory=MotionAnalyzer, outputs=[out])
     p.start()
     try:
-        time.sleep(2.0)
+        time.sleep(1.0)
         src.delay_s = 0.4                    # 2.5 frames/s of an expected 10: a quarter, below 0.4 x 10
         t0 = time.monotonic()
         # The rate is measured over 5 s (and only once the camera has been open that long): a quarter of the
@@ -305,8 +305,9 @@ def test_cpu_overload_threshold_is_the_share_of_captured_frames_lost(tmp_path):
     p.start()
     try:
         time.sleep(2.0)
-        c0, a0 = p.frame_q.puts.total, p.stages["analysis"].rate.total
+        c0, a0, t0 = p.frame_q.puts.total, p.stages["analysis"].rate.total, time.monotonic()
         ev = _wait_new(out, 0, "fault", "cpu-overload", 6.0)
+        time.sleep(max(0.0, t0 + 4.0 - time.monotonic()))    # the share over 4 s at least (40 frames)
         captured = p.frame_q.puts.total - c0
         lost = 1.0 - (p.stages["analysis"].rate.total - a0) / max(1, captured)
         assert lost > 0.55, f"precondition: only {lost:.0%} of {captured} frames lost"
@@ -468,4 +469,53 @@ def test_status_reads_the_file_falls_back_to_http_and_says_why_when_the_daemon_i
             proc.kill()
             proc.wait(5)
         log.close()
+    assert "Traceback" not in (tmp_path / "daemon.log").read_text()
+
+
+def test_status_on_a_full_disk_comes_from_the_http_endpoint_and_says_the_file_is_stale(tmp_path, small_disk):
+    """The daemon cannot rewrite status.json on a full disk: `nocturne status` must not call it stopped."""
+    port = _free_port()
+    state = small_disk / "state"
+    tables = {"camera": {"source": "sim"}, "general": {"state_dir": str(state), "min_free_mb": 1.0}}
+    cfg = write_config(tmp_path, http={"enabled": True, "port": port}, **tables)
+    (tmp_path / "nohttp").mkdir()
+    cfg_nohttp = write_config(tmp_path / "nohttp", **tables)
+    ballast = Ballast(small_disk)
+    log = open(tmp_path / "daemon.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "appliance", "run", "--config", str(cfg)], cwd=ROOT,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=log, stderr=subprocess.STDOUT)
+
+    def file_status():
+        try:
+            return json.loads((state / "status.json").read_text())
+        except (OSError, ValueError):
+            return None
+    try:
+        assert _wait(lambda: (file_status() or {}).get("seq", 0) >= 1, 40.0, step=0.2), \
+            (proc.poll(), (tmp_path / "daemon.log").read_text()[-2000:])   # calibrated
+        ballast.fill()
+        from appliance.commands.status import STALE_S, _age_s
+        assert _wait(lambda: (_age_s((file_status() or {}).get("updated")) or 0) > STALE_S + 0.5, 12.0, step=0.2)
+        rc, js = _status_json("--config", str(cfg))
+        assert rc == 0 and js["running"] and js["from"] == f"http://127.0.0.1:{port}/status", js["problems"]
+        assert "disk-full" in js["status"]["faults"] and js["status"]["state"] == "FAULT"
+        assert js["problems"][0].startswith(f"{state / 'status.json'} is ") and "s old" in js["problems"][0]
+        r = _cli("status", "--config", str(cfg_nohttp))
+        assert r.returncode == 4 and r.stdout.startswith("nocturne's state is UNKNOWN: ") and "s old" in \
+            r.stdout and "last known status" in r.stdout, r.stdout + r.stderr
+        ballast.free()
+        def fresh_and_clear():
+            st = file_status() or {}
+            return st.get("faults") == [] and st.get("state") == "OK" and (_age_s(st.get("updated")) or 99) < 2.0
+        assert _wait(fresh_and_clear, 8.0, step=0.2), file_status()
+        rc, js = _status_json("--config", str(cfg_nohttp))
+        assert rc == 0 and js["from"] == str(state / "status.json") and js["status"]["state"] == "OK", js
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        log.close()
+        ballast.free()
     assert "Traceback" not in (tmp_path / "daemon.log").read_text()
