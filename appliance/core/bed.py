@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from .geometry import (FailedFit, _check_depth, _check_intrinsics, facing_cosine, pixel_rays, plan_connected,
-                       valid_points)
+                       plan_pieces, valid_points)
 from .ransac import extract_planes, lstsq_plane
 from .rotation import angle_between_deg, rotation_to_gravity, tilt_roll_deg
 
@@ -41,7 +41,7 @@ DISTANCE_PRIOR_TOL = 0.25    # relative tolerance on the technician distance
 # (plus depth noise); the floor is >= 0.25 m down. High end: a lying adult's hip under a blanket is
 # ~0.35 m; a headboard's top (~0.45 m) and a sitting person are above.
 BAND_LOW_M, BAND_HIGH_M = -0.05, 0.40
-UP_FACING_COS = 0.7          # surfaces within 45° of the bed normal: mattress, blanket, pillow, body tops
+UP_FACING_COS = 0.5          # surfaces within 60° of the bed normal: mattress, blanket, pillow, body tops
 OUTLINE_CELL_M = 0.025       # plan-view grid of the outline (a night-stand 13 cm from the bed stays apart)
 # Without a technician-entered size, an end of the bed that the camera cannot see (out of the image, or
 # hidden behind what lies on the bed) is extended to a standard mattress (EU single 90 x 200 cm; US twin
@@ -358,6 +358,11 @@ def bed_outline(points, normal, d, region, intrinsics):
     normal, d : the bed plane (normal unit, toward the camera), metres.
     region : ndarray (H, W) bool, the flat mattress pixels (always part of the outline).
     intrinsics : Intrinsics of the image (the plan-view sample spacing).
+
+    Returns
+    -------
+    outline : ndarray (H, W) bool.
+    flat : ndarray (H, W) bool, the part of `region` that is bed (its main piece on the plan).
     """
     n = np.asarray(normal, dtype=np.float64)
     h = points @ n.astype(np.float32) + np.float32(d)
@@ -373,10 +378,19 @@ def bed_outline(points, normal, d, region, intrinsics):
     ray = p / z[:, None]
     spacing = z * np.sum(ray * ray, axis=1) / (min(intrinsics.fx, intrinsics.fy) * np.maximum(np.abs(ray @ n), 1e-3))
     radius = 1 if np.percentile(spacing, 90) <= 2 * OUTLINE_CELL_M else 2
-    keep = plan_connected(uv, region[band], OUTLINE_CELL_M, radius)
+    # The bed is the piece holding most of the flat level: a night-stand top at mattress height that the
+    # plane threshold took into the flat region is a piece of its own, 10-20 cm away on the plan.
+    pieces = plan_pieces(uv, OUTLINE_CELL_M, radius, 1)
+    seed = region[band]
+    counts = np.bincount(pieces[seed], minlength=1)
+    counts[0] = 0
+    flat = region.copy()
+    if counts.max() >= 0.5 * np.count_nonzero(seed):
+        flat[band] = seed & (pieces == np.argmax(counts))
+    keep = plan_connected(uv, flat[band], OUTLINE_CELL_M, radius)
     out = np.zeros(region.shape, bool)
     out[band] = keep
-    return out
+    return out, flat
 
 
 def extend_along_bed(rect, points, margin_m=0.05):
@@ -779,10 +793,11 @@ def _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_matt
         d = d * scale
         rmse *= scale
     pts = rays * (zz * np.float32(scale))[..., None]
-    rect = bed_rectangle(pts[region], n, d)
+    outline, flat = bed_outline(pts, n, d, region, size[2])
+    rect = bed_rectangle(pts[flat], n, d)
     if not rect:
         return rect
-    outline = pts[bed_outline(pts, n, d, region, size[2])]
+    outline = pts[outline]
     rect = extend_along_bed(extend_across_bed(extend_along_bed(rect, outline), outline), outline)
     rect = complete_rect(rect, pts, n, d, size[2], size[0], size[1])
     tilt, roll = tilt_roll_deg(n)

@@ -274,3 +274,52 @@ def plan_connected(uv, seed, cell_m, radius_cells=1, max_extent_m=4.0):
     seeds = seeds[seeds > 0]
     keep[np.flatnonzero(near)[np.isin(pl, seeds)]] = True
     return keep
+
+
+def plan_pieces(uv, cell_m, close_radius=1, open_radius=1, max_extent_m=4.0):
+    """Label each in-plane point with its piece on an occupancy grid (0: its cell was opened away).
+
+    Closing (`close_radius` cells) first joins a sparsely sampled surface into one piece; opening
+    (`open_radius` cells) then cuts thin bridges between pieces (a line of points a depth network smears
+    between a bed and a night-stand) without eating a wide surface.
+
+    Parameters
+    ----------
+    uv : ndarray (N, 2) float, metres, in-plane coordinates.
+    cell_m : float > 0, metres.
+    close_radius, open_radius : int >= 0, cells.
+    max_extent_m : float, metres: points farther than this from the median get label 0.
+
+    Returns
+    -------
+    labels : ndarray (N,) int64, 0 or a piece number >= 1.
+    """
+    import cv2
+
+    uv = np.asarray(uv, dtype=np.float64)
+    if uv.ndim != 2 or uv.shape[1] != 2:
+        raise ValueError(f"`uv` must be (N, 2), got {uv.shape}")
+    if not cell_m > 0:
+        raise ValueError(f"`cell_m` must be > 0, got {cell_m}")
+    for name, r in (("close_radius", close_radius), ("open_radius", open_radius)):
+        if int(r) != r or r < 0:
+            raise ValueError(f"`{name}` must be an integer >= 0, got {r}")
+    labels = np.zeros(len(uv), np.int64)
+    if len(uv) == 0:
+        return labels
+    c0 = np.median(uv, axis=0)
+    near = np.all(np.abs(uv - c0) <= max_extent_m, axis=1)
+    pad = int(close_radius) + int(open_radius) + 1
+    idx = np.floor((uv[near] - (c0 - max_extent_m)) / cell_m).astype(np.int64) + pad
+    shape = tuple(int(s) for s in idx.max(axis=0) + pad + 1)
+    occ = np.zeros(shape, np.uint8)
+    occ[idx[:, 0], idx[:, 1]] = 1
+    if close_radius:
+        r = int(close_radius)
+        occ = cv2.morphologyEx(occ, cv2.MORPH_CLOSE, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+    if open_radius:
+        r = int(open_radius)
+        occ = cv2.morphologyEx(occ, cv2.MORPH_OPEN, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+    _, lab = cv2.connectedComponents(occ, connectivity=8)
+    labels[near] = lab[idx[:, 0], idx[:, 1]]
+    return labels
