@@ -11,13 +11,21 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import ClassVar
 
 import pytest
 
 from appliance import config
 from appliance.capture import SimulationSource
 from appliance.pipeline import Pipeline
-from tests.test_pipeline_support import BedScene, FaultySource, ListOutput, MotionAnalyzer, settings_for, write_config
+from tests.test_pipeline_support import (
+    BedScene,
+    FaultySource,
+    ListOutput,
+    MotionAnalyzer,
+    settings_for,
+    write_config,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 DISK_MB = 8
@@ -54,14 +62,14 @@ def small_disk(tmp_path):
     if os.geteuid() != 0:
         pytest.skip("a small dedicated filesystem needs mount (root): `mount -t tmpfs -o size=8m`")
     r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={DISK_MB}m,mode=0755", "tmpfs", str(mnt)],
-                       capture_output=True, text=True, timeout=10)
+                       check=False, capture_output=True, text=True, timeout=10)
     if r.returncode:
         pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
     try:
         yield mnt
     finally:
-        if subprocess.run(["umount", str(mnt)], capture_output=True, timeout=10).returncode:
-            subprocess.run(["umount", "-l", str(mnt)], capture_output=True, timeout=10)
+        if subprocess.run(["umount", str(mnt)], check=False, capture_output=True, timeout=10).returncode:
+            subprocess.run(["umount", "-l", str(mnt)], check=False, capture_output=True, timeout=10)
 
 
 class Ballast:
@@ -113,7 +121,7 @@ def _disk_pipeline(tmp_path, small_disk, speed=4.0):
 
 
 def test_free_space_below_min_free_mb_raises_disk_full_and_it_clears_when_space_returns(tmp_path, small_disk):
-    p, scene, out = _disk_pipeline(tmp_path, small_disk)
+    p, _scene, out = _disk_pipeline(tmp_path, small_disk)
     ballast = Ballast(small_disk)
     p.start()
     try:
@@ -256,7 +264,7 @@ def test_frame_rate_collapse_raises_fps_collapse_and_it_clears_when_the_rate_ret
 class _ThrottledAnalyzer(MotionAnalyzer):
     """The stand-in analyzer taking `delay_s` per frame (a CPU shared with something heavier)."""
 
-    instances = []
+    instances: ClassVar[list] = []
     delay_s = 0.0
 
     def __init__(self, settings, intrinsics):
@@ -301,7 +309,7 @@ def test_cpu_overload_raised_from_queue_drops_and_cleared_when_analysis_keeps_up
 def test_cpu_overload_threshold_is_the_share_of_captured_frames_lost(tmp_path):
     """`general.overload_drop_ratio` is documented as the share of frames dropped between stages: with 0.5,
     losing 60 % of the camera's frames must raise cpu-overload."""
-    p, slow, out = _overload_pipeline(tmp_path, delay_s=0.25, overload_drop_ratio=0.5)  # <= 4 of 10 analysed
+    p, _slow, out = _overload_pipeline(tmp_path, delay_s=0.25, overload_drop_ratio=0.5)  # <= 4 of 10 analysed
     p.start()
     try:
         time.sleep(2.0)
@@ -375,7 +383,7 @@ def _free_port():
 
 
 def _cli(*args, timeout=30):
-    return subprocess.run([sys.executable, "-m", "appliance", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "appliance", *args], check=False, capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
@@ -402,7 +410,7 @@ def test_status_reads_the_file_falls_back_to_http_and_says_why_when_the_daemon_i
     elsewhere = tmp_path / "elsewhere"     # a state dir the daemon does not write: the file path fails
     elsewhere.mkdir()
     url = f"http://127.0.0.1:{port}/status"
-    log = open(tmp_path / "daemon.log", "w")
+    log = open(tmp_path / "daemon.log", "w")   # noqa: SIM115 - the daemon's output for its lifetime; closed below
     proc = subprocess.Popen([sys.executable, "-m", "appliance", "run", "--config", str(cfg)], cwd=ROOT,
                             env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=log, stderr=subprocess.STDOUT)
     try:
@@ -481,7 +489,7 @@ def test_status_on_a_full_disk_comes_from_the_http_endpoint_and_says_the_file_is
     (tmp_path / "nohttp").mkdir()
     cfg_nohttp = write_config(tmp_path / "nohttp", **tables)
     ballast = Ballast(small_disk)
-    log = open(tmp_path / "daemon.log", "w")
+    log = open(tmp_path / "daemon.log", "w")   # noqa: SIM115 - the daemon's output for its lifetime; closed below
     proc = subprocess.Popen([sys.executable, "-m", "appliance", "run", "--config", str(cfg)], cwd=ROOT,
                             env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=log, stderr=subprocess.STDOUT)
 

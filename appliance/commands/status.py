@@ -21,7 +21,7 @@ def register(sub):
 def _age_s(wall):
     import datetime
     try:
-        then = datetime.datetime.fromisoformat(str(wall).replace("Z", "+00:00"))
+        then = datetime.datetime.fromisoformat(str(wall))   # Python >= 3.11 reads the trailing Z
         if then.tzinfo is None:   # a naive time cannot be compared with now: treat as unknown
             return None
         return (datetime.datetime.now(datetime.UTC) - then).total_seconds()
