@@ -215,6 +215,32 @@ def test_really_full_disk_keeps_alarms_going_out_and_everything_recovers_by_itse
     assert not problems, "\n".join(problems)
 
 
+def test_sequence_numbers_stay_monotonic_across_a_restart_while_the_disk_is_full(tmp_path, small_disk):
+    """seq.json cannot be rewritten on a full disk; a daemon restarted then (watchdog, crash) must still not
+    reuse numbers consumers have already seen (DESIGN: monotonic across restarts)."""
+    seen = []
+    ballast = Ballast(small_disk)
+    try:
+        for run in range(2):
+            p, _scene, out = _disk_pipeline(tmp_path, small_disk)
+            p.start()
+            try:
+                if run == 0:
+                    p.command({"cmd": "test", "source": "cli"})
+                    assert _wait_new(out, 0, "test", "test", 3.0)
+                    ballast.fill()
+                    assert _wait_new(out, 0, "fault", "disk-full", 3.0)
+                n = len(out.events)
+                p.command({"cmd": "test", "source": "cli"})
+                assert _wait_new(out, n, "test", "test", 3.0)
+            finally:
+                p.stop()
+            seen += [e["seq"] for e in out.events]
+    finally:
+        ballast.free()
+    assert seen == sorted(set(seen)), f"sequence numbers reused after the restart: {seen}"
+
+
 # ---------------------------------------------------------------------------------- frame-rate collapse
 
 
