@@ -32,7 +32,8 @@ IMAGE_STREAMS = frozenset({"gray"})
 MOTION_DIR = "motion"
 MOTION_FORMAT = "nocturne-motion/1"
 FLOW_DTYPES = (np.dtype(np.float16), np.dtype(np.float32))
-REASON_BYTES = 64          # fixed-width UTF-8 for string fields (a FlowField's `reason`); longer is cut
+STRINGS_FILE = "strings.json"   # in motion/: the vocabulary of each string field (a FlowField's `reason`)
+FIELD_KINDS = ("bool", "int", "float", "str", "array")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,30 +162,32 @@ def write_json_atomic(path, obj):
 
 
 def _field_storage(name, value):
-    """(dtype, per-frame shape) a FlowField attribute is stored with, or RecordingError if it cannot be."""
+    """(dtype, per-frame shape, kind) a FlowField attribute is stored with, or RecordingError.
+
+    Every file is floating point, as all depth-derived data on disk (the privacy checks rely on it: no
+    integer or byte array, which could hold a picture): a bool as 0/1, an int exactly (|v| < 2^53), a str as
+    the index of the string in `motion/strings.json`.
+    """
     if isinstance(value, (bool, np.bool_)):
-        return np.dtype(bool), ()
+        return np.dtype("<f4"), (), "bool"
     if isinstance(value, (int, np.integer)):
-        return np.dtype("<i8"), ()
+        return np.dtype("<f8"), (), "int"
     if isinstance(value, (float, np.floating)):
-        return np.dtype("<f8"), ()
+        return np.dtype("<f8"), (), "float"
     if isinstance(value, str):
-        return np.dtype(f"S{REASON_BYTES}"), ()
+        return np.dtype("<f4"), (), "str"
     if isinstance(value, np.ndarray) and value.dtype.kind == "f":
-        return value.dtype.newbyteorder("<") if value.dtype.byteorder == ">" else value.dtype, value.shape
+        dt = value.dtype.newbyteorder("<") if value.dtype.byteorder == ">" else value.dtype
+        return dt, value.shape, "array"
     # Privacy: an integer array in a motion frame could be a picture; only floating-point fields are stored.
     raise RecordingError(f"motion field {name!r}: {type(value).__name__} {getattr(value, 'dtype', '')} "
                          "cannot be stored (allowed: bool, int, float, str, floating-point array)")
 
 
-def _encode(name, value, dtype):
-    if dtype.kind == "S":
-        if not isinstance(value, str):
-            raise RecordingError(f"motion field {name!r}: {value!r} is not a string")
-        return np.array(value.encode("utf-8")[:dtype.itemsize], dtype=dtype)
+def _encode(name, value, dtype, kind):
     arr = np.asarray(value)
-    if dtype.kind == "f" and arr.dtype.kind not in "fiub" or dtype.kind in "bi" and arr.dtype.kind not in "biu":
-        raise RecordingError(f"motion field {name!r}: {value!r} does not fit the stream's dtype {dtype}")
+    if kind == "array" and arr.dtype.kind != "f" or kind != "array" and arr.dtype.kind not in "fiub":
+        raise RecordingError(f"motion field {name!r}: {value!r} does not fit the stream's {kind} field")
     return arr.astype(dtype)
 
 
@@ -203,8 +206,14 @@ class _MotionWriter:
             if f.name not in ("t", "flow"):
                 self.fields[f.name] = _field_storage(f.name, getattr(field, f.name))
         self.dir.mkdir()
+        # Each string field's vocabulary; code 0 is "". It is rewritten (atomically) before the first frame
+        # that uses a new string, so every code on disk has its string.
+        self.strings = {n: [""] for n, (_, _, kind) in self.fields.items() if kind == "str"}
+        self._codes = {n: {"": 0} for n in self.strings}
+        if self.strings:
+            write_json_atomic(self.dir / STRINGS_FILE, self.strings)
         self.streams = {"flow": _Stream(self.dir / "flow.npy", flow_dtype, self.shape)}
-        for name, (dtype, shape) in self.fields.items():
+        for name, (dtype, shape, _) in self.fields.items():
             self.streams[name] = _Stream(self.dir / f"{name}.npy", dtype, shape)
         self.streams["t"] = _Stream(self.dir / "t.npy", np.float64, ())  # appended last: marks a whole frame
         self.last_t = -math.inf
@@ -218,15 +227,27 @@ class _MotionWriter:
             raise RecordingError(f"{self.dir / 't.npy'}: t={t} is not after the previous motion frame's "
                                  f"t={self.last_t}")
         # Encode everything before writing anything, so a bad value cannot leave the files misaligned.
-        values = {}
-        for name, (dtype, shape) in self.fields.items():
+        values, new_strings = {}, False
+        for name, (dtype, shape, kind) in self.fields.items():
             if not hasattr(field, name):
                 raise RecordingError(f"{self.dir}: motion frame at t={t} lacks field {name!r}")
-            v = _encode(name, getattr(field, name), dtype)
+            value = getattr(field, name)
+            if kind == "str":
+                if not isinstance(value, str):
+                    raise RecordingError(f"motion field {name!r}: {value!r} is not a string")
+                code = self._codes[name].get(value)
+                if code is None:
+                    code = self._codes[name][value] = len(self.strings[name])
+                    self.strings[name].append(value)
+                    new_strings = True
+                value = code
+            v = _encode(name, value, dtype, kind)
             if v.shape != shape:
                 raise RecordingError(f"{self.dir / (name + '.npy')}: field {name!r} of shape {v.shape}, "
                                      f"expected {shape}")
             values[name] = v
+        if new_strings:
+            write_json_atomic(self.dir / STRINGS_FILE, self.strings)
         self.streams["flow"].append(flow)
         for name, v in values.items():
             self.streams[name].append(v)
@@ -395,8 +416,8 @@ class RecordingWriter:
                 desc["fps"] = float(fps)
             mw_fields = {f.name: _field_storage(f.name, getattr(field, f.name)) for f in dataclasses.fields(field)
                          if f.name not in ("t", "flow")}
-            desc["fields"] = {name: {"dtype": np.lib.format.dtype_to_descr(dt), "shape": list(sh)}
-                              for name, (dt, sh) in mw_fields.items()}
+            desc["fields"] = {name: {"dtype": np.lib.format.dtype_to_descr(dt), "shape": list(sh), "kind": kind}
+                              for name, (dt, sh, kind) in mw_fields.items()}
             self.meta["motion"] = desc
             write_json_atomic(self.path / "meta.json", self.meta)
             self._motion = _MotionWriter(self.path / MOTION_DIR, field, self.flow_dtype)
@@ -606,14 +627,14 @@ class Recording:
 # ------------------------------------------------------------------------------------ motion stream (reader)
 
 
-def _decode(raw, dtype):
-    if dtype.kind == "S":
-        return bytes(raw).decode("utf-8", "ignore")
-    if dtype.kind == "b":
-        return bool(raw)
-    if dtype.kind in "iu":
+def _decode(raw, kind, strings):
+    if kind == "bool":
+        return bool(raw != 0)
+    if kind == "int":
         return int(raw)
-    if dtype.kind == "f" and np.ndim(raw) == 0:
+    if kind == "str":
+        return strings[int(raw)]
+    if kind == "float":
         return float(raw)
     return np.array(raw)
 
@@ -661,16 +682,23 @@ class MotionStream:
         if not isinstance(fields, dict):
             raise RecordingError(f"{mpath}: field 'motion.fields' is {fields!r}, expected an object")
         want = {"flow": None, "t": (np.dtype(np.float64), ())}
+        self.kinds = {}
         for name, spec in fields.items():
             try:
                 want[name] = (np.dtype(spec["dtype"]), tuple(int(x) for x in spec.get("shape", ())))
-            except (KeyError, TypeError, ValueError):
+                kind = spec.get("kind", "array" if want[name][1] else "float")
+            except (KeyError, TypeError, ValueError, AttributeError):
                 raise RecordingError(f"{mpath}: field 'motion.fields.{name}' is {spec!r}, expected "
-                                     "{\"dtype\": descr, \"shape\": [...]}") from None
+                                     "{\"dtype\": descr, \"shape\": [...], \"kind\": ...}") from None
             if name in ("flow", "t") or not name.isidentifier():
                 raise RecordingError(f"{mpath}: field 'motion.fields' names {name!r}, which is reserved or not "
                                      "a name")
+            if kind not in FIELD_KINDS or want[name][0].kind != "f" or kind != "array" and want[name][1]:
+                raise RecordingError(f"{mpath}: field 'motion.fields.{name}' is {spec!r}: motion fields are "
+                                     f"floating point, of kind {', '.join(FIELD_KINDS)} (scalars but 'array')")
+            self.kinds[name] = kind
         self.complete = complete
+        self.strings = {}
         self._maps = {}
         if not self.path.is_dir():
             if complete:
@@ -689,6 +717,10 @@ class MotionStream:
                         raise
                     heads = {}   # killed while creating the files: the stream has no whole frame yet
                     break
+            if heads and "str" in self.kinds.values():
+                self.strings = self._load_strings(complete)
+                if self.strings is None:
+                    heads, self.strings = {}, {}
             n = self._frame_count(heads, want) if heads else 0
         for name, spec in want.items():
             if name in heads:
@@ -708,8 +740,36 @@ class MotionStream:
         bad = np.flatnonzero(np.diff(self.t) <= 0)
         if bad.size:
             i = int(bad[0]) + 1
-            raise RecordingError(f"{tpath}: t is not strictly increasing: t[{i}] = {self.t[i]!r} after "
-                                 f"t[{i - 1}] = {self.t[i - 1]!r}")
+            raise RecordingError(f"{tpath}: t is not strictly increasing: t[{i}] = {float(self.t[i])} after "
+                                 f"t[{i - 1}] = {float(self.t[i - 1])}")
+        for name, kind in self.kinds.items():
+            if kind == "str" and len(self):
+                codes = np.asarray(self.fields[name], dtype=np.float64)
+                bad = np.flatnonzero((codes != np.round(codes)) | (codes < 0) |
+                                     (codes >= len(self.strings[name])) | ~np.isfinite(codes))
+                if bad.size:
+                    i = int(bad[0])
+                    raise RecordingError(f"{self.path / (name + '.npy')}: [{i}] = {float(codes[i])} is not an index "
+                                         f"into {STRINGS_FILE} {name!r} ({len(self.strings[name])} strings)")
+
+    def _load_strings(self, complete):
+        """{field: [str, ...]} from motion/strings.json; None if a killed writer left none yet."""
+        p = self.path / STRINGS_FILE
+        try:
+            d = json.loads(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            if complete:
+                raise RecordingError(f"{p}: missing (meta.json 'motion.fields' has string fields)") from None
+            return None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise RecordingError(f"{p}: unreadable: {exc}") from None
+        for name, kind in self.kinds.items():
+            if kind != "str":
+                continue
+            v = d.get(name) if isinstance(d, dict) else None
+            if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+                raise RecordingError(f"{p}: field {name!r} is {v!r}, expected a list of strings")
+        return d
 
     def _intrinsics(self, mpath, key, size):
         v = self.meta.get(key)
@@ -773,8 +833,7 @@ class MotionStream:
             if f.name in kw:
                 continue
             if f.name in self.fields:
-                arr = self.fields[f.name]
-                kw[f.name] = _decode(arr[i], arr.dtype)
+                kw[f.name] = _decode(self.fields[f.name][i], self.kinds[f.name], self.strings.get(f.name))
             elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
                 raise RecordingError(f"{self.path}: the stream has no field {f.name!r}, which a FlowField needs "
                                      f"(stored: {', '.join(sorted(self.fields)) or 'none'})")

@@ -2,6 +2,7 @@
 
 import dataclasses
 import hashlib
+import itertools
 import json
 import os
 import subprocess
@@ -99,10 +100,10 @@ def test_clip_holds_every_motion_field_and_depth_frame_the_detector_saw(seizure_
         assert np.array_equal(rec.depth[i], seizure_clip["depth16"][t])
     assert clip["motion_frames"] == len(m) and clip["bytes"] > m.flow.nbytes   # retention counts motion/
     assert m.camera_intrinsics == rec.intrinsics and m.intrinsics == rec.intrinsics   # the grid is 160x120
-    # Privacy: nothing in the clip is an image; only depth-derived floats, flags and reasons.
+    # Privacy: nothing in the clip is an image; every array is floating point (the daemon's privacy check).
     kinds = {p.relative_to(clip["path"]).as_posix(): np.load(p, mmap_mode="r").dtype.kind
              for p in clip["path"].rglob("*.npy")}
-    assert set(kinds.values()) <= {"f", "b", "S"} and "gray.npy" not in kinds, kinds
+    assert set(kinds.values()) == {"f"} and "gray.npy" not in kinds, kinds
 
 
 def test_float16_storage_does_not_change_the_detector(seizure_clip):
@@ -202,7 +203,7 @@ def test_replay_follows_the_parts_of_a_clip_through_one_analyzer(tmp_path):
     first = replay_recording(c1["path"], progress=False, follow_parts=False)
     assert first.frames == steps[0] and both.frames == sum(steps) == 101
     ts = [row["t"] for row in both.trace]
-    assert ts[-1] == r2.motion.t[-1] and all(b >= a for a, b in zip(ts, ts[1:])) and max(ts) == 5.0
+    assert ts[-1] == r2.motion.t[-1] and all(b >= a for a, b in itertools.pairwise(ts)) and max(ts) == 5.0
     assert [row["t"] for row in first.trace] == ts[:len(first.trace)]
 
 

@@ -82,6 +82,9 @@ def test_round_trip_rebuilds_the_flow_fields(tmp_path, flow_dtype, exact):
         same_field(fields[i], g, exact)
     assert not m.field(4).valid and m.field(4).reason == "photometric jump"
     assert rec.streams == ()           # not a per-depth-frame stream
+    # Every file is floating point, as all depth-derived data on disk (the privacy checks rely on it).
+    assert {np.load(f, mmap_mode="r").dtype.kind for f in (p / "motion").glob("*.npy")} == {"f"}
+    assert json.loads((p / "motion" / "strings.json").read_text()) == {"reason": ["", "photometric jump"]}
 
 
 def test_camera_intrinsics_give_the_grid_intrinsics(tmp_path):
@@ -207,6 +210,15 @@ def _set(key, value):
     (lambda p: _edit_meta(p, lambda m: m["fields"]["gain"].__setitem__("dtype", "<f4")),
      ["motion/gain.npy", "dtype float64", "'motion.fields.gain' says float32"]),
     (lambda p: (p / "motion" / "valid.npy").unlink(), ["motion/valid.npy", "missing"]),
+    (lambda p: _edit_meta(p, lambda m: m["fields"]["valid"].update(dtype="|b1")),
+     ["meta.json", "'motion.fields.valid'", "floating point"]),
+    (lambda p: _edit_meta(p, lambda m: m["fields"]["gain"].update(kind="picture")),
+     ["meta.json", "'motion.fields.gain'", "kind"]),
+    (lambda p: (p / "motion" / "strings.json").unlink(), ["motion/strings.json", "missing"]),
+    (lambda p: (p / "motion" / "strings.json").write_text('{"reason": [1]}'),
+     ["motion/strings.json", "'reason'", "list of strings"]),
+    (lambda p: (p / "motion" / "strings.json").write_text('{"reason": [""]}'),
+     ["motion/reason.npy", "[4] = 1.0", "not an index", "1 strings"]),
     (lambda p: shutil.rmtree(p / "motion"), ["motion", "missing", "describes a motion stream"]),
     (lambda p: (p / "motion" / "flow.npy").write_bytes(b"garbage"), ["motion/flow.npy", "not an .npy file"]),
     (lambda p: np.save(p / "motion" / "flow.npy", np.zeros((50, 12, 16, 2), np.int16)),
