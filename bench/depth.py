@@ -6,8 +6,10 @@
 Speed does not depend on the weights, so random weights of the exact architecture give honest figures
 (depth *quality* is unknown without real weights). Models are exported once into --workdir and reused.
 Each figure comes from fresh subprocesses (see appliance/depth/benchmark.py): ms/frame of the project's
-depth stage and of a bare onnxruntime session alternating frame by frame (so machine load hits both alike),
-and the stage's peak RSS alone. The machine is shared: the load average is printed with the figures.
+depth stage, a bare onnxruntime session with the same options, onnxruntime with default options and the
+matmul peak, alternating round by round in one process (so machine load hits all alike; ratios are medians
+of per-round ratios), and the stage's peak RSS alone in several fresh processes. The machine is shared: the
+load average is printed with the figures.
 """
 
 import argparse
@@ -57,16 +59,44 @@ def ensure_model(workdir, size_name, precision, seed=0):
     return path
 
 
+def _row(r):
+    rss = r["peak_rss_mb_runs"]
+    return (f"{r['input']:>9} {r['precision']:>12} {r['gflops_per_frame']:6.1f} {r['ms_per_frame']:8.1f} "
+            f"{r['bare_ms_per_frame']:8.1f} {r['defaults_ms_per_frame']:8.1f} {r['overhead_pct']:+6.1f} "
+            f"{r['pre_post_ms']:6.2f} {r['frames_per_s']:6.2f} {r['achieved_gflops']:7.1f} {r['peak_gflops']:7.1f} "
+            f"{100 * r['fraction_of_peak']:5.1f} {100 * r['fraction_of_peak_best']:6.1f} "
+            f"{rss['min']:5.0f}/{rss['median']:3.0f}/{rss['max']:3.0f} {r['file_mb']:6.1f} "
+            f"{r.get('bed_cm_per_pixel', float('nan')):6.2f} {r['load_avg_1min']:5.2f}")
+
+
+HEADER = (f"{'input':>9} {'prec':>12} {'GFLOP':>6} {'stage':>8} {'bare':>8} {'ortdflt':>8} {'ovh%':>6} "
+          f"{'pre+po':>6} {'fps':>6} {'GFLOP/s':>7} {'peak':>7} {'%peak':>5} {'%pkbst':>6} "
+          f"{'RSS min/med/max':>15} {'fileMB':>6} {'cm/px':>6} {'load':>5}")
+LEGEND = """columns: stage / bare / ortdflt = median ms per frame of the depth stage (pre-processing, inference,
+metric conversion), a bare session with the stage's options on a ready tensor, and onnxruntime with default
+options (threads only) — the three and the matmul peak alternate round by round in one process; ovh% =
+median over rounds of stage/bare - 1; pre+po = the stage's own work per frame timed directly (stage minus the
+session.run inside it), ms; GFLOP/s = counted MatMul/Conv FLOPs / bare time (median over rounds); peak =
+better of onnxruntime MatMul 2048x1024x1024 fp32 and numpy, measured in the same rounds (median); %peak =
+median over rounds of model GFLOP/s / that round's peak; %pkbst = best model frame / best peak; RSS = peak
+RSS MB of the stage alone in fresh processes (min/median/max); cm/px = metres on the mattress per model pixel
+in the reference geometry (bed crop rows) or for the full frame."""
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", default="518,308,266,210,bed,bed-small")
     p.add_argument("--precisions", default="fp32,dynamic,static")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--frames", type=int, default=10)
+    p.add_argument("--rss-runs", type=int, default=3, help="fresh processes for the peak RSS figure")
+    p.add_argument("--profile", default="266", help="sizes (comma list, or 'none') whose fp32 time is broken "
+                                                    "down per op type with onnxruntime's profiler")
     p.add_argument("--workdir", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "nocturne-bench-depth"))
     p.add_argument("--json", default=None, metavar="OUT.json")
     args = p.parse_args(argv)
     os.makedirs(args.workdir, exist_ok=True)
+    profile_sizes = set(args.profile.split(",")) if args.profile != "none" else set()
 
     geo = effective_resolution()
     print(f"reference geometry: camera 2 m from a 2 x 0.9 m bed, 70° HFOV, 640x480: "
@@ -74,28 +104,25 @@ def main(argv=None):
           f"1.5 cm/px needs a {geo['model_width_for_1.5cm']} px wide bed-crop model or a "
           f"{geo['full_frame_width_for_1.5cm']} px wide full-frame model")
     peak = benchmark.matmul_peak_gflops(args.threads)
-    print(f"matmul peak (onnxruntime MatMul 2048x1024x1024 fp32, {args.threads} threads, best of 15): "
-          f"{peak:.1f} GFLOP/s; load average {os.getloadavg()[0]:.2f}")
+    print(f"matmul peak before the matrix (onnxruntime MatMul 2048x1024x1024 fp32, {args.threads} threads, best of "
+          f"15): {peak:.1f} GFLOP/s; numpy {benchmark.numpy_peak_gflops():.1f}; load average "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(LEGEND)
     _, rect, _ = benchmark.bed_roi()
     results = []
-    header = (f"{'input':>9} {'prec':>12} {'GFLOP':>6} {'stage ms':>9} {'bare ms':>8} {'ovh %':>6} {'fps':>6} "
-              f"{'GFLOP/s':>8} {'%peak':>6} {'best ms':>8} {'%pk best':>8} {'RSS MB':>7} {'file MB':>7} "
-              f"{'bed cm/px':>9} {'load':>5}")
-    print(header)
+    print(HEADER)
     for size_name in args.sizes.split(","):
         for prec in args.precisions.split(","):
             path = ensure_model(args.workdir, size_name, prec)
             roi = (rect.x0, rect.y0, rect.x1, rect.y1) if size_name in BED_SIZES else None
-            # Peak re-measured next to each configuration: the machine's load drifts.
-            r = benchmark.bench_model(path, threads=args.threads, frames=args.frames, roi=roi)
+            r = benchmark.bench_model(path, threads=args.threads, frames=args.frames, roi=roi,
+                                      rss_runs=args.rss_runs, profile=size_name in profile_sizes and prec == "fp32")
             r["size_name"], r["load_avg_1min"] = size_name, os.getloadavg()[0]
             results.append(r)
-            print(f"{r['input']:>9} {r['precision']:>12} {r['gflops_per_frame']:6.1f} {r['ms_per_frame']:9.1f} "
-                  f"{r['bare_ms_per_frame']:8.1f} {r['overhead_pct']:+6.1f} {r['frames_per_s']:6.2f} "
-                  f"{r['achieved_gflops']:8.1f} {100 * r['fraction_of_peak']:6.1f} {r['best_ms_per_frame']:8.1f} "
-                  f"{100 * r['fraction_of_peak_best']:8.1f} {r['peak_rss_mb']:7.1f} "
-                  f"{r['file_mb']:7.1f} {r.get('bed_cm_per_pixel', float('nan')):9.2f} {r['load_avg_1min']:5.2f}",
-                  flush=True)
+            print(_row(r), flush=True)
+            if "profile" in r:
+                _print_profile(r)
+                print(HEADER)
     by = {(r["size_name"], r["precision"]): r for r in results}
     for bed in BED_SIZES:
         for prec in ("fp32", "int8-dynamic", "int8-static"):
@@ -103,11 +130,32 @@ def main(argv=None):
                 b, f = by[(bed, prec)], by[("266", prec)]
                 print(f"bed crop {bed} ({b['input']}, {b['bed_cm_per_pixel']:.2f} cm/px) vs full frame 266² "
                       f"({f['bed_cm_per_pixel']:.2f} cm/px), {prec}: {b['frames_per_s']:.2f} vs "
-                      f"{f['frames_per_s']:.2f} frames/s = x{b['frames_per_s'] / f['frames_per_s']:.2f}")
+                      f"{f['frames_per_s']:.2f} frames/s = x{b['frames_per_s'] / f['frames_per_s']:.2f} "
+                      f"(target >= 5 frames/s at <= 1.5 cm/px: "
+                      f"{'met' if b['frames_per_s'] >= 5 and b['bed_cm_per_pixel'] <= 1.5 else 'NOT met'})")
+    print(f"load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
-            json.dump({"geometry": geo, "peak_gflops": peak, "results": results}, f, indent=1)
+            json.dump({"geometry": geo, "peak_gflops_before": peak, "results": results}, f, indent=1)
     return 0
+
+
+def _print_profile(r):
+    prof = r["profile"]
+    print(f"  time per op category ({r['input']} {r['precision']}, onnxruntime profiler, {prof['model_run_ms']:.0f} "
+          f"ms/run while profiled) vs FLOP share:")
+    flop = {"matmul": r["matmul_gflops_per_frame"], "conv": r["conv_gflops_per_frame"]}
+    total = r["gflops_per_frame"]
+    for cat, share in sorted(prof["category_share"].items(), key=lambda kv: -kv[1]):
+        f = flop.get(cat, 0.0)
+        print(f"    {cat:12s} time {100 * share:5.1f} %   FLOPs {100 * f / total:5.1f} % ({f:5.2f} GFLOP)")
+    ops = sorted(prof["ms"].items(), key=lambda kv: -kv[1])
+    print("    by op type (ms/frame while profiled): " + ", ".join(f"{op} {ms:.1f}" for op, ms in ops))
+    if "matmul_achieved_gflops" in r:
+        print(f"    GEMM part alone (MatMul/Gemm FLOPs over their share of the bare time): "
+              f"{r['matmul_achieved_gflops']:.1f} GFLOP/s = {100 * r['matmul_fraction_of_peak']:.0f} % of the "
+              f"measured peak {r['peak_gflops']:.1f}; conv part {r.get('conv_achieved_gflops', float('nan')):.1f} "
+              f"GFLOP/s; whole model {r['achieved_gflops']:.1f} GFLOP/s = {100 * r['fraction_of_peak']:.0f} %")
 
 
 if __name__ == "__main__":

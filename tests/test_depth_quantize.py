@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from appliance.depth import quantize
+from appliance.depth import export, quantize
 from appliance.depth import manifest as mf
 from appliance.depth import preprocess
 from appliance.sim.generate import Simulation
@@ -75,3 +75,76 @@ def test_calibration_tensors_are_the_stage_inputs_for_full_view_and_bed_crop(fra
         assert np.allclose(g[0], g[1], atol=1e-5) and np.allclose(g[0], g[2], atol=1e-5)
     # A 2:1 model on a side camera may see the same crop both ways (the bed spans the image); not on all.
     assert differ >= len(frames) // 2
+
+
+# ------------------------------------------------------------------------------------- --optimize graph pass
+
+
+@pytest.fixture(scope="module")
+def tiny_fp32(tmp_path_factory):
+    path = tmp_path_factory.mktemp("opt") / "tiny.onnx"
+    export.export_model(path, 42, 56, random_arch="tiny", seed=2)
+    return path
+
+
+def _randomise_layer_scale(src, dst):
+    # Random weights have gamma = 1 and zero biases: make them ordinary numbers so the fold is really tested.
+    import onnx
+    from onnx import numpy_helper
+
+    m = onnx.load(src)
+    rng = np.random.default_rng(0)
+    affine = {i for n in m.graph.node if n.op_type in ("Mul", "Add") for i in n.input}
+    for i, init in enumerate(m.graph.initializer):
+        a = numpy_helper.to_array(init)
+        if a.dtype == np.float32 and a.ndim == 1 and a.size >= 8 and init.name in affine:
+            m.graph.initializer[i].CopyFrom(numpy_helper.from_array(
+                rng.uniform(0.2, 1.5, a.shape).astype(np.float32), init.name))
+    onnx.save(m, dst)
+
+
+def test_optimize_graph_folds_layer_scale_drops_mask_fuses_gelu_and_keeps_outputs(tiny_fp32, tmp_path):
+    import onnx
+
+    src = tmp_path / "scaled.onnx"
+    _randomise_layer_scale(tiny_fp32, src)
+    out = tmp_path / "opt.onnx"
+    stats = export.optimize_graph(src, out, 2, 32, tmp_path)
+    blocks = export.ARCHITECTURES["tiny"]["num_hidden_layers"]
+    assert stats["layer_scale_folded"] == 2 * blocks  # attention and MLP branch of every block
+    assert stats["zero_adds_removed"] == blocks  # the all-zero attention mask, once per block
+    assert stats["gelu_fused"] == blocks
+    ops = [n.op_type for n in onnx.load(out).graph.node]
+    assert "Erf" not in ops and "Where" not in ops and ops.count("Gelu") == blocks
+    # Same numbers as the unoptimised graph, to fp32 rounding, on inputs other than the check's own.
+    for seed in (1, 2):
+        assert export.compare_outputs(src, out, seed=seed) < 1e-5
+
+
+def test_zero_bias_initializers_are_kept(tiny_fp32, tmp_path):
+    # Random weights have zero biases; removing them would flatter the random model's speed.
+    import onnx
+
+    m = onnx.load(tiny_fp32)
+    adds = sum(n.op_type == "Add" for n in m.graph.node)
+    removed = export.drop_zero_adds(m)
+    assert removed == export.ARCHITECTURES["tiny"]["num_hidden_layers"]
+    assert sum(n.op_type == "Add" for n in m.graph.node) == adds - removed
+
+
+def test_optimize_refuses_a_graph_that_changes_the_output(tiny_fp32, tmp_path, monkeypatch):
+    from onnx import numpy_helper
+
+    from appliance.errors import ModelError
+
+    def corrupt(model):  # a broken rewrite: every MatMul weight 10 % off
+        weights = {n.input[1] for n in model.graph.node if n.op_type == "MatMul"}
+        for init in model.graph.initializer:
+            if init.name in weights:
+                a = numpy_helper.to_array(init)
+                init.CopyFrom(numpy_helper.from_array((a * 1.1).astype(a.dtype), init.name))
+        return 0
+
+    monkeypatch.setattr(export, "drop_zero_adds", corrupt)
+    with pytest.raises(ModelError, match="disagrees"):
+        export.optimize_graph(tiny_fp32, tmp_path / "bad.onnx", 2, 32, tmp_path)

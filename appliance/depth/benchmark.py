@@ -11,6 +11,7 @@ import math
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -27,13 +28,8 @@ def _dims(vi):
     return [d.dim_value if d.HasField("dim_value") else None for d in vi.type.tensor_type.shape.dim]
 
 
-def count_flops(model_path):
-    """Floating-point operations of one inference (2 per multiply-add) of MatMul/Gemm/Conv-type nodes.
-
-    Shapes come from ONNX shape inference on the fixed-size graph. Quantised variants (MatMulInteger,
-    QLinearMatMul, ConvInteger, QLinearConv) count the same arithmetic. Element-wise ops, softmax and
-    layer norms are left out (a few % of DAV2-S), so the achieved GFLOP/s is slightly understated.
-    """
+def node_flops(model_path):
+    """[(node name, op type, FLOPs or None if the shapes are unknown)] for MatMul/Gemm/Conv-type nodes."""
     import onnx
     from onnx import numpy_helper, shape_inference
 
@@ -45,46 +41,92 @@ def count_flops(model_path):
     for init in g.initializer:
         shapes[init.name] = list(init.dims)
     consts = {init.name: init for init in g.initializer}
-    total, unknown = 0, 0
+    out = []
     for node in g.node:
         op = node.op_type
+        if op not in ("MatMul", "MatMulInteger", "QLinearMatMul", "Gemm", "Conv", "ConvInteger", "QLinearConv",
+                      "ConvTranspose"):
+            continue
         try:
-            if op in ("MatMul", "MatMulInteger", "QLinearMatMul"):
-                a_name, b_name = (node.input[0], node.input[3]) if op == "QLinearMatMul" else node.input[:2]
-                a, b = shapes[a_name], shapes[b_name]
-                if len(b) == 1:
-                    b = b + [1]
-                m, k, n = (a[-2] if len(a) >= 2 else 1), a[-1], b[-1]
-                batch = a[:-2] if len(a) > len(b) else b[:-2]
-                total += 2 * m * k * n * int(np.prod([x for x in batch], dtype=np.int64) if batch else 1)
-            elif op == "Gemm":
-                a, b = shapes[node.input[0]], shapes[node.input[1]]
-                trans_a = any(at.name == "transA" and at.i for at in node.attribute)
-                m, k = (a[1], a[0]) if trans_a else (a[0], a[1])
-                trans_b = any(at.name == "transB" and at.i for at in node.attribute)
-                n = b[0] if trans_b else b[1]
-                total += 2 * m * k * n
-            elif op in ("Conv", "ConvInteger", "QLinearConv", "ConvTranspose"):
-                w_name = node.input[3] if op == "QLinearConv" else node.input[1]
-                w = shapes[w_name] if w_name in shapes else list(numpy_helper.to_array(consts[w_name]).shape)
-                out = shapes[node.output[0]]
-                groups = next((at.i for at in node.attribute if at.name == "group"), 1)
-                if op == "ConvTranspose":
-                    x = shapes[node.input[0]]
-                    total += 2 * x[0] * x[1] * int(np.prod(x[2:])) * (w[1]) * int(np.prod(w[2:]))
-                else:
-                    total += 2 * out[0] * out[1] * int(np.prod(out[2:])) * w[1] * int(np.prod(w[2:]))
-                del groups  # w[1] is already C_in / groups
+            out.append((node.name, op, _flops_of(node, shapes, consts, numpy_helper)))
         except (KeyError, TypeError, IndexError):
-            unknown += 1
-    return int(total), unknown
+            out.append((node.name, op, None))
+    return out
+
+
+def _flops_of(node, shapes, consts, numpy_helper):
+    op = node.op_type
+    if op in ("MatMul", "MatMulInteger", "QLinearMatMul"):
+        a_name, b_name = (node.input[0], node.input[3]) if op == "QLinearMatMul" else node.input[:2]
+        a, b = shapes[a_name], shapes[b_name]
+        if len(b) == 1:
+            b = b + [1]
+        m, k, n = (a[-2] if len(a) >= 2 else 1), a[-1], b[-1]
+        batch = a[:-2] if len(a) > len(b) else b[:-2]
+        return 2 * m * k * n * int(np.prod([x for x in batch], dtype=np.int64) if batch else 1)
+    if op == "Gemm":
+        a, b = shapes[node.input[0]], shapes[node.input[1]]
+        trans_a = any(at.name == "transA" and at.i for at in node.attribute)
+        m, k = (a[1], a[0]) if trans_a else (a[0], a[1])
+        trans_b = any(at.name == "transB" and at.i for at in node.attribute)
+        n = b[0] if trans_b else b[1]
+        return 2 * m * k * n
+    w_name = node.input[3] if op == "QLinearConv" else node.input[1]
+    w = shapes[w_name] if w_name in shapes else list(numpy_helper.to_array(consts[w_name]).shape)
+    if op == "ConvTranspose":
+        x = shapes[node.input[0]]
+        return 2 * x[0] * x[1] * int(np.prod(x[2:])) * (w[1]) * int(np.prod(w[2:]))
+    out = shapes[node.output[0]]
+    return 2 * out[0] * out[1] * int(np.prod(out[2:])) * w[1] * int(np.prod(w[2:]))  # w[1] = C_in / groups
+
+
+def count_flops(model_path):
+    """Floating-point operations of one inference (2 per multiply-add) of MatMul/Gemm/Conv-type nodes.
+
+    Shapes come from ONNX shape inference on the fixed-size graph. Quantised variants (MatMulInteger,
+    QLinearMatMul, ConvInteger, QLinearConv) count the same arithmetic. Element-wise ops, softmax and
+    layer norms are left out (a few % of DAV2-S), so the achieved GFLOP/s is slightly understated.
+    Returns (total FLOPs, number of such nodes whose shapes were unknown).
+    """
+    nodes = node_flops(model_path)
+    return int(sum(f for _, _, f in nodes if f)), sum(1 for _, _, f in nodes if f is None)
+
+
+def flops_by_kind(model_path):
+    """FLOPs split into `matmul` (MatMul/Gemm: the ViT's linear layers and attention) and `conv` (Conv and
+    ConvTranspose: patch embedding and the DPT head). The two categories of `op_category`."""
+    out = {"matmul": 0, "conv": 0}
+    for _, op, f in node_flops(model_path):
+        if f:
+            out["conv" if "Conv" in op else "matmul"] += int(f)
+    return out
+
+
+def op_category(op_type):
+    """Category of an onnxruntime kernel (after its graph fusions) for the time breakdown."""
+    if "MatMul" in op_type or "Gemm" in op_type:
+        return "matmul"
+    if "Conv" in op_type:
+        return "conv"
+    if op_type in ("QuantizeLinear", "DequantizeLinear", "DynamicQuantizeLinear"):
+        return "quantize"
+    if "LayerNorm" in op_type:
+        return "layernorm"
+    if op_type == "Softmax":
+        return "softmax"
+    if op_type in ("Resize", "Upsample") or op_type.startswith("Nchwc"):
+        return "resize"
+    if op_type in ("Transpose", "Reshape", "ReorderInput", "ReorderOutput", "Concat", "Slice", "Squeeze",
+                   "Unsqueeze", "Expand", "Gather", "Identity", "Flatten"):
+        return "layout"
+    return "elementwise"
 
 
 # ------------------------------------------------------------------------------------------ matmul peak
 
 
-def matmul_peak_gflops(threads, m=2048, k=1024, n=1024, repeats=15):
-    """Best GFLOP/s of one large fp32 MatMul in onnxruntime (same MLAS kernels as the model) at `threads`."""
+def _peak_session(threads, m=2048, k=1024, n=1024):
+    """(run callable, FLOPs) of one large fp32 MatMul in onnxruntime (the same MLAS kernels as the model)."""
     import onnx
     import onnxruntime as ort
     from onnx import TensorProto, helper
@@ -103,12 +145,25 @@ def matmul_peak_gflops(threads, m=2048, k=1024, n=1024, repeats=15):
     rng = np.random.default_rng(0)
     feeds = {"A": rng.standard_normal((m, k), dtype=np.float32), "B": rng.standard_normal((k, n), dtype=np.float32)}
     del onnx
+    return (lambda: sess.run(None, feeds)), 2.0 * m * k * n
+
+
+def _numpy_peak_run(m=2048, k=1024, n=1024):
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((m, k), dtype=np.float32)
+    b = rng.standard_normal((k, n), dtype=np.float32)
+    return (lambda: a @ b), 2.0 * m * k * n
+
+
+def matmul_peak_gflops(threads, m=2048, k=1024, n=1024, repeats=15):
+    """Best GFLOP/s of one large fp32 MatMul in onnxruntime (same MLAS kernels as the model) at `threads`."""
+    run, flops = _peak_session(threads, m, k, n)
     best = math.inf
     for _ in range(repeats):
         t = time.perf_counter()
-        sess.run(None, feeds)
+        run()
         best = min(best, time.perf_counter() - t)
-    return 2.0 * m * k * n / best / 1e9
+    return flops / best / 1e9
 
 
 def numpy_peak_gflops(m=2048, k=1024, n=1024, repeats=10):
@@ -168,53 +223,92 @@ def _rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+class _TimedSession:
+    """Wraps the stage's onnxruntime session to time session.run alone (bench only), so that the stage's own
+    pre- and post-processing is measured directly: stage time minus the run inside it."""
+
+    def __init__(self, sess):
+        self._sess = sess
+        self.last = 0.0
+
+    def run(self, *args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return self._sess.run(*args, **kwargs)
+        finally:
+            self.last = time.perf_counter() - t
+
+    def __getattr__(self, name):
+        return getattr(self._sess, name)
+
+
+def _defaults_session(model, threads):
+    """onnxruntime with only the thread count set: what a user gets without the stage's options."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(threads)
+    return ort.InferenceSession(model, sess_options=so, providers=["CPUExecutionProvider"])
+
+
 def worker(mode, model, threads, frames, roi):
-    """Run in a fresh process: time `frames` inferences; returns a dict (JSON-able)."""
+    """Run in a fresh process: time `frames` inferences; returns a dict (JSON-able).
+
+    mode "overhead": in ONE process, round-robin with the order reversed every other round (so neither goes
+    first systematically): the depth stage, a bare session with the stage's options on a ready input tensor,
+    a session with onnxruntime's defaults, and the matmul peak (onnxruntime and numpy). Machine load then
+    hits all of them alike; per-round ratios are reported as medians.
+    mode "stage": the stage alone, for its peak RSS.
+    """
     from ..recording import Intrinsics
     from .metric import DisparityScale
     from .preprocess import Rect
-    from .session import DepthEstimator, DepthStage
+    from .session import DepthEstimator, DepthStage, fix_malloc_threshold, session_options
 
     g = GEOMETRY
     intr = Intrinsics.from_fov(g["width"], g["height"], g["hfov_deg"])
     imgs = _frames(4, g["height"], g["width"])
     rss0 = _rss_mb()
     result = {"mode": mode, "threads": threads, "frames": frames, "rss_before_model_mb": rss0}
-    stage = bare = None
-    if mode in ("stage", "overhead"):
-        stage = DepthStage(DepthEstimator(model, threads=threads), scale=DisparityScale(1.0, 0.0, "bench"))
-        if roi:
-            stage.set_roi(Rect(*roi))
-        rect = stage.estimator.input_rect((g["height"], g["width"]), stage._crop(imgs[0]))
-        result["input_rect"] = [rect.x0, rect.y0, rect.x1, rect.y1]
-    if mode in ("bare", "overhead"):
+    stage = DepthStage(DepthEstimator(model, threads=threads), scale=DisparityScale(1.0, 0.0, "bench"))
+    if roi:
+        stage.set_roi(Rect(*roi))
+    rect = stage.estimator.input_rect((g["height"], g["width"]), stage._crop(imgs[0]))
+    result["input_rect"] = [rect.x0, rect.y0, rect.x1, rect.y1]
+    timed = _TimedSession(stage.estimator._session)
+    stage.estimator._session = timed
+    runs = {"stage": lambda i: stage.process(imgs[i % len(imgs)], intr)}
+    if mode == "overhead":
         import onnxruntime as ort
 
         from .manifest import read_manifest
 
         m = read_manifest(model)
-        # Bare: onnxruntime's defaults with only the thread count set, so the stage's own options are on trial too.
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = int(threads)
-        bare = ort.InferenceSession(model, sess_options=so, providers=["CPUExecutionProvider"])
-        feed = {m.input_name: np.random.default_rng(0).standard_normal(
-            (1, 3, m.input_height, m.input_width), dtype=np.float32)}
-    t_stage, t_bare = [], []
+        fix_malloc_threshold()
+        bare = ort.InferenceSession(model, sess_options=session_options(threads), providers=["CPUExecutionProvider"])
+        default = _defaults_session(model, threads)
+        feed = {m.input_name: stage.estimator._tensor(imgs[0], rect)}
+        peak_run, peak_flops = _peak_session(threads)
+        np_run, _ = _numpy_peak_run()
+        runs.update({"bare": lambda i: bare.run(None, feed), "defaults": lambda i: default.run(None, feed),
+                     "peak_ort": lambda i: peak_run(), "peak_numpy": lambda i: np_run()})
+        result["peak_flops"] = peak_flops
+    times = {k: [] for k in runs}
+    pre_post = []
+    names = list(runs)
     for i in range(frames + 2):  # two warm-up rounds: first runs allocate and pre-pack weights
-        if stage is not None:
+        order = names if i % 2 == 0 else names[::-1]
+        for name in order:
             t = time.perf_counter()
-            stage.process(imgs[i % len(imgs)], intr)
+            runs[name](i)
+            dt = time.perf_counter() - t
             if i >= 2:
-                t_stage.append(time.perf_counter() - t)
-        if bare is not None:
-            t = time.perf_counter()
-            bare.run(None, feed)
-            if i >= 2:
-                t_bare.append(time.perf_counter() - t)
-    if t_stage:
-        result["stage_ms"] = [1e3 * x for x in t_stage]
-    if t_bare:
-        result["bare_ms"] = [1e3 * x for x in t_bare]
+                times[name].append(dt)
+                if name == "stage":
+                    pre_post.append(dt - timed.last)
+    for name, ts in times.items():
+        result[f"{name}_ms"] = [1e3 * x for x in ts]
+    result["pre_post_ms"] = [1e3 * x for x in pre_post]
     result["peak_rss_mb"] = _rss_mb()
     return result
 
@@ -236,35 +330,114 @@ def run_worker(mode, model, threads, frames, roi=None, timeout=1800):
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def bench_model(model, threads=2, frames=10, roi=None, peak=None):
-    """All figures for one model file: the dict `nocturne bench depth --json` prints."""
+def profile_ops(model, threads=2, frames=5):
+    """Where one inference's time goes: onnxruntime's profiler over `frames` runs of the stage's session.
+
+    Returns {"ms": {op type: ms per frame}, "category_share": {category: share of kernel time},
+    "category_ms": {...}}. Categories as in op_category; profiling adds a little time to every kernel, so
+    use the shares, not the absolute times.
+    """
+    import onnxruntime as ort
+
+    from .manifest import read_manifest
+    from .session import fix_malloc_threshold, session_options
+
+    m = read_manifest(model)
+    fix_malloc_threshold()
+    so = session_options(threads)
+    so.enable_profiling = True
+    with tempfile.TemporaryDirectory(prefix="nocturne-prof-") as tmp:
+        so.profile_file_prefix = os.path.join(tmp, "p")
+        sess = ort.InferenceSession(model, sess_options=so, providers=["CPUExecutionProvider"])
+        feed = {m.input_name: np.random.default_rng(0).standard_normal(
+            (1, 3, m.input_height, m.input_width), dtype=np.float32)}
+        for _ in range(2 + frames):
+            sess.run(None, feed)
+        with open(sess.end_profiling(), encoding="utf-8") as f:
+            events = json.load(f)
+    # Only the timed runs: node events inside the last `frames` model_run intervals.
+    model_runs = sorted((e["ts"], e["ts"] + e["dur"]) for e in events
+                        if e.get("cat") == "Session" and e.get("name") == "model_run")[-frames:]
+    per = {}
+    for e in events:
+        if e.get("cat") != "Node" or not e.get("name", "").endswith("_kernel_time"):
+            continue
+        if any(a <= e["ts"] <= b for a, b in model_runs):
+            op = e["args"]["op_name"]
+            per[op] = per.get(op, 0.0) + e["dur"] / 1e3 / len(model_runs)
+    cat = {}
+    for op, ms in per.items():
+        cat[op_category(op)] = cat.get(op_category(op), 0.0) + ms
+    total = sum(per.values()) or 1.0
+    return {"ms": per, "category_ms": cat, "category_share": {k: v / total for k, v in cat.items()},
+            "kernel_ms": total, "model_run_ms": float(np.median([b - a for a, b in model_runs]) / 1e3)}
+
+
+def _stats(xs):
+    return {"min": float(np.min(xs)), "median": float(np.median(xs)), "max": float(np.max(xs))}
+
+
+def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, profile=False):
+    """All figures for one model file: the dict `nocturne bench depth --json` prints.
+
+    Times come from one process where the stage, a bare session (same options), an onnxruntime-defaults
+    session and the matmul peak alternate (worker "overhead"); peak RSS from `rss_runs` fresh processes
+    running the stage alone (min/median/max). `peak` is ignored for the ratios (the peak is measured in the
+    same rounds as the model); kept for callers that print a separately measured figure.
+    """
     from .manifest import read_manifest
 
     m = read_manifest(model)
     flops, unknown = count_flops(model)
-    if peak is None:
-        peak = matmul_peak_gflops(threads)
+    kinds = flops_by_kind(model)
     ov = run_worker("overhead", model, threads, frames, roi)
-    rs = run_worker("stage", model, threads, max(3, frames // 3), roi)
-    stage_ms = float(np.median(ov["stage_ms"]))
-    bare_ms = float(np.median(ov["bare_ms"]))
-    gflops = flops / 1e9
+    rss = [run_worker("stage", model, threads, 3, roi) for _ in range(max(1, int(rss_runs)))]
+    st, bare, dflt = (np.array(ov[k]) for k in ("stage_ms", "bare_ms", "defaults_ms"))
+    pk = ov["peak_flops"] / 1e6 / np.array(ov["peak_ort_ms"])
+    pk_np = ov["peak_flops"] / 1e6 / np.array(ov["peak_numpy_ms"])
+    peak_round = np.maximum(pk, pk_np)  # the better of onnxruntime's and numpy's matmul, per round
+    model_gflops_round = flops / 1e6 / bare
+    stage_ms, bare_ms = float(np.median(st)), float(np.median(bare))
+    peak_med = float(np.median(peak_round))
     out = {
         "model": os.fspath(model), "kind": m.kind, "precision": m.precision,
         "input": f"{m.input_width}x{m.input_height}", "threads": threads, "frames": frames,
         "roi": list(roi) if roi else None, "input_rect": ov.get("input_rect"),
-        "ms_per_frame": stage_ms, "bare_ms_per_frame": bare_ms,
-        "frames_per_s": 1e3 / stage_ms, "overhead_pct": 100.0 * (stage_ms / bare_ms - 1.0),
-        "gflops_per_frame": gflops, "uncounted_nodes": unknown,
-        "achieved_gflops": gflops / (bare_ms / 1e3), "peak_gflops": peak,
-        "fraction_of_peak": gflops / (bare_ms / 1e3) / peak,
-        # Best frames: on a shared machine the fastest frame is the closest to an uncontended one, and the
-        # peak is a best-of too, so best/best is the like-for-like efficiency; median/best is conservative.
-        "best_ms_per_frame": float(np.min(ov["stage_ms"])), "best_bare_ms_per_frame": float(np.min(ov["bare_ms"])),
-        "fraction_of_peak_best": gflops / (float(np.min(ov["bare_ms"])) / 1e3) / peak,
-        "peak_rss_mb": rs["peak_rss_mb"], "rss_before_model_mb": rs["rss_before_model_mb"],
+        "ms_per_frame": stage_ms, "bare_ms_per_frame": bare_ms, "defaults_ms_per_frame": float(np.median(dflt)),
+        "frames_per_s": 1e3 / stage_ms,
+        # Overhead: median over rounds of stage/bare (same round, same load), and the stage's own work timed
+        # directly (stage minus the session.run inside it): the second is immune to load drift.
+        "overhead_pct": 100.0 * (float(np.median(st / bare)) - 1.0),
+        "overhead_of_medians_pct": 100.0 * (stage_ms / bare_ms - 1.0),
+        "pre_post_ms": float(np.median(ov["pre_post_ms"])),
+        "pre_post_pct": 100.0 * float(np.median(ov["pre_post_ms"])) / bare_ms,
+        "options_gain": float(np.median(dflt / bare)),
+        "gflops_per_frame": flops / 1e9, "uncounted_nodes": unknown,
+        "matmul_gflops_per_frame": kinds["matmul"] / 1e9, "conv_gflops_per_frame": kinds["conv"] / 1e9,
+        "achieved_gflops": float(np.median(model_gflops_round)), "peak_gflops": peak_med,
+        "peak_ort_gflops": float(np.median(pk)), "peak_numpy_gflops": float(np.median(pk_np)),
+        "peak_best_gflops": float(np.max(peak_round)),
+        "fraction_of_peak": float(np.median(model_gflops_round / peak_round)),
+        # Best frames: on a shared machine the fastest frame is the closest to an uncontended one; the peak's
+        # best is its uncontended figure too, so best/best is the like-for-like efficiency.
+        "best_ms_per_frame": float(np.min(st)), "best_bare_ms_per_frame": float(np.min(bare)),
+        "fraction_of_peak_best": flops / 1e6 / float(np.min(bare)) / float(np.max(peak_round)),
+        "peak_rss_mb": float(np.median([r["peak_rss_mb"] for r in rss])),
+        "peak_rss_mb_runs": _stats([r["peak_rss_mb"] for r in rss]),
+        "rss_before_model_mb": rss[0]["rss_before_model_mb"],
         "file_mb": os.path.getsize(model) / 1e6,
     }
+    if profile:
+        prof = profile_ops(model, threads)
+        share = prof["category_share"]
+        out["profile"] = prof
+        mm = share.get("matmul", 0.0)
+        if mm > 0:
+            # GEMM part alone: its FLOPs over its share of the (interleaved, median) bare time.
+            out["matmul_achieved_gflops"] = kinds["matmul"] / 1e6 / (mm * bare_ms)
+            out["matmul_fraction_of_peak"] = out["matmul_achieved_gflops"] / peak_med
+        if share.get("conv", 0.0) > 0:
+            out["conv_achieved_gflops"] = kinds["conv"] / 1e6 / (share["conv"] * bare_ms)
     if ov.get("input_rect"):
         from ..recording import Intrinsics
 

@@ -59,8 +59,18 @@ def choose_providers(provider, available=None):
     raise ModelError(f"[depth] provider = {provider!r} is invalid; allowed: cpu, openvino, auto")
 
 
-def session_options(threads):
-    """The stage's onnxruntime options (the bench's bare session keeps onnxruntime's defaults on purpose)."""
+def session_options(threads, spin=False):
+    """The stage's onnxruntime options (the bench's 'defaults' session keeps onnxruntime's own on purpose).
+
+    Measured on the 2-core box, same process, sessions alternating (see docs/depth-model.md §4):
+    - intra-op spinning off: onnxruntime's workers otherwise busy-wait between the ~500 kernels of a frame,
+      burning the core the capture, motion and analysis threads need; under load a spinning session was
+      1.4-1.5x slower than a sleeping one. `spin=True` ([depth] spin_threads) for a machine that runs
+      nothing else.
+    - memory arena on: it reuses one block for every run's activations. Without it each run faults in
+      ~5600 fresh pages (22 MB zeroed per frame); with it, none. Its cost in peak RSS is ~20 MB at 266²
+      once the malloc threshold is fixed (fix_malloc_threshold).
+    """
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -68,11 +78,41 @@ def session_options(threads):
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    # No arena: it keeps the high-water mark of every run reserved (~10-20 MB more peak RSS at 266², against
-    # a 300 MB budget); plain malloc/free per run costs nothing measurable next to a 200 ms inference.
-    so.enable_cpu_mem_arena = False
+    so.enable_cpu_mem_arena = True
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
     so.log_severity_level = 3
     return so
+
+
+_MALLOC_FIXED = []
+
+
+def fix_malloc_threshold(threshold=128 * 1024):
+    """Pin glibc's mmap threshold (process-wide, once): makes the stage's peak RSS small and repeatable.
+
+    glibc raises its mmap threshold each time a large mmapped block is freed (up to 32 MB), after which
+    the model's large buffers come from the heap arenas of whichever thread asked, fragment, and stay
+    resident: peak RSS at 266² fp32 then varied 238-301 MB run to run. With the threshold fixed at glibc's
+    initial 128 KB, blocks that size and larger go back to the system when freed: 207-210 MB without the
+    onnxruntime arena, 230 MB with it, the same in every run. No-op where the C library is not glibc.
+    Returns True when the threshold is (or already was) set.
+    """
+    if _MALLOC_FIXED:
+        return True
+    try:
+        import ctypes
+        import ctypes.util
+
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        if not hasattr(libc, "gnu_get_libc_version"):
+            return False
+        m_mmap_threshold = -3  # <malloc.h>
+        if libc.mallopt(m_mmap_threshold, int(threshold)) != 1:
+            return False
+    except (OSError, AttributeError):
+        return False
+    _MALLOC_FIXED.append(int(threshold))
+    return True
 
 
 class DepthEstimator:
@@ -83,15 +123,16 @@ class DepthEstimator:
     (1, 3, H, W) with the manifest's H, W and its output (1, H, W); one inference on a mid-grey frame is finite.
     """
 
-    def __init__(self, model_path, threads=2, provider="cpu", verify=True):
+    def __init__(self, model_path, threads=2, provider="cpu", verify=True, spin=False):
         import onnxruntime as ort
 
         self.path = os.fspath(model_path)
         self.manifest = manifest_mod.read_manifest(self.path)
         manifest_mod.verify_model_file(self.path, self.manifest)
         self.providers = choose_providers(provider)
+        fix_malloc_threshold()
         try:
-            self._session = ort.InferenceSession(self.path, sess_options=session_options(threads),
+            self._session = ort.InferenceSession(self.path, sess_options=session_options(threads, spin),
                                                  providers=self.providers)
         except Exception as exc:  # noqa: BLE001 (onnxruntime raises many types for a bad graph)
             raise ModelError(f"{self.path}: onnxruntime cannot load the model: {exc}") from None
@@ -193,7 +234,8 @@ class DepthStage:
         """Open the model named by a DepthSettings ([depth] table)."""
         if not depth_settings.model:
             raise ModelError("[depth] model is empty: no depth model configured")
-        return cls(DepthEstimator(depth_settings.model, depth_settings.threads, depth_settings.provider))
+        return cls(DepthEstimator(depth_settings.model, depth_settings.threads, depth_settings.provider,
+                                  spin=getattr(depth_settings, "spin_threads", False)))
 
     @property
     def ready(self):
