@@ -221,7 +221,11 @@ class ClipWriter:
 
     def _abandon(self, clip_id):
         c = self._open.pop(clip_id, None)
-        if c is not None and c["w"] is not None:
+        if c is None:
+            return
+        if c["pending"]:
+            self._lose(c, len(c["pending"]), "the clip was abandoned")
+        if c["w"] is not None:
             try:
                 c["w"].close({"aborted": True, "events": c["events"]})
             except (OSError, RecordingError):
