@@ -84,6 +84,12 @@ class CalibrationSettings:
                                  doc="Bed normal change that means the camera was moved.")
     moved_offset_m: float = opt(0.05, unit="m", gt=0.0, le=1.0,
                                 doc="Bed plane offset change that means the camera was moved.")
+    bed_length_m: float = opt(0.0, unit="m", ge=0.0, le=4.0,
+                              doc="Measured mattress length; 0 = unknown. When the camera cannot see an end "
+                                  "of the bed (cut by the image, hidden behind the sleeper), the bed is "
+                                  "otherwise taken as 2.0 m long.")
+    bed_width_m: float = opt(0.0, unit="m", ge=0.0, le=4.0,
+                             doc="Measured mattress width; 0 = unknown (a hidden long side: taken as 0.9 m).")
 
 
 @dataclass(frozen=True)

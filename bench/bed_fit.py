@@ -30,10 +30,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from appliance.core import calibrate, median_depth, pixel_rays, region_index  # noqa: E402
-from appliance.core.bed import bed_rectangle  # noqa: E402
-from appliance.sim import Simulation  # noqa: E402
-from appliance.sim.scene import BODY_LABELS  # noqa: E402
+from appliance.core import calibrate, median_depth, pixel_rays, region_index
+from appliance.core.bed import bed_rectangle
+from appliance.sim import Simulation
+from appliance.sim.scene import BODY_LABELS
 
 ATTITUDES = [(0, 0, 0), (10, 0, 0), (-10, 0, 0), (0, 15, 0), (0, 0, 15), (0, 0, -15)]   # tilt, roll, yaw deg
 CONTENTS = [("sleeper+blanket", True, True), ("sleeper", True, False), ("empty+blanket", False, True),
