@@ -364,7 +364,7 @@ def _sim_run(tmp_path, scenario, seed, duration_s, **tables):
     speed = 50.0
     out = ListOutput()
     p = Pipeline(s, source=SimulationSource(lambda: sim, speed=speed), outputs=[out], speed=speed, lossless=True)
-    p.run_until_finished(timeout_s=120.0)
+    p.run_until_finished(timeout_s=60.0)     # 6-12 s normally (lossless, 2 cores shared)
     assert p.finished.is_set(), "the simulated night did not end"
     return out.events, sim.script.events
 
