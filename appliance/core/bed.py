@@ -26,8 +26,15 @@ import math
 import cv2
 import numpy as np
 
-from .bedrect import (BedRect, bed_outline, bed_rectangle, complete_rect, extend_across_bed, extend_along_bed,
-                      refine_direction)
+from .bedrect import (
+    BedRect,
+    bed_outline,
+    bed_rectangle,
+    complete_rect,
+    extend_across_bed,
+    extend_along_bed,
+    refine_direction,
+)
 from .geometry import FailedFit, _check_depth, _check_intrinsics, pixel_rays, valid_points
 from .ransac import extract_planes, lstsq_plane
 from .rotation import angle_between_deg, rotation_to_gravity, tilt_roll_deg

@@ -3,8 +3,9 @@
 `calibrate` (bed.py) finds the mattress plane and its flat level; this module turns them into a `BedRect`:
 the flat level's minimum-area rectangle (`bed_rectangle`) gives the bed's direction, the outline of
 everything lying on the mattress (`bed_outline`: sleeper, pillow, blanket) its length and width
-(`extend_along_bed`, `extend_across_bed`), and the ends the camera cannot see are completed to the
-technician's size or a standard mattress (`complete_rect`). Measured against the simulator's truth for every
+(`extend_along_bed`, `extend_across_bed`) and, turned to the whole outline's long sides, its direction
+(`refine_direction`); the ends the camera cannot see are completed to the technician's size or a standard
+mattress (`complete_rect`). Measured against the simulator's truth for every
 camera placement by bench/bed_fit.py.
 """
 
@@ -28,7 +29,6 @@ OUTLINE_CELL_M = 0.025       # plan-view grid of the outline (a night-stand 13 c
 # 99 x 191 cm): a bed is never shorter than a lying person, and the regions are thirds of the whole bed.
 DEFAULT_BED_LENGTH_M, DEFAULT_BED_WIDTH_M = 2.0, 0.9
 PROBE_OUT_M = 0.08           # edge probes lie this far outside the rectangle (past a blanket's drape)
-
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,7 +77,7 @@ def _plane_basis(n):
 
 
 def bed_outline(points, normal, d, region, intrinsics):
-    """The bed as seen from above: the flat mattress region plus what lies on it, (H, W) bool.
+    """The bed as seen from above: the flat mattress region plus what lies on it (two (H, W) bool masks).
 
     Why: the flat level the plane is fitted to is only part of the mattress. A blanket 2-3 cm thick
     makes the covered part one level and the bare head end another, and the fit keeps one of them; the
@@ -132,13 +132,12 @@ def bed_outline(points, normal, d, region, intrinsics):
 def extend_along_bed(rect, points, margin_m=0.05):
     """The flat region's rectangle stretched along the bed to the outline points lying across it.
 
-    Why only along: the flat region gives the bed's direction and, in most views, its width well (the
-    mattress or blanket shows on both sides of the sleeper), but only part of its length (a blanket or the
-    bare head end is a different level; the sleeper and pillow cover the rest). The outline (`bed_outline`)
-    gives the length; across the bed it would also take in what stands beside it at mattress height (a
+    Why: the flat region gives the bed's direction but only part of its length (a blanket or the bare
+    head end is a different level; the sleeper and pillow cover the rest). The outline (`bed_outline`)
+    gives the length; taken whole it would also reach what stands beside the bed at mattress height (a
     night-stand, or the ramp a depth network smears between the sleeper's head and the furniture behind),
-    so only outline points within the rectangle's width (plus `margin_m`) count. A far long side hidden
-    behind the sleeper is `complete_rect`'s job.
+    so only outline points within the rectangle's width (plus `margin_m`) count. The width is
+    `extend_across_bed`'s job, a far long side hidden behind the sleeper `complete_rect`'s.
 
     Parameters
     ----------
@@ -271,7 +270,7 @@ def complete_rect(rect, points, normal, d, intrinsics, bed_length_m=0.0, bed_wid
 
     Parameters
     ----------
-    rect : BedRect from `bed_rectangle` of the outline.
+    rect : BedRect of the outline (`extend_along_bed`, `extend_across_bed`, `refine_direction`).
     points : ndarray (H, W, 3) float32, metres, camera frame (depth_scale applied); NaN invalid.
     normal, d : the bed plane.
     intrinsics : Intrinsics of the image.
