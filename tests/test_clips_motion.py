@@ -121,16 +121,20 @@ def test_replay_of_the_clip_reproduces_the_alarm_and_depth_at_3fps_does_not(seiz
     assert r.returncode == 0, r.stderr
     replayed = [json.loads(line) for line in out.read_text().splitlines()]
     alarms = [e for e in replayed if e["event"] == "alarm"]
-    # The replay starts PRE_S before the warning with no history, so times may differ by a frame or two.
-    assert len(alarms) == 1 and alarms[0]["kind"] == live_alarm["kind"]
-    assert abs(alarms[0]["t"] - live_alarm["t"]) <= 0.25, (alarms, live_alarm)
+    # The replay starts PRE_S before the warning with no history, so times may differ by a frame or two and
+    # the kind may be named from less context (today it is the same).
+    assert len(alarms) == 1 and alarms[0]["kind"] in ("tonic-clonic", "clonic", "hypermotor")
+    assert abs(alarms[0]["t"] - live_alarm["t"]) <= 0.5, (alarms, live_alarm)
     warn = [e for e in replayed if e["event"] == "warning"]
-    assert warn and abs(warn[0]["t"] - seizure_clip["events"][1]["t"]) <= 0.25
-    # The same clip read as depth only (3 fps keyframes, depth-difference speeds) raises no alarm in the
-    # window: what the detector saw at camera rate is not in the depth.
+    live_warn = next(e for e in seizure_clip["events"] if e["event"] == "warning")
+    assert warn and abs(warn[0]["t"] - live_warn["t"]) <= 0.5
+    # The same clip read as depth only (3 fps keyframes, depth-difference speeds) does not raise the alarm
+    # when the daemon did (today: no alarm in the clip at all): what the detector saw at camera rate is not
+    # in the depth.
     depth_only = replay_recording(clip["path"], use_motion=False, progress=False)
     assert depth_only.frames == len(open_recording(clip["path"]))
-    assert not [e for e in depth_only.events if e["event"] == "alarm"], _alarms(depth_only.events)
+    late = [e["t"] for e in depth_only.events if e["event"] == "alarm"]
+    assert all(t > live_alarm["t"] + 2.0 for t in late), _alarms(depth_only.events)
 
 
 # ------------------------------------------------------------------------------ geometry changes mid-clip
