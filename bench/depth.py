@@ -53,7 +53,8 @@ def ensure_model(workdir, size_name, precision, seed=0):
     path = os.path.join(workdir, f"dav2s-{w}x{h}-{precision}.onnx")
     if not (os.path.isfile(path) and os.path.isfile(manifest_path(path))):
         t = time.time()
-        export.export_model(path, h, w, random_arch="small", quantize={"fp32": "none"}.get(precision, precision),
+        quant = {"fp32": "none", "fp32opt": "none"}.get(precision, precision)
+        export.export_model(path, h, w, random_arch="small", quantize=quant, optimize=precision == "fp32opt",
                             calibration_frames=4, seed=seed)
         print(f"  exported {os.path.basename(path)} in {time.time() - t:.0f} s", file=sys.stderr)
     return path
@@ -62,19 +63,22 @@ def ensure_model(workdir, size_name, precision, seed=0):
 def _row(r):
     rss = r["peak_rss_mb_runs"]
     return (f"{r['input']:>9} {r['precision']:>12} {r['gflops_per_frame']:6.1f} {r['ms_per_frame']:8.1f} "
-            f"{r['bare_ms_per_frame']:8.1f} {r['defaults_ms_per_frame']:8.1f} {r['overhead_pct']:+6.1f} "
+            f"{r['bare_ms_per_frame']:8.1f} {r['defaults_ms_per_frame']:8.1f} {r['cpu_ms_per_frame']:7.1f} "
+            f"{r['bare_cpu_ms_per_frame']:7.1f} {r['defaults_cpu_ms_per_frame']:7.1f} {r['overhead_pct']:+6.1f} "
             f"{r['pre_post_ms']:6.2f} {r['frames_per_s']:6.2f} {r['achieved_gflops']:7.1f} {r['peak_gflops']:7.1f} "
             f"{100 * r['fraction_of_peak']:5.1f} {100 * r['fraction_of_peak_best']:6.1f} "
             f"{rss['min']:5.0f}/{rss['median']:3.0f}/{rss['max']:3.0f} {r['file_mb']:6.1f} "
             f"{r.get('bed_cm_per_pixel', float('nan')):6.2f} {r['load_avg_1min']:5.2f}")
 
 
-HEADER = (f"{'input':>9} {'prec':>12} {'GFLOP':>6} {'stage':>8} {'bare':>8} {'ortdflt':>8} {'ovh%':>6} "
+HEADER = (f"{'input':>9} {'prec':>12} {'GFLOP':>6} {'stage':>8} {'bare':>8} {'ortdflt':>8} {'cpu st':>7} "
+          f"{'cpu br':>7} {'cpu df':>7} {'ovh%':>6} "
           f"{'pre+po':>6} {'fps':>6} {'GFLOP/s':>7} {'peak':>7} {'%peak':>5} {'%pkbst':>6} "
           f"{'RSS min/med/max':>15} {'fileMB':>6} {'cm/px':>6} {'load':>5}")
 LEGEND = """columns: stage / bare / ortdflt = median ms per frame of the depth stage (pre-processing, inference,
 metric conversion), a bare session with the stage's options on a ready tensor, and onnxruntime with default
-options (threads only) — the three and the matmul peak alternate round by round in one process; ovh% =
+options (threads only) — the three and the matmul peak alternate round by round in one process; cpu st /
+cpu br / cpu df = the same three in CPU ms per frame (all threads; robust to other processes' load); ovh% =
 median over rounds of stage/bare - 1; pre+po = the stage's own work per frame timed directly (stage minus the
 session.run inside it), ms; GFLOP/s = counted MatMul/Conv FLOPs / bare time (median over rounds); peak =
 better of onnxruntime MatMul 2048x1024x1024 fp32 and numpy, measured in the same rounds (median); %peak =
@@ -86,7 +90,8 @@ in the reference geometry (bed crop rows) or for the full frame."""
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", default="518,308,266,210,bed,bed-small")
-    p.add_argument("--precisions", default="fp32,dynamic,static")
+    p.add_argument("--precisions", default="fp32,fp32opt,dynamic,static",
+                   help="fp32, fp32opt (fp32 exported with --optimize), dynamic, static (int8)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--rss-runs", type=int, default=3, help="fresh processes for the peak RSS figure")
@@ -116,8 +121,10 @@ def main(argv=None):
             path = ensure_model(args.workdir, size_name, prec)
             roi = (rect.x0, rect.y0, rect.x1, rect.y1) if size_name in BED_SIZES else None
             r = benchmark.bench_model(path, threads=args.threads, frames=args.frames, roi=roi,
-                                      rss_runs=args.rss_runs, profile=size_name in profile_sizes and prec == "fp32")
+                                      rss_runs=args.rss_runs, profile=size_name in profile_sizes and prec.startswith("fp32"))
             r["size_name"], r["load_avg_1min"] = size_name, os.getloadavg()[0]
+            if prec == "fp32opt":
+                r["precision"] = "fp32-opt"
             results.append(r)
             print(_row(r), flush=True)
             if "profile" in r:
@@ -125,7 +132,7 @@ def main(argv=None):
                 print(HEADER)
     by = {(r["size_name"], r["precision"]): r for r in results}
     for bed in BED_SIZES:
-        for prec in ("fp32", "int8-dynamic", "int8-static"):
+        for prec in ("fp32", "fp32-opt", "int8-dynamic", "int8-static"):
             if (bed, prec) in by and ("266", prec) in by:
                 b, f = by[(bed, prec)], by[("266", prec)]
                 print(f"bed crop {bed} ({b['input']}, {b['bed_cm_per_pixel']:.2f} cm/px) vs full frame 266² "

@@ -496,3 +496,34 @@ def test_bench_depth_json_contract(models, capsys):
     for key in ("ms_per_frame", "bare_ms_per_frame", "gflops_per_frame", "peak_gflops", "peak_rss_mb"):
         assert isinstance(r[key], float) and r[key] > 0, key
     assert r["input"] == "112x84" and r["uncounted_nodes"] == 0
+    # Interleaved figures: the stage, a bare session with its options, onnxruntime's defaults, the peak.
+    for key in ("defaults_ms_per_frame", "cpu_ms_per_frame", "bare_cpu_ms_per_frame", "pre_post_ms",
+                "achieved_gflops", "fraction_of_peak", "peak_ort_gflops", "peak_numpy_gflops"):
+        assert isinstance(r[key], float) and r[key] > 0, key
+    assert r["peak_gflops"] == max(r["peak_gflops"], 0) and r["peak_gflops"] >= 0.99 * min(
+        r["peak_ort_gflops"], r["peak_numpy_gflops"])
+    # The stage's own work is part of its frame time.
+    assert r["pre_post_ms"] < r["ms_per_frame"]
+    rss = r["peak_rss_mb_runs"]
+    assert 0 < rss["min"] <= rss["median"] <= rss["max"] and rss["median"] == r["peak_rss_mb"]
+
+
+def test_profile_breaks_time_down_by_op_category(models):
+    from appliance.depth.benchmark import flops_by_kind, op_category, profile_ops
+
+    p = profile_ops(models["fp32"], threads=1, frames=2)
+    assert abs(sum(p["category_share"].values()) - 1.0) < 1e-9
+    assert p["category_share"]["matmul"] > 0 and p["category_share"]["conv"] > 0
+    assert all(op_category(op) in p["category_ms"] for op in p["ms"])
+    k = flops_by_kind(models["fp32"])
+    assert k["matmul"] > 0 and k["conv"] > 0
+    assert op_category("FusedMatMul") == op_category("Gemm") == op_category("MatMulIntegerToFloat") == "matmul"
+    assert op_category("FusedConv") == "conv" and op_category("DequantizeLinear") == "quantize"
+
+
+def test_malloc_threshold_is_pinned_on_glibc():
+    import platform
+
+    from appliance.depth.session import fix_malloc_threshold
+
+    assert fix_malloc_threshold() is (platform.libc_ver()[0] == "glibc")

@@ -294,20 +294,25 @@ def worker(mode, model, threads, frames, roi):
                      "peak_ort": lambda i: peak_run(), "peak_numpy": lambda i: np_run()})
         result["peak_flops"] = peak_flops
     times = {k: [] for k in runs}
+    cpu = {k: [] for k in runs}
     pre_post = []
     names = list(runs)
     for i in range(frames + 2):  # two warm-up rounds: first runs allocate and pre-pack weights
         order = names if i % 2 == 0 else names[::-1]
         for name in order:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             runs[name](i)
-            dt = time.perf_counter() - t
+            dt, dc = time.perf_counter() - t, time.process_time() - c
             if i >= 2:
                 times[name].append(dt)
+                cpu[name].append(dc)
                 if name == "stage":
                     pre_post.append(dt - timed.last)
     for name, ts in times.items():
         result[f"{name}_ms"] = [1e3 * x for x in ts]
+        # CPU time of all this process's threads: with workers that sleep instead of spinning, the work the
+        # frame cost, which other processes' load hardly changes (wall time on a shared box does).
+        result[f"{name}_cpu_ms"] = [1e3 * x for x in cpu[name]]
     result["pre_post_ms"] = [1e3 * x for x in pre_post]
     result["peak_rss_mb"] = _rss_mb()
     return result
@@ -412,6 +417,9 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
         "pre_post_ms": float(np.median(ov["pre_post_ms"])),
         "pre_post_pct": 100.0 * float(np.median(ov["pre_post_ms"])) / bare_ms,
         "options_gain": float(np.median(dflt / bare)),
+        "cpu_ms_per_frame": float(np.median(ov["stage_cpu_ms"])),
+        "bare_cpu_ms_per_frame": float(np.median(ov["bare_cpu_ms"])),
+        "defaults_cpu_ms_per_frame": float(np.median(ov["defaults_cpu_ms"])),
         "gflops_per_frame": flops / 1e9, "uncounted_nodes": unknown,
         "matmul_gflops_per_frame": kinds["matmul"] / 1e9, "conv_gflops_per_frame": kinds["conv"] / 1e9,
         "achieved_gflops": float(np.median(model_gflops_round)), "peak_gflops": peak_med,
