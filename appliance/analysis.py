@@ -75,6 +75,10 @@ class Analyzer:
         """(8, 3) camera-frame corners of the calibrated bed and `above_m` above them, or None (see CoreMonitor)."""
         return self.core.bed_box_points(above_m)
 
+    def mattress_pixels(self):
+        """(H, W) bool on the depth pixels: the mattress outside the body, or None (see CoreMonitor)."""
+        return self.core.mattress_pixels()
+
     def bed_inverse_plane(self):
         """(a, b, c): the bed as 1/z = a·x̄ + b·ȳ + c of the incoming depth, or None (see CoreMonitor)."""
         return self.core.bed_inverse_plane()

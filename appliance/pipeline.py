@@ -32,12 +32,13 @@ depth-derived data only.
 
 Bed crop (`[depth] crop_to_bed`): once the core has calibrated, the analysis thread projects the bed box (the
 mattress corners and points `crop_above_bed_m` above them) into the camera image and publishes the rectangle,
-the bed as an inverse-depth plane and the box outline in one lock-guarded slot (`_roi_slot`, with a generation
-number). Before each inference the model thread applies a new generation to the depth stage (`set_roi`, and
-the plane it tracks its scale against); the depth thread gives the outline to the flow tracker as its bed
-mask. No calibration (none yet, camera moved): the slot holds the whole frame. The analyzer is never shared:
-only these plain values cross, and each depth item carries its own intrinsics, so the analyzer follows the
-change (`Analyzer.set_intrinsics`) from the first cropped frame on.
+the bed as an inverse-depth plane, the mattress pixels (camera image) and the box outline in one lock-guarded
+slot (`_roi_slot`, with a generation number). Before each inference the model thread applies a new generation
+to the depth stage (`set_roi`, the plane a relative model tracks its scale against, and, when the stage takes
+it, the mattress mask to fit on); the depth thread gives the outline to the flow tracker as its bed mask.
+No calibration (none yet, camera moved): the slot holds the whole frame. The analyzer is never shared: only
+these plain values cross, and each depth item carries its own intrinsics, so the analyzer follows the change
+(`Analyzer.set_intrinsics`) from the first cropped frame on.
 
 Ownership: the analysis thread is the one owner of the analyzer (core + detector + alarm state machine).
 Commands from outputs and faults from the supervisor reach it through `ctl_q`; it stamps each event with a
@@ -351,10 +352,10 @@ class Pipeline:
         self.keyframes_abandoned = 0
         self.key_latency = LatencyWindow()   # capture -> decision for frames that carried depth
         self.latency_log = None
-        # The bed crop handoff (module docstring): (generation, Rect | None, (a, b, c) | None, outline | None)
-        # written by the analysis thread, read by the model and depth threads.
+        # The bed crop handoff (module docstring): (generation, Rect | None, (a, b, c) | None, outline | None,
+        # mattress mask | None), written by the analysis thread, read by the model and depth threads.
         self._roi_lock = threading.Lock()
-        self._roi_slot = (0, None, None, None)
+        self._roi_slot = (0, None, None, None, None)
         self._roi_model_gen = 0      # the generation the model thread applied (model thread only)
         self._roi_flow_gen = 0       # the generation the flow tracker has (depth thread only)
         self.roi_changes = 0
@@ -696,7 +697,7 @@ class Pipeline:
 
     def _apply_model_roi(self):
         """Model thread: hand a newly published bed crop (or the whole frame) to the depth stage."""
-        gen, rect, plane, _ = self._roi()
+        gen, rect, plane, _, mattress = self._roi()
         if gen == self._roi_model_gen:
             return
         self._roi_model_gen = gen
@@ -709,7 +710,11 @@ class Pipeline:
             # than the stage's start-up fit over the whole frame, where the floor may outweigh the bed.
             from .depth.metric import InversePlane
             self.estimator.bed_plane = InversePlane(*plane)
-        set_roi(rect)
+        if _takes_keyword(set_roi, "bed_mask"):
+            # Fit the per-frame scale on the mattress only (not the blanket, the sleeper, the floor).
+            set_roi(rect, bed_mask=mattress if rect is not None else None)
+        else:
+            set_roi(rect)
         logger.info("depth model now runs on %s", "the whole frame" if rect is None else
                     f"the bed crop x {rect.x0}..{rect.x1}, y {rect.y0}..{rect.y1}")
 
@@ -717,7 +722,7 @@ class Pipeline:
         """Depth thread: give the flow tracker the bed outline on its grid (its light gating looks there)."""
         if field is None or self._flow is None or not hasattr(self._flow, "set_roi"):
             return
-        gen, _, _, outline = self._roi()
+        gen, _, _, outline, _ = self._roi()
         shape = field.flow.shape[:2]
         mask = getattr(self._flow, "roi", None)
         if gen == self._roi_flow_gen and (outline is None or (mask is not None and mask.shape == shape)):
@@ -744,14 +749,20 @@ class Pipeline:
         cam = item.camera
         if rect is not None and rect.width * rect.height >= 0.9 * cam.width * cam.height:
             rect = None   # the bed fills the view: cropping would save nothing
-        gen, cur, _, _ = self._roi()
+        gen, cur, _, _, _ = self._roi()
         if not _roi_changed(cur, rect, cam):
             return
+        mattress = None
         if rect is not None:
             inv = getattr(self.analyzer, "bed_inverse_plane", None)
             plane = inv() if inv is not None else None
+            pix = getattr(self.analyzer, "mattress_pixels", None)
+            m = pix() if pix is not None else None
+            if m is not None:
+                from .motion import resample
+                mattress = resample(m.astype(np.int32), item.intrinsics, cam, nearest=True) > 0
         with self._roi_lock:
-            self._roi_slot = (gen + 1, rect, plane, outline if rect is not None else None)
+            self._roi_slot = (gen + 1, rect, plane, outline if rect is not None else None, mattress)
         self.roi_changes += 1
 
     def _infer(self, image, intrinsics, calib_m):
@@ -1167,6 +1178,14 @@ class Pipeline:
     def wait(self, timeout=None):
         """Block until the source has ended (recording, simulated night) or `timeout` s; True if ended."""
         return self.finished.wait(timeout)
+
+
+def _takes_keyword(fn, name):
+    import inspect
+    try:
+        return name in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _roi_changed(cur, new, cam):

@@ -6,6 +6,12 @@ freeze (time to FAULT after the fault starts, time to fault_clear after the came
 
     PYTHONPATH=. python bench/soak.py --model /tmp/dav2s-266.onnx --minutes 30
     PYTHONPATH=. python bench/soak.py --minutes 10 --speed 4        # depth straight from the simulator
+    PYTHONPATH=. python bench/soak.py --model M.onnx --minutes 5 --no-faults --sim-depth-values --crop off
+
+--sim-depth-values keeps the model's full cost (it runs on every keyframe, on the crop the daemon asks for)
+but replaces its random values by the simulator's depth resampled to the stage's output intrinsics: a
+random network sees no bed, so the core's calibration would cover the whole view and `[depth] crop_to_bed`
+would never crop. With it the bed crop, its switch and the analysis on cropped depth are what is measured.
 
 With --model the simulator renders the grey camera image and the model turns it into depth at
 `[depth] keyframe_fps`; the camera-rate motion channel runs on every grey frame. Random-weights models give
@@ -14,6 +20,7 @@ meaningless depth, so the detector mostly reports calibration trouble: this benc
 """
 
 import argparse
+import collections
 import dataclasses
 import json
 import os
@@ -59,6 +66,49 @@ class Injector(FrameSource):
 
     def close(self):
         self.inner.close()
+
+
+class Remember(FrameSource):
+    """Wraps the simulated camera; keeps each recent frame's rendered depth for `TruthStage`."""
+
+    def __init__(self, inner):
+        self.inner, self.kind = inner, inner.kind
+        self.truth = collections.OrderedDict()
+
+    def open(self):
+        return self.inner.open()
+
+    def read(self, timeout=1.0):
+        f = self.inner.read(timeout)
+        if f is not None and f.image is not None:
+            self.truth[id(f.image)] = (f.image, f.depth, f.intrinsics)  # holding the image keeps its id unique
+            while len(self.truth) > 64:
+                self.truth.popitem(last=False)
+        return f
+
+    def close(self):
+        self.inner.close()
+
+
+def truth_stage(settings, truth):
+    """The project's depth stage whose output values are the simulator's depth (see --sim-depth-values)."""
+    import numpy as np
+
+    from appliance.depth.session import DepthFrame, DepthStage
+    from appliance.motion import resample
+
+    class TruthStage(DepthStage):
+        def process(self, frame, intrinsics):
+            out = super().process(frame, intrinsics)   # the real model on the real crop: the real cost
+            item = truth.get(id(frame))
+            if item is None:
+                return out
+            _, depth, cam = item
+            z = resample(np.where(depth > 0, depth, np.nan).astype(np.float32), cam, out.intrinsics, nearest=True)
+            return DepthFrame(np.where(np.isfinite(z), z, 0.0).astype(np.float32), out.intrinsics)
+
+    base = DepthStage.from_settings(settings.depth)
+    return TruthStage(base.estimator)
 
 
 class Recorder(Output):
@@ -108,12 +158,16 @@ def main(argv=None):
     ap.add_argument("--no-faults", action="store_true", help="do not inject the unplug and freeze")
     ap.add_argument("--lossless", action="store_true",
                     help="queues make the simulator wait instead of dropping (accelerated nights: use a big --speed)")
+    ap.add_argument("--crop", choices=("on", "off"), default="on", help="[depth] crop_to_bed")
+    ap.add_argument("--sim-depth-values", action="store_true",
+                    help="with --model: the model runs, its values are replaced by the simulator's depth")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
 
     state = Path(tempfile.mkdtemp(prefix="nocturne-soak-"))
     tables = {"general": {"state_dir": str(state), "log_level": "warning"}, "http": {"enabled": False},
-              "camera": {"fps": args.fps}, "depth": {"keyframe_fps": args.keyframe_fps, "threads": args.threads},
+              "camera": {"fps": args.fps}, "depth": {"keyframe_fps": args.keyframe_fps, "threads": args.threads,
+                                                     "crop_to_bed": args.crop == "on"},
               "clips": {"pre_s": 30.0, "post_s": 30.0}}
     if args.model:
         tables["depth"]["model"] = args.model
@@ -121,10 +175,17 @@ def main(argv=None):
     settings = config.from_dict(tables, source="<soak>")
     from appliance.logsetup import LogSetup
     logs = LogSetup("warning").start()
-    src = Injector(sim_source(settings, speed=args.speed, scenario="night", seed=1, loop=True,
-                              seizure="gtcs", seizure_at_s=600.0))
+    inner = sim_source(settings, speed=args.speed, scenario="night", seed=1, loop=True, seizure="gtcs",
+                       seizure_at_s=600.0)
+    estimator = None
+    if args.model and args.sim_depth_values:
+        inner = Remember(inner)
+        estimator = truth_stage(settings, inner.truth)
+    src = Injector(inner)
     rec = Recorder()
-    pipe = Pipeline(settings, source=src, outputs=[rec], speed=args.speed, lossless=args.lossless)
+    pipe = Pipeline(settings, source=src, outputs=[rec], speed=args.speed, lossless=args.lossless,
+                    estimator=estimator)
+    load0 = os.getloadavg()
     pipe.latency_log = log = []
     wall_s = args.minutes * 60.0
     faults = [] if args.no_faults else [(0.45 * wall_s, "unplug", "camera-lost"),
@@ -198,7 +259,11 @@ def main(argv=None):
     med = lambda xs, k: sorted(x[k] for x in xs)[len(xs) // 2] if xs else None
     result = {
         "wall_s": round(wall, 1), "simulated_h": round(pipe.media_now() / 3600.0, 3), "speed": args.speed,
-        "lossless": args.lossless, "load_average": os.getloadavg(),
+        "lossless": args.lossless, "load_average_start": load0, "load_average": os.getloadavg(),
+        "crop_to_bed": args.crop == "on", "sim_depth_values": args.sim_depth_values,
+        "roi": snap["model"].get("roi"), "roi_changes": snap["model"].get("roi_changes"),
+        "depth_intrinsics_end": None if pipe.analyzer is None else dataclasses.asdict(pipe.analyzer.intrinsics),
+        "keyframes_skipped_busy": snap["model"]["keyframes_skipped_busy"],
         "model": args.model, "keyframe_fps": args.keyframe_fps, "camera_fps": args.fps,
         "cpu_share_of_one_core": round(cpu / wall, 3), "cpu_share_of_machine": round(cpu / wall / os.cpu_count(), 3),
         "rss_mb_after_warmup": med(head, "rss_mb"), "rss_mb_end": med(tail, "rss_mb"),

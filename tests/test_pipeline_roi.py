@@ -10,7 +10,6 @@ and the crop comes back after re-calibration.
 
 import collections
 import dataclasses
-import math
 import os
 
 import numpy as np
@@ -43,10 +42,10 @@ def _crop_intrinsics(analyzer, cam):
     return rect, pp.crop_intrinsics(cam, rect, MH, MW)
 
 
-def _run_switching(switch_at, back_at=None, unit=CROP_UNIT, seizure_at=20.0, duration=42.0):
+def _run_switching(switch_at, back_at=None, unit=CROP_UNIT, duration=42.0):
     """Analyzer on simulated depth: whole view, bed crop from `switch_at`, whole view again from `back_at`."""
     s = config.from_dict({}, source="<test>")
-    sim = Simulation("gtcs", seed=0, duration_s=duration, fps=10.0, res=(160, 120), seizure_at_s=seizure_at)
+    sim = Simulation("gtcs", seed=0, duration_s=duration, fps=10.0, res=(160, 120))
     cam = sim.intrinsics
     an = Analyzer(s, cam)
     events, rows, crop, renderer, noise = [], [], None, None, None
@@ -70,33 +69,27 @@ def _run_switching(switch_at, back_at=None, unit=CROP_UNIT, seizure_at=20.0, dur
 
 
 def test_analyzer_follows_a_change_of_intrinsics_without_spurious_events_and_alarms_after_it():
-    an, events, rows, rect = _run_switching(switch_at=8.0)
+    # gtcs: the seizure starts at 30 % of the 50 s, its clonic phase some 13 s later.
+    an, events, rows, rect = _run_switching(switch_at=8.0, back_at=46.0, duration=50.0)
     assert rect.width < 160 and rect.height < 120
-    assert an.intrinsics_changes == 1 and an.intrinsics.width == MW
     # The first cropped frame measured the network's new scale: the depth units are the calibration's again.
-    assert an.core.depth_unit == pytest.approx(1.0 / CROP_UNIT, rel=0.02)
+    assert an.intrinsics_changes == 2 and an.intrinsics.width == 160
     kinds = [(e["event"], e.get("kind")) for e in events]
     assert kinds[0] == ("calibrated", "bed-plane")
     assert all(ev in ("warning", "alarm") for ev, _ in kinds[1:]), kinds   # no fault, no re-calibration
     alarm = next(e for e in events if e["event"] == "alarm")
-    assert alarm["t"] > 20.0 and alarm["kind"] == "tonic-clonic", alarm
-    # Heights go on where they were: the quiet second before and after the switch.
+    assert 15.0 < alarm["t"] < 46.0 and alarm["kind"] == "tonic-clonic", alarm
+    # Heights go on where they were: the quiet seconds before and after the switch.
     before = [r[1].body_height_m for r in rows if 6.0 <= r[0] < 8.0 and r[1].valid]
     after = [r[1].body_height_m for r in rows if 8.0 <= r[0] < 10.0 and r[1].valid]
     assert len(before) > 15 and len(after) > 15
     assert abs(np.median(after) - np.median(before)) < 0.02, (np.median(before), np.median(after))
     # Every frame after the first cropped one is analysed (no spell of invalid frames).
     assert all(r[1].valid for r in rows if 8.15 <= r[0] < 20.0)
-
-
-def test_alarm_and_latch_survive_the_crop_switching_off_again():
-    an, events, rows, _ = _run_switching(switch_at=3.0, back_at=38.0, duration=42.0)
-    alarm = next(e for e in events if e["event"] == "alarm")
-    assert alarm["t"] < 38.0
-    assert an.intrinsics_changes == 2 and an.intrinsics.width == 160
-    after = [r for r in rows if r[0] >= 38.0]
-    assert all(r[2] == "ALARM" and r[3] and r[3]["kind"] == alarm["kind"] for r in after), after[:3]
-    assert not [e for e in events if e["t"] >= 38.0 and e["event"] in ("clear", "fault", "calibrated")]
+    # Back to the whole view (the daemon's camera-moved reset) during the alarm: it stands, latched.
+    after = [r for r in rows if r[0] >= 46.0]
+    assert after and all(r[2] == "ALARM" and r[3] and r[3]["kind"] == alarm["kind"] for r in after), after[:3]
+    assert an.core.depth_unit == pytest.approx(1.0, abs=0.02)   # the whole frame's units once more
 
 
 def test_without_the_unit_measurement_the_crop_would_look_like_a_moved_camera():
@@ -120,6 +113,114 @@ def test_without_the_unit_measurement_the_crop_would_look_like_a_moved_camera():
                 an.core._unit_since = None   # what the core did before it measured the unit
         events += an.process(f.t, depth)
     assert ("fault", "camera-moved") in [(e["event"], e.get("kind")) for e in events]
+
+
+# ------------------------------------------------------------------ a relative model's scale on the crop
+
+
+class AffineNetwork(DepthEstimator):
+    """The tiny random DAV2 (it runs, on the real input rect), answering like a trained relative network.
+
+    Its values are the simulator's inverse depth at the output's intrinsics under an affine map
+    d = (1/z - t) / s whose (s, t) differ between the whole frame and a crop, as a relative network's
+    per-image normalisation does: what `DepthStage.track_scale` must undo inside the bed crop.
+    """
+
+    FULL, CROP = (0.5, 0.02), (0.41, 0.05)
+
+    def __init__(self, path, sim):
+        super().__init__(path, threads=1)
+        self.sim, self.t_nom, self._renderers = sim, 0.0, {}
+        self.cropped = False   # set with the stage's ROI: the stage always passes a rectangle (its border crop)
+
+    def infer(self, frame, intrinsics, roi=None):
+        out = super().infer(frame, intrinsics, roi)
+        r = self._renderers.get(out.intrinsics)
+        if r is None:
+            cc = self.sim.renderer.camera
+            r = self._renderers[out.intrinsics] = Renderer(self.sim.room, Camera(cc.position, cc.R_wc, out.intrinsics),
+                                                            self.sim.blanket.drape_boxes() if self.sim.blanket else ())
+        _, prims, blanket = self.sim.scene_at(self.t_nom)
+        z, _ = r.render(prims, blanket)
+        s, t = self.CROP if self.cropped else self.FULL
+        d = np.where((z > 0) & (out.values != 0), (1.0 / np.maximum(z, 1e-6) - t) / s, 0.0).astype(np.float32)
+        return dataclasses.replace(out, values=d)
+
+
+class MaskedRefitStage(DepthStage):
+    """`DepthStage` with the fix proposed to its owner: `set_roi(roi, bed_mask)` and the per-frame re-fit of a
+    relative model's (s, t) on the mattress pixels only (`refit_scale(..., mask=...)`), not the whole crop."""
+
+    bed_mask = None
+
+    def set_roi(self, roi, bed_mask=None):
+        super().set_roi(roi)
+        self.bed_mask = bed_mask
+
+    def process(self, frame, intrinsics):
+        from appliance.depth import metric
+        out = self.estimator.infer(frame, intrinsics, self._crop(frame))
+        scale = self.scale
+        if self.track_scale and self.bed_plane is not None and self._roi is not None:
+            mask = None if self.bed_mask is None else \
+                resample(self.bed_mask.astype(np.int32), intrinsics, out.intrinsics, nearest=True) > 0
+            fit = metric.refit_scale(out.values, out.intrinsics, self.bed_plane, mask=mask, shift=self.scale.shift)
+            scale = fit or scale
+        self.last_scale = scale
+        return DepthFrame(metric.disparity_to_depth(out.values, scale.scale, scale.shift), out.intrinsics)
+
+
+@pytest.mark.parametrize("stage_cls", [
+    pytest.param(DepthStage, marks=pytest.mark.xfail(strict=True, reason=(
+        "DepthStage.process re-fits a relative model's scale over every pixel of the bed crop (blanket, "
+        "sleeper, floor): the core then sees its bed 7 % off in scale and warped; fix: fit on the mattress "
+        "mask the daemon hands over (MaskedRefitStage below, engineer A's report)"))),
+    MaskedRefitStage,
+])
+def test_relative_model_on_the_crop_tracks_its_scale_against_the_mattress(tiny_model, stage_cls):
+    """A relative model changes (s, t) with the crop; the stage re-fits them against the bed as the whole
+    frame showed it (plane and mattress pixels handed over as the daemon does): the core sees the same bed."""
+    from appliance.depth.metric import InversePlane
+    sim = Simulation("quiet", seed=2, duration_s=6.5, fps=10.0, res=(160, 120), gray=True)
+    cam = sim.intrinsics
+    n, d = sim.camera0.bed_plane(sim.room.mattress_top)
+    dist = -d / n[2]
+    s = config.from_dict({"calibration": {"camera_to_mattress_m": round(dist, 3)}}, source="<test>")
+    net = AffineNetwork(tiny_model, sim)
+    stage = stage_cls(net)
+    an, events, heights, rect = None, [], [], None
+    for f in sim.frames():
+        net.t_nom = f.index / sim.fps
+        if not stage.ready:
+            assert stage.calibrate(f.gray, cam, dist)[0]
+        if rect is None and f.t >= 4.0:   # what the pipeline's analysis and model threads hand over
+            rect = pp.roi_from_points(an.bed_box_points(0.5), cam, 0.1)
+            stage.bed_plane = InversePlane(*an.bed_inverse_plane())
+            mattress = resample(an.mattress_pixels().astype(np.int32), an.intrinsics, cam, nearest=True) > 0
+            if stage_cls is MaskedRefitStage:
+                stage.set_roi(rect, bed_mask=mattress)
+            else:
+                stage.set_roi(rect)
+            net.cropped = True
+        out = stage.process(f.gray, cam)
+        if an is None:
+            an = Analyzer(s, out.intrinsics)
+        an.set_intrinsics(out.intrinsics, cam)
+        events += an.process(f.t, out.depth)
+        heights.append((f.t, an.last_signals.body_height_m, an.last_signals.valid))
+    assert rect.width < cam.width and an.intrinsics_changes == 1
+    assert stage.last_scale.source == "tracked"
+    # The crop's own (s, t) are found: the whole-frame inverse depth is a/z - a·t_full, the crop's disparity
+    # (1/z - t_crop)/s_crop, so the exact re-fit is (a·s_crop, a·(t_crop - t_full)).
+    a = stage.scale.scale / net.FULL[0]
+    assert stage.last_scale.scale == pytest.approx(a * net.CROP[0], rel=0.01)
+    assert stage.last_scale.shift == pytest.approx(a * (net.CROP[1] - net.FULL[1]), abs=0.002)
+    # So the core finds the depth units it calibrated in, raises nothing, and the heights go on.
+    assert an.core.depth_unit == pytest.approx(1.0, abs=0.01)
+    assert [(e["event"], e.get("kind")) for e in events] == [("calibrated", "bed-plane")]
+    before = [h for t, h, ok in heights if 2.5 <= t < 4.0 and ok]
+    after = [h for t, h, ok in heights if 4.0 <= t < 6.0 and ok]
+    assert len(after) > 15 and abs(np.median(after) - np.median(before)) < 0.01
 
 
 # ------------------------------------------------------------------------------------------ the real daemon

@@ -286,16 +286,56 @@ class CoreMonitor:
                       for a in (-1.0, 1.0) for b in (-1.0, 1.0)])
         return np.concatenate([c, c + float(above_m) * cal.normal])
 
-    def bed_inverse_plane(self):
-        """The bed as inverse depth of the *incoming* depth: 1/z = a·x̄ + b·ȳ + c (1/m), or None.
+    def mattress_pixels(self):
+        """(H, W) bool of the current depth pixels: calibrated mattress not covered by the (dilated) body, or None.
 
-        For a relative depth model that tracks its scale against the bed (`DepthStage.bed_plane`): the
-        calibrated plane n·p + d = 0 holds for p = k0·z·(x̄, ȳ, 1) with k0 = depth_scale · depth_unit, so
-        1/z = -(k0 / d)·(n · (x̄, ȳ, 1)).
+        Where a relative depth model inside a bed crop should re-fit its per-frame scale and shift: the
+        mattress only, not the blanket, the sleeper or the floor beside the bed.
         """
         cal = self.calibration
+        if cal is None or self.fault is not None:
+            return None
+        m = np.asarray(cal.mattress_mask, bool)
+        if self.body is not None and self.body.shape == m.shape:
+            m = m & ~cv2.dilate(self.body.view(np.uint8), _DILATE).view(bool)
+        return m
+
+    def bed_inverse_plane(self):
+        """The mattress as inverse depth of the *incoming* depth: 1/z = a·x̄ + b·ȳ + c (1/m), or None.
+
+        For a relative depth model that re-fits its scale and shift against the bed inside a crop
+        (`DepthStage.bed_plane`): the crop's output must reproduce the mattress as this view's output shows
+        it, so that the core sees the same bed after the switch. Fitted (trimmed least squares) on the
+        mattress reference pixels outside the body of the latest frame, not derived from the calibrated
+        plane: with a relative model calibrated from one distance the shift is assumed 0, the scene comes out
+        slightly warped (parallel planes are no longer parallel), and the calibrated bed may take the floor's
+        normal; the mattress pixels themselves are what the crop must match. Falls back to the calibrated
+        plane, -(k0 / d)·(n · (x̄, ȳ, 1)) with k0 = depth_scale · depth_unit, with too few pixels.
+        """
+        cal, g = self.calibration, self.geom
         if cal is None or self.fault is not None or not cal.d > 0:
             return None
+        if self._frames and self._frames[-1][1].shape == self.shape:
+            idx = g.ref_index
+            if self.body is not None:
+                idx = idx[~cv2.dilate(self.body.view(np.uint8), _DILATE).view(bool).ravel()[idx]]
+            z = self._frames[-1][1].ravel()[idx].astype(np.float64)
+            ok = np.isfinite(z) & (z > 0)
+            if np.count_nonzero(ok) >= 50:
+                idx, w = idx[ok], self.depth_unit / z[ok]   # the frames are kept in calibration units
+                v, u = np.divmod(idx, self.shape[1])
+                i = self.intrinsics
+                A = np.stack([(u - i.cx) / i.fx, (v - i.cy) / i.fy, np.ones(len(idx))], axis=1)
+                keep = np.ones(len(idx), bool)
+                for _ in range(4):
+                    coef = np.linalg.lstsq(A[keep], w[keep], rcond=None)[0]
+                    r = w - A @ coef
+                    med = np.median(r[keep])
+                    keep = np.abs(r - med) <= max(3.0 * 1.4826 * np.median(np.abs(r[keep] - med)), 1e-9)
+                    if np.count_nonzero(keep) < 50:
+                        break
+                else:
+                    return float(coef[0]), float(coef[1]), float(coef[2])
         k0 = cal.depth_scale * self.depth_unit
         a, b, c = (-k0 / cal.d) * np.asarray(cal.normal, dtype=np.float64)
         return float(a), float(b), float(c)
