@@ -8,9 +8,10 @@
   (b) cost per frame of flow + lifting at 160x120 and 320x240 on one core (CPU time; presets interleaved);
   (c) detector on simulated seizures and confounders with depth keyframes at 3 fps + flow at 15 and 25 fps,
       against depth only at 3 fps and 10 fps; and a light-event suite (lights, headlights, IR toggles,
-      exposure steps during quiet sleep) counting warnings and alarms, and two simulated 30-min nights.
+      exposure steps during quiet sleep) counting warnings and alarms, and a simulated 30-min night.
 
-Usage: python bench/motion.py [--quick] [--part a|b|c|all] [--cache DIR]
+Usage: python bench/motion.py [--quick] [--part a|b|c|all] [--cache DIR] [--modes flow25+depth3,...]
+       [--nights N] [--cases all|nights]
 """
 
 import argparse
@@ -303,10 +304,10 @@ def _replay(rec_p, keyframe_fps, use_gray, stride=1):
     raise ValueError(stride)
 
 
-NIGHTS = ((61, "foot"), (62, "corner"))   # 30-min simulated nights with the simulator's confounder mix
+NIGHTS = ((61, "foot"),)   # a 30-min simulated night with the simulator's confounder mix (render cost: one)
 
 
-def part_c(cache, quick=False):
+def part_c(cache, quick=False, modes=None, nights=None, cases="all"):
     """Detector on seizures, confounders, a light-event suite and nights, per input configuration.
 
     A seizure counts as detected by an alarm in [start - 5 s, end + 30 s]; latency from the clonic onset
@@ -314,19 +315,26 @@ def part_c(cache, quick=False):
     or a night is a false alarm. The light suite (quiet sleep with lights switched, headlights, IR
     toggles, exposure steps) counts warnings and alarms separately; it needs grey frames, so it is not
     run for depth-only inputs.
+
+    modes : labels of the input configurations to run (None: all); nights : how many of `NIGHTS` (None:
+    all, 0 with --quick); cases : "all" or "nights" (only the nights: a run split in two for time).
     """
     print("(c) detector: depth keyframes 3 fps + flow 15/25 fps vs depth only 3/10 fps")
     seizures = [("gtcs", 21), ("gtcs", 22), ("clonic", 23), ("hypermotor", 24), ("gtcs-no-tonic", 25)]
     confounders = ["rollover", "scratch", "cough", "plm", "hypnic-jerk", "reposition"]
     lights = [("quiet", "lights"), ("quiet", "headlights"), ("quiet", "ir-toggle"), ("quiet", "exposure"),
               ("quiet", "lights,headlights,ir-toggle,exposure")]
-    nights = NIGHTS
+    nights = NIGHTS[:nights] if nights is not None else NIGHTS
     if quick:
         seizures, confounders, lights, nights = seizures[:2], confounders[:2], lights[-1:], ()
-    modes = [("flow25+depth3", 25, 3.0, True), ("flow15+depth3", 15, 3.0, True),
-             ("depth3", 25, 3.0, False), ("depth10", 10, None, False)]
+    if cases == "nights":
+        seizures, confounders, lights = [], [], []
+    all_modes = [("flow25+depth3", 25, 3.0, True), ("flow15+depth3", 15, 3.0, True),
+                 ("depth3", 25, 3.0, False), ("depth10", 10, None, False)]
     rows = {}
-    for label, fps, kf, use_gray in modes:
+    for label, fps, kf, use_gray in all_modes:
+        if modes and label not in modes:
+            continue
         t_mode = time.time()
         per_kind, lat, warn = {}, [], []
         for scen, seed in seizures:
@@ -396,6 +404,9 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--part", default="all", choices=("a", "b", "c", "all"))
     ap.add_argument("--cache", default=os.environ.get("NOCTURNE_BENCH_CACHE", "/tmp/nocturne-bench-motion"))
+    ap.add_argument("--modes", default="", help="(c) comma-separated input configurations (default: all)")
+    ap.add_argument("--nights", type=int, default=None, help="(c) how many simulated nights (default: all)")
+    ap.add_argument("--cases", default="all", choices=("all", "nights"), help="(c) everything or the nights only")
     args = ap.parse_args()
     Path(args.cache).mkdir(parents=True, exist_ok=True)
     out = {}
@@ -406,7 +417,8 @@ def main():
     if args.part in ("b", "all"):
         out["b"] = part_b()
     if args.part in ("c", "all"):
-        out["c"] = part_c(args.cache, args.quick)
+        out["c"] = part_c(args.cache, args.quick, [m for m in args.modes.split(",") if m], args.nights,
+                          args.cases)
     print(json.dumps(out, indent=1))
 
 

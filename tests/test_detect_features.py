@@ -99,7 +99,8 @@ def test_front_end_recovers_frequency_at_any_rate(fps, freq):
     med = float(np.median([o.features["freq_hz"] for o in out]))
     assert med == pytest.approx(freq, rel=0.06)
     _, hi = out[-1].resolvable_band_hz
-    assert hi == pytest.approx(min(0.45 * fps, 7.2), rel=0.02) and freq <= hi
+    # Depth-rate input: 16 Hz grid, band top 0.45 x min(fps, 16); camera rate (>= 18 fps): 20 Hz grid, 8 Hz.
+    assert hi == pytest.approx(min(0.45 * fps, 8.0 if fps >= 18 else 7.2), rel=0.02) and freq <= hi
     assert out[-1].input_fps == pytest.approx(fps, rel=0.02)
 
 

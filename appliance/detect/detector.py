@@ -3,7 +3,8 @@
 `Detector.update(signals)` takes one `FrameSignals`-like object per depth frame (duck-typed: ``t``,
 ``valid``, ``occupied``, ``body_height_m``, ``motion_mps``, ``region_vz`` (6,), ``region_height`` (6,))
 at any rate from 5 to 30 frames/s with irregular timestamps and dropped frames. It linearly interpolates
-onto a fixed ``analysis_fs`` grid (gaps longer than ``max_gap_s`` break the window: the buffer restarts),
+onto a fixed ``analysis_fs`` grid (gaps longer than ``max_gap_s`` break the window: the buffer restarts;
+camera-rate input of >= ``camera_rate_min_fps`` switches to the finer ``camera_rate_fs`` grid once, see there),
 and every ``hop_s`` computes the features of the last ``window_s`` and returns an `Observation`; between
 analysis steps it returns None. Cost per frame: O(1) interpolation, plus O(window) every hop.
 
@@ -32,6 +33,12 @@ class DetectorConfig:
     """Front-end parameters plus the rule thresholds (`ClassifierConfig`)."""
 
     analysis_fs: float = 16.0      # grid rate, Hz: Nyquist 8 Hz = top of the clonic band
+    # Camera-rate input (optical flow at 20-30 fps) gets a 20 Hz grid: at 16 Hz the band's 10 % margin stops
+    # it at 7.2 Hz, so the 7-8 Hz jerks at a clonic phase's start -- what the flow channel exists for --
+    # fall outside it (a steady 7.5 Hz clonus of 0.1 m/s was missed). At 20 Hz the band reaches 8 Hz.
+    # Depth-only input (<= 15 fps) keeps the 16 Hz grid the detector was tuned and validated on.
+    camera_rate_fs: float = 20.0
+    camera_rate_min_fps: float = 18.0   # measured input rate from which the camera-rate grid is used
     window_s: float = 4.0          # analysis window: >= 4 cycles at 1 Hz, short enough for latency
     hop_s: float = 0.5             # analysis cadence (2 Hz)
     max_gap_s: float = 1.0         # a longer hole in the frame stream restarts the window
@@ -87,14 +94,12 @@ class Detector:
     def __init__(self, config=None):
         self.cfg = config or DetectorConfig()
         c = self.cfg
-        if not 4.0 <= c.analysis_fs <= 64.0:
-            raise ValueError(f"`analysis_fs` must be in [4, 64] Hz, got {c.analysis_fs}")
-        self._dt = 1.0 / c.analysis_fs
-        self._n = int(round(c.window_s * c.analysis_fs))
-        self._hop = max(1, int(round(c.hop_s * c.analysis_fs)))
-        if self._n < 16:
-            raise ValueError(f"`window_s` * `analysis_fs` must give >= 16 samples, got {self._n}")
-        self._buf = np.zeros((2 * self._n, _NCH))
+        for name in ("analysis_fs", "camera_rate_fs"):
+            if not 4.0 <= getattr(c, name) <= 64.0:
+                raise ValueError(f"`{name}` must be in [4, 64] Hz, got {getattr(c, name)}")
+        if not c.camera_rate_min_fps > 0:
+            raise ValueError(f"`camera_rate_min_fps` must be > 0, got {c.camera_rate_min_fps}")
+        self._set_grid(c.analysis_fs)
         self._pos = 0
         self._count = 0                  # grid samples since the last restart
         self._since_hop = 0
@@ -155,6 +160,7 @@ class Detector:
                 self._dts.append(dt)
                 if len(self._dts) > 64:
                     del self._dts[:32]
+                self._pick_grid()
         if self._prev is None:
             self._prev = (t, vals)
             self._next_g = t
@@ -169,6 +175,31 @@ class Detector:
                 obs = self._analyse(self._next_g - self._dt)
         self._prev = (t, vals)
         return obs
+
+    def _set_grid(self, fs):
+        """(Re)allocate the uniform grid at `fs` Hz (the window restarts; floors and baselines are kept)."""
+        self.fs = float(fs)
+        self._dt = 1.0 / self.fs
+        self._n = int(round(self.cfg.window_s * self.fs))
+        self._hop = max(1, int(round(self.cfg.hop_s * self.fs)))
+        if self._n < 16:
+            raise ValueError(f"`window_s` * grid rate must give >= 16 samples, got {self._n}")
+        self._buf = np.zeros((2 * self._n, _NCH))
+        self._pos = 0
+
+    def _pick_grid(self):
+        """Switch to the camera-rate grid when the input runs that fast (and back, with hysteresis)."""
+        if len(self._dts) < 16:
+            return
+        fps, c = self.input_fps(), self.cfg
+        want = self.fs
+        if fps >= c.camera_rate_min_fps:
+            want = c.camera_rate_fs
+        elif fps < 0.8 * c.camera_rate_min_fps:
+            want = c.analysis_fs
+        if want != self.fs:
+            self._set_grid(want)
+            self._restart()
 
     def _restart(self):
         self._count = 0
@@ -208,8 +239,8 @@ class Detector:
 
     def _band(self):
         fps = self.input_fps()
-        fps = self.cfg.analysis_fs if math.isnan(fps) else fps
-        return resolvable_band(fps, self.cfg.band_lo_hz, self.cfg.band_hi_hz, self.cfg.analysis_fs)
+        fps = self.fs if math.isnan(fps) else fps
+        return resolvable_band(fps, self.cfg.band_lo_hz, self.cfg.band_hi_hz, self.fs)
 
     @property
     def bed_empty(self):
@@ -226,18 +257,18 @@ class Detector:
         w = self._window()
         band = self._band()
         floor, motion_floor = self._floor()
-        f = window_features(w[:, _VZ], w[:, _H], w[:, _MOTION], c.analysis_fs, band,
+        f = window_features(w[:, _VZ], w[:, _H], w[:, _MOTION], self.fs, band,
                             height_baseline=self._baseline, min_active_mps=r.min_active_mps, floor=floor,
                             floor_ratio=r.floor_ratio)
         brms = f.pop("_band_rms")
         self._hist[self._hist_n % self._hist.shape[0]] = np.r_[brms, f["motion_mps"]]
         self._hist_n += 1
         f["motion_floor_mps"] = motion_floor
-        body_h = w[-int(c.analysis_fs):, _BODY_H]
+        body_h = w[-int(self.fs):, _BODY_H]
         body_h = body_h[np.isfinite(body_h)]
         top = float(body_h.max()) if body_h.size else 0.0
         f["body_height_m"] = top
-        beside = float(w[-int(c.analysis_fs):, _BESIDE].max())
+        beside = float(w[-int(self.fs):, _BESIDE].max())
         f["beside_area_m2"] = beside
         # Upright: the body top far above its lying baseline, or someone standing beside the bed (a
         # caregiver's arms over the bed move the body mask; they are there and will see a seizure).
