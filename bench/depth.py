@@ -67,13 +67,14 @@ def _row(r):
             f"{r['bare_cpu_ms_per_frame']:7.1f} {r['defaults_cpu_ms_per_frame']:7.1f} {r['overhead_pct']:+6.1f} "
             f"{r['pre_post_ms']:6.2f} {r['frames_per_s']:6.2f} {r['achieved_gflops']:7.1f} {r['peak_gflops']:7.1f} "
             f"{100 * r['fraction_of_peak']:5.1f} {100 * r['fraction_of_peak_best']:6.1f} "
+            f"{100 * r['fraction_of_peak_cpu']:6.1f} "
             f"{rss['min']:5.0f}/{rss['median']:3.0f}/{rss['max']:3.0f} {r['file_mb']:6.1f} "
             f"{r.get('bed_cm_per_pixel', float('nan')):6.2f} {r['load_avg_1min']:5.2f}")
 
 
 HEADER = (f"{'input':>9} {'prec':>12} {'GFLOP':>6} {'stage':>8} {'bare':>8} {'ortdflt':>8} {'cpu st':>7} "
           f"{'cpu br':>7} {'cpu df':>7} {'ovh%':>6} "
-          f"{'pre+po':>6} {'fps':>6} {'GFLOP/s':>7} {'peak':>7} {'%peak':>5} {'%pkbst':>6} "
+          f"{'pre+po':>6} {'fps':>6} {'GFLOP/s':>7} {'peak':>7} {'%peak':>5} {'%pkbst':>6} {'%pkcpu':>6} "
           f"{'RSS min/med/max':>15} {'fileMB':>6} {'cm/px':>6} {'load':>5}")
 LEGEND = """columns: stage / bare / ortdflt = median ms per frame of the depth stage (pre-processing, inference,
 metric conversion), a bare session with the stage's options on a ready tensor, and onnxruntime with default
@@ -82,7 +83,8 @@ cpu br / cpu df = the same three in CPU ms per frame (all threads; robust to oth
 median over rounds of stage/bare - 1; pre+po = the stage's own work per frame timed directly (stage minus the
 session.run inside it), ms; GFLOP/s = counted MatMul/Conv FLOPs / bare time (median over rounds); peak =
 better of onnxruntime MatMul 2048x1024x1024 fp32 and numpy, measured in the same rounds (median); %peak =
-median over rounds of model GFLOP/s / that round's peak; %pkbst = best model frame / best peak; RSS = peak
+median over rounds of model GFLOP/s / that round's peak; %pkbst = best model frame / best peak; %pkcpu = the
+same ratio in GFLOP per CPU-second (robust to load; does not charge idle waits, so an upper bound); RSS = peak
 RSS MB of the stage alone in fresh processes (min/median/max); cm/px = metres on the mattress per model pixel
 in the reference geometry (bed crop rows) or for the full frame."""
 
@@ -161,8 +163,10 @@ def _print_profile(r):
     if "matmul_achieved_gflops" in r:
         print(f"    GEMM part alone (MatMul/Gemm FLOPs over their share of the bare time): "
               f"{r['matmul_achieved_gflops']:.1f} GFLOP/s = {100 * r['matmul_fraction_of_peak']:.0f} % of the "
-              f"measured peak {r['peak_gflops']:.1f}; conv part {r.get('conv_achieved_gflops', float('nan')):.1f} "
-              f"GFLOP/s; whole model {r['achieved_gflops']:.1f} GFLOP/s = {100 * r['fraction_of_peak']:.0f} %")
+              f"measured peak {r['peak_gflops']:.1f} ({100 * r['matmul_fraction_of_peak_cpu']:.0f} % per CPU-second); "
+              f"conv part {r.get('conv_achieved_gflops', float('nan')):.1f} "
+              f"GFLOP/s; whole model {r['achieved_gflops']:.1f} GFLOP/s = {100 * r['fraction_of_peak']:.0f} % "
+              f"({100 * r['fraction_of_peak_cpu']:.0f} % per CPU-second)")
 
 
 if __name__ == "__main__":

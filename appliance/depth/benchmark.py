@@ -254,8 +254,8 @@ def _defaults_session(model, threads):
 def worker(mode, model, threads, frames, roi):
     """Run in a fresh process: time `frames` inferences; returns a dict (JSON-able).
 
-    mode "overhead": in ONE process, round-robin with the order reversed every other round (so neither goes
-    first systematically): the depth stage, a bare session with the stage's options on a ready input tensor,
+    mode "overhead": in ONE process, round-robin, the order rotated each round and reversed every other (so
+    none goes first or follows another systematically): the depth stage, a bare session with the stage's options on a ready input tensor,
     a session with onnxruntime's defaults, and the matmul peak (onnxruntime and numpy). Machine load then
     hits all of them alike; per-round ratios are reported as medians.
     mode "stage": the stage alone, for its peak RSS.
@@ -298,7 +298,11 @@ def worker(mode, model, threads, frames, roi):
     pre_post = []
     names = list(runs)
     for i in range(frames + 2):  # two warm-up rounds: first runs allocate and pre-pack weights
-        order = names if i % 2 == 0 else names[::-1]
+        # Rotated each round and reversed every other: each configuration follows each other one equally
+        # often (the defaults session's workers spin for a while after its run and slow whoever comes next).
+        k = (i // 2) % len(names)
+        order = names[k:] + names[:k]
+        order = order if i % 2 == 0 else order[::-1]
         for name in order:
             t, c = time.perf_counter(), time.process_time()
             runs[name](i)
@@ -402,6 +406,8 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
     pk_np = ov["peak_flops"] / 1e6 / np.array(ov["peak_numpy_ms"])
     peak_round = np.maximum(pk, pk_np)  # the better of onnxruntime's and numpy's matmul, per round
     model_gflops_round = flops / 1e6 / bare
+    peak_cpu_round = np.maximum(ov["peak_flops"] / 1e6 / np.array(ov["peak_ort_cpu_ms"]),
+                                ov["peak_flops"] / 1e6 / np.array(ov["peak_numpy_cpu_ms"]))
     stage_ms, bare_ms = float(np.median(st)), float(np.median(bare))
     peak_med = float(np.median(peak_round))
     out = {
@@ -428,6 +434,12 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
         "fraction_of_peak": float(np.median(model_gflops_round / peak_round)),
         # Best frames: on a shared machine the fastest frame is the closest to an uncontended one; the peak's
         # best is its uncontended figure too, so best/best is the like-for-like efficiency.
+        # The same ratio in CPU time (GFLOP per CPU-second of the model vs of the peak MatMul, same rounds):
+        # robust to other processes' load, but it does not charge the model for a core left idle while the
+        # other works (serial kernels), so on an idle box the wall-clock ratio can only be lower.
+        "achieved_gflops_per_cpu_s": float(np.median(flops / 1e6 / np.array(ov["bare_cpu_ms"]))),
+        "peak_gflops_per_cpu_s": float(np.median(peak_cpu_round)),
+        "fraction_of_peak_cpu": float(np.median(flops / 1e6 / np.array(ov["bare_cpu_ms"]) / peak_cpu_round)),
         "best_ms_per_frame": float(np.min(st)), "best_bare_ms_per_frame": float(np.min(bare)),
         "fraction_of_peak_best": flops / 1e6 / float(np.min(bare)) / float(np.max(peak_round)),
         "peak_rss_mb": float(np.median([r["peak_rss_mb"] for r in rss])),
@@ -444,6 +456,8 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
             # GEMM part alone: its FLOPs over its share of the (interleaved, median) bare time.
             out["matmul_achieved_gflops"] = kinds["matmul"] / 1e6 / (mm * bare_ms)
             out["matmul_fraction_of_peak"] = out["matmul_achieved_gflops"] / peak_med
+            out["matmul_fraction_of_peak_cpu"] = (kinds["matmul"] / 1e6 / (mm * out["bare_cpu_ms_per_frame"])
+                                                  / out["peak_gflops_per_cpu_s"])
         if share.get("conv", 0.0) > 0:
             out["conv_achieved_gflops"] = kinds["conv"] / 1e6 / (share["conv"] * bare_ms)
     if ov.get("input_rect"):
