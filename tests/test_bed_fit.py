@@ -187,3 +187,24 @@ def test_e_len_sign_convention():
     np.testing.assert_allclose(orient_e_len([0.0, 0.6, -0.8]), [0.0, -0.6, 0.8])     # away from the camera
     np.testing.assert_allclose(orient_e_len([0.999, 0.0, 0.04]), [-0.999, 0.0, -0.04])  # across: image left
     np.testing.assert_allclose(orient_e_len([0.1, 0.99, -0.05]), [-0.1, -0.99, 0.05])   # across: image top
+
+
+@pytest.mark.parametrize("placement", ["foot", "side", "corner", "ceiling"])
+def test_the_whole_bed_rectangle_keeps_an_empty_bed_empty(placement):
+    """The rectangle now reaches the bed's ends, where a headboard rises like a body: an empty bed under
+    its blanket must still read unoccupied (body area under `occupied_min_area_m2`), a sleeper occupied."""
+    from appliance.core import CoreMonitor, CoreParams
+
+    for sleeper in (False, True):
+        for tilt in (0.0, -10.0):
+            sim = Simulation("quiet", seed=0, duration_s=1.5, placement=placement, tilt_deg=tilt, blanket=True)
+            mon = CoreMonitor(sim.intrinsics, CoreParams(refine_s=0.0))
+            bf = sim.blanket.field([])
+            seen = []
+            for i, f in enumerate(sim.frames()):
+                d = f.depth if sleeper else sim.noise.apply(sim.renderer.render([], bf)[0], i / sim.fps)
+                sig, _ = mon.step(np.where(d > 0, d, np.nan).astype(np.float32), f.t)
+                if sig.valid:
+                    seen.append(sig.occupied)
+            assert len(seen) >= 5
+            assert all(seen) if sleeper else not any(seen), (placement, tilt, sleeper)

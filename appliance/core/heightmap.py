@@ -200,7 +200,12 @@ def bed_coordinates(depth, geom, scale=1.0):
     return s_len, s_wid
 
 
-END_INSET_M = 0.04
+# How far in from the calibrated head and foot ends the body may start. The rectangle now spans the whole
+# bed (appliance/core/bedrect.py) and can overshoot an end by the thickness of a headboard it took for bed
+# (6-8 cm measured, bench/bed_fit.py: lengths up to 2.10 m for a 2.0 m bed); a lying person's head rests on
+# a pillow ~25 cm from the head end and an adult's feet stay >= 10 cm from the foot end (the simulator's:
+# >= 14 cm and >= 24 cm over 30 people).
+END_INSET_M = 0.10
 _OPEN_KERNEL = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
