@@ -5,8 +5,9 @@ under a blanket, a sleeper on a bare mattress, an empty bed with its blanket, an
 seed (the sleeper's posture and the noise), the simulator renders 5 noisy depth frames and the core
 calibrates on their per-pixel median (what `CoreMonitor` does first). Three rectangles are compared:
 
-- ``flat``: the rectangle of the flat mattress level alone (the core before this bench: a blanket's level
-  or the bare head end, whichever won, minus everything the sleeper covers);
+- ``flat``: the rectangle of the flat mattress level alone, which is what the core reported before
+  (a blanket's level or the bare head end, whichever won, minus everything the sleeper covers); here with
+  today's plane choice and e_len sign convention, so the difference is the rectangle alone;
 - ``outline``: the core's rectangle (`appliance.core.calibrate`: the flat level stretched along the bed to
   everything lying on it, unseen ends extended to a standard mattress);
 - ``known``: the same with the technician's mattress size entered (`calibration.bed_length_m` /
