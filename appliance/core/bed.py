@@ -17,7 +17,11 @@ pillow top, sometimes a night-stand. `choose_bed_plane` uses physics, not "the b
   `min_bed_area_m2`, measured on the plane from the pixel footprints, so it does not depend on the camera
   distance);
 - a technician-measured camera-to-mattress distance along the optical axis is a strong prior: the plane
-  whose intersection with the optical axis lies closest to it (within 25 %) wins outright.
+  whose intersection with the optical axis lies closest to it (within 25 %) wins outright;
+- a bed is level: a choice without the floor under it loses to a smaller plane (half the area floor) that
+  has it (a plane slicing obliquely through bed, blanket and wall can be large).
+
+The bed rectangle (the mattress's extent in its plane) is appliance/core/bedrect.py's.
 """
 
 import dataclasses
@@ -44,6 +48,8 @@ STRAIGHT_DOWN_DEG = 8.0      # below this tilt the image roll of gravity is unde
 STEEP_DEG = 40.0             # a camera this close to looking straight down may be rotated any way (ceiling)
 PARALLEL_DEG = 12.0          # planes within this angle belong to one orientation family
 DISTANCE_PRIOR_TOL = 0.25    # relative tolerance on the technician distance
+
+
 @dataclasses.dataclass(frozen=True)
 class BedCalibration:
     """Everything the per-frame core needs about the bed, found once at calibration.
