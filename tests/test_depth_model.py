@@ -160,6 +160,20 @@ def test_quantised_models_agree_with_fp32(models):
         assert np.abs(v - ref).max() < 0.05 * np.abs(ref).mean()
 
 
+def test_quantised_models_track_fp32_inside_the_network(models):
+    # A random relative model's output is nearly constant (ReLU head on its bias), so the output comparison
+    # above proves little; the residual stream after every block does not hide errors. Inputs: simulator
+    # renders the static model was not calibrated on, full view and bed crop.
+    from appliance.depth import export, quantize
+
+    tensors = quantize.calibration_tensors(quantize.calibration_frames(2, 240, 320, seed=11), H, W)
+    dyn = max(export.compare_outputs(models["fp32"], models["dynamic"], x=t) for t in tensors)
+    static = max(export.compare_outputs(models["fp32"], models["static"], x=t) for t in tensors)
+    # Measured: dynamic 0.9 %, static 11 % (3 calibration renders, a 32-wide random network: int8 steps are
+    # coarse next to its activations). Thresholds leave room for other seeds, not for a quantiser gone wrong.
+    assert 0 < dyn < 0.02 and 0 < static < 0.2, (dyn, static)
+
+
 def test_relative_model_is_metric_after_calibration(models):
     stage = DepthStage(DepthEstimator(models["fp32"], threads=1))
     frames = _frames(3)

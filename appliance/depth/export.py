@@ -447,8 +447,9 @@ def optimize_graph(in_path, out_path, num_heads, hidden_size, work_dir):
     return stats
 
 
-def compare_outputs(path_a, path_b, seed=0):
-    """Max over checked tensors of |a - b| / max |a|, for two fp32 models of the same input, on a random input.
+def compare_outputs(path_a, path_b, seed=0, x=None):
+    """Max over checked tensors of |a - b| / max |a|, for two models of the same input, on input `x`
+    ((1, 3, H, W) float32; default standard normal from `seed`).
 
     Checked: the output, and every LayerNormalization output both graphs share (the ViT's residual stream
     at each block, which no pass here rewrites). The output alone is not enough: a random-weights relative
@@ -472,7 +473,8 @@ def compare_outputs(path_a, path_b, seed=0):
                                for n in names if n not in have])
         sess = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
         inp = sess.get_inputs()[0]
-        x = np.random.default_rng(seed).standard_normal(inp.shape, dtype=np.float32)
+        if x is None:
+            x = np.random.default_rng(seed).standard_normal(inp.shape, dtype=np.float32)
         want = [sess.get_outputs()[0].name] + names
         results.append(sess.run(want, {inp.name: x}))
         del sess
