@@ -74,9 +74,11 @@ def test_analyzer_follows_a_change_of_intrinsics_without_spurious_events_and_ala
     assert rect.width < 160 and rect.height < 120
     # The first cropped frame measured the network's new scale: the depth units are the calibration's again.
     assert an.intrinsics_changes == 2 and an.intrinsics.width == 160
-    kinds = [(e["event"], e.get("kind")) for e in events]
-    assert kinds[0] == ("calibrated", "bed-plane")
-    assert all(ev in ("warning", "alarm") for ev, _ in kinds[1:]), kinds   # no fault, no re-calibration
+    kinds = [(e["t"], e["event"], e.get("kind")) for e in events]
+    assert kinds[0][1:] == ("calibrated", "bed-plane")
+    # No fault and no re-calibration at all; nothing but the seizure's own warnings and alarm.
+    assert not [k for k in kinds[1:] if k[1] in ("fault", "fault_clear", "calibrated")], kinds
+    assert not [k for k in kinds[1:] if k[0] < 15.0], kinds    # quiet sleep until the onset
     alarm = next(e for e in events if e["event"] == "alarm")
     assert 15.0 < alarm["t"] < 46.0 and alarm["kind"] == "tonic-clonic", alarm
     # Heights go on where they were: the quiet seconds before and after the switch.
@@ -366,3 +368,32 @@ def test_crop_to_bed_off_keeps_the_whole_frame(tmp_path, tiny_model):
     assert ("calibrated", "bed-plane") in [(e["event"], e.get("kind")) for e in out.events]
     assert stage.rois == [] and len({it for _, it, _ in seen}) == 1
     assert p.analyzer.intrinsics_changes == 0 and p.snapshot()["model"]["roi"] is None
+
+
+def test_motion_keyframe_lands_on_the_camera_grid_whatever_the_depth_crop():
+    """The flow grid is the camera image resized: a keyframe of cropped depth must put the body where the camera
+    sees it (its grid intrinsics follow from the camera's intrinsics, not the crop's)."""
+    from appliance.motion import FlowField
+    from appliance.sim.scene import L_PATIENT
+    s = config.from_dict({}, source="<test>")
+    sim = Simulation("quiet", seed=3, duration_s=4.0, fps=10.0, res=(160, 120), blanket=False)
+    cam = sim.intrinsics
+    an = Analyzer(s, cam)
+    crop = renderer = None
+    for f in sim.frames():
+        depth, intr = f.depth, cam
+        if crop is None and f.t >= 1.5:
+            _, crop = _crop_intrinsics(an, cam)
+            cc = sim.renderer.camera
+            renderer = Renderer(sim.room, Camera(cc.position, cc.R_wc, crop), ())
+        if crop is not None:
+            _, prims, blanket = sim.scene_at(f.index / sim.fps)
+            depth, intr = renderer.render(prims, blanket)[0], crop
+        an.set_intrinsics(intr, cam)
+        still = FlowField(f.t, 0.1, np.zeros((120, 160, 2), np.float32), 1.0, True, "", 1.0, 0.5)
+        an.process(f.t, depth, motion=still)
+        body_seen = f.label == L_PATIENT
+    assert an.intrinsics == crop and an.motion.keyframe is not None
+    body_kf = an.motion.keyframe.region >= 0
+    iou = np.count_nonzero(body_kf & body_seen) / np.count_nonzero(body_kf | body_seen)
+    assert iou > 0.6, iou
