@@ -40,7 +40,8 @@ def vertical_sensitivity(depth, fx, fy, cx, cy, normal):
     h, w = depth.shape
     xh = (np.arange(w, dtype=np.float32) - np.float32(cx)) / np.float32(fx)
     yh = (np.arange(h, dtype=np.float32) - np.float32(cy)) / np.float32(fy)
-    inv_z = np.where(depth > 0, 1.0 / depth, np.nan).astype(np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):   # depth 0 / NaN: no point, NaN sensitivity
+        inv_z = np.where(depth > 0, 1.0 / depth, np.nan).astype(np.float32)
     j = np.empty((h, w, 2), np.float32)
     j[..., 0] = np.float32(fx) * (np.float32(n[0]) - np.float32(n[2]) * xh[None, :]) * inv_z
     j[..., 1] = np.float32(fy) * (np.float32(n[1]) - np.float32(n[2]) * yh[:, None]) * inv_z
