@@ -187,6 +187,7 @@ class ClipWriter:
         self.errors = 0
         self.written = 0
         self.disk_full = False
+        self.disk_full_free = 0       # free bytes on the clip disk right after the write that hit ENOSPC
         self.last_error = ""
 
     def start(self):
@@ -212,6 +213,11 @@ class ClipWriter:
                 self.errors += 1
                 self.last_error = str(exc)
                 self.disk_full = isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+                if self.disk_full:
+                    try:
+                        self.disk_full_free = shutil.disk_usage(self.dir).free
+                    except OSError:
+                        self.disk_full_free = 0
                 logger.error("event clip: %s", exc)
                 self._abandon(job[1])
             except Exception:  # a bug here must not end clip writing for the rest of the night

@@ -72,6 +72,7 @@ from .capture import SourceEnded, make_source
 from .clips import ClipRecorder, ClipWriter
 from .config import resolve_path
 from .errors import CaptureError, ConfigError, NocturneError
+from .motion import FlowField
 from .outputs.base import wall_clock_iso
 from .outputs.eventlog import EventLogOutput
 from .recording import write_json_atomic
@@ -85,6 +86,7 @@ SEQ_FILE = "seq.json"
 # The standing, unacknowledged alarm: a restarted daemon raises it again instead of showing OK.
 LATCH_FILE = "alarm-latch.json"
 EVENTLOG_FILE = "events.jsonl"
+CLIP_ROOM_BYTES = 1_000_000   # space regained after a clip's ENOSPC that clears 'disk-full'
 OUTPUT_FAULT_KIND = {"mqtt": "broker-unreachable", "bedside": "bedside-lost"}
 
 
@@ -191,6 +193,12 @@ class Sequencer:
             # A torn or corrupt file: jump well ahead rather than reuse numbers consumers have seen.
             self.value = int(time.time())
             logger.warning("%s unreadable (%s); continuing sequence numbers at %d", self.path, exc, self.value)
+        if self.path.with_name(self.path.name + ".tmp").exists():
+            # A write that failed (disk full) or was cut short (power) left its temporary file: numbers past
+            # the file's were handed out unpersisted. Jump well ahead, as for a corrupt file.
+            self.value = max(self.value + 100_000, int(time.time()))
+            logger.warning("%s was not updated by the last run; continuing sequence numbers at %d", self.path,
+                           self.value)
 
     def next(self):
         with self._lock:
@@ -821,6 +829,7 @@ class Pipeline:
             if self.analyzer is not None and now - last_tick >= 0.5:
                 last_tick = now
                 self._emit_all(self.analyzer.tick(now))
+                self._persist_latch()   # retries a write that failed (disk full); a no-op otherwise
         # SIGTERM: the item in hand is finished; what the supervisor raised last still goes out.
         self._drain_control()
         if self.clips is not None:
@@ -846,10 +855,13 @@ class Pipeline:
             if self.capture_info is not None:  # the clip's nominal rate: the model's, or the depth source's
                 self.clips.fps = self.settings.depth.keyframe_fps if self.estimator is not None \
                     else self.capture_info.fps
-            # A FlowField arrives at camera rate and does not align with keyframe depth: clips keep depth only
-            # then (see docs); a motion array that comes with each depth frame is kept beside it.
+            # A motion array that comes with each depth frame (a recording's motion.npy) is kept beside it; a
+            # camera-rate FlowField goes to the clip's motion stream below (docs/recording-format.md).
             self.clips.push(item.t, item.depth, item.intrinsics,
-                            item.motion if isinstance(item.motion, np.ndarray) else None)
+                            item.motion if isinstance(item.motion, np.ndarray) else None, camera=item.camera)
+        if self.clips is not None and isinstance(item.motion, FlowField):
+            # Before analyzer.process, so the field of the frame whose event opens a clip is in the clip.
+            self.clips.push_motion(item.t, item.motion)
         if item.depth is not None:
             set_intr = getattr(self.analyzer, "set_intrinsics", None)
             if set_intr is not None:   # the bed crop switched on or off: new depth intrinsics (module docstring)
@@ -960,7 +972,6 @@ class Pipeline:
         latch = latched()
         if (latch or {}).get("kind") == (self._latch or {}).get("kind"):
             return
-        self._latch = latch
         path = self.state_dir / LATCH_FILE
         try:
             if latch:
@@ -969,6 +980,8 @@ class Pipeline:
                 path.unlink(missing_ok=True)
         except OSError as exc:  # the alarm itself went out; only its survival of a restart is at risk
             logger.error("cannot persist the standing alarm in %s: %s", path, exc)
+            return  # self._latch stays what is on disk: the next event or tick tries again
+        self._latch = latch
 
     # ---------------------------------------------------------------------------------------------- bus
 
@@ -1015,7 +1028,9 @@ class Pipeline:
                         rate < c.fps_collapse_ratio * expected,
                         f"{rate:.1f} frames/s, expected {expected:.1f}")
         self._fault("model-error", bool(self.model_error), self.model_error)
-        puts = self.frame_q.puts.count(now) + self.core_q.puts.count(now)
+        # The share of camera frames lost: each frame enters frame_q once and is lost at most once (in
+        # frame_q or in core_q); adding core_q's puts to the denominator would about halve the share.
+        puts = self.frame_q.puts.count(now)
         drops = self.frame_q.drops.count(now) + self.core_q.drops.count(now)
         # Not in the first 10 s of analysis: building the analyzer and the first calibration take a while.
         warm = self._analyzer_ready is not None and now - self._analyzer_ready > self.overload_warmup_s
@@ -1032,8 +1047,12 @@ class Pipeline:
         except OSError as exc:
             self._fault("disk-full", True, str(exc))
             return
-        full = free_mb < self.settings.general.min_free_mb or \
-            (self.clip_writer is not None and self.clip_writer.disk_full)
+        cw = self.clip_writer
+        if cw is not None and cw.disk_full and usage.free > cw.disk_full_free + CLIP_ROOM_BYTES:
+            # A clip hit ENOSPC and space has come back since: the cause went (the writer itself resets
+            # the flag only when a later clip completes, which may be nights away).
+            cw.disk_full = False
+        full = free_mb < self.settings.general.min_free_mb or (cw is not None and cw.disk_full)
         self._fault("disk-full", full, f"{free_mb:.0f} MB free on {self.state_dir}")
 
     def _check_outputs(self):
@@ -1120,7 +1139,8 @@ class Pipeline:
                       "roi": _rect_list(self._roi()[1]), "roi_changes": self.roi_changes},
             "clips": None if self.clip_writer is None else
             {"dir": str(self.clip_writer.dir), "written": self.clip_writer.written,
-             "dropped_frames": self.clip_writer.dropped, "errors": self.clip_writer.errors,
+             "dropped_frames": self.clip_writer.dropped, "lost_frames": self.clip_writer.lost,
+             "errors": self.clip_writer.errors,
              "backlog": self.clip_writer.backlog, "buffered_mb": round(self.clips.buffered_bytes / 1e6, 2)},
             "outputs": healths,
             "watchdog": {"systemd": self.notifier.enabled, "pings": self.watchdog_pings,
