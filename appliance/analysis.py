@@ -24,7 +24,8 @@ def core_params(settings):
     c, d = settings.calibration, settings.detector
     return CoreParams(plane_threshold_m=c.plane_threshold_m, min_inlier_ratio=c.min_inlier_ratio,
                       recheck_s=c.recheck_s, moved_angle_deg=c.moved_angle_deg, moved_offset_m=c.moved_offset_m,
-                      min_body_height_m=d.min_body_height_m, camera_to_mattress_m=c.camera_to_mattress_m)
+                      min_body_height_m=d.min_body_height_m, camera_to_mattress_m=c.camera_to_mattress_m,
+                      bed_length_m=c.bed_length_m, bed_width_m=c.bed_width_m)
 
 
 class Analyzer:

@@ -77,3 +77,17 @@ def test_cli_config_check_exit_codes(tmp_path):
                          cwd=ROOT, capture_output=True, text=True)
     assert bad.returncode == ConfigError.exit_code
     assert "unknown table [x]" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_technician_bed_size_reaches_the_core(tmp_path):
+    # The [calibration] bed size must arrive in CoreParams, which hands it to calibrate(); a size that does not
+    # reach the core would leave unseen bed ends at the standard 2.0 x 0.9 m without anyone noticing.
+    from appliance.analysis import core_params
+    from appliance.core import CoreParams
+
+    p = tmp_path / "n.toml"
+    p.write_text("[calibration]\nbed_length_m = 1.9\nbed_width_m = 1.4\n")
+    cp = core_params(config.load(p))
+    assert (cp.bed_length_m, cp.bed_width_m) == (1.9, 1.4)
+    with pytest.raises(ValueError, match="bed_width_m"):
+        CoreParams(bed_width_m=-1.0)

@@ -68,6 +68,8 @@ class CoreParams:
     moved_confirm_s : s, how long a suspicion must last before the plane is re-fitted.
     min_body_height_m : m, lowest height of a body pixel.                   (detector.min_body_height_m)
     max_body_height_m : m, highest.
+    bed_length_m, bed_width_m : m, the mattress size the technician measured (0: unknown; ends the camera
+        cannot see are completed to it, else to a standard 2.0 x 0.9 m).
     camera_to_mattress_m : m, technician distance (0: depth is metric).     (calibration.camera_to_mattress_m)
     calib_frames : frames whose per-pixel median is calibrated on.
     recalib_interval_s : s, between calibration attempts while none holds.
@@ -99,6 +101,8 @@ class CoreParams:
     min_body_height_m: float = 0.04
     max_body_height_m: float = 1.2
     camera_to_mattress_m: float = 0.0
+    bed_length_m: float = 0.0
+    bed_width_m: float = 0.0
     calib_frames: int = 5
     recalib_interval_s: float = 1.0
     min_valid_fraction: float = 0.3
@@ -123,7 +127,7 @@ class CoreParams:
             raise ValueError(f"`motion_pixels` must be 'union', 'both' or 'surface', got {self.motion_pixels!r}")
         if self.height_weighting not in ("area", "pixel"):
             raise ValueError(f"`height_weighting` must be 'area' or 'pixel', got {self.height_weighting!r}")
-        for name in ("camera_to_mattress_m", "moved_confirm_s", "bed_margin_m", "background_tau_s", "refine_s"):
+        for name in ("camera_to_mattress_m", "bed_length_m", "bed_width_m", "moved_confirm_s", "bed_margin_m", "background_tau_s", "refine_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"`{name}` must be a number >= 0, got {v!r}")
@@ -143,7 +147,7 @@ def calibrate_frames(frames, intrinsics, params=None):
     p = params or CoreParams()
     return calibrate(median_depth(frames), intrinsics, plane_threshold_m=p.plane_threshold_m,
                      min_inlier_ratio=p.min_inlier_ratio, camera_to_mattress_m=p.camera_to_mattress_m,
-                     rng=p.seed)
+                     rng=p.seed, bed_length_m=p.bed_length_m, bed_width_m=p.bed_width_m)
 
 
 def calibrate_recording(recording, params=None, start=0):
