@@ -150,7 +150,7 @@ class AffineNetwork(DepthEstimator):
 
 
 class MaskedRefitStage(DepthStage):
-    """`DepthStage` with the fix proposed to its owner: `set_roi(roi, bed_mask)` and the per-frame re-fit of a
+    """A reference implementation of what `DepthStage` must do (kept so the test compares the two): re-fit a
     relative model's (s, t) on the mattress pixels only (`refit_scale(..., mask=...)`), not the whole crop."""
 
     bed_mask = None
@@ -172,13 +172,7 @@ class MaskedRefitStage(DepthStage):
         return DepthFrame(metric.disparity_to_depth(out.values, scale.scale, scale.shift), out.intrinsics)
 
 
-@pytest.mark.parametrize("stage_cls", [
-    pytest.param(DepthStage, marks=pytest.mark.xfail(strict=True, reason=(
-        "DepthStage.process re-fits a relative model's scale over every pixel of the bed crop (blanket, "
-        "sleeper, floor): the core then sees its bed 7 % off in scale and warped; fix: fit on the mattress "
-        "mask the daemon hands over (MaskedRefitStage below, engineer A's report)"))),
-    MaskedRefitStage,
-])
+@pytest.mark.parametrize("stage_cls", [DepthStage, MaskedRefitStage])
 def test_relative_model_on_the_crop_tracks_its_scale_against_the_mattress(tiny_model, stage_cls):
     """A relative model changes (s, t) with the crop; the stage re-fits them against the bed as the whole
     frame showed it (plane and mattress pixels handed over as the daemon does): the core sees the same bed."""
@@ -199,10 +193,7 @@ def test_relative_model_on_the_crop_tracks_its_scale_against_the_mattress(tiny_m
             rect = pp.roi_from_points(an.bed_box_points(0.5), cam, 0.1)
             stage.bed_plane = InversePlane(*an.bed_inverse_plane())
             mattress = resample(an.mattress_pixels().astype(np.int32), an.intrinsics, cam, nearest=True) > 0
-            if stage_cls is MaskedRefitStage:
-                stage.set_roi(rect, bed_mask=mattress)
-            else:
-                stage.set_roi(rect)
+            stage.set_roi(rect, bed_mask=mattress)
             net.cropped = True
         out = stage.process(f.gray, cam)
         if an is None:

@@ -17,6 +17,10 @@ from . import manifest as manifest_mod
 from . import metric, preprocess
 from .preprocess import Rect
 
+# Pixels a relative model's per-frame scale re-fit uses (evenly subsampled): a plane's two unknowns need few,
+# measured at 266² (load ~2): 9.3 ms/frame with 20000 pixels, 2.2-2.7 ms with 3000.
+REFIT_MAX_PIXELS = 3000
+
 logger = logging.getLogger(__name__)
 
 PROVIDERS = {"cpu": "CPUExecutionProvider", "openvino": "OpenVINOExecutionProvider"}
@@ -228,6 +232,8 @@ class DepthStage:
         self.last_scale = scale  # the (s, t) used for the most recent frame
         self._border = None
         self._roi = None
+        self._bed_mask = None
+        self._mask_cache = None  # (output intrinsics, bed mask resampled onto them)
 
     @classmethod
     def from_settings(cls, depth_settings):
@@ -242,9 +248,34 @@ class DepthStage:
         """True when process() can produce metres (metric model, or relative model with a scale)."""
         return self.estimator.kind == "metric" or self.scale is not None
 
-    def set_roi(self, roi):
-        """Run the model on `roi` (Rect in camera pixels, e.g. the calibrated bed plus a margin); None: whole frame."""
+    def set_roi(self, roi, bed_mask=None):
+        """Run the model on `roi` (Rect in camera pixels, e.g. the calibrated bed plus a margin); None: whole frame.
+
+        bed_mask : ndarray (H, W) bool on the camera image, or None: the pixels that showed bare mattress when
+            the whole frame was calibrated. A relative model's per-frame scale is re-fitted on these only; over
+            the whole crop the blanket, the sleeper and the floor bias it (a test measured 7 % off).
+        """
         self._roi = roi
+        self._bed_mask = None if bed_mask is None or roi is None else np.asarray(bed_mask, dtype=bool)
+        self._mask_cache = None
+
+    def _output_mask(self, out_intr, cam_intr):
+        """The camera-image bed mask on the model output's pixels (nearest), cached while the crop holds.
+
+        Both maps share the camera centre: output pixel u sees camera pixel (u - cx_o) / fx_o * fx_c + cx_c.
+        """
+        m = self._bed_mask
+        if m is None:
+            return None
+        key = (out_intr, cam_intr)
+        if self._mask_cache is None or self._mask_cache[0] != key:
+            u = np.rint((np.arange(out_intr.width) - out_intr.cx) / out_intr.fx * cam_intr.fx + cam_intr.cx)
+            v = np.rint((np.arange(out_intr.height) - out_intr.cy) / out_intr.fy * cam_intr.fy + cam_intr.cy)
+            u, v = u.astype(np.int64), v.astype(np.int64)
+            inside = ((u >= 0) & (u < m.shape[1]))[None, :] & ((v >= 0) & (v < m.shape[0]))[:, None]
+            out = m[np.clip(v, 0, m.shape[0] - 1)[:, None], np.clip(u, 0, m.shape[1] - 1)[None, :]] & inside
+            self._mask_cache = (key, out)
+        return self._mask_cache[1]
 
     def reset_border(self):
         self._border = None
@@ -306,7 +337,9 @@ class DepthStage:
                 # Inside a bed crop the mattress dominates the view: re-fit this frame's (s, t) on it, since a
                 # relative model's normalisation drifts with content. Outside a bed crop the mattress may be a
                 # minority of the pixels and the robust fit could lock onto the floor: keep the calibration.
-                fit = metric.refit_scale(out.values, out.intrinsics, self.bed_plane, shift=self.scale.shift)
+                fit = metric.refit_scale(out.values, out.intrinsics, self.bed_plane,
+                                         mask=self._output_mask(out.intrinsics, intrinsics), shift=self.scale.shift,
+                                         max_pixels=REFIT_MAX_PIXELS)
                 if fit:
                     scale = fit
             self.last_scale = scale
