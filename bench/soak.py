@@ -98,11 +98,18 @@ def truth_stage(settings, truth):
     from appliance.motion import resample
 
     class TruthStage(DepthStage):
+        _held = None
+
         def process(self, frame, intrinsics):
             out = super().process(frame, intrinsics)   # the real model on the real crop: the real cost
             item = truth.get(id(frame))
+            if item is None and self._held is not None and self._held[0] is frame:
+                # A frozen camera repeats one image for longer than `truth` remembers: keep its depth (falling
+                # back to the random network's values made the core report a false 'camera-moved').
+                item = self._held[1]
             if item is None:
                 return out
+            self._held = (frame, item)
             _, depth, cam = item
             z = resample(np.where(depth > 0, depth, np.nan).astype(np.float32), cam, out.intrinsics, nearest=True)
             return DepthFrame(np.where(np.isfinite(z), z, 0.0).astype(np.float32), out.intrinsics)
