@@ -718,11 +718,9 @@ class Pipeline:
             # than the stage's start-up fit over the whole frame, where the floor may outweigh the bed.
             from .depth.metric import InversePlane
             self.estimator.bed_plane = InversePlane(*plane)
-        if _takes_keyword(set_roi, "bed_mask"):
-            # Fit the per-frame scale on the mattress only (not the blanket, the sleeper, the floor).
-            set_roi(rect, bed_mask=mattress if rect is not None else None)
-        else:
-            set_roi(rect)
+        # The mattress mask: a relative model re-fits its per-frame scale there only (not on the blanket, the
+        # sleeper, the floor).
+        set_roi(rect, bed_mask=mattress if rect is not None else None)
         logger.info("depth model now runs on %s", "the whole frame" if rect is None else
                     f"the bed crop x {rect.x0}..{rect.x1}, y {rect.y0}..{rect.y1}")
 
@@ -1198,14 +1196,6 @@ class Pipeline:
     def wait(self, timeout=None):
         """Block until the source has ended (recording, simulated night) or `timeout` s; True if ended."""
         return self.finished.wait(timeout)
-
-
-def _takes_keyword(fn, name):
-    import inspect
-    try:
-        return name in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 def _roi_changed(cur, new, cam):

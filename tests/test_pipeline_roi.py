@@ -265,10 +265,10 @@ class TruthStage(DepthStage):
         self.input_rects = []    # the camera rectangle the network saw, per inference
         self.roi = None
 
-    def set_roi(self, roi):
+    def set_roi(self, roi, bed_mask=None):
         self.rois.append(roi)
         self.roi = roi
-        super().set_roi(roi)
+        super().set_roi(roi, bed_mask=bed_mask)
 
     def process(self, frame, intrinsics):
         out = super().process(frame, intrinsics)
