@@ -118,6 +118,27 @@ def truth_stage(settings, truth):
     return TruthStage(base.estimator)
 
 
+class LatencyLog:
+    """Every decision latency of the run in arrays allocated up front: a growing list of tuples (~90 bytes per
+    frame, ~1.5 MB in 30 min) would show up as the daemon's RSS growth."""
+
+    def __init__(self, capacity):
+        import numpy as np
+
+        self.key = np.zeros(capacity, dtype=bool)
+        self.dt = np.zeros(capacity, dtype=np.float64)
+        self.n = 0
+
+    def append(self, item):
+        if self.n < self.dt.size:   # beyond capacity the figures stop rather than the memory grow
+            self.key[self.n], self.dt[self.n] = item
+            self.n += 1
+
+    def values(self, keyframes_only=False):
+        dt = self.dt[:self.n]
+        return (dt[self.key[:self.n]] if keyframes_only else dt).tolist()
+
+
 class Recorder(Output):
     """Keeps every event with the monotonic time it reached the outputs."""
 
@@ -193,7 +214,7 @@ def main(argv=None):
     pipe = Pipeline(settings, source=src, outputs=[rec], speed=args.speed, lossless=args.lossless,
                     estimator=estimator)
     load0 = os.getloadavg()
-    pipe.latency_log = log = []
+    pipe.latency_log = log = LatencyLog(int(args.minutes * 60 * args.fps * 1.5) + 1000)
     wall_s = args.minutes * 60.0
     faults = [] if args.no_faults else [(0.45 * wall_s, "unplug", "camera-lost"),
                                         (0.75 * wall_s, "freeze", "camera-frozen")]
@@ -253,8 +274,7 @@ def main(argv=None):
         t_stop = time.monotonic()
         snap = pipe.snapshot()
         lat = {n: s["latency_ms"] for n, s in snap["stages"].items()}
-        decision = [v for _, v in log]
-        key_decision = [v for k, v in log if k]
+        decision, key_decision = log.values(), log.values(keyframes_only=True)
         pipe.stop()
         logs.stop()
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)
