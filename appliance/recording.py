@@ -542,15 +542,7 @@ class Recording:
         tdtype, tshape, _ = heads["t"]
         if len(tshape) != 1 or tdtype != np.float64:
             raise RecordingError(f"{self.path / 't.npy'}: shape {tshape} dtype {tdtype}, expected (T,) float64")
-        counts = {}
-        for name, (dtype, shape, offset) in heads.items():
-            p = self.path / f"{name}.npy"
-            frame_bytes = int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize
-            whole = (p.stat().st_size - offset) // frame_bytes if frame_bytes else shape[0]
-            if self.complete and whole < shape[0]:
-                raise RecordingError(f"{p}: header says {shape[0]} frames but the file holds only {whole} "
-                                     "(truncated file)")
-            counts[name] = shape[0] if self.complete else whole
+        counts = _frame_counts(self.path, heads, self.complete)
         if self.complete:
             if counts["depth"] != counts["t"]:
                 raise RecordingError(f"{self.path}: depth.npy has {counts['depth']} frames but t.npy has "
@@ -797,15 +789,7 @@ class MotionStream:
             elif (dtype, tuple(shape[1:])) != want[name]:
                 raise RecordingError(f"{p}: dtype {dtype} frames {tuple(shape[1:])}, but meta.json "
                                      f"'motion.fields.{name}' says {want[name][0]} {want[name][1]}")
-        counts = {}
-        for name, (dtype, shape, offset) in heads.items():
-            p = self.path / f"{name}.npy"
-            frame_bytes = int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize
-            whole = (p.stat().st_size - offset) // frame_bytes if frame_bytes else shape[0]
-            if self.complete and whole < shape[0]:
-                raise RecordingError(f"{p}: header says {shape[0]} frames but the file holds only {whole} "
-                                     "(truncated file)")
-            counts[name] = shape[0] if self.complete else whole
+        counts = _frame_counts(self.path, heads, self.complete)
         if self.complete:
             for name, c in counts.items():
                 if c != counts["t"]:
@@ -849,3 +833,21 @@ class MotionStream:
 def open_recording(path):
     """Open a recording for streaming; `RecordingError` naming the file and field on malformed input."""
     return Recording(path)
+
+
+def _frame_counts(directory, heads, complete):
+    """Frames per stream `{name: count}` from `heads` ({name: (dtype, shape, data offset)} of DIR/name.npy).
+
+    A complete recording must hold every frame its header declares; an incomplete one (its writer was
+    killed) counts the whole frames on disk, whatever the header says.
+    """
+    counts = {}
+    for name, (dtype, shape, offset) in heads.items():
+        p = directory / f"{name}.npy"
+        frame_bytes = int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize
+        whole = (p.stat().st_size - offset) // frame_bytes if frame_bytes else shape[0]
+        if complete and whole < shape[0]:
+            raise RecordingError(f"{p}: header says {shape[0]} frames but the file holds only {whole} "
+                                 "(truncated file)")
+        counts[name] = shape[0] if complete else whole
+    return counts
