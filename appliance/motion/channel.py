@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .lift import region_speeds, vertical_sensitivity
+from .lift import lift_plan, plan_speeds, vertical_sensitivity
 
 
 def grid_intrinsics(intrinsics, width, height):
@@ -43,6 +43,7 @@ class Keyframe:
     sensitivity: np.ndarray   # (h, w, 2) px/m
     region: np.ndarray        # (h, w) int32, -1 off the body
     signals: object           # the keyframe's FrameSignals
+    plan: object = None       # lift.LiftPlan: the usable body pixels, gathered once per keyframe
 
 
 class MotionChannel:
@@ -71,7 +72,7 @@ class MotionChannel:
         d = resample(np.asarray(depth, np.float32), depth_intrinsics, grid_intr)
         r = resample(reg, depth_intrinsics, grid_intr, nearest=True)
         sens = vertical_sensitivity(d, grid_intr.fx, grid_intr.fy, grid_intr.cx, grid_intr.cy, normal)
-        self.keyframe = Keyframe(float(t), sens, r, signals)
+        self.keyframe = Keyframe(float(t), sens, r, signals, lift_plan(sens, r, self.min_sensitivity))
 
     def invalidate(self):
         self.keyframe = None
@@ -93,7 +94,10 @@ class MotionChannel:
             # A gated frame is a missing sample, never motion: NaN speeds.
             return dataclasses.replace(kf.signals, t=field.t, motion_mps=math.nan,
                                        region_vz=np.full(6, np.nan))
-        rvz, motion, cov = region_speeds(field.flow, kf.sensitivity, kf.region, self.min_sensitivity)
+        plan = kf.plan if kf.plan is not None else lift_plan(kf.sensitivity, kf.region, self.min_sensitivity)
+        # Flow is NaN outside the tracker's computed box (the bed region): those pixels drop out like any
+        # invalid one, so only the body pixels the tracker measured contribute.
+        rvz, motion, cov = plan_speeds(field.flow, plan)
         self.coverage = cov
         self.last_reason = ""
         return dataclasses.replace(kf.signals, t=field.t, motion_mps=motion, region_vz=rvz)

@@ -4,6 +4,12 @@ The depth model runs at ~3 frames/s on the target CPU, too slow for 7–8 Hz clo
 > 16 samples/s). Optical flow runs at camera rate for a few milliseconds a frame. Only the flow field and a
 few global figures leave this module — never the image, which the caller drops after `update`.
 
+Region of interest. Given the bed outline on its grid (`set_roi`), the tracker computes flow, the light
+checks and the texture figure on the outline's bounding box plus a margin of a little more than one DIS
+patch, and returns the flow on the full grid with NaN outside that box; without one, the whole grid. The
+box is the cost saving (the bed is a fraction of the image from most placements); the margin keeps the
+patches that straddle the box's edge off the bed.
+
 Light robustness. DIS optical flow matches patches of intensity, so it is largely insensitive to a smooth
 change of gain, but a light switched on, an IR illuminator toggling or an auto-exposure step changes the
 image everywhere at once. Each frame is normalised by a robust global gain (median ratio to the previous
@@ -65,6 +71,9 @@ class FlowTracker:
         with the still mattress around it. On the simulator's clonic seizures the "fast" preset recovered
         16 % of the true image motion of body pixels from a foot camera and 1-3 % from a side or corner
         camera; "fine" 71 %, 18 % and 51 % (bench/motion.py --part a, the flow-accuracy table).
+    roi_margin : int, grid pixels added around the region of interest's bounding box (`set_roi`); the flow
+        is computed on that box only. 10 px is more than one DIS patch (8 px), so the patches that touch the
+        box's edge, which see a replicated border, lie outside the region itself.
     """
 
     PRESETS = ("fine", "ultrafast", "fast", "medium")
@@ -72,17 +81,20 @@ class FlowTracker:
     _FINE = (0, 8, 6, 12, 0)
 
     def __init__(self, width=160, jump_log_ratio=0.15, changed_fraction=0.5, changed_level=0.12, max_dt_s=0.5,
-                 texture_grad=2.0, preset="fine"):
+                 texture_grad=2.0, preset="fine", roi_margin=10):
         import cv2
 
         if not width >= 32:
             raise ValueError(f"`width` must be >= 32, got {width}")
+        if not 0 <= roi_margin <= 64:
+            raise ValueError(f"`roi_margin` must be 0..64 grid pixels, got {roi_margin}")
         self.width = int(width)
         self.jump_log_ratio = float(jump_log_ratio)
         self.changed_fraction = float(changed_fraction)
         self.changed_level = float(changed_level)
         self.max_dt_s = float(max_dt_s)
         self.texture_grad = float(texture_grad)
+        self.roi_margin = int(roi_margin)
         self._cv2 = cv2
         if preset not in self.PRESETS:
             raise ValueError(f"`preset` must be one of {self.PRESETS}, got {preset!r}")
@@ -97,15 +109,28 @@ class FlowTracker:
             self._dis.setVariationalRefinementIterations(vr)
         else:
             self._dis = cv2.DISOpticalFlow_create(getattr(cv2, f"DISOPTICAL_FLOW_PRESET_{preset.upper()}"))
-        self._grid = None  # pixel coordinate grids of the flow image (for the brightness-constancy warp)
+        self._grid = None  # (h, w, 2) pixel coordinates of the computed box (for the brightness-constancy warp)
         self._prev = None
         self._prev_t = None
         self.scale = None
         self.roi = None
+        self._roi_box = None
+        self.box = None    # (y0, y1, x0, x1) grid pixels where the last frame's flow was computed
 
     def set_roi(self, mask):
-        """Restrict the photometric and texture figures to `mask` (flow-grid shape bool), e.g. the bed."""
-        self.roi = None if mask is None else np.asarray(mask, bool)
+        """Compute flow only around `mask` (flow-grid shape bool, e.g. the bed outline); None: the whole grid.
+
+        Flow, the light checks and the texture figure are computed on the mask's bounding box grown by
+        `roi_margin` grid pixels; the photometric and texture figures count the mask's pixels only. Outside
+        the box the returned flow is NaN (no measurement), which the lifting drops like any invalid pixel.
+        """
+        if mask is None:
+            self.roi, self._roi_box = None, None
+            return
+        m = np.asarray(mask, bool)
+        if m.ndim != 2:
+            raise ValueError(f"`mask` must be a 2-D (h, w) bool grid, got shape {m.shape}")
+        self.roi, self._roi_box = m, roi_box(m, self.roi_margin)
 
     def reset(self):
         self._prev = None
@@ -127,7 +152,8 @@ class FlowTracker:
     def update(self, gray, t):
         """Flow from the previous frame to `gray` (H, W) uint8 (or BGR) taken at `t` seconds.
 
-        Returns a `FlowField` (invalid for the first frame and after a gap or a photometric jump).
+        Returns a `FlowField` (invalid for the first frame and after a gap or a photometric jump). With a
+        region of interest (`set_roi`) the flow is computed on its box only and is NaN elsewhere.
         """
         cv2 = self._cv2
         g = self._small(gray)
@@ -140,40 +166,89 @@ class FlowTracker:
             return FlowField(float(t), dt, np.full(shape, np.nan, np.float32), self.scale, False, reason, gain,
                              texture)
 
+        roi = self.roi if self.roi is not None and self.roi.shape == g.shape else None
+        if roi is None:
+            y0, y1, x0, x1 = 0, g.shape[0], 0, g.shape[1]
+        elif self._roi_box is None:
+            self.box = None
+            return invalid("empty region")
+        else:
+            y0, y1, x0, x1 = self._roi_box
+        self.box = (y0, y1, x0, x1)
         if prev is None or prev.shape != g.shape:
             return invalid("first frame")
         dt = float(t) - prev_t
         if not (0 < dt <= self.max_dt_s):
             return invalid(f"gap of {dt:.3f} s")
-        roi = self.roi if self.roi is not None and self.roi.shape == g.shape else None
-        a = prev.astype(np.float32)
-        b = g.astype(np.float32)
-        sel_a = a[roi] if roi is not None else a.ravel()
-        sel_b = b[roi] if roi is not None else b.ravel()
-        ok = (sel_a > 4) & (sel_b > 4)  # black pixels carry no brightness information
-        if np.count_nonzero(ok) < 50:
-            return invalid("too dark")
+        # Everything below runs on the box only: the cost scales with the bed's share of the image.
+        gb = np.ascontiguousarray(g[y0:y1, x0:x1])
+        a = prev[y0:y1, x0:x1].astype(np.float32)
+        b = gb.astype(np.float32)
+        r = None if roi is None else roi[y0:y1, x0:x1]
+        sel_a = a[r] if r is not None else a.ravel()
+        sel_b = b[r] if r is not None else b.ravel()
         # Robust global gain; every 4th pixel is plenty for a median and a quarter of the cost.
-        gain = float(np.median(sel_b[ok][::4] / sel_a[ok][::4]))
-        gx = cv2.Sobel(b, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-        gy = cv2.Sobel(b, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-        grad = np.hypot(gx, gy)
-        texture = float(np.mean((grad[roi] if roi is not None else grad) > self.texture_grad))
+        sel_a, sel_b = sel_a[::4], sel_b[::4]
+        ok = (sel_a > 4) & (sel_b > 4)  # black pixels carry no brightness information
+        if np.count_nonzero(ok) < 13:   # ~50 pixels before the subsampling
+            return invalid("too dark")
+        gain = float(np.median(sel_b[ok] / sel_a[ok]))
+        # Texture share: |Sobel/8| > texture_grad, compared squared (no sqrt, no division per pixel).
+        gx = cv2.Sobel(b, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(b, cv2.CV_32F, 0, 1, ksize=3)
+        g2 = gx * gx
+        g2 += gy * gy
+        textured = g2 > np.float32((8.0 * self.texture_grad) ** 2)
+        texture = float(np.mean(textured[r] if r is not None else textured))
         if abs(math.log(max(gain, 1e-6))) > self.jump_log_ratio:
             return invalid("photometric jump", gain, texture)
         # Gain-normalise the older frame so a smooth exposure change is not read as motion.
-        a_n = np.clip(a * gain, 0, 255).astype(np.uint8)
-        flow = self._dis.calc(a_n, g, None)
+        a_n = np.clip(a * np.float32(gain), 0, 255).astype(np.uint8)
+        flow = self._dis.calc(a_n, gb, None)
         # Brightness constancy check: warp the older frame with the flow and compare.
-        hh, ww = g.shape
-        if self._grid is None or self._grid[0].shape != g.shape:
-            self._grid = np.meshgrid(np.arange(ww, dtype=np.float32), np.arange(hh, dtype=np.float32))
-        xs, ys = self._grid
-        warped = cv2.remap(a_n, xs - flow[..., 0], ys - flow[..., 1], cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
-        rel = np.abs(b - warped) / np.maximum(b, 16.0)
-        rel_sel = rel[roi] if roi is not None else rel.ravel()
-        if float(np.mean(rel_sel > self.changed_level)) > self.changed_fraction:
+        hh, ww = gb.shape
+        if self._grid is None or self._grid.shape[:2] != gb.shape:
+            xs, ys = np.meshgrid(np.arange(ww, dtype=np.float32), np.arange(hh, dtype=np.float32))
+            self._grid = np.stack([xs, ys], -1)
+        warped = cv2.remap(a_n, self._grid - flow, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # |b - warped| / max(b, 16) > level, without a division per pixel.
+        changed = np.abs(b - warped) > np.maximum(b, np.float32(16.0)) * np.float32(self.changed_level)
+        if float(np.mean(changed[r] if r is not None else changed)) > self.changed_fraction:
             return invalid("photometric change", gain, texture)
-        return FlowField(float(t), dt, (flow / np.float32(dt)).astype(np.float32), self.scale, True, "", gain,
-                         texture)
+        flow *= np.float32(1.0 / dt)
+        if roi is None:
+            return FlowField(float(t), dt, flow, self.scale, True, "", gain, texture)
+        full = np.full(shape, np.nan, np.float32)
+        full[y0:y1, x0:x1] = flow
+        return FlowField(float(t), dt, full, self.scale, True, "", gain, texture)
+
+
+# DIS needs a few patches in each direction at its coarsest pyramid level; below this the box is grown.
+MIN_BOX = 24
+
+
+def roi_box(mask, margin):
+    """Bounding box (y0, y1, x0, x1) of the True pixels of `mask` (h, w), grown by `margin` pixels on each
+    side and to at least MIN_BOX pixels per side, clipped to the grid; None when the mask is empty.
+
+    The margin keeps DIS's patch border effects (a patch at the image edge sees only half its support and
+    the replicated border) off the masked pixels: 10 grid pixels is more than one 8-px patch.
+    """
+    m = np.asarray(mask, bool)
+    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+    if rows.size == 0:
+        return None
+    h, w = m.shape
+
+    def span(lo, hi, n):
+        lo, hi = max(0, lo - margin), min(n, hi + 1 + margin)
+        short = min(MIN_BOX, n) - (hi - lo)
+        if short > 0:
+            lo = max(0, lo - (short + 1) // 2)
+            hi = min(n, max(hi + short // 2, lo + min(MIN_BOX, n)))
+            lo = min(lo, hi - min(MIN_BOX, n))
+        return int(lo), int(hi)
+
+    y0, y1 = span(int(rows[0]), int(rows[-1]), h)
+    x0, x1 = span(int(cols[0]), int(cols[-1]), w)
+    return y0, y1, x0, x1

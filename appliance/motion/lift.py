@@ -13,6 +13,8 @@ For pure vertical motion the estimate is unbiased; horizontal motion leaks into 
 of the horizontal image motion parallel to j (for an oblique camera, motion toward or away from it).
 """
 
+import dataclasses
+
 import numpy as np
 
 N_REGIONS = 6
@@ -72,6 +74,65 @@ def lift_flow(flow, sensitivity, min_sensitivity=20.0):
     return vz, jj
 
 
+@dataclasses.dataclass(frozen=True)
+class LiftPlan:
+    """A keyframe's usable body pixels, gathered once so each flow field costs O(body pixels), not O(grid).
+
+    Attributes
+    ----------
+    shape : (h, w) of the grid.
+    index : ndarray (n,) int, flat grid indices of the body pixels that can see vertical motion.
+    sens : ndarray (n, 2) float32, their vertical sensitivity, px/m.
+    jj : ndarray (n,) float64, |j|², the least-squares weight (> 0).
+    region : ndarray (n,) int, their region 0..5.
+    n_body : int, body pixels in all (usable or not; the coverage's denominator).
+    """
+
+    shape: tuple
+    index: np.ndarray
+    sens: np.ndarray
+    jj: np.ndarray
+    region: np.ndarray
+    n_body: int
+
+
+def lift_plan(sensitivity, region, min_sensitivity=20.0):
+    """The `LiftPlan` of a keyframe: `sensitivity` (h, w, 2) px/m, `region` (h, w) int (-1 off the body)."""
+    sensitivity = np.asarray(sensitivity, np.float32)
+    region = np.asarray(region)
+    if sensitivity.shape != (*region.shape, 2):
+        raise ValueError(f"`sensitivity` {sensitivity.shape} does not match `region` {region.shape} + (2,)")
+    jj = np.einsum("hwc,hwc->hw", sensitivity, sensitivity)
+    body = region >= 0
+    with np.errstate(invalid="ignore"):
+        use = body & np.isfinite(jj) & (jj >= np.float32(min_sensitivity) ** 2)
+    idx = np.flatnonzero(use)
+    return LiftPlan(region.shape, idx, sensitivity.reshape(-1, 2)[idx], jj.ravel()[idx].astype(np.float64),
+                    region.ravel()[idx].astype(np.intp), int(np.count_nonzero(body)))
+
+
+def plan_speeds(flow, plan):
+    """`region_speeds` with a prepared `LiftPlan`: (region_vz (6,) m/s, motion_mps, coverage)."""
+    if flow.shape != (*plan.shape, 2):
+        raise ValueError(f"`flow` {flow.shape} does not match the plan's grid {plan.shape} + (2,)")
+    f = flow.reshape(-1, 2)[plan.index]
+    jf = f[:, 0].astype(np.float64) * plan.sens[:, 0] + f[:, 1].astype(np.float64) * plan.sens[:, 1]
+    ok = np.isfinite(jf)   # NaN flow: a pixel outside the computed box, or a gated frame
+    n_use = int(np.count_nonzero(ok))
+    if n_use == 0:
+        return np.zeros(N_REGIONS), float("nan"), 0.0 if plan.n_body else float("nan")
+    if n_use < jf.size:
+        jf, jj, r = jf[ok], plan.jj[ok], plan.region[ok]
+    else:
+        jj, r = plan.jj, plan.region
+    # Per region Σ j·f / Σ j·j (= Σ vz·|j|² / Σ |j|², vz = j·f / |j|²); the body's weighted mean |vz|.
+    num = np.bincount(r, weights=jf, minlength=N_REGIONS)[:N_REGIONS]
+    den = np.bincount(r, weights=jj, minlength=N_REGIONS)[:N_REGIONS]
+    out = np.where(den > 0, num / np.where(den > 0, den, 1), 0.0)
+    motion = float(np.sum(np.abs(jf)) / np.sum(jj))
+    return out, motion, n_use / plan.n_body
+
+
 def region_speeds(flow, sensitivity, region, min_sensitivity=20.0):
     """Least-squares vertical speed per region and the body's mean |vertical speed|.
 
@@ -79,6 +140,7 @@ def region_speeds(flow, sensitivity, region, min_sensitivity=20.0):
     ----------
     flow, sensitivity : ndarray (h, w, 2) float32 (see `lift_flow`).
     region : ndarray (h, w) int, region 0..5 of each body pixel, -1 elsewhere.
+    min_sensitivity : float, px/m (see `lift_flow`).
 
     Returns
     -------
@@ -86,19 +148,6 @@ def region_speeds(flow, sensitivity, region, min_sensitivity=20.0):
     motion_mps : float, weighted mean |vz| over the body (NaN without usable pixels).
     coverage : float in [0, 1], share of body pixels that could see vertical motion (quality figure).
     """
-    vz, jj = lift_flow(flow, sensitivity, min_sensitivity)
-    body = region >= 0
-    n_body = int(np.count_nonzero(body))
-    use = body & (jj > 0)
-    n_use = int(np.count_nonzero(use))
-    out = np.zeros(N_REGIONS)
-    if n_use == 0:
-        return out, float("nan"), 0.0 if n_body else float("nan")
-    r = region[use]
-    w = jj[use].astype(np.float64)
-    jf = (vz[use].astype(np.float64)) * w
-    num = np.bincount(r, weights=jf, minlength=N_REGIONS)[:N_REGIONS]
-    den = np.bincount(r, weights=w, minlength=N_REGIONS)[:N_REGIONS]
-    out = np.where(den > 0, num / np.where(den > 0, den, 1), 0.0)
-    motion = float(np.sum(np.abs(vz[use]) * w) / np.sum(w))
-    return out, motion, n_use / n_body
+    if flow.shape != sensitivity.shape:
+        raise ValueError(f"`flow` {flow.shape} and `sensitivity` {sensitivity.shape} differ in shape")
+    return plan_speeds(flow, lift_plan(sensitivity, region, min_sensitivity))
