@@ -45,7 +45,7 @@ def node_flops(model_path):
     for node in g.node:
         op = node.op_type
         if op not in ("MatMul", "MatMulInteger", "QLinearMatMul", "Gemm", "Conv", "ConvInteger", "QLinearConv",
-                      "ConvTranspose"):
+                      "ConvTranspose", "Attention", "MultiHeadAttention"):
             continue
         try:
             out.append((node.name, op, _flops_of(node, shapes, consts, numpy_helper)))
@@ -56,6 +56,13 @@ def node_flops(model_path):
 
 def _flops_of(node, shapes, consts, numpy_helper):
     op = node.op_type
+    if op in ("Attention", "MultiHeadAttention"):
+        # graph_opt's fused attention counts what it replaced: QKᵀ and AV (2·S·S·hidden each, all heads) and,
+        # for Attention, the Q/K/V projections it took in (MultiHeadAttention gets them as separate MatMuls).
+        b, s, hidden = shapes[node.input[0]]
+        s_kv = s if op == "Attention" else shapes[node.input[1]][1]
+        proj = 2 * b * s * hidden * shapes[node.input[1]][1] if op == "Attention" else 0
+        return proj + 4 * b * s * s_kv * hidden
     if op in ("MatMul", "MatMulInteger", "QLinearMatMul"):
         a_name, b_name = (node.input[0], node.input[3]) if op == "QLinearMatMul" else node.input[:2]
         a, b = shapes[a_name], shapes[b_name]
@@ -106,6 +113,8 @@ def op_category(op_type):
     """Category of an onnxruntime kernel (after its graph fusions) for the time breakdown."""
     if "MatMul" in op_type or "Gemm" in op_type:
         return "matmul"
+    if op_type in ("Attention", "MultiHeadAttention"):  # graph_opt's fused attention: QKV GEMM + QKᵀ + softmax + AV
+        return "attention"
     if "Conv" in op_type:
         return "conv"
     if op_type in ("QuantizeLinear", "DequantizeLinear", "DynamicQuantizeLinear"):
@@ -382,6 +391,102 @@ def profile_ops(model, threads=2, frames=5):
             "kernel_ms": total, "model_run_ms": float(np.median([b - a for a, b in model_runs]) / 1e3)}
 
 
+def _session_for(model, threads, height, width, profile_prefix=None):
+    """The stage's onnxruntime options on `model`; a dynamic-size input is fixed to (height, width) with a
+    free-dimension override, as the stage does. Returns (session, feed) with a fixed-seed input."""
+    import onnxruntime as ort
+
+    from .session import session_options
+
+    so = session_options(threads)
+    if profile_prefix:
+        so.enable_profiling = True
+        so.profile_file_prefix = profile_prefix
+    probe = ort.InferenceSession(model, sess_options=session_options(threads), providers=["CPUExecutionProvider"])
+    inp = probe.get_inputs()[0]
+    del probe
+    for dim, value in zip(inp.shape[2:], (height, width)):
+        if isinstance(dim, str):
+            so.add_free_dimension_override_by_name(dim, int(value))
+    sess = ort.InferenceSession(model, sess_options=so, providers=["CPUExecutionProvider"])
+    x = np.random.default_rng(0).standard_normal((1, 3, height, width), dtype=np.float32)
+    return sess, {inp.name: x}
+
+
+def compare_worker(models, threads, frames, height, width):
+    """Run in a fresh process: bare sessions of several `models` (same network, e.g. plain and --optimize) and
+    the matmul peak (onnxruntime and numpy), round-robin in ONE process, the order rotated each round and
+    reversed every other. Returns {"ms": {key: [...]}, "cpu_ms": {...}, "peak_flops": F}; keys m0, m1, ...,
+    peak_ort, peak_numpy."""
+    from .session import fix_malloc_threshold
+
+    fix_malloc_threshold()
+    runs = {}
+    for i, model in enumerate(models):
+        sess, feed = _session_for(model, threads, height, width)
+        runs[f"m{i}"] = (lambda s, f: (lambda: s.run(None, f)))(sess, feed)
+    peak_run, peak_flops = _peak_session(threads)
+    np_run, _ = _numpy_peak_run()
+    runs.update({"peak_ort": peak_run, "peak_numpy": np_run})
+    names = list(runs)
+    ms = {k: [] for k in names}
+    cpu = {k: [] for k in names}
+    for i in range(frames + 2):  # two warm-up rounds
+        k = (i // 2) % len(names)
+        order = names[k:] + names[:k]
+        for name in (order if i % 2 == 0 else order[::-1]):
+            t, c = time.perf_counter(), time.process_time()
+            runs[name]()
+            if i >= 2:
+                ms[name].append(1e3 * (time.perf_counter() - t))
+                cpu[name].append(1e3 * (time.process_time() - c))
+    return {"ms": ms, "cpu_ms": cpu, "peak_flops": peak_flops, "load_avg": list(os.getloadavg())}
+
+
+def compare_models(models, height, width, threads=2, frames=10, flops=None, timeout=1800):
+    """Plain vs optimised (or any set of graphs of the SAME network and input size), interleaved in one
+    fresh process with the matmul peak. FLOPs are counted once, on models[0] (the unoptimised graph), and
+    used for every model: a fused node then cannot change the count. Returns one dict per model: median
+    ms, GFLOP/s, fraction of peak (median of per-round ratios, the peak measured in the same round), best
+    frame / best peak, per-CPU-second fraction, and time relative to models[0] (median of per-round ratios)."""
+    if flops is None:
+        flops, unknown = count_flops(models[0])
+        if unknown:
+            from ..errors import ModelError
+
+            raise ModelError(f"{models[0]}: {unknown} MatMul/Conv nodes of unknown shape; give a fixed-size graph "
+                             f"as models[0] for the FLOP count")
+    cmd = [sys.executable, "-m", "appliance.depth.benchmark", "compare", "--threads", str(threads), "--frames",
+           str(frames), "--size", f"{height}x{width}"] + [os.fspath(m) for m in models]
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), OPENBLAS_NUM_THREADS=str(threads))
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, check=False)
+    if p.returncode != 0:
+        from ..errors import ModelError
+
+        raise ModelError(f"compare worker failed ({p.returncode}): {p.stderr.strip()[-800:]}")
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    pf = r["peak_flops"]
+    peak = np.maximum(pf / 1e6 / np.array(r["ms"]["peak_ort"]), pf / 1e6 / np.array(r["ms"]["peak_numpy"]))
+    peak_cpu = np.maximum(pf / 1e6 / np.array(r["cpu_ms"]["peak_ort"]), pf / 1e6 / np.array(r["cpu_ms"]["peak_numpy"]))
+    base = np.array(r["ms"]["m0"])
+    out = []
+    for i, model in enumerate(models):
+        t, c = np.array(r["ms"][f"m{i}"]), np.array(r["cpu_ms"][f"m{i}"])
+        g = flops / 1e6 / t
+        out.append({"model": os.fspath(model), "gflops_per_frame": flops / 1e9, "ms_per_frame": float(np.median(t)),
+                    "best_ms": float(np.min(t)), "cpu_ms_per_frame": float(np.median(c)),
+                    "achieved_gflops": float(np.median(g)), "peak_gflops": float(np.median(peak)),
+                    "peak_best_gflops": float(np.max(peak)),
+                    "fraction_of_peak": float(np.median(g / peak)),
+                    "fraction_of_peak_best": flops / 1e6 / float(np.min(t)) / float(np.max(peak)),
+                    "fraction_of_peak_cpu": float(np.median(flops / 1e6 / c / peak_cpu)),
+                    "time_vs_first": float(np.median(t / base)), "ms_runs": r["ms"][f"m{i}"],
+                    "peak_runs": [float(v) for v in peak], "load_avg_worker": r["load_avg"]})
+    return out
+
+
 def _stats(xs):
     return {"min": float(np.min(xs)), "median": float(np.median(xs)), "max": float(np.max(xs))}
 
@@ -482,8 +587,16 @@ def main(argv=None):
     w.add_argument("--roi", default=None)
     pk = sub.add_parser("peak")
     pk.add_argument("--threads", type=int, default=2)
+    c = sub.add_parser("compare")
+    c.add_argument("models", nargs="+")
+    c.add_argument("--threads", type=int, default=2)
+    c.add_argument("--frames", type=int, default=10)
+    c.add_argument("--size", required=True, help="HEIGHTxWIDTH of the input")
     args = p.parse_args(argv)
-    if args.cmd == "worker":
+    if args.cmd == "compare":
+        h, w = (int(v) for v in args.size.lower().split("x"))
+        print(json.dumps(compare_worker(args.models, args.threads, args.frames, h, w)))
+    elif args.cmd == "worker":
         roi = tuple(int(v) for v in args.roi.split(",")) if args.roi else None
         print(json.dumps(worker(args.mode, args.model, args.threads, args.frames, roi)))
     else:
