@@ -148,7 +148,7 @@ def _replay_part(rec, analyzer, keyframe_fps, use_gray, use_motion, on_event, ba
     if use_motion and rec.motion is not None and len(rec.motion):
         steps = _motion_steps(rec, analyzer, idx)
     else:
-        steps = _depth_steps(rec, idx, use_gray)
+        steps = _depth_steps(rec, idx, use_gray, analyzer)
     n = n0
     for t, depth, field in steps:
         for ev in analyzer.process(t, depth, motion=field) if field is not None else analyzer.process(t, depth):
@@ -179,7 +179,7 @@ def _motion_steps(rec, analyzer, idx):
         yield (float(rec.t[keys[a]]) if a is not None else float(mot.t[b])), depth, field
 
 
-def _depth_steps(rec, idx, use_gray):
+def _depth_steps(rec, idx, use_gray, analyzer=None):
     """(t, depth or None, FlowField or None) from depth keyframes, with flow from `gray.npy` when used."""
     # Synthetic recordings with grey frames drive the camera-rate motion channel at every frame; depth is
     # used only at the keyframes. Depth-only recordings are replayed keyframe by keyframe.
@@ -187,11 +187,46 @@ def _depth_steps(rec, idx, use_gray):
     tracker = FlowTracker() if gray is not None else None
     order = range(len(rec)) if gray is not None else idx
     keys = set(idx)
+    roi = (None, None)
     for i in order:
         t = float(rec.t[i])
         depth = rec.frame(i) if i in keys else None
         field = tracker.update(np.asarray(gray[i]), t) if tracker is not None else None
         yield t, depth, field
+        # The consumer has processed this step: after a keyframe, give the tracker the bed region the
+        # daemon's would get (the grey frames and the depth share the camera's view and intrinsics here).
+        if field is not None and depth is not None and analyzer is not None:
+            new = _bed_outline(analyzer, rec.intrinsics, roi)
+            if new is not roi:
+                from .pipeline import _outline_mask
+
+                roi = new
+                tracker.set_roi(None if new[1] is None else
+                                _outline_mask(new[1], field.scale, field.flow.shape[:2]))
+
+
+def _bed_outline(analyzer, camera, current):
+    """(rect, outline) of the bed crop the daemon publishes after a depth frame, or `current` if unchanged.
+
+    The same rules as `Pipeline._publish_roi` (a daemon with a depth model: `[depth] crop_to_bed`): the
+    calibrated bed box grown by `crop_margin`, the whole view when there is no calibration or the box fills
+    >= 90 % of the image, and no switch for a change within `_roi_changed`'s tolerance.
+    """
+    from .depth.preprocess import roi_from_points
+    from .pipeline import _project_outline, _roi_changed
+
+    ds = analyzer.settings.depth
+    pts = analyzer.bed_box_points(ds.crop_above_bed_m) if ds.crop_to_bed else None
+    rect = outline = None
+    if pts is not None:
+        try:
+            rect = roi_from_points(pts, camera, ds.crop_margin)
+            outline = _project_outline(pts, camera, ds.crop_margin)
+        except ValueError:   # the box reaches behind the camera or outside the image: the daemon warns, too
+            rect = outline = None
+    if rect is not None and rect.width * rect.height >= 0.9 * camera.width * camera.height:
+        rect = outline = None
+    return (rect, outline) if _roi_changed(current[0], rect, camera) else current
 
 
 def _jsonable(v):
