@@ -1,4 +1,4 @@
-"""`--optimize` graph passes of our own on DINOv2's exported attention (onnx protos in, counts out).
+r"""`--optimize` graph passes of our own on DINOv2's exported attention (onnx protos in, counts out).
 
 onnxruntime.transformers' attention fusion does not match the graph torch's exporter makes of DINOv2's eager
 attention, so the pattern is matched here:
