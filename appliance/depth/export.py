@@ -354,17 +354,24 @@ def drop_zero_adds(model):
     """Remove Add nodes whose other operand is a computed all-zero constant that does not widen the result.
 
     The exported eager attention adds a mask built as Where(all-true, 0, -inf): zeros, 362×362 per head
-    and block at 266², for a ViT that masks nothing. x + 0 == x exactly (also for -0.0 and NaN). Returns
-    the number removed.
+    and block at 266², for a ViT that masks nothing. In a fixed-size export it is folded to initializers;
+    in a dynamic-size one it is computed from the input's shape (Where(arange >= 0, 0, -FLT_MAX)), which
+    graph_opt.provably_zero proves zero from the graph's structure. x + 0 == x exactly (also for -0.0 and
+    NaN). Shapes are compared symbolically (onnx's data propagation), so a dynamic graph qualifies too.
+    Returns the number removed.
     """
     import onnx
 
+    from . import graph_opt
+
     g = model.graph
-    inferred = onnx.shape_inference.infer_shapes(model)
-    shapes = {vi.name: [d.dim_value if d.HasField("dim_value") else None for d in vi.type.tensor_type.shape.dim]
+    inferred = onnx.shape_inference.infer_shapes(model, data_prop=True)
+    shapes = {vi.name: [d.dim_value if d.HasField("dim_value") else (d.dim_param or None)
+                        for d in vi.type.tensor_type.shape.dim]
               for vi in list(inferred.graph.value_info) + list(g.input) + list(g.output)}
     inits = {i.name: i for i in g.initializer}
     producers = {o: n for n in g.node for o in n.output}
+    gr = graph_opt._Graph(g)
     graph_outputs = {o.name for o in g.output}
     removed = 0
     for add in list(g.node):
@@ -377,9 +384,11 @@ def drop_zero_adds(model):
             v = _const_value(add.input[j], inits, producers)
             if v is not None and add.input[j] in inits and v.ndim < 3:
                 v = None
+            zero = (v is not None and bool(np.all(v == 0))) or (
+                v is None and add.input[j] not in inits and graph_opt.provably_zero(gr, add.input[j]))
             x = add.input[1 - j]
-            if v is None or not np.all(v == 0) or shapes.get(x) != shapes.get(add.output[0]) \
-                    or None in (shapes.get(x) or [None]):
+            # The same (possibly symbolic) shape in and out: the zero operand does not broadcast x wider.
+            if not zero or shapes.get(x) != shapes.get(add.output[0]) or None in (shapes.get(x) or [None]):
                 continue
             for node in g.node:
                 for k, name in enumerate(node.input):
@@ -388,10 +397,8 @@ def drop_zero_adds(model):
             g.node.remove(add)
             removed += 1
             break
-    # The mask's Where (and its initializers) are now dead.
-    live = {i for n in g.node for i in n.input} | graph_outputs
-    for node in [n for n in g.node if n.op_type == "Where" and not set(n.output) & live]:
-        g.node.remove(node)
+    if removed:  # the mask's Where (and, in a dynamic graph, its Range/Expand chain) is now dead
+        graph_opt._drop_dead(g)
     _drop_unused_initializers(g)
     return removed
 
@@ -426,30 +433,49 @@ def fuse_gelu(in_path, out_path, num_heads, hidden_size):
     return m.get_fused_operator_statistics().get("Gelu", 0)
 
 
-def optimize_graph(in_path, out_path, num_heads, hidden_size, work_dir):
-    """`--optimize`: layer-scale folding, zero-mask removal and Gelu fusion, then checked against the input.
+def optimize_graph(in_path, out_path, num_heads, hidden_size, work_dir, attention="Attention"):
+    """`--optimize`: layer-scale folding, zero-mask removal, Gelu fusion and attention fusion
+    (graph_opt.fuse_attention: `attention` = "Attention", "MultiHeadAttention" or None for none), then
+    checked against the input.
 
-    Returns a dict of what was changed. Raises ModelError if the optimised graph's output differs from the
-    original's on a test input by more than fp32 rounding (1e-4 relative to the output's range).
+    Returns a dict of what was changed. Raises ModelError if the optimised graph's output or residual stream
+    differs from the original's on a test input by more than fp32 rounding (1e-4 relative to the tensor's
+    range); a dynamic-size graph is checked at two input sizes.
     """
     import onnx
+
+    from . import graph_opt
 
     model = onnx.load(os.fspath(in_path))
     stats = {"layer_scale_folded": fold_layer_scale(model), "zero_adds_removed": drop_zero_adds(model)}
     mid = os.path.join(work_dir, "simplified.onnx")
     onnx.save(model, mid)
     del model
-    stats["gelu_fused"] = fuse_gelu(mid, out_path, num_heads, hidden_size)
-    stats["max_rel_diff"] = compare_outputs(in_path, out_path)
+    gelu = os.path.join(work_dir, "gelu.onnx")
+    stats["gelu_fused"] = fuse_gelu(mid, gelu, num_heads, hidden_size)
+    model = onnx.load(gelu)
+    stats["attention_fused"] = graph_opt.fuse_attention(model, attention) if attention else 0
+    onnx.save(model, os.fspath(out_path))
+    del model
+    sizes = [None] if _fixed_input(in_path) else [(126, 182), (70, 98)]
+    stats["max_rel_diff"] = max(compare_outputs(in_path, out_path, size=s) for s in sizes)
     if not stats["max_rel_diff"] <= 1e-4:
         raise ModelError(f"{out_path}: optimised graph disagrees with the exported one (max relative difference "
                          f"{stats['max_rel_diff']:.2g} > 1e-4); export without --optimize")
     return stats
 
 
-def compare_outputs(path_a, path_b, seed=0, x=None):
+def _fixed_input(path):
+    import onnx
+
+    m = onnx.load(os.fspath(path), load_external_data=False)
+    return all(d.HasField("dim_value") for d in m.graph.input[0].type.tensor_type.shape.dim)
+
+
+def compare_outputs(path_a, path_b, seed=0, x=None, size=None):
     """Max over checked tensors of |a - b| / max |a|, for two models of the same input, on input `x`
-    ((1, 3, H, W) float32; default standard normal from `seed`).
+    ((1, 3, H, W) float32; default standard normal from `seed`, of the graph's input size, or of
+    `size` = (H, W) for a dynamic-size graph, default 126x182).
 
     Checked: the output, and every LayerNormalization output both graphs share (the ViT's residual stream
     at each block, which no pass here rewrites). The output alone is not enough: a random-weights relative
@@ -474,7 +500,9 @@ def compare_outputs(path_a, path_b, seed=0, x=None):
         sess = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
         inp = sess.get_inputs()[0]
         if x is None:
-            x = np.random.default_rng(seed).standard_normal(inp.shape, dtype=np.float32)
+            # A dynamic-size graph's sides are strings (export.DYNAMIC_DIMS): check it at 266² then.
+            shape = [d if isinstance(d, int) else 266 for d in inp.shape]
+            x = np.random.default_rng(seed).standard_normal(shape, dtype=np.float32)
         want = [sess.get_outputs()[0].name] + names
         results.append(sess.run(want, {inp.name: x}))
         del sess
