@@ -2,6 +2,11 @@
 
     PYTHONPATH=. python bench/depth.py [--sizes 518,308,266,210,bed] [--precisions fp32,dynamic,static]
                                        [--threads 2] [--frames 10] [--workdir DIR] [--json OUT.json]
+                                       [--compare 266] [--compare-only]
+
+--compare SIZES: fp32 plain vs fp32 --optimize (and the dynamic-size export of each, fixed per session as the
+runtime does), interleaved in ONE process with the matmul peak, FLOPs counted once on the plain fixed-size
+graph for all of them; then each one's per-op profile.
 
 Speed does not depend on the weights, so random weights of the exact architecture give honest figures
 (depth *quality* is unknown without real weights). Models are exported once into --workdir and reused.
@@ -48,14 +53,25 @@ def effective_resolution():
             "fx": intr.fx}
 
 
-def ensure_model(workdir, size_name, precision, seed=0):
+def _stale(path, precision):
+    """A cached --optimize file from before the attention fusion (graph_opt) would measure the old passes."""
+    if not precision.startswith("fp32opt"):
+        return False
+    import onnx
+
+    return not any(n.op_type == "Attention" for n in onnx.load(path, load_external_data=False).graph.node)
+
+
+def ensure_model(workdir, size_name, precision, seed=0, dynamic=False):
+    """The random DAV2-Small file for (size, precision), exported once into `workdir`. Fixed-size by default:
+    the FLOP count needs concrete shapes; `dynamic=True` gives the dynamic-size export the runtime uses."""
     h, w = _size(size_name)
-    path = os.path.join(workdir, f"dav2s-{w}x{h}-{precision}.onnx")
-    if not (os.path.isfile(path) and os.path.isfile(manifest_path(path))):
+    path = os.path.join(workdir, f"dav2s-{w}x{h}-{precision}{'-dyn' if dynamic else ''}.onnx")
+    if not (os.path.isfile(path) and os.path.isfile(manifest_path(path))) or _stale(path, precision):
         t = time.time()
         quant = {"fp32": "none", "fp32opt": "none"}.get(precision, precision)
         export.export_model(path, h, w, random_arch="small", quantize=quant, optimize=precision == "fp32opt",
-                            calibration_frames=4, seed=seed)
+                            calibration_frames=4, seed=seed, dynamic=dynamic)
         print(f"  exported {os.path.basename(path)} in {time.time() - t:.0f} s", file=sys.stderr)
     return path
 
@@ -101,6 +117,10 @@ def main(argv=None):
                                                     "down per op type with onnxruntime's profiler")
     p.add_argument("--workdir", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "nocturne-bench-depth"))
     p.add_argument("--json", default=None, metavar="OUT.json")
+    p.add_argument("--compare", default="266", help="sizes (comma list, or 'none') where fp32 plain and --optimize "
+                                                    "are timed interleaved in one process")
+    p.add_argument("--compare-frames", type=int, default=20)
+    p.add_argument("--compare-only", action="store_true", help="skip the matrix")
     args = p.parse_args(argv)
     os.makedirs(args.workdir, exist_ok=True)
     profile_sizes = set(args.profile.split(",")) if args.profile != "none" else set()
@@ -114,6 +134,14 @@ def main(argv=None):
     print(f"matmul peak before the matrix (onnxruntime MatMul 2048x1024x1024 fp32, {args.threads} threads, best of "
           f"15): {peak:.1f} GFLOP/s; numpy {benchmark.numpy_peak_gflops():.1f}; load average "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    comparisons = []
+    for size_name in ([] if args.compare == "none" else args.compare.split(",")):
+        comparisons.append(compare(args.workdir, size_name, args.threads, args.compare_frames))
+    if args.compare_only:
+        if args.json:
+            with open(args.json, "w", encoding="utf-8") as f:
+                json.dump({"geometry": geo, "peak_gflops_before": peak, "compare": comparisons}, f, indent=1)
+        return 0
     print(LEGEND)
     _, rect, _ = benchmark.bed_roi()
     results = []
@@ -145,8 +173,41 @@ def main(argv=None):
     print(f"load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
-            json.dump({"geometry": geo, "peak_gflops_before": peak, "results": results}, f, indent=1)
+            json.dump({"geometry": geo, "peak_gflops_before": peak, "results": results, "compare": comparisons}, f,
+                      indent=1)
     return 0
+
+
+def compare(workdir, size_name, threads, frames):
+    """fp32 plain vs --optimize at one size, fixed-size and dynamic-size exports, interleaved in one process."""
+    h, w = _size(size_name)
+    paths = {"fp32": ensure_model(workdir, size_name, "fp32"), "fp32 --optimize": ensure_model(workdir, size_name, "fp32opt"),
+             "fp32 dyn": ensure_model(workdir, size_name, "fp32", dynamic=True),
+             "fp32 dyn --optimize": ensure_model(workdir, size_name, "fp32opt", dynamic=True)}
+    load0 = os.getloadavg()
+    rows = benchmark.compare_models(list(paths.values()), h, w, threads=threads, frames=frames)
+    load1 = os.getloadavg()
+    print(f"\nplain vs --optimize, {w}x{h} fp32, {threads} threads, {frames} rounds interleaved in one process with the "
+          f"matmul peak; FLOPs counted on the plain fixed-size graph for all ({rows[0]['gflops_per_frame']:.2f} GFLOP); "
+          f"load average before {' '.join(f'{x:.2f}' for x in load0)}, after {' '.join(f'{x:.2f}' for x in load1)}")
+    print(f"  {'graph':22s} {'ms':>7s} {'best':>7s} {'cpu ms':>7s} {'GFLOP/s':>8s} {'peak':>7s} {'%peak':>6s} "
+          f"{'%best':>6s} {'%cpu':>6s} {'t/plain':>7s}")
+    for name, r in zip(paths, rows):
+        r["graph"] = name
+        print(f"  {name:22s} {r['ms_per_frame']:7.1f} {r['best_ms']:7.1f} {r['cpu_ms_per_frame']:7.1f} "
+              f"{r['achieved_gflops']:8.1f} {r['peak_gflops']:7.1f} {100 * r['fraction_of_peak']:6.1f} "
+              f"{100 * r['fraction_of_peak_best']:6.1f} {100 * r['fraction_of_peak_cpu']:6.1f} {r['time_vs_first']:7.3f}")
+    print("  %peak = median over rounds of model GFLOP/s / that round's peak (better of onnxruntime and numpy "
+          "MatMul 2048x1024x1024); %best = best frame / best peak; %cpu = per CPU-second (upper bound)")
+    profiles = {}
+    for name in ("fp32", "fp32 --optimize"):
+        prof = benchmark.profile_ops(paths[name], threads)
+        profiles[name] = prof
+        total = prof["kernel_ms"]
+        print(f"  per op type, {name} (profiler, {prof['model_run_ms']:.0f} ms/run while profiled): " + ", ".join(
+            f"{op} {ms:.1f} ms ({100 * ms / total:.1f} %)" for op, ms in sorted(prof["ms"].items(), key=lambda kv: -kv[1])))
+    print(f"  load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
+    return {"size": [h, w], "rows": rows, "profiles": profiles, "load_before": load0, "load_after": load1}
 
 
 def _print_profile(r):

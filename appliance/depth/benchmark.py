@@ -28,30 +28,72 @@ def _dims(vi):
     return [d.dim_value if d.HasField("dim_value") else None for d in vi.type.tensor_type.shape.dim]
 
 
-def node_flops(model_path):
-    """[(node name, op type, FLOPs or None if the shapes are unknown)] for MatMul/Gemm/Conv-type nodes."""
+def node_flops(model_path, size=None):
+    """[(node name, op type, FLOPs or None if the shapes are unknown)] for MatMul/Gemm/Conv-type nodes.
+
+    A dynamic-size graph is counted at `size` = (height, width), default its manifest's input size."""
     import onnx
     from onnx import numpy_helper, shape_inference
 
-    model = shape_inference.infer_shapes(onnx.load(os.fspath(model_path)), data_prop=True)
+    model = onnx.load(os.fspath(model_path))
+    dims = model.graph.input[0].type.tensor_type.shape.dim
+    if any(not d.HasField("dim_value") for d in dims[2:]):
+        if size is None:
+            from .manifest import read_manifest
+
+            m = read_manifest(model_path)
+            size = (m.input_height, m.input_width)
+        # onnx's shape inference cannot follow the exporter's Shape/Concat arithmetic to the DPT neck's
+        # reshapes, so the shapes of a dynamic graph are taken from one onnxruntime run at `size`.
+        shapes = _run_shapes(model, _FLOP_OPS, size)
+    else:
+        model = shape_inference.infer_shapes(model, data_prop=True)
+        shapes = {}
+        for vi in list(model.graph.value_info) + list(model.graph.input) + list(model.graph.output):
+            shapes[vi.name] = _dims(vi)
     g = model.graph
-    shapes = {}
-    for vi in list(g.value_info) + list(g.input) + list(g.output):
-        shapes[vi.name] = _dims(vi)
     for init in g.initializer:
         shapes[init.name] = list(init.dims)
     consts = {init.name: init for init in g.initializer}
     out = []
     for node in g.node:
         op = node.op_type
-        if op not in ("MatMul", "MatMulInteger", "QLinearMatMul", "Gemm", "Conv", "ConvInteger", "QLinearConv",
-                      "ConvTranspose", "Attention", "MultiHeadAttention"):
+        if op not in _FLOP_OPS:
             continue
         try:
             out.append((node.name, op, _flops_of(node, shapes, consts, numpy_helper)))
         except (KeyError, TypeError, IndexError):
             out.append((node.name, op, None))
     return out
+
+
+_FLOP_OPS = ("MatMul", "MatMulInteger", "QLinearMatMul", "Gemm", "Conv", "ConvInteger", "QLinearConv", "ConvTranspose",
+             "Attention", "MultiHeadAttention")
+
+
+def _run_shapes(model, ops, size):
+    """{tensor: shape} of every non-constant input and output of `ops` nodes, from one onnxruntime run of
+    `model` (an onnx ModelProto; not modified) on a (1, 3, *size) zero input."""
+    import onnx
+    import onnxruntime as ort
+
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    inits = {i.name for i in m.graph.initializer}
+    have = {o.name for o in m.graph.output}
+    want = sorted({t for n in m.graph.node if n.op_type in ops for t in list(n.input) + list(n.output)
+                   if t and t not in inits and t not in have})
+    m.graph.output.extend([onnx.ValueInfoProto(name=t) for t in want])  # untyped: int8 tensors too
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL  # keep every named tensor
+    sess = ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    inp = sess.get_inputs()[0]
+    names = [o.name for o in sess.get_outputs()]
+    values = sess.run(names, {inp.name: np.zeros((1, 3, *size), dtype=np.float32)})
+    shapes = {n: list(v.shape) for n, v in zip(names, values)}
+    shapes.update({i.name: list(i.dims) for i in m.graph.initializer})
+    return shapes
 
 
 def _flops_of(node, shapes, consts, numpy_helper):
@@ -87,7 +129,7 @@ def _flops_of(node, shapes, consts, numpy_helper):
     return 2 * out[0] * out[1] * int(np.prod(out[2:])) * w[1] * int(np.prod(w[2:]))  # w[1] = C_in / groups
 
 
-def count_flops(model_path):
+def count_flops(model_path, size=None):
     """Floating-point operations of one inference (2 per multiply-add) of MatMul/Gemm/Conv-type nodes.
 
     Shapes come from ONNX shape inference on the fixed-size graph. Quantised variants (MatMulInteger,
@@ -95,7 +137,7 @@ def count_flops(model_path):
     layer norms are left out (a few % of DAV2-S), so the achieved GFLOP/s is slightly understated.
     Returns (total FLOPs, number of such nodes whose shapes were unknown).
     """
-    nodes = node_flops(model_path)
+    nodes = node_flops(model_path, size)
     return int(sum(f for _, _, f in nodes if f)), sum(1 for _, _, f in nodes if f is None)
 
 
