@@ -66,6 +66,10 @@ class DepthSettings:
     crop_above_bed_m: float = opt(0.5, unit="m", ge=0.0, le=2.0,
                                   doc="Bed crop: also keep what rises this high above the mattress (someone "
                                       "sitting up, a raised arm).")
+    crop_pixel_m: float = opt(0.0125, unit="m", gt=0.002, le=0.05,
+                              doc="Bed crop with a dynamic-size model: the coarsest model pixel on the far end "
+                                  "of the bed. The crop runs at the fewest pixels that give it (never more "
+                                  "than the camera's own, nor than the whole view's input).")
 
 
 @dataclass(frozen=True)

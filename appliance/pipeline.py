@@ -32,8 +32,9 @@ depth-derived data only.
 
 Bed crop (`[depth] crop_to_bed`): once the core has calibrated, the analysis thread projects the bed box (the
 mattress corners and points `crop_above_bed_m` above them) into the camera image and publishes the rectangle,
-the bed as an inverse-depth plane, the mattress pixels (camera image) and the box outline in one lock-guarded
-slot (`_roi_slot`, with a generation number). Before each inference the model thread applies a new generation
+the bed as an inverse-depth plane, the mattress pixels (camera image), the box outline and, for a dynamic-size
+model, the crop's model input size (`[depth] crop_pixel_m`) in one lock-guarded slot (`_roi_slot`, with a
+generation number). Before each inference the model thread applies a new generation
 to the depth stage (`set_roi`, the plane a relative model tracks its scale against, and, when the stage takes
 it, the mattress mask to fit on); the depth thread gives the outline to the flow tracker as its bed mask.
 No calibration (none yet, camera moved): the slot holds the whole frame. The analyzer is never shared: only
@@ -363,7 +364,7 @@ class Pipeline:
         # The bed crop handoff (module docstring): (generation, Rect | None, (a, b, c) | None, outline | None,
         # mattress mask | None), written by the analysis thread, read by the model and depth threads.
         self._roi_lock = threading.Lock()
-        self._roi_slot = (0, None, None, None, None)
+        self._roi_slot = (0, None, None, None, None, None)
         self._roi_model_gen = 0      # the generation the model thread applied (model thread only)
         self._roi_flow_gen = 0       # the generation the flow tracker has (depth thread only)
         self.roi_changes = 0
@@ -705,7 +706,7 @@ class Pipeline:
 
     def _apply_model_roi(self):
         """Model thread: hand a newly published bed crop (or the whole frame) to the depth stage."""
-        gen, rect, plane, _, mattress = self._roi()
+        gen, rect, plane, _, mattress, input_hw = self._roi()
         if gen == self._roi_model_gen:
             return
         self._roi_model_gen = gen
@@ -720,15 +721,16 @@ class Pipeline:
             self.estimator.bed_plane = InversePlane(*plane)
         # The mattress mask: a relative model re-fits its per-frame scale there only (not on the blanket, the
         # sleeper, the floor).
-        set_roi(rect, bed_mask=mattress if rect is not None else None)
+        set_roi(rect, bed_mask=mattress if rect is not None else None, input_hw=input_hw)
         logger.info("depth model now runs on %s", "the whole frame" if rect is None else
-                    f"the bed crop x {rect.x0}..{rect.x1}, y {rect.y0}..{rect.y1}")
+                    f"the bed crop x {rect.x0}..{rect.x1}, y {rect.y0}..{rect.y1}"
+                    + (f" at {input_hw[1]}x{input_hw[0]}" if input_hw else ""))
 
     def _apply_flow_roi(self, field):
         """Depth thread: give the flow tracker the bed outline on its grid (its light gating looks there)."""
         if field is None or self._flow is None or not hasattr(self._flow, "set_roi"):
             return
-        gen, _, _, outline, _ = self._roi()
+        gen, _, _, outline, _, _ = self._roi()
         shape = field.flow.shape[:2]
         mask = getattr(self._flow, "roi", None)
         if gen == self._roi_flow_gen and (outline is None or (mask is not None and mask.shape == shape)):
@@ -755,11 +757,12 @@ class Pipeline:
         cam = item.camera
         if rect is not None and rect.width * rect.height >= 0.9 * cam.width * cam.height:
             rect = None   # the bed fills the view: cropping would save nothing
-        gen, cur, _, _, _ = self._roi()
+        gen, cur, _, _, _, _ = self._roi()
         if not _roi_changed(cur, rect, cam):
             return
-        mattress = None
+        mattress = input_hw = None
         if rect is not None:
+            input_hw = self._crop_input_size(rect, cam, pts)
             inv = getattr(self.analyzer, "bed_inverse_plane", None)
             plane = inv() if inv is not None else None
             pix = getattr(self.analyzer, "mattress_pixels", None)
@@ -768,8 +771,23 @@ class Pipeline:
                 from .motion import resample
                 mattress = resample(m.astype(np.int32), item.intrinsics, cam, nearest=True) > 0
         with self._roi_lock:
-            self._roi_slot = (gen + 1, rect, plane, outline if rect is not None else None, mattress)
+            self._roi_slot = (gen + 1, rect, plane, outline if rect is not None else None, mattress, input_hw)
         self.roi_changes += 1
+
+    def _crop_input_size(self, rect, cam, pts):
+        """Model input (H, W) for the bed crop of a dynamic-size model ([depth] crop_pixel_m), else None."""
+        est = getattr(self.estimator, "estimator", None)
+        if est is None or not getattr(est, "dynamic", False):
+            return None
+        from .depth.preprocess import crop_input_size
+
+        # pts: the mattress corners and the same corners raised; the farthest mattress corner sets the need.
+        far_z = float(np.max(np.asarray(pts)[:, 2]))
+        hw, pixel_m = crop_input_size(rect, cam, far_z, self.settings.depth.crop_pixel_m,
+                                      est.default_hw[0] * est.default_hw[1])
+        logger.info("bed crop %dx%d camera px -> model input %dx%d (%.1f mm per pixel at the far end, %.2f m)",
+                    rect.width, rect.height, hw[1], hw[0], 1e3 * pixel_m, far_z)
+        return hw
 
     def _infer(self, image, intrinsics, calib_m):
         """Run the depth model on a camera image; (depth float32 m, intrinsics) or (None, None) on failure."""

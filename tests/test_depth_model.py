@@ -64,6 +64,8 @@ def models(tmp_path_factory):
         "static": _export_logged(d / "tiny-static.onnx", "--quantize", "static", "--calibration-frames", "3"),
         # Square on purpose: a 4:3 frame on it exercises the padding path.
         "metric": _export(d / "tiny-metric.onnx", "--kind", "metric", "--optimize", size=f"{SQ}"),
+        # The old behaviour, still offered: a graph fixed at its size (a bed crop is letterboxed into it).
+        "fixed": _export(d / "tiny-fixed.onnx", "--fixed-size"),
     }
 
 
@@ -223,6 +225,63 @@ def test_bed_roi_narrows_the_view_and_intrinsics_follow(models):
     assert i.fx > CAM.fx * SQ / 320 * 1.2  # fewer camera pixels per model pixel than the whole frame
 
 
+def test_dynamic_export_matches_pytorch_at_sizes_it_was_not_traced_at(tmp_path):
+    # One file for the whole view and the bed crop: the graph must compute what PyTorch computes at any size,
+    # including the depth head's final resize (transformers' own head would have pinned it to the export size).
+    import torch
+    from appliance.depth import export
+
+    def contrast(m):
+        # A random head squashes everything to one value (sigmoid at 0.5), which would hide a wrong graph:
+        # take the head's linear output instead (same graph up to its last op).
+        m.head.activation2 = torch.nn.Identity()
+        with torch.no_grad():
+            m.head.conv3.bias.zero_()
+        return m
+
+    model = contrast(export.build_random_model("tiny", "metric", seed=3))
+    path = tmp_path / "tiny-dyn.onnx"
+    export.export_onnx(model, path, 84, 112)
+    mf.write_manifest(path, kind="metric", input_height=84, input_width=112, max_depth_m=20.0, dynamic_size=True)
+    fresh = contrast(export.build_random_model("tiny", "metric", seed=3))   # transformers' own head forward
+    fresh.load_state_dict(model.state_dict())
+    est = DepthEstimator(path, threads=1)
+    assert est.dynamic and est.input_hw == (84, 112)
+    for hw in [(56, 112), (98, 70), (84, 112)]:
+        est.set_input_size(hw)
+        x = np.random.default_rng(hw[0]).standard_normal((1, 3, *hw)).astype(np.float32)
+        got = est.run_tensor(x)
+        with torch.no_grad():
+            want = fresh(pixel_values=torch.from_numpy(x)).predicted_depth.numpy()[0]
+        assert got.shape == hw == want.shape
+        assert want.std() > 0.1 * np.abs(want).max() > 0
+        assert np.abs(got - want).max() <= 1e-4 * np.abs(want).max()
+
+
+def test_stage_runs_the_bed_crop_at_its_own_size_and_back(models):
+    stage = DepthStage(DepthEstimator(models["metric"], threads=1))
+    roi = Rect(40, 60, 280, 190)   # 240x130 camera pixels
+    stage.set_roi(roi, input_hw=(70, 126))
+    res = stage.process(_frames(1)[0], CAM)
+    assert res.depth.shape == (70, 126) and (res.depth > 0).all()
+    rect = stage.estimator.input_rect((240, 320), roi)
+    assert rect.x0 <= 40 and rect.x1 >= 280 and rect.y0 <= 60 and rect.y1 >= 190
+    i = res.intrinsics
+    assert (i.width, i.height) == (126, 70)
+    u, v = 200.0, 100.0   # a camera pixel lands where the returned intrinsics say
+    x, y = (u - CAM.cx) / CAM.fx, (v - CAM.cy) / CAM.fy
+    assert abs(i.fx * x + i.cx - ((u - rect.x0 + 0.5) * 126 / rect.width - 0.5)) < 1e-9
+    assert abs(i.fy * y + i.cy - ((v - rect.y0 + 0.5) * 70 / rect.height - 0.5)) < 1e-9
+    stage.set_roi(None, input_hw=(70, 126))   # whole frame again: the manifest's size, whatever was asked
+    assert stage.process(_frames(1)[0], CAM).depth.shape == (SQ, SQ)
+    # A fixed-size model cannot change size: the crop is letterboxed into its input.
+    fixed = DepthStage(DepthEstimator(models["fixed"], threads=1), scale=None)
+    fixed.set_roi(roi, input_hw=(70, 126))
+    assert fixed.estimator.input_hw == (H, W)
+    with pytest.raises(ModelError, match="multiple of 14"):
+        stage.estimator.set_input_size((60, 126))
+
+
 def test_square_model_pads_4_3_frame_and_marks_padding_invalid(models):
     res = DepthStage(DepthEstimator(models["metric"], threads=1)).process(_frames(1)[0], CAM)
     assert res.depth.shape == (SQ, SQ)
@@ -307,12 +366,31 @@ def test_corrupt_model_fails_sha_then_load(models, tmp_path):
 
 
 def test_manifest_input_shape_mismatch(models, tmp_path):
-    p = _copy_model(models["fp32"], tmp_path)
+    # A fixed-size graph and a manifest that gives it another size.
+    p = _copy_model(models["fixed"], tmp_path)
     raw = _read_json(mf.manifest_path(p))
+    assert raw["dynamic_size"] is False
     raw["input_height"] = 98
     _write_json(mf.manifest_path(p), raw)
     with pytest.raises(ModelError, match=r"model input .* does not match the manifest"):
         DepthEstimator(p)
+    # A dynamic-size graph whose manifest says it is fixed.
+    os.makedirs(tmp_path / "dyn")
+    os.makedirs(tmp_path / "fixed")
+    p = _copy_model(models["fp32"], tmp_path / "dyn")
+    raw = _read_json(mf.manifest_path(p))
+    raw["dynamic_size"] = False
+    _write_json(mf.manifest_path(p), raw)
+    with pytest.raises(ModelError, match=r"model input .*14\*h14.* does not match the manifest"):
+        DepthEstimator(p)
+    # A fixed-size graph whose manifest says it is dynamic: fine at its own size, a clear error at another.
+    p = _copy_model(models["fixed"], tmp_path / "fixed")
+    raw = _read_json(mf.manifest_path(p))
+    raw["dynamic_size"] = True
+    _write_json(mf.manifest_path(p), raw)
+    est = DepthEstimator(p, threads=1)
+    with pytest.raises(ModelError, match=r"does not match the manifest \(dynamic_size: true\)"):
+        est.set_input_size((56, 112))
 
 
 @pytest.mark.parametrize("key,value,msg", [("kind", "stereo", "kind"), ("input_width", 100, "multiple of 14"),
@@ -355,7 +433,8 @@ def _nan_model(src, dst, always):
         helper.make_node("Add", [out + "_raw", "nan_z"], [out]),
     ])
     onnx.save(m, dst)
-    return mf.write_manifest(dst, kind="relative", input_height=H, input_width=W)
+    return mf.write_manifest(dst, kind="relative", input_height=H, input_width=W,
+                             dynamic_size=mf.read_manifest(src).dynamic_size)
 
 
 def test_nan_model_is_a_startup_error(models, tmp_path):
@@ -391,7 +470,7 @@ def test_garbage_frames_are_capture_errors(models):
 
 def test_cli_model_check_reports_errors_without_traceback(models, tmp_path, capsys):
     assert cli.main(["model", "check", models["fp32"]]) == 0
-    assert "OK (relative, 112x84, fp32" in capsys.readouterr().out
+    assert "OK (relative, 112x84 (dynamic size), fp32" in capsys.readouterr().out
     rc = cli.main(["model", "check", os.fspath(tmp_path / "gone.onnx")])
     err = capsys.readouterr().err
     assert rc == ModelError.exit_code and "gone.json" in err and "Traceback" not in err

@@ -125,3 +125,35 @@ def test_roi_from_bed_corners():
     assert big == Rect(0, big.y0, 640, big.y1) and big.y0 < r.y0  # clipped to the image
     with pytest.raises(ValueError):
         pp.roi_from_points([[0.0, 0.0, -1.0]], intr)
+
+
+@pytest.mark.parametrize("far_z", [1.8, 2.6, 3.5])
+@pytest.mark.parametrize("pixel_m", [0.008, 0.0125, 0.02])
+def test_crop_input_size_is_the_smallest_that_resolves_the_far_end(far_z, pixel_m):
+    cam = Intrinsics.from_fov(640, 480, 70.0)
+    rect = Rect(100, 150, 540, 370)   # 440x220 camera pixels
+    budget = 266 * 266
+    (h, w), got = pp.crop_input_size(rect, cam, far_z, pixel_m, budget)
+    assert h % 14 == 0 and w % 14 == 0 and h * w <= budget
+    s_needed = far_z / (cam.fx * pixel_m)
+    if s_needed <= 1.0 and np.ceil(440 * s_needed / 14) * np.ceil(220 * s_needed / 14) * 196 <= budget:
+        # Resolution met, and one patch less on either side would not meet it.
+        assert got <= pixel_m * (1 + 1e-9)
+        assert far_z / (cam.fx * (w - 14) / 440) > pixel_m or far_z / (cam.fx * (h - 14) / 220) > pixel_m
+    else:
+        # Camera-limited (never more model pixels than camera pixels) or budget-limited.
+        assert w <= 440 + 14 and h <= 220 + 14
+    # The aspect follows the crop's (within one patch of rounding).
+    assert abs(w / h - 2.0) <= 14.0 / h + 1e-9
+
+
+def test_crop_input_size_caps_at_camera_pixels_and_budget():
+    cam = Intrinsics.from_fov(320, 240, 70.0)
+    rect = Rect(0, 0, 200, 100)
+    (h, w), got = pp.crop_input_size(rect, cam, 5.0, 0.001, 10 ** 6)   # asks for far more than the camera has
+    assert (h, w) == (112, 210)                                           # 100x200 rounded up to patches
+    assert got > 0.001
+    (h, w), _ = pp.crop_input_size(rect, cam, 5.0, 0.001, 56 * 112)    # and a budget of 56x112 holds
+    assert h * w <= 56 * 112 and h % 14 == 0 and w % 14 == 0
+    with pytest.raises(ValueError):
+        pp.crop_input_size(rect, cam, 0.0, 0.01, 1000)

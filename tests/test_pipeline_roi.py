@@ -155,8 +155,8 @@ class MaskedRefitStage(DepthStage):
 
     bed_mask = None
 
-    def set_roi(self, roi, bed_mask=None):
-        super().set_roi(roi)
+    def set_roi(self, roi, bed_mask=None, input_hw=None):
+        super().set_roi(roi, input_hw=input_hw)
         self.bed_mask = bed_mask
 
     def process(self, frame, intrinsics):
@@ -263,16 +263,18 @@ class TruthStage(DepthStage):
         self.truth = truth
         self.rois = []           # every set_roi the daemon made, in order
         self.input_rects = []    # the camera rectangle the network saw, per inference
+        self.input_sizes = []    # (roi, the network's input size), per inference
         self.roi = None
 
-    def set_roi(self, roi, bed_mask=None):
+    def set_roi(self, roi, bed_mask=None, input_hw=None):
         self.rois.append(roi)
         self.roi = roi
-        super().set_roi(roi, bed_mask=bed_mask)
+        super().set_roi(roi, bed_mask=bed_mask, input_hw=input_hw)
 
     def process(self, frame, intrinsics):
         out = super().process(frame, intrinsics)
         self.input_rects.append(self.estimator.input_rect(np.shape(frame), self.roi))
+        self.input_sizes.append((self.roi, self.estimator.input_hw))
         _, depth, cam = self.truth[id(frame)]
         z = resample(np.where(depth > 0, depth, np.nan).astype(np.float32), cam, out.intrinsics, nearest=True)
         z = np.where(np.isfinite(z), z, 0.0).astype(np.float32)
@@ -330,6 +332,14 @@ def test_daemon_crops_to_the_bed_keeps_the_alarm_through_a_camera_knock_and_crop
     # 2. The depth intrinsics changed (finer pixels on the bed) and the analyzer followed them.
     cropped = [it for _, it, _ in seen if it != full]
     assert cropped and cropped[0].fx > full.fx * 1.2
+    # The exporter's model is dynamic-size: the crop runs at its own size ([depth] crop_pixel_m; this 160x120
+    # camera is coarser than 12.5 mm on the bed, so at the crop's camera pixels rounded up to the 14-px
+    # patch), not letterboxed into the whole view's 112x84, and the depth map has that size.
+    hw = next(h for r, h in stage.input_sizes if r == roi)
+    assert hw != (MH, MW) and hw[0] % 14 == 0 and hw[1] % 14 == 0 and hw[0] * hw[1] <= MH * MW
+    assert roi.width <= hw[1] < roi.width + 14 and roi.height <= hw[0] < roi.height + 14, (roi, hw)
+    assert (cropped[0].height, cropped[0].width) == hw
+    assert all(h == (MH, MW) for r, h in stage.input_sizes if r is None)
     assert p.analyzer.intrinsics_changes >= 3    # crop, whole frame after the knock, crop again
     # 3. No fault and no re-calibration until the knock; the seizure after the switch is alarmed.
     before = [e for e in ev if e[0] < 47.0]

@@ -9,7 +9,9 @@ def register(sub):
 
     e = msub.add_parser(
         "export", help="DAV2 checkpoint or random weights -> FILE.onnx + FILE.json manifest (needs the export extra)",
-        description="Export Depth-Anything-V2 to ONNX at one fixed input size (opset 18) and write its manifest. "
+        description="Export Depth-Anything-V2 to ONNX (opset 18) and write its manifest. The graph's input size "
+                    "stays dynamic unless --fixed-size: --size is the whole view's size, and the bed crop runs "
+                    "at its own, smaller size. "
                     "Never downloads: give a local checkpoint directory (transformers format) or the official "
                     ".pth file; see docs/depth-model.md.")
     src = e.add_mutually_exclusive_group(required=True)
@@ -22,7 +24,9 @@ def register(sub):
     e.add_argument("--kind", choices=("relative", "metric"),
                    help="relative (disparity) or metric (metres) head; needed for an official metric .pth")
     e.add_argument("--size", required=True, metavar="N|WxH",
-                   help="model input in pixels, multiples of 14: 266, or 210x98 for a bed crop")
+                   help="input for the whole camera view in pixels, multiples of 14: 266, or 308x224")
+    e.add_argument("--fixed-size", action="store_true",
+                   help="fix the graph at --size (the bed crop is then letterboxed into it: no speed-up)")
     e.add_argument("--quantize", choices=("none", "dynamic", "static"), default="none",
                    help="int8: dynamic (weights) or static QDQ calibrated on simulator grey/IR bedroom renders")
     e.add_argument("--optimize", action="store_true",
@@ -76,7 +80,8 @@ def run_export(args):
         raise UsageError(f"--calibration-frames {args.calibration_frames}: must be >= 1")
     m = export.export_model(args.out, height, width, checkpoint=args.checkpoint, random_arch=random_arch,
                             kind=args.kind, quantize=args.quantize, optimize=args.optimize,
-                            calibration_frames=args.calibration_frames, seed=args.seed)
+                            calibration_frames=args.calibration_frames, seed=args.seed,
+                            dynamic=not args.fixed_size)
     print(json.dumps({"model": args.out, **m.to_json()}, indent=2, sort_keys=True))
     return 0
 
@@ -86,6 +91,7 @@ def run_check(args):
 
     est = DepthEstimator(args.file, threads=args.threads)
     m = est.manifest
-    print(f"{args.file}: OK ({m.kind}, {m.input_width}x{m.input_height}, {m.precision}, sha256 {m.sha256[:12]}…, "
+    size = f"{m.input_width}x{m.input_height}" + (" (dynamic size)" if m.dynamic_size else "")
+    print(f"{args.file}: OK ({m.kind}, {size}, {m.precision}, sha256 {m.sha256[:12]}…, "
           f"provider {est.providers[0]})")
     return 0

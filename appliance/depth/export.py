@@ -253,11 +253,41 @@ def _use_eager_attention(model):
         model.backbone.config._attn_implementation = "eager"
 
 
-def export_onnx(model, out_path, height, width, opset=OPSET):
-    """Trace `model` to a single-file ONNX graph fixed at (1, 3, height, width) -> (1, height, width).
+# The graph's symbolic input sides (a multiple of the 14-px patch). The runtime fixes them per session with
+# onnxruntime's free-dimension overrides (appliance/depth/session.py), keyed by these exact strings.
+DYNAMIC_DIMS = ("14*h14", "14*w14")
+MAX_PATCHES_PER_SIDE = 148   # 2072 px, the manifest's limit
 
-    One fixed size per file: a dynamic-size export of DAV2 comes out fixed anyway (the position-embedding
-    interpolation is traced with constant sizes), and fixed shapes let onnxruntime plan memory once.
+
+def _head_forward_symbolic(head):
+    """The DPT depth head's forward with its output size kept symbolic, for a dynamic-size export.
+
+    transformers' head resizes to ``(int(patch_height * patch_size), ...)``; `int()` on a traced size makes
+    torch.export specialise it, so a "dynamic" export came out fixed at the example size. Same operations
+    and arithmetic otherwise (a test compares the exported graph with the PyTorch model at other sizes).
+    """
+    import types
+
+    torch, _ = _torch()
+
+    def forward(self, hidden_states, patch_height, patch_width):
+        x = self.conv1(hidden_states[self.head_in_index])
+        x = torch.nn.functional.interpolate(x, (patch_height * self.patch_size, patch_width * self.patch_size),
+                                            mode="bilinear", align_corners=True)
+        x = self.activation1(self.conv2(x))
+        x = self.activation2(self.conv3(x)) * self.max_depth
+        return x.squeeze(dim=1)
+
+    return types.MethodType(forward, head)
+
+
+def export_onnx(model, out_path, height, width, opset=OPSET, dynamic=True):
+    """Trace `model` to a single-file ONNX graph (1, 3, H, W) -> (1, H, W), example size (height, width).
+
+    dynamic : True (default): H and W stay symbolic (`DYNAMIC_DIMS`, any multiple of 14 up to 2072), so one
+        file serves the whole view at (height, width) and the bed crop at its own size; onnxruntime fixes
+        them per session, which runs as fast as a fixed-size export (docs/depth-model.md). False: the graph
+        is fixed at (height, width), as files exported before this option were.
     """
     torch, _ = _torch()
     if height % 14 or width % 14:
@@ -272,13 +302,27 @@ def export_onnx(model, out_path, height, width, opset=OPSET):
             return self.m(pixel_values=pixel_values).predicted_depth
 
     _use_eager_attention(model)
+    kw = {}
+    if dynamic:
+        model.head.forward = _head_forward_symbolic(model.head)
+        h = torch.export.Dim("h14", min=2, max=MAX_PATCHES_PER_SIDE)
+        w = torch.export.Dim("w14", min=2, max=MAX_PATCHES_PER_SIDE)
+        kw["dynamic_shapes"] = {"pixel_values": {2: 14 * h, 3: 14 * w}}
     wrapper = _Wrapper(model).eval()
     x = torch.zeros(1, 3, height, width)
     # The exporter prints progress to stdout; keep stdout for the command's own JSON result.
     with torch.no_grad(), contextlib.redirect_stdout(sys.stderr):
         torch.onnx.export(wrapper, (x,), os.fspath(out_path), opset_version=opset, dynamo=True,
                           external_data=False, input_names=["pixel_values"], output_names=["predicted_depth"],
-                          verbose=False)
+                          verbose=False, **kw)
+    if dynamic:
+        import onnx
+
+        dims = [d.dim_param for d in onnx.load(os.fspath(out_path), load_external_data=False)
+                .graph.input[0].type.tensor_type.shape.dim[2:]]
+        if tuple(dims) != DYNAMIC_DIMS:
+            raise ModelError(f"{out_path}: dynamic export gave input sides {dims}, expected {list(DYNAMIC_DIMS)} "
+                             f"(a torch/transformers version change?); export with --fixed-size")
 
 
 def _consumers(graph):
@@ -511,7 +555,7 @@ def compare_outputs(path_a, path_b, seed=0, x=None, size=None):
 
 
 def export_model(out_path, height, width, *, checkpoint=None, random_arch=None, kind=None, quantize="none",
-                 optimize=False, calibration_frames=8, seed=0, opset=OPSET):
+                 optimize=False, calibration_frames=8, seed=0, opset=OPSET, dynamic=True):
     """The whole `nocturne model export`: model -> ONNX [-> fused] [-> int8] -> manifest. Returns the Manifest."""
     from . import quantize as quant
 
@@ -534,7 +578,7 @@ def export_model(out_path, height, width, *, checkpoint=None, random_arch=None, 
     os.makedirs(out_dir, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out_dir, prefix=".export-") as tmp:
         current = os.path.join(tmp, "fp32.onnx")
-        export_onnx(model, current, height, width, opset)
+        export_onnx(model, current, height, width, opset, dynamic=dynamic)
         del model
         if optimize:
             fused = os.path.join(tmp, "fused.onnx")
@@ -556,6 +600,7 @@ def export_model(out_path, height, width, *, checkpoint=None, random_arch=None, 
             current, precision = q, "int8-static"
         os.replace(current, out_path)
     m = manifest_mod.write_manifest(out_path, kind=kind, input_height=height, input_width=width,
-                                    precision=precision, source=source, opset=opset, max_depth_m=max_depth)
+                                    precision=precision, source=source, opset=opset, max_depth_m=max_depth,
+                                    dynamic_size=bool(dynamic))
     logger.info("exported %s (%s, %dx%d, %s)", out_path, kind, width, height, precision)
     return m

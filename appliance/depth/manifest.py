@@ -22,7 +22,10 @@ class Manifest:
 
     kind : "relative" (output is affine-invariant disparity, needs a calibrated scale) or "metric"
         (output is depth in metres).
-    input_height, input_width : pixels, multiples of 14; the graph is fixed to this size.
+    input_height, input_width : pixels, multiples of 14: the size the whole camera view is run at (the graph's
+        fixed size, or the default size of a dynamic-size graph).
+    dynamic_size : True when the graph's input sides are symbolic (export.DYNAMIC_DIMS): the bed crop then
+        runs at its own size (fewer tokens). Absent in manifests written before this field: False.
     mean, std : per-channel RGB normalisation applied after scaling 0..255 to 0..1.
     sha256, size_bytes : of the .onnx file, checked before it is loaded.
     """
@@ -40,6 +43,7 @@ class Manifest:
     opset: int = 18
     source: str = ""
     max_depth_m: float = 0.0
+    dynamic_size: bool = False
     format: str = FORMAT
 
     def to_json(self):
@@ -70,13 +74,13 @@ def sha256_file(path, chunk=1 << 20):
 
 def write_manifest(model_path, *, kind, input_height, input_width, precision="fp32", source="", opset=18,
                    max_depth_m=0.0, input_name="pixel_values", output_name="predicted_depth",
-                   mean=IMAGENET_MEAN, std=IMAGENET_STD):
+                   mean=IMAGENET_MEAN, std=IMAGENET_STD, dynamic_size=False):
     """Hash `model_path` and write its manifest beside it; returns the Manifest."""
     m = Manifest(kind=kind, input_height=int(input_height), input_width=int(input_width),
                  sha256=sha256_file(model_path), size_bytes=os.path.getsize(model_path),
                  mean=tuple(float(x) for x in mean), std=tuple(float(x) for x in std),
                  input_name=input_name, output_name=output_name, precision=precision, opset=int(opset),
-                 source=source, max_depth_m=float(max_depth_m))
+                 source=source, max_depth_m=float(max_depth_m), dynamic_size=bool(dynamic_size))
     _validate(m, manifest_path(model_path))
     tmp = manifest_path(model_path) + ".tmp"
     with open(tmp, "w", encoding="utf-8") as f:
@@ -110,6 +114,8 @@ def _validate(m, where):
         bad("sha256", m.sha256, "64 lower-case hex digits")
     if not isinstance(m.size_bytes, int) or m.size_bytes <= 0:
         bad("size_bytes", m.size_bytes, "a positive integer")
+    if not isinstance(m.dynamic_size, bool):
+        bad("dynamic_size", m.dynamic_size, "true | false")
     if m.kind == "metric" and not (isinstance(m.max_depth_m, (int, float)) and m.max_depth_m > 0):
         bad("max_depth_m", m.max_depth_m, "> 0 for a metric model")
 

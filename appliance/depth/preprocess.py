@@ -38,6 +38,48 @@ class Rect:
         return r
 
 
+def crop_input_size(rect, intrinsics, far_z_m, pixel_m, max_pixels, min_side=2 * PATCH):
+    """Model input (H, W) for a bed crop: the fewest pixels that still resolve `pixel_m` on the bed.
+
+    A model pixel of a crop resized by s (model pixels per camera pixel) spans z / (f·s) metres at depth z, so
+    the farthest bed point (`far_z_m`) needs s >= far_z / (f·pixel_m). s never exceeds 1 (more model pixels
+    than camera pixels add tokens, not detail), and W·H never exceeds `max_pixels` (the whole view's input:
+    a crop must not cost more than the frame). Sides are rounded up to multiples of 14 (the ViT patch),
+    at least `min_side`; the aspect ratio follows the crop's.
+
+    Parameters
+    ----------
+    rect : Rect in camera pixels (the bed crop)
+    intrinsics : Intrinsics of the camera image
+    far_z_m : float > 0, metres: optical-axis depth of the farthest mattress corner
+    pixel_m : float > 0, metres: the coarsest bed pixel wanted (the issue's "effective bed resolution")
+    max_pixels : int, the pixel budget (e.g. the manifest's input_height * input_width)
+
+    Returns
+    -------
+    (H, W) ints, multiples of 14, and the metres per model pixel at `far_z_m` that size gives.
+    """
+    if not (far_z_m > 0 and pixel_m > 0):
+        raise ValueError(f"far_z_m {far_z_m!r} and pixel_m {pixel_m!r} must be > 0")
+    f = min(intrinsics.fx, intrinsics.fy)
+    s = min(1.0, far_z_m / (f * pixel_m))
+
+    def sides(scale):
+        h = max(min_side, int(np.ceil(rect.height * scale / PATCH)) * PATCH)
+        w = max(min_side, int(np.ceil(rect.width * scale / PATCH)) * PATCH)
+        return h, w
+
+    h, w = sides(s)
+    if h * w > max_pixels:
+        s *= np.sqrt(max_pixels / float(h * w))
+        h, w = sides(s)
+        while h * w > max_pixels and (h > min_side or w > min_side):
+            s *= 0.98
+            h, w = sides(s)
+    achieved = far_z_m / (f * min(w / rect.width, h / rect.height))
+    return (h, w), float(achieved)
+
+
 def roi_from_points(points, intrinsics, margin=0.1):
     """Image rectangle covering 3-D points (e.g. the calibrated bed's corners and a point above each), + margin.
 

@@ -128,37 +128,79 @@ class DepthEstimator:
     """
 
     def __init__(self, model_path, threads=2, provider="cpu", verify=True, spin=False):
-        import onnxruntime as ort
-
         self.path = os.fspath(model_path)
         self.manifest = manifest_mod.read_manifest(self.path)
         manifest_mod.verify_model_file(self.path, self.manifest)
         self.providers = choose_providers(provider)
+        self._threads, self._spin = threads, spin
         fix_malloc_threshold()
+        m = self.manifest
+        self.default_hw = (m.input_height, m.input_width)
+        self._input_name, self._output_name = m.input_name, m.output_name
+        self._session = None
+        self._open(self.default_hw, verify)
+        logger.info("depth model %s: %s %dx%d%s %s on %s", self.path, m.kind, m.input_width, m.input_height,
+                    " (dynamic size)" if m.dynamic_size else "", m.precision, self.providers[0])
+
+    @property
+    def dynamic(self):
+        """True when the model runs at any input size (a dynamic-size export), False for a fixed-size one."""
+        return self.manifest.dynamic_size
+
+    def _open(self, hw, verify=True):
+        """(Re)create the session for input size `hw` = (H, W) and check its input and output shapes.
+
+        A dynamic-size graph gets its symbolic sides fixed (onnxruntime free-dimension overrides): onnxruntime
+        then folds the shape arithmetic and plans memory once, as for a fixed-size export (measured within a
+        few % of it; a session left dynamic was 17-37 % slower, docs/depth-model.md).
+        """
+        import onnxruntime as ort
+
+        m = self.manifest
+        so = session_options(self._threads, self._spin)
+        if m.dynamic_size:
+            from .export import DYNAMIC_DIMS   # plain constants: export.py imports torch only when exporting
+
+            so.add_free_dimension_override_by_name(DYNAMIC_DIMS[0], int(hw[0]))
+            so.add_free_dimension_override_by_name(DYNAMIC_DIMS[1], int(hw[1]))
+        # One session at a time: the old one's weights and arena go before the new one loads (peak RSS).
+        self._session = None
         try:
-            self._session = ort.InferenceSession(self.path, sess_options=session_options(threads, spin),
-                                                 providers=self.providers)
+            session = ort.InferenceSession(self.path, sess_options=so, providers=self.providers)
         except Exception as exc:  # noqa: BLE001 (onnxruntime raises many types for a bad graph)
             raise ModelError(f"{self.path}: onnxruntime cannot load the model: {exc}") from None
-        m = self.manifest
-        self.input_hw = (m.input_height, m.input_width)
-        inputs, outputs = self._session.get_inputs(), self._session.get_outputs()
-        want_in = [1, 3, m.input_height, m.input_width]
+        inputs, outputs = session.get_inputs(), session.get_outputs()
+        want_in = [1, 3, int(hw[0]), int(hw[1])]
         if len(inputs) != 1 or inputs[0].name != m.input_name or list(inputs[0].shape) != want_in:
             got = [(i.name, i.shape) for i in inputs]
-            raise ModelError(f"{self.path}: model input {got} does not match the manifest "
-                             f"({m.input_name!r}, {want_in})")
+            what = "the manifest" + (" (dynamic_size: true)" if m.dynamic_size else "")
+            raise ModelError(f"{self.path}: model input {got} does not match {what} ({m.input_name!r}, {want_in})")
         out_shape = list(outputs[0].shape)
-        if outputs[0].name != m.output_name or out_shape not in ([1, m.input_height, m.input_width],
-                                                                  [1, 1, m.input_height, m.input_width]):
+        if outputs[0].name != m.output_name or out_shape not in ([1, *want_in[2:]], [1, 1, *want_in[2:]]):
             raise ModelError(f"{self.path}: model output ({outputs[0].name!r}, {out_shape}) does not match the "
-                             f"manifest ({m.output_name!r}, [1, {m.input_height}, {m.input_width}])")
-        self._input_name, self._output_name = m.input_name, m.output_name
+                             f"manifest ({m.output_name!r}, [1, {want_in[2]}, {want_in[3]}])")
+        self._session = session
+        self.input_hw = (int(hw[0]), int(hw[1]))
         if verify:
-            grey = np.full((m.input_height, m.input_width, 3), 128, dtype=np.uint8)
-            self.run_tensor(self._tensor(grey, Rect(0, 0, m.input_width, m.input_height)))
-        logger.info("depth model %s: %s %dx%d %s on %s", self.path, m.kind, m.input_width, m.input_height,
-                    m.precision, self.providers[0])
+            grey = np.full((*self.input_hw, 3), 128, dtype=np.uint8)
+            self.run_tensor(self._tensor(grey, Rect(0, 0, self.input_hw[1], self.input_hw[0])))
+
+    def set_input_size(self, hw=None):
+        """Run a dynamic-size model at `hw` = (H, W), multiples of 14 (None: the manifest's whole-view size).
+
+        Re-opens the session (a fraction of a second for DAV2-Small) after checking the file's SHA-256 again:
+        the file is read anew. A fixed-size model keeps its size (the crop is letterboxed into it). Returns
+        True when the size changed.
+        """
+        hw = self.default_hw if hw is None or not self.dynamic else (int(hw[0]), int(hw[1]))
+        if hw == self.input_hw:
+            return False
+        if hw[0] % 14 or hw[1] % 14 or min(hw) < 28:
+            raise ModelError(f"{self.path}: input size {hw[1]}x{hw[0]} is not a multiple of 14 of at least 28")
+        manifest_mod.verify_model_file(self.path, self.manifest)
+        self._open(hw)
+        logger.info("depth model %s now runs at %dx%d", self.path, hw[1], hw[0])
+        return True
 
     @property
     def kind(self):
@@ -166,7 +208,7 @@ class DepthEstimator:
 
     def _tensor(self, frame, rect):
         m = self.manifest
-        return preprocess.make_input(frame, rect, m.input_height, m.input_width, m.mean, m.std)
+        return preprocess.make_input(frame, rect, *self.input_hw, m.mean, m.std)
 
     def run_tensor(self, tensor):
         """Run the model on a prepared (1, 3, H, W) float32 input; (H, W) float32 output, or ModelError if not finite."""
@@ -248,13 +290,18 @@ class DepthStage:
         """True when process() can produce metres (metric model, or relative model with a scale)."""
         return self.estimator.kind == "metric" or self.scale is not None
 
-    def set_roi(self, roi, bed_mask=None):
+    def set_roi(self, roi, bed_mask=None, input_hw=None):
         """Run the model on `roi` (Rect in camera pixels, e.g. the calibrated bed plus a margin); None: whole frame.
+
+        input_hw : (H, W) multiples of 14 for the crop (`preprocess.crop_input_size`), or None: the manifest's
+            size. Only a dynamic-size model changes size (the session is re-opened here, so call this from the
+            thread that runs the model); a fixed-size one letterboxes the crop into its own size.
 
         bed_mask : ndarray (H, W) bool on the camera image, or None: the pixels that showed bare mattress when
             the whole frame was calibrated. A relative model's per-frame scale is re-fitted on these only; over
             the whole crop the blanket, the sleeper and the floor bias it (a test measured 7 % off).
         """
+        self.estimator.set_input_size(input_hw if roi is not None else None)
         self._roi = roi
         self._bed_mask = None if bed_mask is None or roi is None else np.asarray(bed_mask, dtype=bool)
         self._mask_cache = None
