@@ -3,6 +3,7 @@
 export -> quantise -> load -> infer -> metric depth; manifest and start-up checks; run-time NaN; privacy.
 """
 
+import contextlib
 import gc
 import json
 import logging
@@ -35,6 +36,7 @@ def _export(out, *extra, size=f"{W}x{H}"):
 
 
 EXPORT_LOG = []  # what the exporter logged while the session fixture exported the static model
+STATIC_EXPORT_CWD = []  # what that export left in its working directory (must be nothing)
 
 
 class _ListHandler(logging.Handler):
@@ -58,10 +60,15 @@ def _export_logged(out, *extra):
 def models(tmp_path_factory):
     """The tiny models, exported once per test session through `nocturne model export`."""
     d = tmp_path_factory.mktemp("depth-models")
+    cwd = d / "cwd"
+    cwd.mkdir()
+    with contextlib.chdir(cwd):   # onnxruntime's quantisation tools have written debug files to the cwd
+        static = _export_logged(d / "tiny-static.onnx", "--quantize", "static", "--calibration-frames", "3")
+    STATIC_EXPORT_CWD.extend(os.listdir(cwd))
     return {
         "fp32": _export(d / "tiny.onnx"),
         "dynamic": _export(d / "tiny-dyn.onnx", "--quantize", "dynamic"),
-        "static": _export_logged(d / "tiny-static.onnx", "--quantize", "static", "--calibration-frames", "3"),
+        "static": static,
         # Square on purpose: a 4:3 frame on it exercises the padding path.
         "metric": _export(d / "tiny-metric.onnx", "--kind", "metric", "--optimize", size=f"{SQ}"),
         # The old behaviour, still offered: a graph fixed at its size (a bed crop is letterboxed into it).
@@ -152,6 +159,7 @@ def test_static_export_is_calibrated_on_simulator_renders(models):
     msg = next(m for m in EXPORT_LOG if "activation ranges" in m)
     assert "from 3 simulator renders" in msg
     assert "quiet/foot/" in msg and "rollover/side/" in msg and "quiet/corner/lights/" in msg
+    assert STATIC_EXPORT_CWD == []   # nothing written beside the user (a dynamic graph once left model copies)
 
 
 def test_quantised_models_agree_with_fp32(models):

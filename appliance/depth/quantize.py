@@ -139,12 +139,20 @@ def quantize_static_model(in_path, out_path, frames, height, width, work_dir, in
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
+    import onnx
+
     prepped = os.path.join(work_dir, "prepped.onnx")
+    dims = onnx.load(os.fspath(in_path), load_external_data=False).graph.input[0].type.tensor_type.shape.dim
+    dynamic = any(not d.HasField("dim_value") for d in dims)
     try:
+        if dynamic:
+            # onnxruntime's symbolic shape inference does not finish on the dynamic-size DAV2 graph, and when
+            # it gives up it writes a debug copy of the model into the current directory: skip it.
+            raise ValueError("dynamic-size graph")
         quant_pre_process(os.fspath(in_path), prepped, skip_symbolic_shape=False)
     except Exception:  # noqa: BLE001
-        # Symbolic shape inference chokes on some exporter outputs; plain ONNX shape inference suffices for
-        # fixed-size graphs.
+        # Symbolic shape inference chokes on some exporter outputs; plain ONNX shape inference is enough to
+        # place the quantisation nodes.
         quant_pre_process(os.fspath(in_path), prepped, skip_symbolic_shape=True)
     quantize_static(prepped, os.fspath(out_path), _Reader(calibration_tensors(frames, height, width), input_name),
                     quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
