@@ -1152,7 +1152,8 @@ class Pipeline:
                        "bus": {"size": self.bus_q.qsize()}, "control": {"size": self.ctl_q.qsize()}},
             "model": {"errors": self.model_errors, "last_error": self.model_error,
                       "keyframes_skipped_busy": self.keyframes_skipped, "keyframes_abandoned": self.keyframes_abandoned,
-                      "roi": _rect_list(self._roi()[1]), "roi_changes": self.roi_changes},
+                      "roi": _rect_list(self._roi()[1]), "roi_changes": self.roi_changes,
+                      "input_size": _model_input_size(self.estimator)},
             "clips": None if self.clip_writer is None else
             {"dir": str(self.clip_writer.dir), "written": self.clip_writer.written,
              "dropped_frames": self.clip_writer.dropped, "lost_frames": self.clip_writer.lost,
@@ -1214,6 +1215,12 @@ class Pipeline:
     def wait(self, timeout=None):
         """Block until the source has ended (recording, simulated night) or `timeout` s; True if ended."""
         return self.finished.wait(timeout)
+
+
+def _model_input_size(estimator):
+    """[width, height] the depth model runs at now (the bed crop's size for a dynamic-size model), or None."""
+    hw = getattr(getattr(estimator, "estimator", None), "input_hw", None)
+    return None if hw is None else [int(hw[1]), int(hw[0])]
 
 
 def _roi_changed(cur, new, cam):

@@ -189,6 +189,9 @@ def main(argv=None):
     ap.add_argument("--crop", choices=("on", "off"), default="on", help="[depth] crop_to_bed")
     ap.add_argument("--sim-depth-values", action="store_true",
                     help="with --model: the model runs, its values are replaced by the simulator's depth")
+    ap.add_argument("--res", default="160x120", metavar="WxH",
+                    help="simulated camera resolution (the bed crop's model input follows it with a "
+                         "dynamic-size model; the simulator's own render cost grows with it too)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
 
@@ -203,8 +206,9 @@ def main(argv=None):
     settings = config.from_dict(tables, source="<soak>")
     from appliance.logsetup import LogSetup
     logs = LogSetup("warning").start()
+    res = tuple(int(v) for v in args.res.lower().split("x"))
     inner = sim_source(settings, speed=args.speed, scenario="night", seed=1, loop=True, seizure="gtcs",
-                       seizure_at_s=600.0)
+                       seizure_at_s=600.0, res=res)
     estimator = None
     if args.model and args.sim_depth_values:
         inner = Remember(inner)
@@ -289,6 +293,7 @@ def main(argv=None):
         "lossless": args.lossless, "load_average_start": load0, "load_average": os.getloadavg(),
         "crop_to_bed": args.crop == "on", "sim_depth_values": args.sim_depth_values,
         "roi": snap["model"].get("roi"), "roi_changes": snap["model"].get("roi_changes"),
+        "model_input_size_end": snap["model"].get("input_size"), "camera_res": args.res,
         "depth_intrinsics_end": None if pipe.analyzer is None else dataclasses.asdict(pipe.analyzer.intrinsics),
         "keyframes_skipped_busy": snap["model"]["keyframes_skipped_busy"],
         "model": args.model, "keyframe_fps": args.keyframe_fps, "camera_fps": args.fps,
