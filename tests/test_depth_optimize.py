@@ -223,3 +223,14 @@ def test_optimize_then_quantize_exports_loads_and_runs(tmp_path, quant):
     est = DepthEstimator(os.fspath(out), threads=1)
     values = est.infer(frame, cam).values
     assert values.shape == (H, W) and np.isfinite(values).all() and (values > 0).all()
+
+
+def test_dynamic_graph_counts_the_flops_of_the_fixed_one(graphs, tmp_path):
+    # bench/depth.py counts FLOPs of a dynamic-size graph at a given size (one onnxruntime run for shapes).
+    fixed = benchmark.count_flops(graphs["fixed"])
+    assert benchmark.count_flops(graphs["dynamic"], size=(H, W)) == fixed
+    m = _load(graphs["dynamic"])
+    assert graph_opt.fuse_attention(m, "Attention") == BLOCKS
+    assert benchmark.count_flops(_save(m, tmp_path / "dyn-att.onnx"), size=(H, W)) == fixed
+    # Another size gives another count: the shapes really come from that size.
+    assert benchmark.count_flops(graphs["dynamic"], size=(2 * H, W))[0] > fixed[0]
