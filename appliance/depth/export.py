@@ -441,8 +441,11 @@ def drop_zero_adds(model):
             g.node.remove(add)
             removed += 1
             break
-    if removed:  # the mask's Where (and, in a dynamic graph, its Range/Expand chain) is now dead
-        graph_opt._drop_dead(g)
+    # The mask's Where is now dead. (In a dynamic graph its Range/Expand shape arithmetic stays: onnxruntime
+    # drops dead nodes at load, and graph_opt.fuse_attention removes them when it fuses.)
+    live = {i for n in g.node for i in n.input} | graph_outputs
+    for node in [n for n in g.node if n.op_type == "Where" and not set(n.output) & live]:
+        g.node.remove(node)
     _drop_unused_initializers(g)
     return removed
 
