@@ -1,13 +1,15 @@
 """The detector issue's full suite (bench/suite.py: 30 seizures, 10 nights) per motion input configuration.
 
     PYTHONPATH=. python bench/motion_suite.py [--cache /tmp/nocturne-motion-suite] [--workers 2]
-                                             [--renders 25,10,15] [--split both]
+                                             [--renders 25,10,15] [--split both] [--keep-renders]
+                                             [--replay] [--order nights-first|seizures-first]
 
 Every case of bench/suite.py is re-rendered with the simulator's camera image (grey/IR frames, the camera-
 rate flow channel needs them) at the camera rate of the configuration, keeping its seed, scenario,
 placement, tilt and blanket. Each render is replayed through the daemon's own analysis (`nocturne replay`'s
 `replay_recording`) in the configurations it serves, the events are kept, and the render is deleted (a
-30-min night at 25 fps with grey frames is 2.6 GB):
+30-min night at 25 fps with grey frames is 2.6 GB) unless --keep-renders (then --replay re-runs the analysis
+after a code change at a third of the cost):
 
 - 25 fps render -> ``flow25+depth3`` (depth keyframes at 3 fps + flow on every frame) and ``depth3``
   (the same depth keyframes, no flow);
@@ -43,9 +45,17 @@ def _events_path(cache, mode, name):
     return Path(cache) / mode / f"{name}.json"
 
 
+def _complete(rec):
+    try:
+        return json.loads((rec / "meta.json").read_text()).get("complete", False)
+    except (OSError, ValueError):
+        return False
+
+
 def run_case(args):
-    """Render one case at `fps`, replay it in every configuration of that render, keep events, delete it."""
-    case, fps, cache = args
+    """Render one case at `fps` (or reuse a kept render), replay it in every configuration of that render,
+    keep the events; delete the render unless `keep`."""
+    case, fps, cache, keep = args
     gray, modes = RENDERS[fps]
     todo = [m for m in modes if not _events_path(cache, m[0], case["name"]).exists()]
     if not todo:
@@ -54,11 +64,12 @@ def run_case(args):
     from appliance.sim import simulate
 
     rec = Path(cache) / "render" / f"{case['name']}-{fps}"
-    shutil.rmtree(rec, ignore_errors=True)
     try:
         t0 = time.process_time()
-        kw = {k: case[k] for k in ("seed", "seconds", "tilt_deg", "placement", "blanket")}
-        simulate(case["scenario"], rec, fps=float(fps), res=RES, gray=gray, **kw)
+        if not (_complete(rec) and (rec / "truth.json").exists()):
+            shutil.rmtree(rec, ignore_errors=True)
+            kw = {k: case[k] for k in ("seed", "seconds", "tilt_deg", "placement", "blanket")}
+            simulate(case["scenario"], rec, fps=float(fps), res=RES, gray=gray, **kw)
         t_sim = time.process_time() - t0
         truth = json.loads((rec / "truth.json").read_text())
         t1 = time.process_time()
@@ -74,9 +85,11 @@ def run_case(args):
             p.with_suffix(".tmp").replace(p)
         return case["name"], fps, t_sim, time.process_time() - t1, None
     except Exception as exc:  # noqa: BLE001 -- report and go on with the other cases
+        keep = False
         return case["name"], fps, 0.0, 0.0, f"{type(exc).__name__}: {exc}"
     finally:
-        shutil.rmtree(rec, ignore_errors=True)
+        if not keep:
+            shutil.rmtree(rec, ignore_errors=True)
 
 
 def score(cache, mode, cases):
@@ -100,21 +113,29 @@ def main(argv=None):
     p.add_argument("--renders", default="25,10,15", help="camera rates to render, in this order")
     p.add_argument("--split", choices=("tune", "held-out", "both"), default="both")
     p.add_argument("--score-only", action="store_true", help="score what is cached; render nothing")
+    p.add_argument("--keep-renders", action="store_true",
+                   help="keep each render (2.6 GB per 25-fps night) so that --replay can re-run the analysis")
+    p.add_argument("--replay", action="store_true",
+                   help="forget the cached events of the chosen rates and replay them (kept renders are reused)")
     p.add_argument("--order", choices=("nights-first", "seizures-first"), default="nights-first",
                    help="job order: each rate's nights then seizures, or all seizures before all nights")
     a = p.parse_args(argv)
     splits = ("tune", "held-out") if a.split == "both" else (a.split,)
     cases = suite.cases(splits)
     renders = [int(x) for x in a.renders.split(",") if x]
+    if a.replay and not a.score_only:
+        for fps in renders:
+            for mode, _, _ in RENDERS[fps][1]:
+                shutil.rmtree(Path(a.cache) / mode, ignore_errors=True)
     if not a.score_only:
         if a.order == "nights-first":
             # Nights first within each rate: they are the long jobs, and two workers finish together that way.
-            jobs = [(c, fps, a.cache) for fps in renders
+            jobs = [(c, fps, a.cache, a.keep_renders) for fps in renders
                     for c in sorted(cases, key=lambda c: c["group"] != "night")]
         else:
             # Every rate's seizures before any rate's nights: the short jobs give each rate a sensitivity
             # figure early; the nights' false-alarm figures follow as time allows.
-            jobs = [(c, fps, a.cache) for group in ("seizure", "night") for fps in renders
+            jobs = [(c, fps, a.cache, a.keep_renders) for group in ("seizure", "night") for fps in renders
                     for c in cases if c["group"] == group]
         t0 = time.perf_counter()
         with Pool(a.workers) as pool:
