@@ -181,22 +181,25 @@ def main(argv=None):
 def compare(workdir, size_name, threads, frames):
     """fp32 plain vs --optimize at one size, fixed-size and dynamic-size exports, interleaved in one process."""
     h, w = _size(size_name)
-    paths = {"fp32": ensure_model(workdir, size_name, "fp32"), "fp32 --optimize": ensure_model(workdir, size_name, "fp32opt"),
+    paths = {"fp32": ensure_model(workdir, size_name, "fp32"),
+             "fp32 --optimize": ensure_model(workdir, size_name, "fp32opt"),
              "fp32 dyn": ensure_model(workdir, size_name, "fp32", dynamic=True),
              "fp32 dyn --optimize": ensure_model(workdir, size_name, "fp32opt", dynamic=True)}
     load0 = os.getloadavg()
     rows = benchmark.compare_models(list(paths.values()), h, w, threads=threads, frames=frames)
     load1 = os.getloadavg()
-    print(f"\nplain vs --optimize, {w}x{h} fp32, {threads} threads, {frames} rounds interleaved in one process with the "
-          f"matmul peak; FLOPs counted on the plain fixed-size graph for all ({rows[0]['gflops_per_frame']:.2f} GFLOP); "
-          f"load average before {' '.join(f'{x:.2f}' for x in load0)}, after {' '.join(f'{x:.2f}' for x in load1)}")
+    print(f"\nplain vs --optimize, {w}x{h} fp32, {threads} threads, {frames} rounds interleaved in one process "
+          f"with the matmul peak; FLOPs counted on the plain fixed-size graph for all "
+          f"({rows[0]['gflops_per_frame']:.2f} GFLOP); load average before {' '.join(f'{x:.2f}' for x in load0)}, "
+          f"after {' '.join(f'{x:.2f}' for x in load1)}")
     print(f"  {'graph':22s} {'ms':>7s} {'best':>7s} {'cpu ms':>7s} {'GFLOP/s':>8s} {'peak':>7s} {'%peak':>6s} "
           f"{'%best':>6s} {'%cpu':>6s} {'t/plain':>7s}")
     for name, r in zip(paths, rows):
         r["graph"] = name
         print(f"  {name:22s} {r['ms_per_frame']:7.1f} {r['best_ms']:7.1f} {r['cpu_ms_per_frame']:7.1f} "
               f"{r['achieved_gflops']:8.1f} {r['peak_gflops']:7.1f} {100 * r['fraction_of_peak']:6.1f} "
-              f"{100 * r['fraction_of_peak_best']:6.1f} {100 * r['fraction_of_peak_cpu']:6.1f} {r['time_vs_first']:7.3f}")
+              f"{100 * r['fraction_of_peak_best']:6.1f} {100 * r['fraction_of_peak_cpu']:6.1f} "
+              f"{r['time_vs_first']:7.3f}")
     print("  %peak = median over rounds of model GFLOP/s / that round's peak (better of onnxruntime and numpy "
           "MatMul 2048x1024x1024); %best = best frame / best peak; %cpu = per CPU-second (upper bound)")
     profiles = {}
@@ -204,8 +207,9 @@ def compare(workdir, size_name, threads, frames):
         prof = benchmark.profile_ops(paths[name], threads)
         profiles[name] = prof
         total = prof["kernel_ms"]
-        print(f"  per op type, {name} (profiler, {prof['model_run_ms']:.0f} ms/run while profiled): " + ", ".join(
-            f"{op} {ms:.1f} ms ({100 * ms / total:.1f} %)" for op, ms in sorted(prof["ms"].items(), key=lambda kv: -kv[1])))
+        ops = sorted(prof["ms"].items(), key=lambda kv: -kv[1])
+        print(f"  per op type, {name} (profiler, {prof['model_run_ms']:.0f} ms/run while profiled): "
+              + ", ".join(f"{op} {ms:.1f} ms ({100 * ms / total:.1f} %)" for op, ms in ops))
     print(f"  load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
     return {"size": [h, w], "rows": rows, "profiles": profiles, "load_before": load0, "load_after": load1}
 
