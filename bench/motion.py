@@ -125,28 +125,126 @@ def _sim(cache, name, **kw):
     return out
 
 
-def part_a_sim(cache, quick=False):
-    """Lifted per-region vertical speed against the simulator's per-region truth on clonic seizures.
+# (placement, tilt, blanket). The camera renders at A2_RES and the tracker resizes to its 160-px grid, as the
+# daemon does with a real camera: the simulator samples each pixel once (no anti-aliasing), so a render AT the
+# flow grid's size aliases the 35 mm skin pattern (a pixel spans 15-30 mm of the bed) and DIS then tracks
+# moire that no camera shows. Flow gain on the body's true image motion, 160-px grid, 160x120 / 320x240 /
+# 640x480 render: foot 0.72 / 0.79 / 0.82, corner 0.51 / 0.63 / 0.65, side 0.59 / 0.63 / 0.66, side under a
+# blanket 0.18 / 0.18 / 0.21 (measured 2026-12-13).
+A2_CASES = (("foot", 0.0, False), ("side", 10.0, False), ("corner", -10.0, False), ("side", 10.0, True))
+A2_RES = (320, 240)
+A2_WINDOWS_S = (2.0, 20.0, 40.0, 60.0)   # decomposition windows: seconds after clonic onset, 5 s each
 
-    The truth (`--motion-truth`) is the mean true vertical velocity of each region's visible body pixels at
-    each frame, in the core's region convention; the flow measures the mean over the interval between two
-    frames, so the truth is averaged over consecutive frames before comparing. Figures for the region with
-    the most true motion: RMSE as a share of its speed amplitude (sqrt(2)·std), and the dominant frequency of
-    both signals in 3 s windows of the clonic phase.
+
+def _image_motion(vc, d, K):
+    """Image motion (H, W, 2) px/s of points at z-depth `d` (H, W) moving with camera-frame velocity `vc`."""
+    xs = (np.arange(K.width) - K.cx) / K.fx
+    ys = (np.arange(K.height) - K.cy) / K.fy
+    X, Y = xs[None, :] * d, ys[:, None] * d
+    fu = K.fx * (vc[..., 0] / d - X * vc[..., 2] / d ** 2)
+    fv = K.fy * (vc[..., 1] / d - Y * vc[..., 2] / d ** 2)
+    return np.stack([fu, fv], -1).astype(np.float32)
+
+
+def _true_view(sim, t, R, hidden_body=False):
+    """Per-pixel truth of the simulated frame at nominal time t: depth, image motion, its vertical and
+    horizontal parts, true vz and the simulator's region of each body pixel over the bed (-1 elsewhere; the
+    same assignment as the simulator's `region_vz_mps`). hidden_body: render without the blanket, i.e. the
+    body a blanket hides (its region truth is the body's, not the blanket surface's)."""
+    from appliance.sim.scene import BODY_LABELS
+
+    sim._update_camera(t)
+    _, prims, bf = sim.scene_at(t)
+    if hidden_body:
+        bf = None
+    d, label = sim.renderer.render(prims, bf)
+    vel = sim._velocity(t, prims, bf, d)
+    _, reg_truth = sim._motion_stats(d, label, vel)
+    r, K = sim.renderer, sim.intrinsics
+    pw = r.camera.position + r.dirs * (d / r.cos)[..., None]
+    over = np.isin(label, BODY_LABELS) & sim.room.in_bed(pw[..., 0], pw[..., 1])
+    centre, e_len, e_wid = sim.bed_axes()
+    pc = r.camera.to_camera(pw) - centre
+    L = sim.room.bed_length / 2
+    i_len = np.clip(np.floor((pc @ e_len + L) * (3.0 / (2.0 * L))).astype(int), 0, 2)
+    reg = np.where(over, 2 * i_len + (pc @ e_wid >= 0), -1).astype(np.int32)
+    v_vert = np.zeros_like(vel)
+    v_vert[..., 2] = vel[..., 2]
+    v_hor = vel - v_vert
+    return {"d": d.astype(np.float32), "reg": reg, "vz": vel[..., 2], "flow": _image_motion(vel @ R.T, d, K),
+            "flow_vert": _image_motion(v_vert @ R.T, d, K), "flow_hor": _image_motion(v_hor @ R.T, d, K),
+            "vc": vel @ R.T, "reg_truth": np.array([np.nan if v is None else v for v in reg_truth], float)}
+
+
+def _min_norm_vz(flow, d, K, normal):
+    """Vertical part of the slowest 3-D velocity that explains `flow` (H, W, 2) px/s: motion along the ray
+    set to zero instead of assuming the motion is vertical (the other single-view estimate)."""
+    xs = (np.arange(K.width) - K.cx) / K.fx
+    ys = (np.arange(K.height) - K.cy) / K.fy
+    J = np.zeros((*d.shape, 2, 3))
+    J[..., 0, 0] = K.fx / d
+    J[..., 0, 2] = -K.fx * xs[None, :] / d
+    J[..., 1, 1] = K.fy / d
+    J[..., 1, 2] = -K.fy * ys[:, None] / d
+    Jt = np.swapaxes(J, -1, -2)
+    f = np.nan_to_num(flow.astype(np.float64))
+    w = (Jt @ np.linalg.solve(J @ Jt, f[..., None]))[..., 0]
+    return np.where(np.isfinite(flow[..., 0]), w @ normal, np.nan)
+
+
+def _region_mean(vz, reg, k):
+    sel = (reg == k) & np.isfinite(vz)
+    return float(np.mean(vz[sel])) if sel.any() else math.nan
+
+
+def _score(e, g):
+    ok = np.isfinite(e) & np.isfinite(g)
+    e, g = e[ok], g[ok]
+    return {"rmse_rel": float(np.sqrt(np.mean((e - g) ** 2)) / (np.sqrt(2) * np.std(g))),
+            "gain": float(np.sum(e * g) / np.sum(g * g)), "corr": float(np.corrcoef(e, g)[0, 1]), "n": int(ok.sum())}
+
+
+def part_a_sim(cache, quick=False):
+    """Lifted per-region vertical speed against the simulator's per-region truth on clonic seizures, and why.
+
+    Replayed as `nocturne replay` does (depth keyframes at 3 fps, flow on every frame of a 320x240 camera on
+    the 160-px grid, the bed region handed to the tracker after calibration). The truth (`--motion-truth`)
+    is the mean true vertical velocity of each region's visible body pixels at each frame (the blanket's
+    surface where it covers the body), in the core's region convention; the flow measures the mean over the
+    interval between two frames, so the truth is averaged over consecutive frames. Figures for the region
+    with the most true motion: RMSE as a share of its speed amplitude (sqrt(2)·std), the least-squares gain
+    of the estimate on the truth, correlation, and the dominant frequency of both in 3 s windows.
+
+    Decomposition (4 windows of 5 s in the clonic phase): the simulator re-renders each frame's per-pixel
+    truth, and the lifting runs on
+      (1) the TRUE image motion with the TRUE geometry (the simulator's body pixels, regions and depth): the
+          single-view limit of the estimator. One camera sees 2 of the 3 velocity components; the lifting
+          assumes the motion is vertical, so a limb that also swings horizontally (a clonic jerk flexes elbow,
+          shoulder, hip, knee: arcs, not vertical strokes) leaks into the estimate. Split into the true
+          image motion of the vertical velocity alone (1a: what the |j|²-weighted mean does against the
+          pixel-weighted truth) and of the horizontal velocity alone (1b: the leak, as a gain on the truth);
+      (1') the same true image motion with the other single-view estimate (motion along the ray set to 0);
+      (2) the true image motion with the keyframe's geometry (the core's body mask, regions, keyframe depth);
+      (3) DIS flow with the true geometry;
+      (4) the pipeline (DIS flow, keyframe geometry).
+    Under a blanket the camera sees the blanket's surface: the pipeline is also scored against the body the
+    blanket hides (rendered without it), the speed a camera cannot see.
     """
     from appliance.analysis import Analyzer
     from appliance.config import Settings
+    from appliance.motion.lift import lift_plan, plan_speeds
     from appliance.recording import open_recording
-    from appliance.replay import keyframe_indices
+    from appliance.replay import _depth_steps, keyframe_indices
+    from appliance.sim.generate import Simulation
 
-    print("(a2) simulated clonic seizures, depth 3 fps + flow 25 fps: lifted region speed vs per-region truth")
-    print(f"{'placement':>9} {'tilt':>5} {'region':>6} {'RMSE/ampl':>10} {'corr':>6} {'windows':>8} "
-          f"{'median |df|':>12} {'p90 |df|':>9}")
-    cases = [("foot", 0.0), ("side", 10.0), ("corner", -10.0)] if not quick else [("foot", 0.0)]
+    print(f"(a2) simulated clonic seizures, camera {A2_RES[0]}x{A2_RES[1]}, depth 3 fps + flow 25 fps on the "
+          f"160-px grid (bed region): lifted region speed vs per-region truth")
+    cases = A2_CASES if not quick else A2_CASES[:1]
     res = {}
-    for placement, tilt in cases:
-        rec_p = _sim(cache, f"clonic-mt-{placement}-{tilt:+.0f}", scenario="clonic", seed=11, fps=25.0,
-                     placement=placement, tilt_deg=tilt, gray=True, blanket=False, motion_truth=True)
+    for placement, tilt, blanket in cases:
+        name = f"clonic-mt320{'b' if blanket else ''}-{placement}-{tilt:+.0f}"
+        rec_p = _sim(cache, name, scenario="clonic", seed=11, fps=25.0, placement=placement, tilt_deg=tilt,
+                     gray=True, blanket=blanket, motion_truth=True, res=A2_RES)
         rec = open_recording(rec_p)
         truth = rec.truth()
         tv = np.array([[np.nan if v is None else v for v in row] for row in truth["frames"]["region_vz_mps"]],
@@ -154,24 +252,24 @@ def part_a_sim(cache, quick=False):
         tv = np.vstack([tv[:1], 0.5 * (tv[1:] + tv[:-1])])
         ev = [e for e in truth["events"] if e.get("seizure")][0]
         c0, c1 = ev["phases"]["clonic"]
+        ts = np.asarray(rec.t)
+        wins = [(c0 + o, min(c0 + o + 5.0, c1)) for o in (A2_WINDOWS_S[:1] if quick else A2_WINDOWS_S)
+                if c0 + o + 1.0 < c1]
         an = Analyzer(Settings(), rec.intrinsics)
-        keys = set(keyframe_indices(rec.t, 3.0))
-        tr = FlowTracker()
-        gray = rec.stream("gray")
         est = np.full((len(rec), 6), np.nan)
-        for i in range(len(rec)):
-            t = float(rec.t[i])
-            an.process(t, rec.frame(i) if i in keys else None, motion=tr.update(np.asarray(gray[i]), t))
+        kept = []
+        for i, (t, depth, field) in enumerate(_depth_steps(rec, keyframe_indices(rec.t, 3.0), True, an)):
+            an.process(t, depth, motion=field)
             s = an.last_signals
             if s is not None and s.valid and an.motion_active:
                 est[i] = s.region_vz
-        ts = np.asarray(rec.t)
+                kf = an.motion.keyframe
+                if field.valid and kf is not None and any(a <= t < b for a, b in wins):
+                    kept.append((i, field.flow, kf.sensitivity, kf.region))
         clonic = (ts >= c0) & (ts < c1)
         r = int(np.nanargmax(np.nanstd(np.where(clonic[:, None], tv, np.nan), axis=0)))
         ok = clonic & np.isfinite(est[:, r]) & np.isfinite(tv[:, r])
-        e, g = est[ok, r], tv[ok, r]
-        rel = float(np.sqrt(np.mean((e - g) ** 2)) / (np.sqrt(2) * np.std(g)))
-        corr = float(np.corrcoef(e, g)[0, 1])
+        main = _score(est[ok, r], tv[ok, r])
         dfs = []
         for a in np.arange(c0, c1 - 3.0, 1.0):
             sel = ok & (ts >= a) & (ts < a + 3.0)
@@ -179,11 +277,83 @@ def part_a_sim(cache, quick=False):
                 fe, ft = dominant_hz(est[sel, r], 25.0, lo=0.8), dominant_hz(tv[sel, r], 25.0, lo=0.8)
                 dfs.append(abs(fe - ft))
         dfs = np.array(dfs)
-        print(f"{placement:>9} {tilt:5.0f} {r:6d} {rel:10.3f} {corr:6.2f} {len(dfs):8d} {np.median(dfs):12.2f} "
-              f"{np.percentile(dfs, 90):9.2f}")
-        res[f"{placement}{tilt:+.0f}"] = {"region": r, "rmse_rel": rel, "corr": corr,
-                                          "median_df_hz": float(np.median(dfs)),
-                                          "p90_df_hz": float(np.percentile(dfs, 90))}
+        # Decomposition on the kept frames.
+        sim = Simulation("clonic", seed=11, fps=25.0, res=A2_RES, placement=placement, tilt_deg=tilt,
+                         blanket=blanket, motion_truth=True)
+        R = np.array(sim.camera_segments[0]["R_wc"])
+        normal = np.array(sim.camera_segments[0]["plane_normal"], float)
+        K = sim.intrinsics
+        from appliance.motion import grid_intrinsics, resample, vertical_sensitivity
+
+        gK = grid_intrinsics(K, 160, 120)
+        views = {}
+
+        def view(ix, hidden=False):
+            key = (ix, hidden)
+            if key not in views:
+                views[key] = _true_view(sim, ix / 25.0, R, hidden)
+            return views[key]
+
+        rows = {k: [] for k in ("truth", "body", "one_view", "vert", "hor", "min_norm", "kf_geom", "dis",
+                                "pipeline")}
+        for i, flow, sens_kf, region_kf in kept:
+            ix = int(round(ts[i] * 25.0))
+            a, b = view(ix - 1), view(ix)
+            # The flow grid is 160 px wide: bring the truth down to it (block means keep the region sums).
+            f_true = resample(0.5 * (a["flow"] + b["flow"]), K, gK) * np.float32(gK.fx / K.fx)
+            f_vert = resample(0.5 * (a["flow_vert"] + b["flow_vert"]), K, gK) * np.float32(gK.fx / K.fx)
+            f_hor = resample(0.5 * (a["flow_hor"] + b["flow_hor"]), K, gK) * np.float32(gK.fx / K.fx)
+            d_g = resample(b["d"], K, gK)
+            reg_g = resample(b["reg"], K, gK, nearest=True)
+            sens = vertical_sensitivity(d_g, gK.fx, gK.fy, gK.cx, gK.cy, normal)
+            plan = lift_plan(sens, reg_g)
+            rows["truth"].append(tv[i, r])
+            rows["body"].append(0.5 * (view(ix - 1, True)["reg_truth"][r] + view(ix, True)["reg_truth"][r])
+                                if blanket else tv[i, r])
+            rows["one_view"].append(plan_speeds(f_true, plan)[0][r])
+            rows["vert"].append(plan_speeds(f_vert, plan)[0][r])
+            rows["hor"].append(plan_speeds(f_hor, plan)[0][r])
+            rows["min_norm"].append(_region_mean(_min_norm_vz(f_true, d_g, gK, normal), reg_g, r))
+            rows["kf_geom"].append(plan_speeds(f_true, lift_plan(sens_kf, region_kf))[0][r])
+            rows["dis"].append(plan_speeds(flow, plan)[0][r])
+            rows["pipeline"].append(est[i, r])
+        rows = {k: np.array(v, float) for k, v in rows.items()}
+        g = rows["truth"]
+        dec = {k: _score(rows[k], g) for k in ("one_view", "min_norm", "kf_geom", "dis", "pipeline")}
+        dec["vert"] = _score(rows["vert"], g)
+        # Against what one camera can see at best (1): the error our flow and geometry add.
+        dec["pipeline_vs_one_view"] = _score(rows["pipeline"], rows["one_view"])
+        dec["hor_gain"] = float(np.nansum(rows["hor"] * g) / np.nansum(g * g))
+        if blanket:
+            dec["pipeline_vs_body"] = _score(rows["pipeline"], rows["body"])
+            dec["one_view_vs_body"] = _score(rows["one_view"], rows["body"])
+            dec["surface_vs_body"] = _score(rows["truth"], rows["body"])
+        label = f"{placement}{tilt:+.0f}{' blanket' if blanket else ''}"
+        print(f"  {label}: region {r}, truth amplitude {np.sqrt(2) * np.nanstd(tv[ok, r]):.3f} m/s; whole clonic "
+              f"phase: RMSE/ampl {main['rmse_rel']:.3f} (target <= 0.20), gain {main['gain']:.2f}, corr "
+              f"{main['corr']:.2f}; frequency: {len(dfs)} windows, median |df| {np.median(dfs):.2f} Hz, p90 "
+              f"{np.percentile(dfs, 90):.2f} Hz")
+        print(f"    why ({dec['pipeline']['n']} frames in {len(wins)} windows of 5 s; RMSE/ampl, gain on the truth):")
+        for k, text in (("one_view", "(1) true image motion, true geometry (single-view limit)"),
+                        ("vert", "    (1a) its vertical velocity only (the |j|² weighting)"),
+                        ("hor", None),
+                        ("min_norm", "(1') true image motion, along-ray motion set to 0 instead"),
+                        ("kf_geom", "(2) true image motion, keyframe geometry (core body/regions)"),
+                        ("dis", "(3) DIS flow, true geometry"),
+                        ("pipeline", "(4) pipeline: DIS flow, keyframe geometry")):
+            if text is None:
+                print(f"      {'    (1b) its horizontal velocity only (the leak), gain':<62} {'':6} {dec['hor_gain']:6.2f}")
+                continue
+            print(f"      {text:<62} {dec[k]['rmse_rel']:6.3f} {dec[k]['gain']:6.2f}")
+        print(f"      {'(4) against (1) instead of the truth: what flow + geometry add':<62} "
+              f"{dec['pipeline_vs_one_view']['rmse_rel']:6.3f} {dec['pipeline_vs_one_view']['gain']:6.2f}")
+        if blanket:
+            print(f"      against the body under the blanket (the camera sees the blanket): pipeline "
+                  f"{dec['pipeline_vs_body']['rmse_rel']:.3f} (gain {dec['pipeline_vs_body']['gain']:.2f}), "
+                  f"(1) {dec['one_view_vs_body']['rmse_rel']:.3f}; blanket surface vs body "
+                  f"{dec['surface_vs_body']['rmse_rel']:.3f} (gain {dec['surface_vs_body']['gain']:.2f})")
+        res[label.replace(" ", "_")] = {"region": r, **main, "median_df_hz": float(np.median(dfs)),
+                                         "p90_df_hz": float(np.percentile(dfs, 90)), "why": dec}
     return res
 
 
@@ -255,41 +425,103 @@ def part_a_flow(quick=False):
 # ------------------------------------------------------------------------------------------ (b) cost
 
 
-def part_b():
-    """CPU time per frame (one thread) of FlowTracker.update + region_speeds, presets interleaved.
+def _bed_view(placement, res, n=41, fps=25.0):
+    """Grey frames and keyframe geometry of a simulated camera, and the bed outline the daemon gives its tracker.
 
-    CPU time, not wall time: the machine is shared, and the presets are timed in alternating rounds so a
-    load change affects both alike; the ratio is the robust figure.
+    A quiet sleeper under a blanket, `placement` camera at `res`; the Analyzer calibrates on the first depth
+    frames, then the bed box is projected exactly as the daemon does it (`Pipeline._publish_roi`: the box up
+    to `crop_above_bed_m`, grown by `crop_margin`) and rasterised on the flow grid. Returns a dict: gray (list
+    of n (H, W) uint8), depth (H, W) m, intrinsics, normal (3,), body (H, W) bool, region (H, W) int,
+    signals (a valid keyframe's FrameSignals), roi (H, W) bool on the flow grid of width res[0].
     """
-    print(f"(b) cost per frame, one core (CPU time): DIS flow + photometric checks + lifting + region speeds; "
-          f"load average {os.getloadavg()[0]:.1f}")
-    tex = _texture()
+    from appliance.analysis import Analyzer
+    from appliance.config import Settings
+    from appliance.pipeline import _outline_mask, _project_outline
+    from appliance.sim.generate import Simulation
+    from appliance.sim.scene import BODY_LABELS
+
+    st = Settings()
+    sim = Simulation("quiet", seed=3, duration_s=n / fps + 4.0, fps=fps, res=res, placement=placement, gray=True,
+                     blanket=True)
+    an = Analyzer(st, sim.intrinsics)
+    gray, out = [], None
+    for f in sim.frames():
+        an.process(f.t, f.depth)
+        pts = an.bed_box_points(st.depth.crop_above_bed_m)
+        if pts is None:
+            continue
+        if out is None:
+            body = np.isin(f.label, BODY_LABELS)
+            cols = np.clip((np.arange(res[0]) * 6) // res[0], 0, 5)
+            outline = _project_outline(pts, sim.intrinsics, st.depth.crop_margin)
+            out = {"depth": f.depth.astype(np.float32), "intrinsics": sim.intrinsics, "body": body,
+                   "normal": np.array(sim.camera_segments[0]["plane_normal"], float),
+                   "region": np.broadcast_to(cols, body.shape).astype(np.int32), "signals": an.last_signals,
+                   "roi": _outline_mask(outline, 1.0, (res[1], res[0]))}
+        gray.append(f.gray)
+        if len(gray) == n:
+            break
+    out["gray"] = gray
+    return out
+
+
+def part_b():
+    """CPU time per frame (one thread) of flow + lifting as the daemon runs it, configurations interleaved.
+
+    Per frame: `FlowTracker.update` (DIS flow + the light and texture checks) and `MotionChannel.sample`
+    (per-region vertical speeds); every 8th frame also `MotionChannel.update_keyframe` (depth keyframes at
+    ~3 fps with flow at 25 fps: resampling to the grid, vertical sensitivity, the lift plan). Grey frames of a
+    simulated foot, side and corner camera; the whole grid, and the bed region only (the bed outline the
+    daemon hands the tracker after calibration). CPU time, not wall time: the machine is shared, and the
+    configurations are timed in alternating rounds so a load change affects all alike; ratios are robust.
+    """
+    from appliance.motion import MotionChannel, grid_intrinsics
+
+    print(f"(b) cost per frame, one core (CPU time): flow + photometric checks + lifting + region speeds "
+          f"(+ a keyframe every 8th frame); load average {os.getloadavg()[0]:.1f}")
     out = {}
     for w, h in ((160, 120), (320, 240)):
-        K = Intrinsics.from_fov(w, h, 70.0)
-        up = np.array([0.0, -math.cos(0.8), -math.sin(0.8)])
-        imgs = [render_slab(K, up, 1.5, 0.01 * math.sin(i / 3), tex)[0] for i in range(40)]
-        _, z = render_slab(K, up, 1.5, 0.0, tex)
-        sens = vertical_sensitivity(z, K.fx, K.fy, K.cx, K.cy, up)
-        region = np.zeros((h, w), int)
-        cpu = {p: 0.0 for p in ("fast", "fine")}
-        n = {p: 0 for p in cpu}
+        views = {pl: _bed_view(pl, (w, h)) for pl in ("foot", "side", "corner")}
+        configs = [(f"{pl}/{'bed' if roi else 'whole'}", pl, roi, "fine") for pl in views for roi in (False, True)]
+        configs.append(("foot/whole/fast", "foot", False, "fast"))
+        cpu = {c[0]: 0.0 for c in configs}
+        n = {c[0]: 0 for c in configs}
+        share = {}
         for rep in range(5):
-            for preset in cpu:
+            for label, pl, roi, preset in configs:
+                v = views[pl]
+                gi = grid_intrinsics(v["intrinsics"], w, h)
                 tr = FlowTracker(width=w, preset=preset)
-                tr.update(imgs[0], 0.0)
+                ch = MotionChannel()
+                if roi:
+                    tr.set_roi(v["roi"])
+                tr.update(v["gray"][0], 0.0)
                 t0 = time.process_time()
-                for i, img in enumerate(imgs[1:], 1):
+                for i, img in enumerate(v["gray"][1:], 1):
+                    if i % 8 == 1:
+                        ch.update_keyframe(i * 0.04, v["depth"], v["intrinsics"], gi, v["normal"], v["body"],
+                                           v["region"], v["signals"])
                     f = tr.update(img, i * 0.04)
-                    if f.valid:
-                        region_speeds(f.flow, sens, region)
-                    n[preset] += 1
-                cpu[preset] += time.process_time() - t0
-        ms = {p: cpu[p] / n[p] * 1000 for p in cpu}
-        print(f"  {w}x{h}: fine (default) {ms['fine']:.2f} ms/frame, fast {ms['fast']:.2f} ms/frame, "
-              f"ratio {ms['fine'] / ms['fast']:.2f}" + ("  (target <= 4 ms at 160x120)" if w == 160 else ""))
-        out[f"{w}x{h}_ms"] = ms["fine"]
-        out[f"{w}x{h}_fast_ms"] = ms["fast"]
+                    ch.sample(f)
+                    n[label] += 1
+                cpu[label] += time.process_time() - t0
+                if roi:
+                    y0, y1, x0, x1 = tr.box
+                    share[pl] = (y1 - y0) * (x1 - x0) / float(w * h)
+        ms = {k: cpu[k] / n[k] * 1000 for k in cpu}
+        print(f"  {w}x{h} ('fine' preset unless said; bed = the bed outline's box + 10 px):")
+        for pl in views:
+            print(f"    {pl:>6}: whole grid {ms[pl + '/whole']:.2f} ms/frame, bed region {ms[pl + '/bed']:.2f} "
+                  f"ms/frame (box {share[pl] * 100:.0f} % of the grid), ratio "
+                  f"{ms[pl + '/bed'] / ms[pl + '/whole']:.2f}" + ("  (target <= 4 ms)" if w == 160 else ""))
+        print(f"    foot, whole grid, OpenCV preset 'fast': {ms['foot/whole/fast']:.2f} ms/frame")
+        out[f"{w}x{h}_ms"] = ms["foot/whole"]
+        out[f"{w}x{h}_fast_ms"] = ms["foot/whole/fast"]
+        for pl in views:
+            out[f"{w}x{h}_{pl}_whole_ms"] = ms[pl + "/whole"]
+            out[f"{w}x{h}_{pl}_bed_ms"] = ms[pl + "/bed"]
+            out[f"{w}x{h}_{pl}_box_share"] = share[pl]
+    out["load_average_1min"] = os.getloadavg()[0]
     return out
 
 
