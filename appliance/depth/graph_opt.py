@@ -218,12 +218,11 @@ def fuse_attention(model, kind="Attention"):
     """Replace every matching DINOv2 attention block by one com.microsoft `kind` node (Attention or
     MultiHeadAttention). Blocks that differ from the pattern in any way are left as they are. Returns the
     number of fused blocks; adds the com.microsoft opset import when it fuses any."""
+    import onnx
     from onnx import helper, numpy_helper
 
     if kind not in ("Attention", "MultiHeadAttention"):
         raise ValueError(f"kind {kind!r}: Attention or MultiHeadAttention")
-    import onnx
-
     g = model.graph
     # onnx's shape inference does not know com.microsoft ops: record each fused output's type (that of the
     # block's input x: [batch, tokens, hidden]) so shapes stay known past it (FLOP counts, later passes).
