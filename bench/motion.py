@@ -1,11 +1,15 @@
 """Benchmark of the camera-rate motion channel (optical flow lifted by depth keyframes).
 
-  (a) accuracy of the lifted vertical speed against truth: a textured slab on the bed oscillating
+  (a) accuracy of the lifted vertical speed against truth: (a1) a textured slab on the bed oscillating
       vertically at 1–8 Hz, rendered exactly by ray casting, seen by cameras pitched 25°/45°/65° (RMSE as a
-      share of the true speed amplitude; dominant-frequency error), and real simulated clonic seizures
-      (dominant frequency of the lifted torso speed against the simulator's chest truth);
-      and the image motion DIS finds on the body against the true image motion (per DIS configuration);
-  (b) cost per frame of flow + lifting at 160x120 and 320x240 on one core (CPU time; presets interleaved);
+      share of the true speed amplitude; dominant-frequency error); (a2) simulated clonic seizures (320x240
+      camera, flow on the 160-px grid inside the bed region) against the simulator's per-region truth, with a
+      decomposition of the error: the single-view limit (one camera cannot tell vertical motion from
+      horizontal motion along its line of sight; a clonic jerk swings limbs in arcs), the |j|² weighting, the
+      keyframe geometry, the flow; under a blanket also against the body it hides; (a3) the image motion DIS
+      finds on the body against the true image motion (per DIS configuration);
+  (b) cost per frame of flow + lifting at 160x120 and 320x240 on one core (CPU time; configurations
+      interleaved): the whole grid and the bed region of a simulated foot, side and corner camera;
   (c) detector on simulated seizures and confounders with depth keyframes at 3 fps + flow at 15 and 25 fps,
       against depth only at 3 fps and 10 fps; and a light-event suite (lights, headlights, IR toggles,
       exposure steps during quiet sleep) counting warnings and alarms, and a simulated 30-min night.
@@ -270,13 +274,22 @@ def part_a_sim(cache, quick=False):
         r = int(np.nanargmax(np.nanstd(np.where(clonic[:, None], tv, np.nan), axis=0)))
         ok = clonic & np.isfinite(est[:, r]) & np.isfinite(tv[:, r])
         main = _score(est[ok, r], tv[ok, r])
-        dfs = []
+        # Dominant frequency in 3 s windows, against the truth signal's and against the scripted jerk rate
+        # (1 / jerk spacing: the clonic rhythm itself). Late in the phase (jerks at 1.2-1.5 Hz, each an up and
+        # a down stroke) a signal's spectral peak may sit on the 2nd harmonic: the truth signal's does too.
+        jt = np.asarray(ev["params"]["clonic_jerk_times"], float)
+        dfs, dfj, dtj = [], [], []
         for a in np.arange(c0, c1 - 3.0, 1.0):
             sel = ok & (ts >= a) & (ts < a + 3.0)
+            jw = jt[(jt >= a) & (jt < a + 3.0)]
             if np.count_nonzero(sel) > 40:
                 fe, ft = dominant_hz(est[sel, r], 25.0, lo=0.8), dominant_hz(tv[sel, r], 25.0, lo=0.8)
                 dfs.append(abs(fe - ft))
-        dfs = np.array(dfs)
+                if len(jw) >= 3:
+                    fj = (len(jw) - 1) / (jw[-1] - jw[0])
+                    dfj.append(abs(fe - fj))
+                    dtj.append(abs(ft - fj))
+        dfs, dfj, dtj = np.array(dfs), np.array(dfj), np.array(dtj)
         # Decomposition on the kept frames.
         sim = Simulation("clonic", seed=11, fps=25.0, res=A2_RES, placement=placement, tilt_deg=tilt,
                          blanket=blanket, motion_truth=True)
@@ -288,7 +301,7 @@ def part_a_sim(cache, quick=False):
         gK = grid_intrinsics(K, 160, 120)
         views = {}
 
-        def view(ix, hidden=False):
+        def view(ix, hidden=False, sim=sim, R=R, views=views):
             key = (ix, hidden)
             if key not in views:
                 views[key] = _true_view(sim, ix / 25.0, R, hidden)
@@ -297,7 +310,7 @@ def part_a_sim(cache, quick=False):
         rows = {k: [] for k in ("truth", "body", "one_view", "vert", "hor", "min_norm", "kf_geom", "dis",
                                 "pipeline")}
         for i, flow, sens_kf, region_kf in kept:
-            ix = int(round(ts[i] * 25.0))
+            ix = round(float(ts[i]) * 25.0)
             a, b = view(ix - 1), view(ix)
             # The flow grid is 160 px wide: bring the truth down to it (block means keep the region sums).
             f_true = resample(0.5 * (a["flow"] + b["flow"]), K, gK) * np.float32(gK.fx / K.fx)
@@ -331,8 +344,11 @@ def part_a_sim(cache, quick=False):
         label = f"{placement}{tilt:+.0f}{' blanket' if blanket else ''}"
         print(f"  {label}: region {r}, truth amplitude {np.sqrt(2) * np.nanstd(tv[ok, r]):.3f} m/s; whole clonic "
               f"phase: RMSE/ampl {main['rmse_rel']:.3f} (target <= 0.20), gain {main['gain']:.2f}, corr "
-              f"{main['corr']:.2f}; frequency: {len(dfs)} windows, median |df| {np.median(dfs):.2f} Hz, p90 "
-              f"{np.percentile(dfs, 90):.2f} Hz")
+              f"{main['corr']:.2f}")
+        print(f"    dominant frequency, {len(dfs)} windows of 3 s: against the truth signal's median |df| "
+              f"{np.median(dfs):.2f} Hz, p90 {np.percentile(dfs, 90):.2f} Hz; against the jerk rate median "
+              f"{np.median(dfj):.2f} Hz, p90 {np.percentile(dfj, 90):.2f} Hz, share > 0.3 Hz "
+              f"{np.mean(dfj > 0.3):.2f} (the truth signal itself: {np.mean(dtj > 0.3):.2f})")
         print(f"    why ({dec['pipeline']['n']} frames in {len(wins)} windows of 5 s; RMSE/ampl, gain on the truth):")
         for k, text in (("one_view", "(1) true image motion, true geometry (single-view limit)"),
                         ("vert", "    (1a) its vertical velocity only (the |j|² weighting)"),
@@ -353,7 +369,16 @@ def part_a_sim(cache, quick=False):
                   f"(1) {dec['one_view_vs_body']['rmse_rel']:.3f}; blanket surface vs body "
                   f"{dec['surface_vs_body']['rmse_rel']:.3f} (gain {dec['surface_vs_body']['gain']:.2f})")
         res[label.replace(" ", "_")] = {"region": r, **main, "median_df_hz": float(np.median(dfs)),
-                                         "p90_df_hz": float(np.percentile(dfs, 90)), "why": dec}
+                                         "p90_df_hz": float(np.percentile(dfs, 90)),
+                                         "jerk_rate_median_df_hz": float(np.median(dfj)),
+                                         "jerk_rate_p90_df_hz": float(np.percentile(dfj, 90)),
+                                         "jerk_rate_share_over_0.3": float(np.mean(dfj > 0.3)),
+                                         "truth_signal_share_over_0.3": float(np.mean(dtj > 0.3)), "why": dec}
+    print("  The target (RMSE/ampl <= 0.20 against the body's true vertical speed) is beyond one camera where (1),"
+          " perfect flow and geometry, already misses it: " +
+          ", ".join(f"{k} {v['why']['one_view']['rmse_rel']:.2f}" for k, v in res.items()) +
+          ". Against (1), what a camera can see with this estimator, our flow + geometry add: " +
+          ", ".join(f"{k} {v['why']['pipeline_vs_one_view']['rmse_rel']:.2f}" for k, v in res.items()) + ".")
     return res
 
 
