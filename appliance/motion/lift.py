@@ -11,6 +11,12 @@ quality figure says so; the depth keyframes still measure height there.
 
 For pure vertical motion the estimate is unbiased; horizontal motion leaks into it only through the part
 of the horizontal image motion parallel to j (for an oblique camera, motion toward or away from it).
+That leak is a limit of one view, not of this estimator: a ray looking down at β below the horizon is
+r = cos β·a − sin β·n (a the horizontal direction it points to), motion along r does not move the image,
+so J·a = tan β · J·n — horizontal motion along a moves every pixel's image exactly as vertical motion of
+tan β times its speed would. A clonic jerk flexes elbows, shoulders, hips and knees: limbs swing in arcs,
+with horizontal motion in step with the vertical, and from a foot camera much of it lies along a
+(bench/motion.py part a2 measures it: the "single-view limit" rows).
 """
 
 import dataclasses
