@@ -743,20 +743,11 @@ class Pipeline:
         ds = self.settings.depth
         if not ds.crop_to_bed or self.estimator is None or item.camera is None:
             return
-        box = getattr(self.analyzer, "bed_box_points", None)
-        pts = box(ds.crop_above_bed_m) if box is not None else None
-        rect = outline = plane = None
-        if pts is not None:
-            try:
-                from .depth.preprocess import roi_from_points
-                rect = roi_from_points(pts, item.camera, ds.crop_margin)
-                outline = _project_outline(pts, item.camera, ds.crop_margin)
-            except ValueError as exc:   # the box reaches behind the camera or outside the image
-                logger.warning("bed crop not applied: %s", exc)
-                rect = outline = None
+        rect, outline, pts, problem = bed_crop(self.analyzer, item.camera, ds)
+        if problem:
+            logger.warning("bed crop not applied: %s", problem)
+        plane = None
         cam = item.camera
-        if rect is not None and rect.width * rect.height >= 0.9 * cam.width * cam.height:
-            rect = None   # the bed fills the view: cropping would save nothing
         gen, cur, _, _, _, _ = self._roi()
         if not _roi_changed(cur, rect, cam):
             return
@@ -1215,6 +1206,31 @@ class Pipeline:
     def wait(self, timeout=None):
         """Block until the source has ended (recording, simulated night) or `timeout` s; True if ended."""
         return self.finished.wait(timeout)
+
+
+def bed_crop(analyzer, camera, depth_settings):
+    """The bed crop the calibration implies: (rect, outline, box points, problem).
+
+    The calibrated bed box (mattress corners and the same corners `crop_above_bed_m` higher) projected into
+    the camera image and grown by `crop_margin`: `rect` (Rect) and `outline` (its projected polygon). Both
+    None when there is no calibration, when the box reaches behind the camera or out of the image
+    (`problem` says so), or when it fills >= 90 % of the view (cropping would save nothing). The daemon's
+    `_publish_roi` and `nocturne replay` both call this, so a replay's flow sees the daemon's bed region.
+    """
+    box = getattr(analyzer, "bed_box_points", None)
+    pts = box(depth_settings.crop_above_bed_m) if box is not None and depth_settings.crop_to_bed else None
+    if pts is None:
+        return None, None, None, ""
+    from .depth.preprocess import roi_from_points
+
+    try:
+        rect = roi_from_points(pts, camera, depth_settings.crop_margin)
+        outline = _project_outline(pts, camera, depth_settings.crop_margin)
+    except ValueError as exc:   # the box reaches behind the camera or outside the image
+        return None, None, pts, str(exc)
+    if rect.width * rect.height >= 0.9 * camera.width * camera.height:
+        return None, None, pts, ""
+    return rect, outline, pts, ""
 
 
 def _model_input_size(estimator):

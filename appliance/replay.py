@@ -208,24 +208,12 @@ def _depth_steps(rec, idx, use_gray, analyzer=None):
 def _bed_outline(analyzer, camera, current):
     """(rect, outline) of the bed crop the daemon publishes after a depth frame, or `current` if unchanged.
 
-    The same rules as `Pipeline._publish_roi` (a daemon with a depth model: `[depth] crop_to_bed`): the
-    calibrated bed box grown by `crop_margin`, the whole view when there is no calibration or the box fills
-    >= 90 % of the image, and no switch for a change within `_roi_changed`'s tolerance.
+    `pipeline.bed_crop` makes the crop for both (a daemon with a depth model: `[depth] crop_to_bed`); no
+    switch for a change within `_roi_changed`'s tolerance, as the daemon's `_publish_roi`.
     """
-    from .depth.preprocess import roi_from_points
-    from .pipeline import _project_outline, _roi_changed
+    from .pipeline import _roi_changed, bed_crop
 
-    ds = analyzer.settings.depth
-    pts = analyzer.bed_box_points(ds.crop_above_bed_m) if ds.crop_to_bed else None
-    rect = outline = None
-    if pts is not None:
-        try:
-            rect = roi_from_points(pts, camera, ds.crop_margin)
-            outline = _project_outline(pts, camera, ds.crop_margin)
-        except ValueError:   # the box reaches behind the camera or outside the image: the daemon warns, too
-            rect = outline = None
-    if rect is not None and rect.width * rect.height >= 0.9 * camera.width * camera.height:
-        rect = outline = None
+    rect, outline, _, _ = bed_crop(analyzer, camera, analyzer.settings.depth)
     return (rect, outline) if _roi_changed(current[0], rect, camera) else current
 
 
