@@ -739,20 +739,25 @@ class Pipeline:
         self._flow.set_roi(None if outline is None else _outline_mask(outline, field.scale, shape))
 
     def _publish_roi(self, item):
-        """Analysis thread: after a depth frame, the bed crop the calibration implies (or the whole frame)."""
+        """Analysis thread: after a depth frame, the bed crop the calibration implies (or the whole frame).
+
+        Without a depth model (a depth source: the simulator) only the flow tracker uses it: the depth and
+        the grey image share the camera's view, so the depth's intrinsics stand for the camera's.
+        """
         ds = self.settings.depth
-        if not ds.crop_to_bed or self.estimator is None or item.camera is None:
+        model = self.estimator is not None
+        if not ds.crop_to_bed or (model and item.camera is None):
             return
-        rect, outline, pts, problem = bed_crop(self.analyzer, item.camera, ds)
+        cam = item.camera if item.camera is not None else item.intrinsics
+        rect, outline, pts, problem = bed_crop(self.analyzer, cam, ds)
         if problem:
             logger.warning("bed crop not applied: %s", problem)
         plane = None
-        cam = item.camera
         gen, cur, _, _, _, _ = self._roi()
         if not _roi_changed(cur, rect, cam):
             return
         mattress = input_hw = None
-        if rect is not None:
+        if rect is not None and model:
             input_hw = self._crop_input_size(rect, cam, pts)
             inv = getattr(self.analyzer, "bed_inverse_plane", None)
             plane = inv() if inv is not None else None
@@ -1143,7 +1148,8 @@ class Pipeline:
                        "bus": {"size": self.bus_q.qsize()}, "control": {"size": self.ctl_q.qsize()}},
             "model": {"errors": self.model_errors, "last_error": self.model_error,
                       "keyframes_skipped_busy": self.keyframes_skipped, "keyframes_abandoned": self.keyframes_abandoned,
-                      "roi": _rect_list(self._roi()[1]), "roi_changes": self.roi_changes,
+                      "roi": _rect_list(self._roi()[1]) if self.estimator is not None else None,
+                      "roi_changes": self.roi_changes,
                       "input_size": _model_input_size(self.estimator)},
             "clips": None if self.clip_writer is None else
             {"dir": str(self.clip_writer.dir), "written": self.clip_writer.written,

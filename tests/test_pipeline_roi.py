@@ -398,3 +398,19 @@ def test_motion_keyframe_lands_on_the_camera_grid_whatever_the_depth_crop():
     body_kf = an.motion.keyframe.region >= 0
     iou = np.count_nonzero(body_kf & body_seen) / np.count_nonzero(body_kf | body_seen)
     assert iou > 0.6, iou
+
+
+def test_depth_source_with_grey_frames_gives_the_flow_the_bed_region_too(tmp_path):
+    # No depth model (the simulator delivers depth and grey frames): the bed crop has no model to narrow,
+    # but the flow tracker still gets the bed region, as `nocturne replay` gives it on the same recording.
+    s = config.from_dict({"general": {"state_dir": str(tmp_path / "state")}, "http": {"enabled": False},
+                          "camera": {"fps": 10.0}, "clips": {"enabled": False}}, source="<test>")
+    src = SimulationSource(lambda: Simulation("quiet", seed=0, duration_s=12.0, fps=10.0, res=(160, 120),
+                                              gray=True), speed=20.0)
+    out = ListOutput()
+    p = Pipeline(s, source=src, outputs=[out], speed=20.0, lossless=True)
+    p.run_until_finished(timeout_s=120.0)
+    assert ("calibrated", "bed-plane") in [(e["event"], e.get("kind")) for e in out.events]
+    mask = p._flow.roi
+    assert mask is not None and 0.1 < mask.mean() < 0.95
+    assert p.snapshot()["model"]["roi"] is None      # no model: nothing is cropped for one
