@@ -5,8 +5,9 @@
                                        [--compare 266] [--compare-only]
 
 --compare SIZES: fp32 plain vs fp32 --optimize (and the dynamic-size export of each, fixed per session as the
-runtime does), interleaved in ONE process with the matmul peak, FLOPs counted once on the plain fixed-size
-graph for all of them; then each one's per-op profile.
+runtime does), interleaved in ONE process with the matmul peak (each run several times back to back per
+round, so the peak is the steady one), FLOPs counted once on the plain fixed-size graph for all of them;
+then each one's per-op profile.
 
 Speed does not depend on the weights, so random weights of the exact architecture give honest figures
 (depth *quality* is unknown without real weights). Models are exported once into --workdir and reused.
@@ -119,7 +120,10 @@ def main(argv=None):
     p.add_argument("--json", default=None, metavar="OUT.json")
     p.add_argument("--compare", default="266", help="sizes (comma list, or 'none') where fp32 plain and --optimize "
                                                     "are timed interleaved in one process")
-    p.add_argument("--compare-frames", type=int, default=20)
+    p.add_argument("--compare-frames", type=int, default=8, help="rounds of the --compare run")
+    p.add_argument("--compare-repeat", type=int, default=5, help="back-to-back runs of each model per round")
+    p.add_argument("--compare-peak-repeat", type=int, default=15, help="back-to-back peak MatMuls per round (the "
+                                                                      "round's peak is their best: the steady peak)")
     p.add_argument("--compare-only", action="store_true", help="skip the matrix")
     args = p.parse_args(argv)
     os.makedirs(args.workdir, exist_ok=True)
@@ -136,7 +140,8 @@ def main(argv=None):
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     comparisons = []
     for size_name in ([] if args.compare == "none" else args.compare.split(",")):
-        comparisons.append(compare(args.workdir, size_name, args.threads, args.compare_frames))
+        comparisons.append(compare(args.workdir, size_name, args.threads, args.compare_frames, args.compare_repeat,
+                                   args.compare_peak_repeat))
     if args.compare_only:
         if args.json:
             with open(args.json, "w", encoding="utf-8") as f:
@@ -178,7 +183,7 @@ def main(argv=None):
     return 0
 
 
-def compare(workdir, size_name, threads, frames):
+def compare(workdir, size_name, threads, frames, repeat=5, peak_repeat=15):
     """fp32 plain vs --optimize at one size, fixed-size and dynamic-size exports, interleaved in one process."""
     h, w = _size(size_name)
     paths = {"fp32": ensure_model(workdir, size_name, "fp32"),
@@ -186,10 +191,12 @@ def compare(workdir, size_name, threads, frames):
              "fp32 dyn": ensure_model(workdir, size_name, "fp32", dynamic=True),
              "fp32 dyn --optimize": ensure_model(workdir, size_name, "fp32opt", dynamic=True)}
     load0 = os.getloadavg()
-    rows = benchmark.compare_models(list(paths.values()), h, w, threads=threads, frames=frames)
+    rows = benchmark.compare_models(list(paths.values()), h, w, threads=threads, frames=frames, repeat=repeat,
+                                    peak_repeat=peak_repeat)
     load1 = os.getloadavg()
     print(f"\nplain vs --optimize, {w}x{h} fp32, {threads} threads, {frames} rounds interleaved in one process "
-          f"with the matmul peak; FLOPs counted on the plain fixed-size graph for all "
+          f"with the matmul peak ({repeat} model runs and {peak_repeat} peak runs back to back per round); "
+          f"FLOPs counted on the plain fixed-size graph for all "
           f"({rows[0]['gflops_per_frame']:.2f} GFLOP); load average before {' '.join(f'{x:.2f}' for x in load0)}, "
           f"after {' '.join(f'{x:.2f}' for x in load1)}")
     print(f"  {'graph':22s} {'ms':>7s} {'best':>7s} {'cpu ms':>7s} {'GFLOP/s':>8s} {'peak':>7s} {'%peak':>6s} "
@@ -200,8 +207,16 @@ def compare(workdir, size_name, threads, frames):
               f"{r['achieved_gflops']:8.1f} {r['peak_gflops']:7.1f} {100 * r['fraction_of_peak']:6.1f} "
               f"{100 * r['fraction_of_peak_best']:6.1f} {100 * r['fraction_of_peak_cpu']:6.1f} "
               f"{r['time_vs_first']:7.3f}")
-    print("  %peak = median over rounds of model GFLOP/s / that round's peak (better of onnxruntime and numpy "
-          "MatMul 2048x1024x1024); %best = best frame / best peak; %cpu = per CPU-second (upper bound)")
+    r0 = rows[0]
+    print(f"  steady peak per round (median / best): onnxruntime {r0['peak_ort_gflops']:.1f} / "
+          f"{r0['peak_ort_best_gflops']:.1f}, numpy {r0['peak_numpy_gflops']:.1f} / {r0['peak_numpy_best_gflops']:.1f} "
+          f"GFLOP/s; best frame vs onnxruntime's best peak: " + ", ".join(
+              f"{name} {100 * r0['gflops_per_frame'] * 1e3 / r['best_ms'] / r0['peak_ort_best_gflops']:.1f} %"
+              for name, r in zip(paths, rows)))
+    print("  ms = median over rounds of each round's median run; %peak = median over rounds of that model "
+          "GFLOP/s / the round's steady peak (best of its runs, better of onnxruntime and numpy MatMul "
+          "2048x1024x1024); %best = best frame / best peak run; %cpu = per CPU-second (an upper bound while "
+          "CPU time < wall time)")
     profiles = {}
     for name in ("fp32", "fp32 --optimize"):
         prof = benchmark.profile_ops(paths[name], threads)

@@ -455,11 +455,15 @@ def _session_for(model, threads, height, width, profile_prefix=None):
     return sess, {inp.name: x}
 
 
-def compare_worker(models, threads, frames, height, width):
+def compare_worker(models, threads, frames, height, width, repeat=1, peak_repeat=1):
     """Run in a fresh process: bare sessions of several `models` (same network, e.g. plain and --optimize) and
     the matmul peak (onnxruntime and numpy), round-robin in ONE process, the order rotated each round and
-    reversed every other. Returns {"ms": {key: [...]}, "cpu_ms": {...}, "peak_flops": F}; keys m0, m1, ...,
-    peak_ort, peak_numpy."""
+    reversed every other. In each round every model runs `repeat` times back to back and each peak
+    `peak_repeat` times (after one untimed run each): a single peak MatMul right after a 100 MB model is a
+    cold, 10 ms run that measures well below the machine's steady peak (median 150-160 GFLOP/s where 15 in a
+    row reach 240-280), which would flatter the model's ratio. Returns {"ms": {key: [per-round median]},
+    "best_ms": {key: [per-round min]}, "cpu_ms": {...}, "peak_flops": F}; keys m0, m1, ..., peak_ort,
+    peak_numpy."""
     from .session import fix_malloc_threshold
 
     fix_malloc_threshold()
@@ -472,25 +476,37 @@ def compare_worker(models, threads, frames, height, width):
     runs.update({"peak_ort": peak_run, "peak_numpy": np_run})
     names = list(runs)
     ms = {k: [] for k in names}
+    best = {k: [] for k in names}
     cpu = {k: [] for k in names}
     for i in range(frames + 2):  # two warm-up rounds
         k = (i // 2) % len(names)
         order = names[k:] + names[:k]
         for name in (order if i % 2 == 0 else order[::-1]):
-            t, c = time.perf_counter(), time.process_time()
-            runs[name]()
+            n = peak_repeat if name.startswith("peak") else repeat
+            if n > 1:
+                runs[name]()
+            ts, cs = [], []
+            for _ in range(n):
+                t, c = time.perf_counter(), time.process_time()
+                runs[name]()
+                ts.append(1e3 * (time.perf_counter() - t))
+                cs.append(1e3 * (time.process_time() - c))
             if i >= 2:
-                ms[name].append(1e3 * (time.perf_counter() - t))
-                cpu[name].append(1e3 * (time.process_time() - c))
-    return {"ms": ms, "cpu_ms": cpu, "peak_flops": peak_flops, "load_avg": list(os.getloadavg())}
+                ms[name].append(float(np.median(ts)))
+                best[name].append(min(ts))
+                cpu[name].append(float(np.median(cs)))
+    return {"ms": ms, "best_ms": best, "cpu_ms": cpu, "peak_flops": peak_flops, "load_avg": list(os.getloadavg()),
+            "repeat": repeat, "peak_repeat": peak_repeat}
 
 
-def compare_models(models, height, width, threads=2, frames=10, flops=None, timeout=1800):
+def compare_models(models, height, width, threads=2, frames=10, flops=None, timeout=1800, repeat=1, peak_repeat=1):
     """Plain vs optimised (or any set of graphs of the SAME network and input size), interleaved in one
     fresh process with the matmul peak. FLOPs are counted once, on models[0] (the unoptimised graph), and
     used for every model: a fused node then cannot change the count. Returns one dict per model: median
     ms, GFLOP/s, fraction of peak (median of per-round ratios, the peak measured in the same round), best
-    frame / best peak, per-CPU-second fraction, and time relative to models[0] (median of per-round ratios)."""
+    frame / best peak, per-CPU-second fraction, and time relative to models[0] (median of per-round ratios).
+    `repeat` / `peak_repeat`: back-to-back runs per round (compare_worker); the round's peak is then its
+    best peak run (the steady peak), the model's figure its median run."""
     if flops is None:
         flops, unknown = count_flops(models[0])
         if unknown:
@@ -499,7 +515,8 @@ def compare_models(models, height, width, threads=2, frames=10, flops=None, time
             raise ModelError(f"{models[0]}: {unknown} MatMul/Conv nodes of unknown shape; give a fixed-size graph "
                              f"as models[0] for the FLOP count")
     cmd = [sys.executable, "-m", "appliance.depth.benchmark", "compare", "--threads", str(threads), "--frames",
-           str(frames), "--size", f"{height}x{width}"] + [os.fspath(m) for m in models]
+           str(frames), "--size", f"{height}x{width}", "--repeat", str(repeat), "--peak-repeat", str(peak_repeat)]
+    cmd += [os.fspath(m) for m in models]
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), OPENBLAS_NUM_THREADS=str(threads))
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -510,7 +527,7 @@ def compare_models(models, height, width, threads=2, frames=10, flops=None, time
         raise ModelError(f"compare worker failed ({p.returncode}): {p.stderr.strip()[-800:]}")
     r = json.loads(p.stdout.strip().splitlines()[-1])
     pf = r["peak_flops"]
-    peak = np.maximum(pf / 1e6 / np.array(r["ms"]["peak_ort"]), pf / 1e6 / np.array(r["ms"]["peak_numpy"]))
+    peak = np.maximum(pf / 1e6 / np.array(r["best_ms"]["peak_ort"]), pf / 1e6 / np.array(r["best_ms"]["peak_numpy"]))
     peak_cpu = np.maximum(pf / 1e6 / np.array(r["cpu_ms"]["peak_ort"]), pf / 1e6 / np.array(r["cpu_ms"]["peak_numpy"]))
     base = np.array(r["ms"]["m0"])
     out = []
@@ -518,11 +535,16 @@ def compare_models(models, height, width, threads=2, frames=10, flops=None, time
         t, c = np.array(r["ms"][f"m{i}"]), np.array(r["cpu_ms"][f"m{i}"])
         g = flops / 1e6 / t
         out.append({"model": os.fspath(model), "gflops_per_frame": flops / 1e9, "ms_per_frame": float(np.median(t)),
-                    "best_ms": float(np.min(t)), "cpu_ms_per_frame": float(np.median(c)),
+                    "best_ms": float(np.min(r["best_ms"][f"m{i}"])), "cpu_ms_per_frame": float(np.median(c)),
                     "achieved_gflops": float(np.median(g)), "peak_gflops": float(np.median(peak)),
                     "peak_best_gflops": float(np.max(peak)),
+                    "peak_ort_best_gflops": pf / 1e6 / float(np.min(r["best_ms"]["peak_ort"])),
+                    "peak_numpy_best_gflops": pf / 1e6 / float(np.min(r["best_ms"]["peak_numpy"])),
+                    "peak_ort_gflops": float(np.median(pf / 1e6 / np.array(r["best_ms"]["peak_ort"]))),
+                    "peak_numpy_gflops": float(np.median(pf / 1e6 / np.array(r["best_ms"]["peak_numpy"]))),
                     "fraction_of_peak": float(np.median(g / peak)),
-                    "fraction_of_peak_best": flops / 1e6 / float(np.min(t)) / float(np.max(peak)),
+                    "fraction_of_peak_best": flops / 1e6 / float(np.min(r["best_ms"][f"m{i}"])) / float(np.max(peak)),
+                    "repeat": repeat, "peak_repeat": peak_repeat,
                     "fraction_of_peak_cpu": float(np.median(flops / 1e6 / c / peak_cpu)),
                     "time_vs_first": float(np.median(t / base)), "ms_runs": r["ms"][f"m{i}"],
                     "peak_runs": [float(v) for v in peak], "load_avg_worker": r["load_avg"]})
@@ -634,10 +656,12 @@ def main(argv=None):
     c.add_argument("--threads", type=int, default=2)
     c.add_argument("--frames", type=int, default=10)
     c.add_argument("--size", required=True, help="HEIGHTxWIDTH of the input")
+    c.add_argument("--repeat", type=int, default=1)
+    c.add_argument("--peak-repeat", type=int, default=1)
     args = p.parse_args(argv)
     if args.cmd == "compare":
         h, w = (int(v) for v in args.size.lower().split("x"))
-        print(json.dumps(compare_worker(args.models, args.threads, args.frames, h, w)))
+        print(json.dumps(compare_worker(args.models, args.threads, args.frames, h, w, args.repeat, args.peak_repeat)))
     elif args.cmd == "worker":
         roi = tuple(int(v) for v in args.roi.split(",")) if args.roi else None
         print(json.dumps(worker(args.mode, args.model, args.threads, args.frames, roi)))
