@@ -341,8 +341,10 @@ def worker(mode, model, threads, frames, roi):
         feed = {m.input_name: stage.estimator._tensor(imgs[0], rect)}
         peak_run, peak_flops = _peak_session(threads)
         np_run, _ = _numpy_peak_run()
+        # The peaks time themselves: best of 10 back to back after a warm run. A single MatMul right after a
+        # 100 MB model is cold and measures ~40 % below the steady peak, which would flatter the model.
         runs.update({"bare": lambda i: bare.run(None, feed), "defaults": lambda i: default.run(None, feed),
-                     "peak_ort": lambda i: peak_run(), "peak_numpy": lambda i: np_run()})
+                     "peak_ort": lambda i: _steady(peak_run), "peak_numpy": lambda i: _steady(np_run)})
         result["peak_flops"] = peak_flops
     times = {k: [] for k in runs}
     cpu = {k: [] for k in runs}
@@ -356,8 +358,10 @@ def worker(mode, model, threads, frames, roi):
         order = order if i % 2 == 0 else order[::-1]
         for name in order:
             t, c = time.perf_counter(), time.process_time()
-            runs[name](i)
+            got = runs[name](i)
             dt, dc = time.perf_counter() - t, time.process_time() - c
+            if name.startswith("peak"):
+                dt, dc = got
             if i >= 2:
                 times[name].append(dt)
                 cpu[name].append(dc)
@@ -371,6 +375,17 @@ def worker(mode, model, threads, frames, roi):
     result["pre_post_ms"] = [1e3 * x for x in pre_post]
     result["peak_rss_mb"] = _rss_mb()
     return result
+
+
+def _steady(run, n=10):
+    """(best wall s, its CPU s) of `n` back-to-back calls of `run` after one untimed call."""
+    run()
+    best = (math.inf, 0.0)
+    for _ in range(n):
+        t, c = time.perf_counter(), time.process_time()
+        run()
+        best = min(best, (time.perf_counter() - t, time.process_time() - c))
+    return best
 
 
 def run_worker(mode, model, threads, frames, roi=None, timeout=1800):
