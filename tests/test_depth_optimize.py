@@ -216,7 +216,8 @@ def test_optimize_then_quantize_exports_loads_and_runs(tmp_path, quant):
                    "--quantize", quant, "--out", os.fspath(out), *extra])
     assert rc == 0
     ops = _ops(_load(os.fspath(out)))
-    assert ops.count("Attention") == BLOCKS
+    # Dynamic int8 quantises MatMul weights: attention stays unfused there, so its projections are int8 too.
+    assert ops.count("Attention") == (0 if quant == "dynamic" else BLOCKS)
     assert any(op in ops for op in ("MatMulInteger", "DynamicQuantizeLinear", "QuantizeLinear"))
     cam = Intrinsics.from_fov(320, 240, 70.0)
     frame = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)

@@ -30,8 +30,9 @@ def register(sub):
     e.add_argument("--quantize", choices=("none", "dynamic", "static"), default="none",
                    help="int8: dynamic (weights) or static QDQ calibrated on simulator grey/IR bedroom renders")
     e.add_argument("--optimize", action="store_true",
-                   help="fold LayerScale into the linear layers, drop the all-zero attention mask, fuse Gelu; "
-                        "checked against the unoptimised graph (~7 %% less CPU per frame at 266²)")
+                   help="fold LayerScale into the linear layers, drop the all-zero attention mask, fuse Gelu and "
+                        "each attention block into one kernel; checked against the unoptimised graph "
+                        "(0.90x the time per frame at 266², docs/depth-model.md)")
     e.add_argument("--calibration-frames", type=int, default=8, metavar="N", help="frames for --quantize static")
     e.add_argument("--seed", type=int, default=0, help="seed for random weights and calibration frames")
     e.add_argument("--out", required=True, metavar="FILE.onnx")

@@ -586,7 +586,11 @@ def export_model(out_path, height, width, *, checkpoint=None, random_arch=None, 
         if optimize:
             fused = os.path.join(tmp, "fused.onnx")
             a = ARCHITECTURES.get(arch_name, {"num_attention_heads": 0, "hidden_size": 0})  # 0: detect
-            stats = optimize_graph(current, fused, a["num_attention_heads"], a["hidden_size"], tmp)
+            # Dynamic int8 quantises MatMul weights only: a fused Attention node would keep its QKV projection
+            # in fp32, and that graph was no faster than dynamic int8 without the fusion (CPU 141 vs 132 ms a
+            # frame at 266², load 9, docs/depth-model.md §4). Static int8 gained from it (110 vs 133 ms).
+            stats = optimize_graph(current, fused, a["num_attention_heads"], a["hidden_size"], tmp,
+                                   attention=None if quantize == "dynamic" else "Attention")
             logger.info("--optimize: %s", stats)
             current = fused
         precision = "fp32"
