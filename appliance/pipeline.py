@@ -721,7 +721,18 @@ class Pipeline:
             self.estimator.bed_plane = InversePlane(*plane)
         # The mattress mask: a relative model re-fits its per-frame scale there only (not on the blanket, the
         # sleeper, the floor).
-        set_roi(rect, bed_mask=mattress if rect is not None else None, input_hw=input_hw)
+        try:
+            set_roi(rect, bed_mask=mattress if rect is not None else None, input_hw=input_hw)
+        except Exception as exc:  # noqa: BLE001 - a re-open failed (file replaced, onnxruntime): a model error
+            # The file is checked before the old session goes: a replaced file keeps the verified model running
+            # at its old size; a failed load leaves no session, and every keyframe then fails as a
+            # 'model-error' (FAULT). Either way the model thread lives on: a crash would only restart it into
+            # the same failure.
+            self.model_errors += 1
+            self.model_error = f"{type(exc).__name__}: {exc}"
+            logger.error("depth model could not switch to the %s: %s",
+                         "whole frame" if rect is None else "bed crop", exc)
+            return
         logger.info("depth model now runs on %s", "the whole frame" if rect is None else
                     f"the bed crop x {rect.x0}..{rect.x1}, y {rect.y0}..{rect.y1}"
                     + (f" at {input_hw[1]}x{input_hw[0]}" if input_hw else ""))

@@ -290,6 +290,23 @@ def test_stage_runs_the_bed_crop_at_its_own_size_and_back(models):
         stage.estimator.set_input_size((60, 126))
 
 
+def test_model_file_replaced_before_a_size_switch_keeps_the_verified_session(models, tmp_path):
+    p = _copy_model(models["metric"], tmp_path)
+    stage = DepthStage(DepthEstimator(p, threads=1))
+    assert stage.process(_frames(1)[0], CAM).depth.shape == (SQ, SQ)
+    with open(p, "r+b") as f:   # same size, other bytes: only the SHA-256 can tell
+        f.seek(1000)
+        b = f.read(1)
+        f.seek(1000)
+        f.write(bytes([b[0] ^ 0xFF]))
+    with pytest.raises(ModelError, match="SHA-256 mismatch"):
+        stage.set_roi(Rect(40, 60, 280, 190), input_hw=(70, 126))
+    # The file is checked before the old session is dropped: the stage goes on with the model it verified at
+    # start-up, on the whole frame at the old size (the daemon logs a model error; a restart refuses the file).
+    assert stage.estimator.input_hw == (SQ, SQ)
+    assert stage.process(_frames(1)[0], CAM).depth.shape == (SQ, SQ)
+
+
 def test_square_model_pads_4_3_frame_and_marks_padding_invalid(models):
     res = DepthStage(DepthEstimator(models["metric"], threads=1)).process(_frames(1)[0], CAM)
     assert res.depth.shape == (SQ, SQ)
