@@ -525,14 +525,31 @@ def privacy_violations(state_dir):
         if p.suffix.lower() in IMAGE_SUFFIXES or any(head.startswith(m) for m in IMAGE_MAGIC):
             bad.append(f"{p}: an image file")
         elif p.suffix == ".npy":
-            a = np.load(p, mmap_mode="r")
-            if a.dtype.kind != "f":
-                bad.append(f"{p}: {a.dtype} array {a.shape} (depth-derived data is floating point)")
+            header = _npy_header(p)
+            if header is None:
+                # A writer stopped with the daemon between creating the file and writing its header: no
+                # array in it. Anything larger than a header that does not parse is suspect.
+                if p.stat().st_size > 256:
+                    bad.append(f"{p}: {p.stat().st_size} bytes without a readable .npy header")
+            elif header[1].kind != "f":
+                bad.append(f"{p}: {header[1]} array {header[0]} (depth-derived data is floating point)")
         elif p.name.startswith("events.jsonl"):
             for i, line in enumerate(p.read_text().splitlines()):
                 if len(line) > 8192 or _longest_list(json.loads(line)) > 64:
                     bad.append(f"{p}:{i + 1}: a large array in an event ({len(line)} chars)")
     return bad
+
+
+def _npy_header(path):
+    """(shape, dtype) from a .npy file's header, or None when the file is too short to have one."""
+    with open(path, "rb") as f:
+        try:
+            version = np.lib.format.read_magic(f)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, _, dtype = read(f)
+        except (ValueError, EOFError):
+            return None
+    return shape, np.dtype(dtype)
 
 
 def _longest_list(obj):
