@@ -394,6 +394,12 @@ def run_worker(mode, model, threads, frames, roi=None, timeout=1800):
            "--threads", str(threads), "--frames", str(frames)]
     if roi:
         cmd += ["--roi", ",".join(str(int(v)) for v in roi)]
+    return _run_json_worker(cmd, threads, timeout, f"{model}: benchmark worker")
+
+
+def _run_json_worker(cmd, threads, timeout, what):
+    """Run a benchmark worker command in a fresh process (this project on its path, the BLAS libraries held
+    to `threads`); the dict it prints as its last stdout line, or ModelError naming `what`."""
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), OPENBLAS_NUM_THREADS=str(threads))
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -401,7 +407,7 @@ def run_worker(mode, model, threads, frames, roi=None, timeout=1800):
     if p.returncode != 0:
         from ..errors import ModelError
 
-        raise ModelError(f"{model}: benchmark worker failed ({p.returncode}): {p.stderr.strip()[-800:]}")
+        raise ModelError(f"{what} failed ({p.returncode}): {p.stderr.strip()[-800:]}")
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
@@ -532,15 +538,7 @@ def compare_models(models, height, width, threads=2, frames=10, flops=None, time
     cmd = [sys.executable, "-m", "appliance.depth.benchmark", "compare", "--threads", str(threads), "--frames",
            str(frames), "--size", f"{height}x{width}", "--repeat", str(repeat), "--peak-repeat", str(peak_repeat)]
     cmd += [os.fspath(m) for m in models]
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads), OPENBLAS_NUM_THREADS=str(threads))
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, check=False)
-    if p.returncode != 0:
-        from ..errors import ModelError
-
-        raise ModelError(f"compare worker failed ({p.returncode}): {p.stderr.strip()[-800:]}")
-    r = json.loads(p.stdout.strip().splitlines()[-1])
+    r = _run_json_worker(cmd, threads, timeout, "compare worker")
     pf = r["peak_flops"]
     peak = np.maximum(pf / 1e6 / np.array(r["best_ms"]["peak_ort"]), pf / 1e6 / np.array(r["best_ms"]["peak_numpy"]))
     peak_cpu = np.maximum(pf / 1e6 / np.array(r["cpu_ms"]["peak_ort"]), pf / 1e6 / np.array(r["cpu_ms"]["peak_numpy"]))
