@@ -152,6 +152,45 @@ def test_overhead_camera_reports_it_cannot_see_vertical_motion():
     assert cov < 0.05 and math.isnan(motion)
 
 
+def test_regions_the_flow_cannot_see_take_the_depth_keyframes_speed():
+    # A camera straight above the bed: the middle of the image sees vertical motion only as a faint zoom,
+    # the rim sees it well. Two regions in the middle, two on the rim; the body moves up at 5 cm/s.
+    from appliance.motion.lift import fused_speeds, lift_plan
+
+    K = Intrinsics.from_fov(160, 120, 90.0)
+    up = np.array([0.0, 0.0, -1.0])
+    z = np.full((120, 160), 1.5, np.float32)
+    u, v = np.meshgrid(np.arange(160, dtype=np.float64), np.arange(120, dtype=np.float64))
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1)
+    P = rays * 1.5
+    vz_true, dt = 0.05, 0.04
+    flow = ((project(P + up * vz_true * dt, K) - project(P, K)) / dt).astype(np.float32)
+    sens = vertical_sensitivity(z, K.fx, K.fy, K.cx, K.cy, up)
+    region = np.full((120, 160), -1)
+    region[55:65, 70:80], region[55:65, 80:90] = 0, 1        # centre: |j| < 20 px/m
+    region[:10, :20], region[:10, 140:] = 2, 3               # corners: |j| ~ 50 px/m
+    plan = lift_plan(sens, region)
+    # The depth keyframes measured 4 cm/s there (coarser in time, but they see along the ray).
+    depth_vz = np.array([0.04, 0.04, 0.04, 0.04, 0.0, 0.0])
+    rvz, motion, cov, seen = fused_speeds(flow, plan, depth_vz, 0.04)
+    assert seen.tolist() == [False, False, True, True, False, False]
+    assert rvz[:2] == pytest.approx([0.04, 0.04])             # not "still": the keyframe's speed
+    assert rvz[2:4] == pytest.approx([vz_true, vz_true], rel=0.05)
+    assert 0.04 < motion < vz_true                             # body mean: half each, by pixel count
+    assert cov == pytest.approx(400 / 600)
+    # The old 0-for-unseen answer would have called the middle of the body still.
+    from appliance.motion.lift import plan_speeds
+    assert plan_speeds(flow, plan)[0][:2].tolist() == [0.0, 0.0]
+    # A region the tracker did not measure this frame (NaN flow: outside its box) falls back too.
+    flow2 = flow.copy()
+    flow2[:10, :20] = np.nan
+    rvz2, _, _, seen2 = fused_speeds(flow2, plan, depth_vz, 0.04)
+    assert not seen2[2] and rvz2[2] == pytest.approx(0.04) and seen2[3]
+    # Without any keyframe speed the unseen regions stay unknown (NaN), never a made-up 0.
+    rvz3, _, _, _ = fused_speeds(flow, plan, np.full(6, np.nan), float("nan"))
+    assert np.isnan(rvz3[:2]).all()
+
+
 def test_rotation_helper_is_consistent_with_up_vector():
     # The motion channel lifts along the bed normal; the core rotates that normal onto gravity-up.
     n = np.array([0.0, -math.cos(0.7), -math.sin(0.7)])

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .lift import lift_plan, plan_speeds, vertical_sensitivity
+from .lift import fused_speeds, lift_plan, vertical_sensitivity
 
 
 def grid_intrinsics(intrinsics, width, height):
@@ -53,11 +53,17 @@ class MotionChannel:
     ----------
     max_keyframe_age_s : float, older geometry is not used (the sample is invalid).
     min_sensitivity : float, px/m (see `lift_flow`).
+    min_region_share : float, share of a region's body pixels the flow must measure to give its speed;
+        other regions take the keyframe's depth-difference speed (see `lift.fused_speeds`). Only cameras
+        looking down steeply have such regions: from the foot, side or a corner the flow measures 90-100 %
+        of every region in the simulator's placements, from the ceiling 0-50 %.
     """
 
-    def __init__(self, max_keyframe_age_s=3.0, min_sensitivity=20.0):
+    def __init__(self, max_keyframe_age_s=3.0, min_sensitivity=20.0, min_region_share=0.5):
         self.max_keyframe_age_s = float(max_keyframe_age_s)
         self.min_sensitivity = float(min_sensitivity)
+        self.min_region_share = float(min_region_share)
+        self.flow_regions = np.zeros(6, bool)
         self.keyframe = None
         self.coverage = math.nan
         self.last_reason = ""
@@ -97,7 +103,8 @@ class MotionChannel:
         plan = kf.plan if kf.plan is not None else lift_plan(kf.sensitivity, kf.region, self.min_sensitivity)
         # Flow is NaN outside the tracker's computed box (the bed region): those pixels drop out like any
         # invalid one, so only the body pixels the tracker measured contribute.
-        rvz, motion, cov = plan_speeds(field.flow, plan)
+        rvz, motion, cov, self.flow_regions = fused_speeds(field.flow, plan, kf.signals.region_vz,
+                                                           kf.signals.motion_mps, self.min_region_share)
         self.coverage = cov
         self.last_reason = ""
         return dataclasses.replace(kf.signals, t=field.t, motion_mps=motion, region_vz=rvz)

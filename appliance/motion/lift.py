@@ -7,7 +7,8 @@ metre, from the projection Jacobian at the keyframe's point) — and take the le
 that explains the observed flow: vz = (j·f) / (j·j). Over a region the estimate is Σ j·f / Σ j·j, which
 weighs each pixel by how well it sees vertical motion. Where the ray is nearly vertical (a camera straight
 above the bed) j is small and vertical motion shows only as a slight zoom: such pixels are dropped and the
-quality figure says so; the depth keyframes still measure height there.
+quality figure says so; the depth keyframes still measure height there, and a region the flow barely sees
+takes its speed from them too (`fused_speeds`).
 
 For pure vertical motion the estimate is unbiased; horizontal motion leaks into it only through the part
 of the horizontal image motion parallel to j (for an oblique camera, motion toward or away from it).
@@ -92,6 +93,7 @@ class LiftPlan:
     jj : ndarray (n,) float64, |j|², the least-squares weight (> 0).
     region : ndarray (n,) int, their region 0..5.
     n_body : int, body pixels in all (usable or not; the coverage's denominator).
+    region_body : ndarray (6,) int, body pixels per region (usable or not).
     """
 
     shape: tuple
@@ -100,6 +102,7 @@ class LiftPlan:
     jj: np.ndarray
     region: np.ndarray
     n_body: int
+    region_body: np.ndarray = None
 
 
 def lift_plan(sensitivity, region, min_sensitivity=20.0):
@@ -113,30 +116,81 @@ def lift_plan(sensitivity, region, min_sensitivity=20.0):
     with np.errstate(invalid="ignore"):
         use = body & np.isfinite(jj) & (jj >= np.float32(min_sensitivity) ** 2)
     idx = np.flatnonzero(use)
+    per_region = np.bincount(region[body].ravel().astype(np.intp), minlength=N_REGIONS)[:N_REGIONS]
     return LiftPlan(region.shape, idx, sensitivity.reshape(-1, 2)[idx], jj.ravel()[idx].astype(np.float64),
-                    region.ravel()[idx].astype(np.intp), int(np.count_nonzero(body)))
+                    region.ravel()[idx].astype(np.intp), int(np.count_nonzero(body)), per_region)
 
 
-def plan_speeds(flow, plan):
-    """`region_speeds` with a prepared `LiftPlan`: (region_vz (6,) m/s, motion_mps, coverage)."""
+def _measured(flow, plan):
+    """The plan's pixels this flow field measured: (j·f, |j|², region), NaN flow dropped."""
     if flow.shape != (*plan.shape, 2):
         raise ValueError(f"`flow` {flow.shape} does not match the plan's grid {plan.shape} + (2,)")
     f = flow.reshape(-1, 2)[plan.index]
     jf = f[:, 0].astype(np.float64) * plan.sens[:, 0] + f[:, 1].astype(np.float64) * plan.sens[:, 1]
     ok = np.isfinite(jf)   # NaN flow: a pixel outside the computed box, or a gated frame
-    n_use = int(np.count_nonzero(ok))
-    if n_use == 0:
+    if np.count_nonzero(ok) < jf.size:
+        return jf[ok], plan.jj[ok], plan.region[ok]
+    return jf, plan.jj, plan.region
+
+
+def plan_speeds(flow, plan):
+    """`region_speeds` with a prepared `LiftPlan`: (region_vz (6,) m/s, motion_mps, coverage)."""
+    jf, jj, r = _measured(flow, plan)
+    if jf.size == 0:
         return np.zeros(N_REGIONS), float("nan"), 0.0 if plan.n_body else float("nan")
-    if n_use < jf.size:
-        jf, jj, r = jf[ok], plan.jj[ok], plan.region[ok]
-    else:
-        jj, r = plan.jj, plan.region
     # Per region Σ j·f / Σ j·j (= Σ vz·|j|² / Σ |j|², vz = j·f / |j|²); the body's weighted mean |vz|.
     num = np.bincount(r, weights=jf, minlength=N_REGIONS)[:N_REGIONS]
     den = np.bincount(r, weights=jj, minlength=N_REGIONS)[:N_REGIONS]
     out = np.where(den > 0, num / np.where(den > 0, den, 1), 0.0)
     motion = float(np.sum(np.abs(jf)) / np.sum(jj))
-    return out, motion, n_use / plan.n_body
+    return out, motion, jf.size / plan.n_body
+
+
+def fused_speeds(flow, plan, depth_vz, depth_motion, min_share=0.5):
+    """Per-region vertical speed from the flow where it sees the region, from the depth keyframes elsewhere.
+
+    Where the rays run nearly vertical (a camera above the bed) the flow cannot see vertical motion: whole
+    regions have no usable pixel, and reporting 0 m/s there would say "still" about a limb nobody measured
+    (a thrashing body seen from the ceiling then moved in 2 of 6 regions). Motion along the ray is what
+    depth measures, so those regions take the latest keyframe's depth-difference speed instead: slower
+    (keyframe rate) but the best this one camera knows.
+
+    Parameters
+    ----------
+    flow : ndarray (h, w, 2) float32, px/s (NaN unmeasured).
+    plan : `LiftPlan` of the keyframe.
+    depth_vz : ndarray (6,) m/s, the keyframe's depth-difference region speeds (NaN unknown).
+    depth_motion : float, the keyframe's body mean |vertical speed|, m/s (NaN unknown).
+    min_share : float in [0, 1], share of a region's body pixels the flow must measure (usable and not
+        NaN) to speak for it.
+
+    Returns
+    -------
+    region_vz : ndarray (6,) float64, m/s.
+    motion_mps : float, body mean |vz|: the flow's over the regions it speaks for and the keyframe's
+        whole-body figure standing in for the others, weighted by body pixels (NaN when neither is known).
+    coverage : float, share of body pixels the flow measured (quality figure; NaN without body).
+    flow_regions : ndarray (6,) bool, the regions the flow spoke for.
+    """
+    depth_vz = np.asarray(depth_vz, np.float64)
+    jf, jj, r = _measured(flow, plan)
+    cnt = np.bincount(r, minlength=N_REGIONS)[:N_REGIONS]
+    num = np.bincount(r, weights=jf, minlength=N_REGIONS)[:N_REGIONS]
+    den = np.bincount(r, weights=jj, minlength=N_REGIONS)[:N_REGIONS]
+    body = np.asarray(plan.region_body if plan.region_body is not None else cnt, np.float64)
+    seen = (den > 0) & (cnt >= min_share * body)
+    out = np.where(seen, num / np.where(den > 0, den, 1), depth_vz)
+    coverage = jf.size / plan.n_body if plan.n_body else float("nan")
+    w_flow = float(body[seen].sum() / body.sum()) if body.sum() > 0 else 0.0
+    motion = float("nan")
+    if seen.any():
+        in_seen = seen[r]
+        motion = float(np.sum(np.abs(jf[in_seen])) / np.sum(jj[in_seen]))
+        if w_flow < 1.0 and np.isfinite(depth_motion):
+            motion = w_flow * motion + (1.0 - w_flow) * float(depth_motion)
+    elif np.isfinite(depth_motion):
+        motion = float(depth_motion)
+    return out, motion, coverage, seen
 
 
 def region_speeds(flow, sensitivity, region, min_sensitivity=20.0):
