@@ -58,6 +58,29 @@ def test_anti_phase_sides_still_pool_their_rhythm():
     assert f["rhythmicity"] > 0.8 and f["bilateral"] == 1 and f["side_coherence"] > 0.9
 
 
+def test_regions_carrying_keyframe_speeds_count_as_moving_but_not_as_rhythm():
+    # A ceiling camera's flow sees regions 4, 5 jerking at 3 Hz; regions 0-3 carry the depth keyframes'
+    # speed, a 3-fps staircase of large irregular motion (thrashing seen along the ray).
+    rng = np.random.default_rng(7)
+    vz = sines(3.0, [4, 5])
+    stair = np.repeat(0.3 * rng.standard_normal((N // 5 + 1, 4)), 5, axis=0)[:N]
+    vz[:, :4] = stair
+    seen = np.array([False, False, False, False, True, True])
+    f = feats(vz, rhythm_regions=seen)
+    silent = vz.copy()
+    silent[:, :4] = 0.0
+    clean = feats(silent)
+    # Rhythm as if the unseen regions were silent: the staircase neither dilutes nor fakes it.
+    for k in ("rhythmicity", "freq_hz", "n_rhythmic", "n_active", "bilateral", "band_rms_mps"):
+        assert f[k] == pytest.approx(clean[k], rel=1e-6, abs=1e-9), k
+    # ... but the body moves there: all six regions count for the thrashing path.
+    assert f["n_moving"] == 6 and clean["n_moving"] == 2
+    # The noise floor learns every region's own band RMS (the staircase's too).
+    assert (f["_band_rms"][:4] > 0.05).all()
+    # Without the mask the staircase takes part in the rhythm and dilutes it.
+    assert feats(vz)["rhythmicity"] < f["rhythmicity"]
+
+
 def test_tonic_elevation_over_baseline():
     h = np.full((N, 6), 0.1)
     h[:, 2:4] += 0.05

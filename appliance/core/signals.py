@@ -53,6 +53,10 @@ class FrameSignals:
         background): a caregiver leaning over, the sleeper getting up. The body mask does not exclude a
         caregiver's arms over the bed; this lets the detector know someone else may be moving there. 0 on
         the first frame after a calibration and with `background_tau_s` = 0 (no background to compare).
+    region_flow : ndarray (6,) bool or None, on camera-rate motion samples only: the regions whose speed the
+        optical flow measured; the others carry the depth keyframes' speed, which moves at keyframe rate and
+        holds no clonic rhythm (`appliance.motion.lift.fused_speeds`). None: every region's speed comes at
+        the sample's own rate (depth frames).
     """
 
     t: float
@@ -68,6 +72,7 @@ class FrameSignals:
     valid_fraction: float
     scale_correction: float
     beside_area_m2: float = 0.0
+    region_flow: np.ndarray = None
 
     @classmethod
     def invalid(cls, t, valid_fraction=0.0, plane_residual_m=math.nan, scale_correction=1.0):
@@ -82,6 +87,10 @@ class FrameSignals:
         out = dataclasses.asdict(self)
         for k in ("region_vz", "region_height", "region_area"):
             out[k] = [float(v) for v in getattr(self, k)]
+        if self.region_flow is None:
+            del out["region_flow"]
+        else:
+            out["region_flow"] = [bool(v) for v in self.region_flow]
         return out
 
 

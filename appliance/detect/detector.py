@@ -120,6 +120,7 @@ class Detector:
         self._first_t = None
         self._t_latest = None
         self.last = None                 # the latest Observation
+        self._rhythm_regions = None      # (6,) bool of the latest camera-rate sample, None for depth frames
 
     # ----- per frame -------------------------------------------------------------------------------
 
@@ -138,6 +139,10 @@ class Detector:
             # (a glitch frame, a flicker of the body mask) is bridged like a dropped frame; a longer one
             # restarts the window when the next good frame arrives (see max_gap_s).
             return None
+        # Camera-rate samples say which regions the flow measured; the others carry keyframe-rate depth
+        # speeds, which count as motion but hold no rhythm (features.window_features `rhythm_regions`).
+        rf = getattr(s, "region_flow", None)
+        self._rhythm_regions = None if rf is None else np.asarray(rf, dtype=bool)
         vals = np.empty(_NCH)
         rv = np.asarray(s.region_vz, dtype=np.float64)
         # A glitch frame the core let through shows as a huge one-frame speed; a region's mean surface
@@ -259,7 +264,7 @@ class Detector:
         floor, motion_floor = self._floor()
         f = window_features(w[:, _VZ], w[:, _H], w[:, _MOTION], self.fs, band,
                             height_baseline=self._baseline, min_active_mps=r.min_active_mps, floor=floor,
-                            floor_ratio=r.floor_ratio)
+                            floor_ratio=r.floor_ratio, rhythm_regions=self._rhythm_regions)
         brms = f.pop("_band_rms")
         self._hist[self._hist_n % self._hist.shape[0]] = np.r_[brms, f["motion_mps"]]
         self._hist_n += 1

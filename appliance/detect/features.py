@@ -52,7 +52,7 @@ def _band_mask(nfft, fs, lo, hi):
 
 
 def window_features(vz, height, motion, fs, band, height_baseline=None, min_active_mps=0.03, floor=None,
-                    floor_ratio=2.5):
+                    floor_ratio=2.5, rhythm_regions=None):
     """Features of one analysis window.
 
     Parameters
@@ -76,6 +76,11 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
         active only above ``floor_ratio * floor`` too, and ``snr`` is the pooled ratio to the floor.
     floor_ratio : float
         How far above its noise floor a region must move to count.
+    rhythm_regions : ndarray (6,) bool, optional
+        The regions whose signal can hold the band (None: all). With camera-rate flow, a region the flow
+        cannot see carries the depth keyframes' speed, a staircase at keyframe rate: it says how much the
+        region moves (``n_moving``, the noise floor) but no rhythm above the keyframes' Nyquist rate, so
+        every rhythm and band feature treats it as silent, as if it held no motion.
 
     Returns
     -------
@@ -106,10 +111,17 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
     power = spec.real ** 2 + spec.imag ** 2                       # (nfft/2+1, 6)
     inband, freqs = _band_mask(nfft, fs, lo, hi)
     above_breath = freqs >= 0.5                                   # breathing lives below 0.5 Hz
+    scale = 1.0 / (nfft * n)
+    # Every region's own figures: its band RMS (the caller's noise floor) and whether it moves at all.
+    band_rms_all = np.sqrt(np.maximum(2.0 * power[inband].sum(axis=0) * scale, 0.0))
+    move_rms = np.sqrt(np.maximum(2.0 * power[above_breath].sum(axis=0) * scale, 0.0))
+    keep = np.ones(N_REGIONS, dtype=bool) if rhythm_regions is None else np.asarray(rhythm_regions, dtype=bool)
+    if not keep.all():
+        spec = np.where(keep[None, :], spec, 0.0)
+        power = np.where(keep[None, :], power, 0.0)
     # Parseval on the zero-padded FFT: sum |X|^2 over the full spectrum = nfft * sum x^2.
     full = 2.0 * power.sum(axis=0) - power[0] - power[-1]
     band_pow = 2.0 * power[inband].sum(axis=0)                     # (6,)
-    scale = 1.0 / (nfft * n)
     band_rms = np.sqrt(np.maximum(band_pow * scale, 0.0))          # per region, m/s
     rms = np.sqrt(np.maximum(full * scale, 0.0))
     moving_pow = 2.0 * power[above_breath].sum(axis=0)
@@ -122,15 +134,14 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
     if floor is not None:
         fl = np.asarray(floor, dtype=np.float64)
         thr = np.maximum(thr, floor_ratio * fl)
-        pooled_floor = math.sqrt(float(np.sum(fl ** 2)))
+        pooled_floor = math.sqrt(float(np.sum(fl[keep] ** 2)))
         snr = math.sqrt(pooled_band * scale) / pooled_floor if pooled_floor > 0 else float("nan")
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.where(fl > 0, band_rms / np.maximum(fl, 1e-9), 0.0)
         peak_snr = float(ratio.max())
     active = band_rms >= thr
     # Broadband participation (everything above breathing): jerks faster than the frame rate can
-    # resolve alias out of the band, but a region moving at all still shows here.
-    move_rms = np.sqrt(np.maximum(2.0 * power[above_breath].sum(axis=0) * scale, 0.0))
+    # resolve alias out of the band, but a region moving at all still shows here (`rhythm_regions` too).
     moving = move_rms >= thr
 
     # Autocorrelation of the band-passed motion (Wiener-Khinchin), pooled by power over the active
@@ -240,5 +251,5 @@ def window_features(vz, height, motion, fs, band, height_baseline=None, min_acti
         "snr": snr,
         "peak_snr": peak_snr,
         "n_body_regions": int(np.count_nonzero(np.isfinite(np.asarray(height, dtype=np.float64)[-1]))),
-        "_band_rms": band_rms,            # (6,) per region, for the detector's noise floor
+        "_band_rms": band_rms_all,        # (6,) per region, for the detector's noise floor
     }

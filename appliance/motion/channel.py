@@ -54,12 +54,15 @@ class MotionChannel:
     max_keyframe_age_s : float, older geometry is not used (the sample is invalid).
     min_sensitivity : float, px/m (see `lift_flow`).
     min_region_share : float, share of a region's body pixels the flow must measure to give its speed;
-        other regions take the keyframe's depth-difference speed (see `lift.fused_speeds`). Only cameras
-        looking down steeply have such regions: from the foot, side or a corner the flow measures 90-100 %
-        of every region in the simulator's placements, from the ceiling 0-50 %.
+        other regions take the keyframe's depth-difference speed (see `lift.fused_speeds`), which the
+        detector counts as motion but not as rhythm. Only cameras looking down steeply have such regions:
+        from the foot, side or a corner the flow measures 90-100 % of every region in the simulator's
+        placements, from the ceiling 0-53 %. Small on purpose: a region seen in part keeps its camera-rate
+        rhythm (on the TUNE split's ceiling seizures 0.25 and 0.5 lost 1-2 of 4 alarms; 0 to 0.1 gave the
+        same alarms).
     """
 
-    def __init__(self, max_keyframe_age_s=3.0, min_sensitivity=20.0, min_region_share=0.5):
+    def __init__(self, max_keyframe_age_s=3.0, min_sensitivity=20.0, min_region_share=0.05):
         self.max_keyframe_age_s = float(max_keyframe_age_s)
         self.min_sensitivity = float(min_sensitivity)
         self.min_region_share = float(min_region_share)
@@ -107,4 +110,5 @@ class MotionChannel:
                                                            kf.signals.motion_mps, self.min_region_share)
         self.coverage = cov
         self.last_reason = ""
-        return dataclasses.replace(kf.signals, t=field.t, motion_mps=motion, region_vz=rvz)
+        return dataclasses.replace(kf.signals, t=field.t, motion_mps=motion, region_vz=rvz,
+                                   region_flow=self.flow_regions)

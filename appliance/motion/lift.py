@@ -146,7 +146,7 @@ def plan_speeds(flow, plan):
     return out, motion, jf.size / plan.n_body
 
 
-def fused_speeds(flow, plan, depth_vz, depth_motion, min_share=0.5):
+def fused_speeds(flow, plan, depth_vz, depth_motion, min_share=0.05):
     """Per-region vertical speed from the flow where it sees the region, from the depth keyframes elsewhere.
 
     Where the rays run nearly vertical (a camera above the bed) the flow cannot see vertical motion: whole
