@@ -59,6 +59,7 @@ import collections
 import dataclasses
 import json
 import logging
+import math
 import os
 import queue
 import shutil
@@ -1162,6 +1163,7 @@ class Pipeline:
                       "roi": _rect_list(self._roi()[1]) if self.estimator is not None else None,
                       "roi_changes": self.roi_changes,
                       "input_size": _model_input_size(self.estimator)},
+            "motion": _motion_status(self.analyzer),
             "clips": None if self.clip_writer is None else
             {"dir": str(self.clip_writer.dir), "written": self.clip_writer.written,
              "dropped_frames": self.clip_writer.dropped, "lost_frames": self.clip_writer.lost,
@@ -1248,6 +1250,21 @@ def bed_crop(analyzer, camera, depth_settings):
     if rect.width * rect.height >= 0.9 * camera.width * camera.height:
         return None, None, pts, ""
     return rect, outline, pts, ""
+
+
+def _motion_status(analyzer):
+    """The camera-rate motion channel's quality figures for `nocturne status` (None without an analysis).
+
+    A technician mounting the camera above the bed sees here that the flow measures little of the body (the
+    rays run along the vertical there) and how many regions fall back to the depth keyframes' speed.
+    """
+    ch = getattr(analyzer, "motion", None)
+    if ch is None:
+        return None
+    cov = ch.coverage
+    return {"active": bool(analyzer.motion_active), "samples": analyzer.motion_samples,
+            "coverage": None if not math.isfinite(cov) else round(float(cov), 3),
+            "flow_regions": int(np.count_nonzero(ch.flow_regions)), "last_reason": ch.last_reason}
 
 
 def _model_input_size(estimator):

@@ -413,4 +413,11 @@ def test_depth_source_with_grey_frames_gives_the_flow_the_bed_region_too(tmp_pat
     assert ("calibrated", "bed-plane") in [(e["event"], e.get("kind")) for e in out.events]
     mask = p._flow.roi
     assert mask is not None and 0.1 < mask.mean() < 0.95
-    assert p.snapshot()["model"]["roi"] is None      # no model: nothing is cropped for one
+    snap = p.snapshot()
+    assert snap["model"]["roi"] is None      # no model: nothing is cropped for one
+    # What `nocturne status` tells the technician about the flow: a foot camera sees every region.
+    mo = snap["motion"]
+    assert mo["active"] and mo["samples"] > 50 and 0.5 < mo["coverage"] <= 1.0 and mo["flow_regions"] >= 4, mo
+    from appliance.commands.status import format_status
+    line = next(x for x in format_status(snap).splitlines() if x.startswith("motion"))
+    assert f"{mo['flow_regions']} of 6 regions" in line and "%" in line

@@ -195,6 +195,14 @@ def format_status(st):
     lines.append("drops      " + ", ".join(f"{n} queue {v.get('drops', 0)} ({v.get('drops_10s', 0)} in 10 s)"
                                            for n, v in q.items() if "drops" in v))
     lines.append(f"latency    frame to decision {_ms(st.get('decision_latency_ms'))} ms")
+    mo = st.get("motion")
+    if mo and mo.get("active"):
+        cov = mo.get("coverage")
+        lines.append(f"motion     camera-rate flow: {'-' if cov is None else f'{100 * cov:.0f} %'} of body pixels, "
+                     f"{mo.get('flow_regions')} of 6 regions (the others: depth keyframes)"
+                     f"{', ' + mo['last_reason'] if mo.get('last_reason') else ''}")
+    elif mo:
+        lines.append("motion     depth keyframes only (no camera-rate flow)")
     for o in st.get("outputs") or []:
         lines.append(f"output     {o.get('name'):9s} {'ok' if o.get('ok') else 'FAILING'}"
                      f"{' ' + o['detail'] if o.get('detail') else ''}"
