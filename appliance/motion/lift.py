@@ -134,16 +134,12 @@ def _measured(flow, plan):
 
 
 def plan_speeds(flow, plan):
-    """`region_speeds` with a prepared `LiftPlan`: (region_vz (6,) m/s, motion_mps, coverage)."""
-    jf, jj, r = _measured(flow, plan)
-    if jf.size == 0:
-        return np.zeros(N_REGIONS), float("nan"), 0.0 if plan.n_body else float("nan")
-    # Per region Σ j·f / Σ j·j (= Σ vz·|j|² / Σ |j|², vz = j·f / |j|²); the body's weighted mean |vz|.
-    num = np.bincount(r, weights=jf, minlength=N_REGIONS)[:N_REGIONS]
-    den = np.bincount(r, weights=jj, minlength=N_REGIONS)[:N_REGIONS]
-    out = np.where(den > 0, num / np.where(den > 0, den, 1), 0.0)
-    motion = float(np.sum(np.abs(jf)) / np.sum(jj))
-    return out, motion, jf.size / plan.n_body
+    """`region_speeds` with a prepared `LiftPlan`: (region_vz (6,) m/s, motion_mps, coverage).
+
+    The flow's answer alone: a region without a measured usable pixel reports 0 (`fused_speeds` gives it the
+    depth keyframes' speed instead, as the motion channel does).
+    """
+    return fused_speeds(flow, plan, np.zeros(N_REGIONS), float("nan"), min_share=0.0)[:3]
 
 
 def fused_speeds(flow, plan, depth_vz, depth_motion, min_share=0.05):
@@ -174,6 +170,7 @@ def fused_speeds(flow, plan, depth_vz, depth_motion, min_share=0.05):
     """
     depth_vz = np.asarray(depth_vz, np.float64)
     jf, jj, r = _measured(flow, plan)
+    # Per region Σ j·f / Σ j·j (= Σ vz·|j|² / Σ |j|², vz = j·f / |j|²); the body's weighted mean |vz|.
     cnt = np.bincount(r, minlength=N_REGIONS)[:N_REGIONS]
     num = np.bincount(r, weights=jf, minlength=N_REGIONS)[:N_REGIONS]
     den = np.bincount(r, weights=jj, minlength=N_REGIONS)[:N_REGIONS]
