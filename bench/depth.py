@@ -200,11 +200,12 @@ def compare(workdir, size_name, threads, frames, repeat=5, peak_repeat=15):
           f"({rows[0]['gflops_per_frame']:.2f} GFLOP); load average before {' '.join(f'{x:.2f}' for x in load0)}, "
           f"after {' '.join(f'{x:.2f}' for x in load1)}")
     print(f"  {'graph':22s} {'ms':>7s} {'best':>7s} {'cpu ms':>7s} {'GFLOP/s':>8s} {'peak':>7s} {'%peak':>6s} "
-          f"{'%best':>6s} {'%cpu':>6s} {'t/plain':>7s}")
+          f"{'%med':>6s} {'%best':>6s} {'%cpu':>6s} {'t/plain':>7s}")
     for name, r in zip(paths, rows):
         r["graph"] = name
         print(f"  {name:22s} {r['ms_per_frame']:7.1f} {r['best_ms']:7.1f} {r['cpu_ms_per_frame']:7.1f} "
               f"{r['achieved_gflops']:8.1f} {r['peak_gflops']:7.1f} {100 * r['fraction_of_peak']:6.1f} "
+              f"{100 * r['fraction_of_peak_median']:6.1f} "
               f"{100 * r['fraction_of_peak_best']:6.1f} {100 * r['fraction_of_peak_cpu']:6.1f} "
               f"{r['time_vs_first']:7.3f}")
     r0 = rows[0]
@@ -215,7 +216,8 @@ def compare(workdir, size_name, threads, frames, repeat=5, peak_repeat=15):
               for name, r in zip(paths, rows)))
     print("  ms = median over rounds of each round's median run; %peak = median over rounds of that model "
           "GFLOP/s / the round's steady peak (best of its runs, better of onnxruntime and numpy MatMul "
-          "2048x1024x1024); %best = best frame / best peak run; %cpu = per CPU-second (an upper bound while "
+          "2048x1024x1024); %med = the same against the round's median peak run (one statistic on both "
+          "sides); %best = best frame / best peak run; %cpu = per CPU-second (an upper bound while "
           "CPU time < wall time)")
     profiles = {}
     for name in ("fp32", "fp32 --optimize"):

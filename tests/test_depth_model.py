@@ -626,6 +626,19 @@ def test_bench_depth_json_contract(models, capsys):
     assert 0 < rss["min"] <= rss["median"] <= rss["max"] and rss["median"] == r["peak_rss_mb"]
 
 
+def test_compare_models_interleaves_models_and_peaks_in_one_process(models):
+    from appliance.depth.benchmark import compare_models
+
+    rows = compare_models([models["fp32"], models["fp32"]], 84, 112, threads=1, frames=2, repeat=2, peak_repeat=2)
+    assert len(rows) == 2 and rows[0]["gflops_per_frame"] == rows[1]["gflops_per_frame"] > 0
+    for r in rows:
+        assert r["ms_per_frame"] > 0 and r["best_ms"] <= r["ms_per_frame"]
+        # The round's median peak run is never faster than its best one: %med >= %peak.
+        assert r["peak_median_gflops"] <= r["peak_gflops"] * (1 + 1e-9)
+        assert r["fraction_of_peak_median"] >= r["fraction_of_peak"] > 0
+        assert len(r["ms_runs"]) == 2
+
+
 def test_profile_breaks_time_down_by_op_category(models):
     from appliance.depth.benchmark import flops_by_kind, op_category, profile_ops
 

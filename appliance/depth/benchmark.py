@@ -542,6 +542,10 @@ def compare_models(models, height, width, threads=2, frames=10, flops=None, time
     pf = r["peak_flops"]
     peak = np.maximum(pf / 1e6 / np.array(r["best_ms"]["peak_ort"]), pf / 1e6 / np.array(r["best_ms"]["peak_numpy"]))
     peak_cpu = np.maximum(pf / 1e6 / np.array(r["cpu_ms"]["peak_ort"]), pf / 1e6 / np.array(r["cpu_ms"]["peak_numpy"]))
+    # The same statistic on both sides: each round's median model run against its median peak run. The
+    # round's best peak against the median model run (fraction_of_peak) charges the model for every
+    # disturbance on a noisy machine and none to the peak.
+    peak_med = np.maximum(pf / 1e6 / np.array(r["ms"]["peak_ort"]), pf / 1e6 / np.array(r["ms"]["peak_numpy"]))
     base = np.array(r["ms"]["m0"])
     out = []
     for i, model in enumerate(models):
@@ -556,6 +560,8 @@ def compare_models(models, height, width, threads=2, frames=10, flops=None, time
                     "peak_ort_gflops": float(np.median(pf / 1e6 / np.array(r["best_ms"]["peak_ort"]))),
                     "peak_numpy_gflops": float(np.median(pf / 1e6 / np.array(r["best_ms"]["peak_numpy"]))),
                     "fraction_of_peak": float(np.median(g / peak)),
+                    "fraction_of_peak_median": float(np.median(g / peak_med)),
+                    "peak_median_gflops": float(np.median(peak_med)),
                     "fraction_of_peak_best": flops / 1e6 / float(np.min(r["best_ms"][f"m{i}"])) / float(np.max(peak)),
                     "repeat": repeat, "peak_repeat": peak_repeat,
                     "fraction_of_peak_cpu": float(np.median(flops / 1e6 / c / peak_cpu)),
