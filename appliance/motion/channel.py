@@ -58,7 +58,7 @@ class MotionChannel:
         detector counts as motion but not as rhythm. Only cameras looking down steeply have such regions:
         from the foot, side or a corner the flow measures 90-100 % of every region in the simulator's
         placements, from the ceiling 0-53 %. Small on purpose: a region seen in part keeps its camera-rate
-        rhythm (on the TUNE split's ceiling seizures 0.25 and 0.5 lost 1-2 of 4 alarms; 0 to 0.1 gave the
+        rhythm (on the TUNE split's 4 ceiling seizures 0.25 lost 1 alarm and 0.5 lost 3; 0 to 0.1 gave the
         same alarms).
     """
 
