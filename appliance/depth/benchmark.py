@@ -540,12 +540,16 @@ def compare_models(models, height, width, threads=2, frames=10, flops=None, time
     cmd += [os.fspath(m) for m in models]
     r = _run_json_worker(cmd, threads, timeout, "compare worker")
     pf = r["peak_flops"]
-    peak = np.maximum(pf / 1e6 / np.array(r["best_ms"]["peak_ort"]), pf / 1e6 / np.array(r["best_ms"]["peak_numpy"]))
-    peak_cpu = np.maximum(pf / 1e6 / np.array(r["cpu_ms"]["peak_ort"]), pf / 1e6 / np.array(r["cpu_ms"]["peak_numpy"]))
+
+    def better_peak(stat):
+        """Per round, GFLOP/s of the better library's peak MatMul by one of the worker's statistics."""
+        return np.maximum(pf / 1e6 / np.array(r[stat]["peak_ort"]), pf / 1e6 / np.array(r[stat]["peak_numpy"]))
+
+    peak, peak_cpu = better_peak("best_ms"), better_peak("cpu_ms")
     # The same statistic on both sides: each round's median model run against its median peak run. The
     # round's best peak against the median model run (fraction_of_peak) charges the model for every
     # disturbance on a noisy machine and none to the peak.
-    peak_med = np.maximum(pf / 1e6 / np.array(r["ms"]["peak_ort"]), pf / 1e6 / np.array(r["ms"]["peak_numpy"]))
+    peak_med = better_peak("ms")
     base = np.array(r["ms"]["m0"])
     out = []
     for i, model in enumerate(models):

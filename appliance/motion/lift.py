@@ -102,7 +102,7 @@ class LiftPlan:
     jj: np.ndarray
     region: np.ndarray
     n_body: int
-    region_body: np.ndarray = None
+    region_body: np.ndarray
 
 
 def lift_plan(sensitivity, region, min_sensitivity=20.0):
@@ -174,7 +174,7 @@ def fused_speeds(flow, plan, depth_vz, depth_motion, min_share=0.05):
     cnt = np.bincount(r, minlength=N_REGIONS)[:N_REGIONS]
     num = np.bincount(r, weights=jf, minlength=N_REGIONS)[:N_REGIONS]
     den = np.bincount(r, weights=jj, minlength=N_REGIONS)[:N_REGIONS]
-    body = np.asarray(plan.region_body if plan.region_body is not None else cnt, np.float64)
+    body = np.asarray(plan.region_body, np.float64)
     seen = (den > 0) & (cnt >= min_share * body)
     out = np.where(seen, num / np.where(den > 0, den, 1), depth_vz)
     coverage = jf.size / plan.n_body if plan.n_body else float("nan")
