@@ -658,3 +658,21 @@ def test_malloc_threshold_is_pinned_on_glibc():
     from appliance.depth.session import fix_malloc_threshold
 
     assert fix_malloc_threshold() is (platform.libc_ver()[0] == "glibc")
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
+def test_interleaved_orders_make_each_configuration_follow_each_other_equally_often(n):
+    """A configuration that leaves spinning threads behind (numpy's BLAS, onnxruntime's defaults) slows the
+    next one: over a cycle of rounds every ordered pair must be neighbours equally often."""
+    from collections import Counter
+
+    from appliance.depth.benchmark import interleaved_orders
+
+    names = [f"c{i}" for i in range(n)]
+    orders = interleaved_orders(names)
+    assert all(sorted(o) == names for o in orders)
+    follows = Counter((a, b) for o in orders for a, b in zip(o, o[1:]))
+    assert set(follows) == {(a, b) for a in names for b in names if a != b}
+    assert len(set(follows.values())) == 1
+    # and each configuration is first in a round equally often
+    assert len(set(Counter(o[0] for o in orders).values())) == 1

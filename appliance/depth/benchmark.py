@@ -230,6 +230,37 @@ def numpy_peak_gflops(m=2048, k=1024, n=1024, repeats=10):
     return 2.0 * m * k * n / best / 1e9
 
 
+
+# ------------------------------------------------------------------------------------------- interleaving
+
+# Pause after each timed configuration. numpy's OpenBLAS threads and a session with onnxruntime's spinning
+# defaults keep their cores busy for a few tens of ms after a call returns; whatever runs next then loses
+# ~20 % (266² fp32, one process, measured: 200 vs 159-169 ms right after a numpy MatMul, 165-171 ms with a
+# 0.05-0.2 s pause). The pause lets them go quiet so no configuration pays for its predecessor.
+SETTLE_S = 0.2
+
+
+def interleaved_orders(names):
+    """Orders for one cycle of rounds in which each name directly follows each other name equally often
+    (a Williams design: n rounds for an even count of names, 2n for an odd one).
+
+    Rotating one order each round does not do that: rotation keeps every neighbour, so a name always
+    follows the same one (and, reversed, its other neighbour)."""
+    names = list(names)
+    n = len(names)
+    first, lo, hi = [0], 1, n - 1
+    while len(first) < n:
+        first.append(lo)
+        lo += 1
+        if len(first) < n:
+            first.append(hi)
+            hi -= 1
+    rows = [[(j + r) % n for j in first] for r in range(n)]
+    if n % 2:
+        rows += [row[::-1] for row in rows]
+    return [[names[j] for j in row] for row in rows]
+
+
 # ---------------------------------------------------------------------------------------------- geometry
 
 
@@ -305,10 +336,11 @@ def _defaults_session(model, threads):
 def worker(mode, model, threads, frames, roi):
     """Run in a fresh process: time `frames` inferences; returns a dict (JSON-able).
 
-    mode "overhead": in ONE process, round-robin, the order rotated each round and reversed every other (so
-    none goes first or follows another systematically): the depth stage, a bare session with the stage's options on a ready input tensor,
-    a session with onnxruntime's defaults, and the matmul peak (onnxruntime and numpy). Machine load then
-    hits all of them alike; per-round ratios are reported as medians.
+    mode "overhead": in ONE process, in rounds whose orders make each configuration follow each other one
+    equally often (`interleaved_orders`), with a SETTLE_S pause after each: the depth stage, a bare session
+    with the stage's options on a ready input tensor, a session with onnxruntime's defaults, and the matmul
+    peak (onnxruntime and numpy). Machine load then hits all of them alike; per-round ratios are reported as
+    medians.
     mode "stage": the stage alone, for its peak RSS.
     """
     from ..recording import Intrinsics
@@ -349,17 +381,13 @@ def worker(mode, model, threads, frames, roi):
     times = {k: [] for k in runs}
     cpu = {k: [] for k in runs}
     pre_post = []
-    names = list(runs)
+    orders = interleaved_orders(runs)
     for i in range(frames + 2):  # two warm-up rounds: first runs allocate and pre-pack weights
-        # Rotated each round and reversed every other: each configuration follows each other one equally
-        # often (the defaults session's workers spin for a while after its run and slow whoever comes next).
-        k = (i // 2) % len(names)
-        order = names[k:] + names[:k]
-        order = order if i % 2 == 0 else order[::-1]
-        for name in order:
+        for name in orders[i % len(orders)]:
             t, c = time.perf_counter(), time.process_time()
             got = runs[name](i)
             dt, dc = time.perf_counter() - t, time.process_time() - c
+            time.sleep(SETTLE_S)
             if name.startswith("peak"):
                 dt, dc = got
             if i >= 2:
@@ -478,13 +506,13 @@ def _session_for(model, threads, height, width, profile_prefix=None):
 
 def compare_worker(models, threads, frames, height, width, repeat=1, peak_repeat=1):
     """Run in a fresh process: bare sessions of several `models` (same network, e.g. plain and --optimize) and
-    the matmul peak (onnxruntime and numpy), round-robin in ONE process, the order rotated each round and
-    reversed every other. In each round every model runs `repeat` times back to back and each peak
-    `peak_repeat` times (after one untimed run each): a single peak MatMul right after a 100 MB model is a
-    cold, 10 ms run that measures well below the machine's steady peak (median 150-160 GFLOP/s where 15 in a
-    row reach 240-280), which would flatter the model's ratio. Returns {"ms": {key: [per-round median]},
-    "best_ms": {key: [per-round min]}, "cpu_ms": {...}, "peak_flops": F}; keys m0, m1, ..., peak_ort,
-    peak_numpy."""
+    the matmul peak (onnxruntime and numpy), in rounds in ONE process, each following each other equally
+    often (`interleaved_orders`), with a SETTLE_S pause after each. In each round every model runs `repeat`
+    times back to back and each peak `peak_repeat` times (after one untimed run each): a single peak MatMul
+    right after a 100 MB model is a cold, 10 ms run that measures well below the machine's steady peak
+    (median 150-160 GFLOP/s where 15 in a row reach 240-280), which would flatter the model's ratio.
+    Returns {"ms": {key: [per-round median]}, "best_ms": {key: [per-round min]}, "cpu_ms": {...},
+    "peak_flops": F}; keys m0, m1, ..., peak_ort, peak_numpy."""
     from .session import fix_malloc_threshold
 
     fix_malloc_threshold()
@@ -499,10 +527,9 @@ def compare_worker(models, threads, frames, height, width, repeat=1, peak_repeat
     ms = {k: [] for k in names}
     best = {k: [] for k in names}
     cpu = {k: [] for k in names}
+    orders = interleaved_orders(names)
     for i in range(frames + 2):  # two warm-up rounds
-        k = (i // 2) % len(names)
-        order = names[k:] + names[:k]
-        for name in (order if i % 2 == 0 else order[::-1]):
+        for name in orders[i % len(orders)]:
             n = peak_repeat if name.startswith("peak") else repeat
             if n > 1:
                 runs[name]()
@@ -512,6 +539,7 @@ def compare_worker(models, threads, frames, height, width, repeat=1, peak_repeat
                 runs[name]()
                 ts.append(1e3 * (time.perf_counter() - t))
                 cs.append(1e3 * (time.process_time() - c))
+            time.sleep(SETTLE_S)
             if i >= 2:
                 ms[name].append(float(np.median(ts)))
                 best[name].append(min(ts))
