@@ -55,8 +55,9 @@ class DepthSettings:
                              "Empty: the simulated source delivers depth directly.")
     threads: int = opt(2, ge=1, le=64, doc="onnxruntime intra-op threads.")
     provider: str = opt("cpu", doc="Execution provider.", choices=("cpu", "openvino", "auto"))
-    spin_threads: bool = opt(False, doc="Let onnxruntime's threads busy-wait between kernels: only on a machine "
-                                        "that runs nothing else (it starves the camera and motion threads).")
+    spin_threads: bool = opt(False, doc="Let onnxruntime's threads busy-wait between the kernels of a frame (not "
+                                        "between frames): faster alone, slower inside the daemon (measured: "
+                                        "keyframes 1.1x as long), as it takes the camera and motion threads' cores.")
     keyframe_fps: float = opt(3.0, unit="frames/s", gt=0.0, le=60.0,
                               doc="Most depth frames per second; the camera-rate motion channel fills in.")
     crop_to_bed: bool = opt(True, doc="Once calibrated, run the model on the bed region only (fewer tokens). "

@@ -190,6 +190,9 @@ def compare(workdir, size_name, threads, frames, repeat=5, peak_repeat=15):
              "fp32 --optimize": ensure_model(workdir, size_name, "fp32opt"),
              "fp32 dyn": ensure_model(workdir, size_name, "fp32", dynamic=True),
              "fp32 dyn --optimize": ensure_model(workdir, size_name, "fp32opt", dynamic=True)}
+    # The stage does not spin ([depth] spin_threads = false): inside the daemon a spinning session's keyframes
+    # took 1.10-1.12x as long (bench/soak.py). Alone, spinning saves the workers' wake-ups between kernels.
+    paths["fp32 --optimize spin"] = paths["fp32 --optimize"] + benchmark.SPIN_SUFFIX
     load0 = os.getloadavg()
     rows = benchmark.compare_models(list(paths.values()), h, w, threads=threads, frames=frames, repeat=repeat,
                                     peak_repeat=peak_repeat)

@@ -11,6 +11,7 @@ import os
 import shutil
 import sys
 import tempfile
+import time
 import weakref
 
 import numpy as np
@@ -627,9 +628,11 @@ def test_bench_depth_json_contract(models, capsys):
 
 
 def test_compare_models_interleaves_models_and_peaks_in_one_process(models):
-    from appliance.depth.benchmark import compare_models
+    from appliance.depth.benchmark import SPIN_SUFFIX, compare_models
 
-    rows = compare_models([models["fp32"], models["fp32"]], 84, 112, threads=1, frames=2, repeat=2, peak_repeat=2)
+    # the second entry is the same file with spinning workers: the FLOP count is the file's
+    rows = compare_models([models["fp32"], os.fspath(models["fp32"]) + SPIN_SUFFIX], 84, 112, threads=1, frames=2,
+                          repeat=2, peak_repeat=2)
     assert len(rows) == 2 and rows[0]["gflops_per_frame"] == rows[1]["gflops_per_frame"] > 0
     for r in rows:
         assert r["ms_per_frame"] > 0 and r["best_ms"] <= r["ms_per_frame"]
@@ -676,3 +679,24 @@ def test_interleaved_orders_make_each_configuration_follow_each_other_equally_of
     assert len(set(follows.values())) == 1
     # and each configuration is first in a round equally often
     assert len(set(Counter(o[0] for o in orders).values())) == 1
+
+
+def test_spinning_workers_stop_when_the_run_ends(models):
+    """[depth] spin_threads = true lets the workers busy-wait inside a frame, never between keyframes: that
+    CPU belongs to the camera-rate threads (without force_spinning_stop: ~45 ms of CPU after each frame)."""
+    import onnxruntime as ort
+
+    from appliance.depth.manifest import read_manifest
+    from appliance.depth.session import session_options
+
+    m = read_manifest(models["fp32"])
+    sess = ort.InferenceSession(os.fspath(models["fp32"]), sess_options=session_options(2, spin=True),
+                                providers=["CPUExecutionProvider"])
+    feed = {m.input_name: np.zeros((1, 3, m.input_height, m.input_width), np.float32)}
+    idle = []
+    for _ in range(3):
+        sess.run(None, feed)
+        c = time.process_time()
+        time.sleep(0.3)
+        idle.append(time.process_time() - c)
+    assert min(idle) < 0.01, idle

@@ -482,14 +482,20 @@ def profile_ops(model, threads=2, frames=5):
             "kernel_ms": total, "model_run_ms": float(np.median([b - a for a, b in model_runs]) / 1e3)}
 
 
+SPIN_SUFFIX = "#spin"
+
+
 def _session_for(model, threads, height, width, profile_prefix=None):
     """The stage's onnxruntime options on `model`; a dynamic-size input is fixed to (height, width) with a
-    free-dimension override, as the stage does. Returns (session, feed) with a fixed-seed input."""
+    free-dimension override, as the stage does. Returns (session, feed) with a fixed-seed input.
+    `model` ending in SPIN_SUFFIX: the same file with intra-op spinning on ([depth] spin_threads = true)."""
     import onnxruntime as ort
 
     from .session import session_options
 
-    so = session_options(threads)
+    spin = os.fspath(model).endswith(SPIN_SUFFIX)
+    model = os.fspath(model).removesuffix(SPIN_SUFFIX)
+    so = session_options(threads, spin=spin)
     if profile_prefix:
         so.enable_profiling = True
         so.profile_file_prefix = profile_prefix
@@ -549,15 +555,16 @@ def compare_worker(models, threads, frames, height, width, repeat=1, peak_repeat
 
 
 def compare_models(models, height, width, threads=2, frames=10, flops=None, timeout=1800, repeat=1, peak_repeat=1):
-    """Plain vs optimised (or any set of graphs of the SAME network and input size), interleaved in one
-    fresh process with the matmul peak. FLOPs are counted once, on models[0] (the unoptimised graph), and
-    used for every model: a fused node then cannot change the count. Returns one dict per model: median
+    """Plain vs optimised (or any set of graphs of the SAME network and input size; a path ending in
+    SPIN_SUFFIX is that file with spinning workers), interleaved in one fresh process with the matmul peak.
+    FLOPs are counted once, on models[0] (the unoptimised graph), and used for every model: a fused node then
+    cannot change the count. Returns one dict per model: median
     ms, GFLOP/s, fraction of peak (median of per-round ratios, the peak measured in the same round), best
     frame / best peak, per-CPU-second fraction, and time relative to models[0] (median of per-round ratios).
     `repeat` / `peak_repeat`: back-to-back runs per round (compare_worker); the round's peak is then its
     best peak run (the steady peak), the model's figure its median run."""
     if flops is None:
-        flops, unknown = count_flops(models[0])
+        flops, unknown = count_flops(os.fspath(models[0]).removesuffix(SPIN_SUFFIX))
         if unknown:
             from ..errors import ModelError
 

@@ -68,9 +68,10 @@ def session_options(threads, spin=False):
 
     Measured on the 2-core box, same process, sessions alternating (see docs/depth-model.md §4):
     - intra-op spinning off: onnxruntime's workers otherwise busy-wait between the ~500 kernels of a frame,
-      burning the core the capture, motion and analysis threads need; under load a spinning session was
-      1.4-1.5x slower than a sleeping one. `spin=True` ([depth] spin_threads) for a machine that runs
-      nothing else.
+      on the cores the capture, motion and analysis threads need. Alone on a quiet box a spinning session
+      takes 0.87-0.95x the time (no wake-up per kernel), but inside the daemon (bench/soak.py, 25 fps, bed
+      crop) its keyframes took 1.10-1.12x as long (p99 1.3-1.9x), and under other processes' load 1.4-1.5x.
+      `spin=True` ([depth] spin_threads) for a machine that runs nothing else; it spins inside runs only.
     - memory arena on: it reuses one block for every run's activations. Without it each run faults in
       ~5600 fresh pages (22 MB zeroed per frame); with it, none. Its cost in peak RSS is ~20 MB at 266²
       once the malloc threshold is fixed (fix_malloc_threshold).
@@ -84,6 +85,11 @@ def session_options(threads, spin=False):
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.enable_cpu_mem_arena = True
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
+    if spin:
+        # Spin only inside a run: without this the workers busy-wait ~45 ms after each frame (measured:
+        # 46 ms of CPU in the 300 ms after a run at 266², 0.1 ms with it), on the cores the camera-rate
+        # threads need between keyframes.
+        so.add_session_config_entry("session.force_spinning_stop", "1")
     so.log_severity_level = 3
     return so
 
