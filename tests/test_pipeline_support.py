@@ -189,8 +189,11 @@ class _Obs:
 
 
 class MotionAnalyzer:
-    """Analyzer-shaped stand-in used until appliance.analysis lands: mean |Δdepth| rate on the real alarm
-    state machine (appliance.detect.alarm.step). Sustained shaking -> warning, then alarm."""
+    """Analyzer-shaped stand-in for the shell tests (faults, restarts, outputs, privacy) on BedScene's synthetic
+    depth: mean |Δdepth| rate on the real alarm state machine (appliance.detect.alarm.step). Sustained shaking
+    -> warning, then alarm. The real analyzer runs end to end on the simulator in test_pipeline_sim.py and
+    test_pipeline_roi.py; the shell tests keep this one for an alarm at a predictable moment from BedScene's
+    48x64 box-shaped body."""
 
     def __init__(self, settings, intrinsics):
         from appliance.detect import alarm
