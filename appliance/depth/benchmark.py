@@ -230,7 +230,6 @@ def numpy_peak_gflops(m=2048, k=1024, n=1024, repeats=10):
     return 2.0 * m * k * n / best / 1e9
 
 
-
 # ------------------------------------------------------------------------------------------- interleaving
 
 # Pause after each timed configuration. numpy's OpenBLAS threads and a session with onnxruntime's spinning
@@ -558,9 +557,9 @@ def compare_models(models, height, width, threads=2, frames=10, flops=None, time
     """Plain vs optimised (or any set of graphs of the SAME network and input size; a path ending in
     SPIN_SUFFIX is that file with spinning workers), interleaved in one fresh process with the matmul peak.
     FLOPs are counted once, on models[0] (the unoptimised graph), and used for every model: a fused node then
-    cannot change the count. Returns one dict per model: median
-    ms, GFLOP/s, fraction of peak (median of per-round ratios, the peak measured in the same round), best
-    frame / best peak, per-CPU-second fraction, and time relative to models[0] (median of per-round ratios).
+    cannot change the count. Returns one dict per model: median ms, GFLOP/s, fraction of peak (median of
+    per-round ratios, the peak measured in the same round), best frame / best peak, per-CPU-second fraction,
+    and time relative to models[0] (median of per-round ratios).
     `repeat` / `peak_repeat`: back-to-back runs per round (compare_worker); the round's peak is then its
     best peak run (the steady peak), the model's figure its median run."""
     if flops is None:
