@@ -112,6 +112,9 @@ def main(argv=None):
     p.add_argument("--precisions", default="fp32,fp32opt,dynamic,static",
                    help="fp32, fp32opt (fp32 exported with --optimize), dynamic, static (int8)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--provider", default="cpu", choices=("cpu", "openvino", "auto"),
+                   help="[depth] provider of the matrix's stage and bare sessions (openvino: needs the "
+                        "onnxruntime-openvino package in place of onnxruntime)")
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--rss-runs", type=int, default=3, help="fresh processes for the peak RSS figure")
     p.add_argument("--profile", default="266", help="sizes (comma list, or 'none') whose fp32 time is broken "
@@ -148,6 +151,7 @@ def main(argv=None):
                 json.dump({"geometry": geo, "peak_gflops_before": peak, "compare": comparisons}, f, indent=1)
         return 0
     print(LEGEND)
+    print(f"[depth] provider = {args.provider}")
     _, rect, _ = benchmark.bed_roi()
     results = []
     print(HEADER)
@@ -155,8 +159,9 @@ def main(argv=None):
         for prec in args.precisions.split(","):
             path = ensure_model(args.workdir, size_name, prec)
             roi = (rect.x0, rect.y0, rect.x1, rect.y1) if size_name in BED_SIZES else None
+            profile = size_name in profile_sizes and prec.startswith("fp32") and args.provider == "cpu"
             r = benchmark.bench_model(path, threads=args.threads, frames=args.frames, roi=roi,
-                                      rss_runs=args.rss_runs, profile=size_name in profile_sizes and prec.startswith("fp32"))
+                                      rss_runs=args.rss_runs, profile=profile, provider=args.provider)
             r["size_name"], r["load_avg_1min"] = size_name, os.getloadavg()[0]
             if prec == "fp32opt":
                 r["precision"] = "fp32-opt"

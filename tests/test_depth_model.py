@@ -615,6 +615,7 @@ def test_bench_depth_json_contract(models, capsys):
     for key in ("ms_per_frame", "bare_ms_per_frame", "gflops_per_frame", "peak_gflops", "peak_rss_mb"):
         assert isinstance(r[key], float) and r[key] > 0, key
     assert r["input"] == "112x84" and r["uncounted_nodes"] == 0
+    assert r["provider"] == "cpu" and r["providers"] == ["CPUExecutionProvider"]
     # Interleaved figures: the stage, a bare session with its options, onnxruntime's defaults, the peak.
     for key in ("defaults_ms_per_frame", "cpu_ms_per_frame", "bare_cpu_ms_per_frame", "pre_post_ms",
                 "achieved_gflops", "fraction_of_peak", "peak_ort_gflops", "peak_numpy_gflops"):

@@ -13,6 +13,8 @@ def register(sub):
                     "`onnx` package to count FLOPs.")
     d.add_argument("--model", required=True, metavar="FILE.onnx")
     d.add_argument("--threads", type=int, default=2)
+    d.add_argument("--provider", default="cpu", choices=("cpu", "openvino", "auto"),
+                   help="[depth] provider; the bare session gets the same execution providers")
     d.add_argument("--frames", type=int, default=10, help="timed frames per measurement (after 2 warm-up)")
     d.add_argument("--bed-crop", action="store_true",
                    help="infer on the bed region of the reference geometry (2 m, 70° HFOV, 640x480, 2 x 0.9 m bed)")
@@ -32,16 +34,17 @@ def run_depth(args):
         raise ModelError("nocturne bench depth needs the `onnx` package: pip install 'nocturne[export]'") from None
     from ..depth.session import DepthEstimator
 
-    DepthEstimator(args.model, threads=args.threads)  # start-up checks: a clear error before timing anything
+    DepthEstimator(args.model, threads=args.threads, provider=args.provider)  # start-up checks: a clear error before timing anything
     roi = None
     if args.bed_crop:
         _, rect, _ = benchmark.bed_roi()
         roi = (rect.x0, rect.y0, rect.x1, rect.y1)
-    r = benchmark.bench_model(args.model, threads=args.threads, frames=args.frames, roi=roi)
+    r = benchmark.bench_model(args.model, threads=args.threads, frames=args.frames, roi=roi, provider=args.provider)
     if args.json:
         print(json.dumps(r, sort_keys=True))
         return 0
-    print(f"{r['model']}: {r['kind']} {r['input']} {r['precision']}, {r['threads']} threads, {r['frames']} frames")
+    print(f"{r['model']}: {r['kind']} {r['input']} {r['precision']}, {r['threads']} threads, {r['frames']} frames, "
+          f"{' + '.join(r['providers'])}")
     print(f"  depth stage     {r['ms_per_frame']:8.1f} ms/frame  {r['frames_per_s']:6.2f} frames/s")
     print(f"  bare session    {r['bare_ms_per_frame']:8.1f} ms/frame  overhead {r['overhead_pct']:+.1f} %")
     print(f"  arithmetic      {r['gflops_per_frame']:8.2f} GFLOP/frame  {r['achieved_gflops']:6.1f} GFLOP/s = "

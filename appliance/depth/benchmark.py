@@ -323,16 +323,16 @@ class _TimedSession:
         return getattr(self._sess, name)
 
 
-def _defaults_session(model, threads):
+def _defaults_session(model, threads, providers=("CPUExecutionProvider",)):
     """onnxruntime with only the thread count set: what a user gets without the stage's options."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
     so.intra_op_num_threads = int(threads)
-    return ort.InferenceSession(model, sess_options=so, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(model, sess_options=so, providers=list(providers))
 
 
-def worker(mode, model, threads, frames, roi):
+def worker(mode, model, threads, frames, roi, provider="cpu"):
     """Run in a fresh process: time `frames` inferences; returns a dict (JSON-able).
 
     mode "overhead": in ONE process, in rounds whose orders make each configuration follow each other one
@@ -341,18 +341,23 @@ def worker(mode, model, threads, frames, roi):
     peak (onnxruntime and numpy). Machine load then hits all of them alike; per-round ratios are reported as
     medians.
     mode "stage": the stage alone, for its peak RSS.
+    `provider`: [depth] provider; the bare and defaults sessions get the same execution providers as the
+    stage (the matmul peak stays onnxruntime's CPU MatMul and numpy's: the machine's, not the provider's).
     """
     from ..recording import Intrinsics
     from .metric import DisparityScale
     from .preprocess import Rect
-    from .session import DepthEstimator, DepthStage, fix_malloc_threshold, session_options
+    from .session import DepthEstimator, DepthStage, choose_providers, fix_malloc_threshold, session_options
 
     g = GEOMETRY
     intr = Intrinsics.from_fov(g["width"], g["height"], g["hfov_deg"])
     imgs = _frames(4, g["height"], g["width"])
     rss0 = _rss_mb()
     result = {"mode": mode, "threads": threads, "frames": frames, "rss_before_model_mb": rss0}
-    stage = DepthStage(DepthEstimator(model, threads=threads), scale=DisparityScale(1.0, 0.0, "bench"))
+    stage = DepthStage(DepthEstimator(model, threads=threads, provider=provider),
+                       scale=DisparityScale(1.0, 0.0, "bench"))
+    providers = choose_providers(provider)
+    result["providers"] = stage.estimator._session.get_providers()
     if roi:
         stage.set_roi(Rect(*roi))
     rect = stage.estimator.input_rect((g["height"], g["width"]), stage._crop(imgs[0]))
@@ -367,8 +372,8 @@ def worker(mode, model, threads, frames, roi):
 
         m = read_manifest(model)
         fix_malloc_threshold()
-        bare = ort.InferenceSession(model, sess_options=session_options(threads), providers=["CPUExecutionProvider"])
-        default = _defaults_session(model, threads)
+        bare = ort.InferenceSession(model, sess_options=session_options(threads), providers=providers)
+        default = _defaults_session(model, threads, providers)
         feed = {m.input_name: stage.estimator._tensor(imgs[0], rect)}
         peak_run, peak_flops = _peak_session(threads)
         np_run, _ = _numpy_peak_run()
@@ -415,10 +420,10 @@ def _steady(run, n=10):
     return best
 
 
-def run_worker(mode, model, threads, frames, roi=None, timeout=1800):
+def run_worker(mode, model, threads, frames, roi=None, timeout=1800, provider="cpu"):
     """`worker` in a subprocess; returns its dict. The parent's RSS does not count."""
     cmd = [sys.executable, "-m", "appliance.depth.benchmark", "worker", "--mode", mode, "--model", os.fspath(model),
-           "--threads", str(threads), "--frames", str(frames)]
+           "--threads", str(threads), "--frames", str(frames), "--provider", provider]
     if roi:
         cmd += ["--roi", ",".join(str(int(v)) for v in roi)]
     return _run_json_worker(cmd, threads, timeout, f"{model}: benchmark worker")
@@ -612,7 +617,7 @@ def _stats(xs):
     return {"min": float(np.min(xs)), "median": float(np.median(xs)), "max": float(np.max(xs))}
 
 
-def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, profile=False):
+def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, profile=False, provider="cpu"):
     """All figures for one model file: the dict `nocturne bench depth --json` prints.
 
     Times come from one process where the stage, a bare session (same options), an onnxruntime-defaults
@@ -625,8 +630,8 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
     m = read_manifest(model)
     flops, unknown = count_flops(model)
     kinds = flops_by_kind(model)
-    ov = run_worker("overhead", model, threads, frames, roi)
-    rss = [run_worker("stage", model, threads, 3, roi) for _ in range(max(1, int(rss_runs)))]
+    ov = run_worker("overhead", model, threads, frames, roi, provider=provider)
+    rss = [run_worker("stage", model, threads, 3, roi, provider=provider) for _ in range(max(1, int(rss_runs)))]
     st, bare, dflt = (np.array(ov[k]) for k in ("stage_ms", "bare_ms", "defaults_ms"))
     pk = ov["peak_flops"] / 1e6 / np.array(ov["peak_ort_ms"])
     pk_np = ov["peak_flops"] / 1e6 / np.array(ov["peak_numpy_ms"])
@@ -639,6 +644,7 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
     out = {
         "model": os.fspath(model), "kind": m.kind, "precision": m.precision,
         "input": f"{m.input_width}x{m.input_height}", "threads": threads, "frames": frames,
+        "provider": provider, "providers": ov["providers"],
         "roi": list(roi) if roi else None, "input_rect": ov.get("input_rect"),
         "ms_per_frame": stage_ms, "bare_ms_per_frame": bare_ms, "defaults_ms_per_frame": float(np.median(dflt)),
         "frames_per_s": 1e3 / stage_ms,
@@ -706,6 +712,7 @@ def main(argv=None):
     w.add_argument("--threads", type=int, default=2)
     w.add_argument("--frames", type=int, default=10)
     w.add_argument("--roi", default=None)
+    w.add_argument("--provider", default="cpu")
     pk = sub.add_parser("peak")
     pk.add_argument("--threads", type=int, default=2)
     c = sub.add_parser("compare")
@@ -721,7 +728,7 @@ def main(argv=None):
         print(json.dumps(compare_worker(args.models, args.threads, args.frames, h, w, args.repeat, args.peak_repeat)))
     elif args.cmd == "worker":
         roi = tuple(int(v) for v in args.roi.split(",")) if args.roi else None
-        print(json.dumps(worker(args.mode, args.model, args.threads, args.frames, roi)))
+        print(json.dumps(worker(args.mode, args.model, args.threads, args.frames, roi, args.provider)))
     else:
         print(json.dumps({"ort_matmul_gflops": matmul_peak_gflops(args.threads),
                           "numpy_matmul_gflops": numpy_peak_gflops()}))
