@@ -188,6 +188,8 @@ def main(argv=None):
                     help="queues make the simulator wait instead of dropping (accelerated nights: use a big --speed)")
     ap.add_argument("--crop", choices=("on", "off"), default="on", help="[depth] crop_to_bed")
     ap.add_argument("--spin", choices=("on", "off"), default=None, help="[depth] spin_threads (default: the config's)")
+    ap.add_argument("--provider", choices=("cpu", "openvino", "auto"), default=None,
+                    help="[depth] provider (default: the config's)")
     ap.add_argument("--sim-depth-values", action="store_true",
                     help="with --model: the model runs, its values are replaced by the simulator's depth")
     ap.add_argument("--res", default="160x120", metavar="WxH",
@@ -203,6 +205,8 @@ def main(argv=None):
               "clips": {"pre_s": 30.0, "post_s": 30.0}}
     if args.spin:
         tables["depth"]["spin_threads"] = args.spin == "on"
+    if args.provider:
+        tables["depth"]["provider"] = args.provider
     if args.model:
         tables["depth"]["model"] = args.model
         tables["calibration"] = {"camera_to_mattress_m": 2.0}
