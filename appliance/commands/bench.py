@@ -34,7 +34,8 @@ def run_depth(args):
         raise ModelError("nocturne bench depth needs the `onnx` package: pip install 'nocturne[export]'") from None
     from ..depth.session import DepthEstimator
 
-    DepthEstimator(args.model, threads=args.threads, provider=args.provider)  # start-up checks: a clear error before timing anything
+    # start-up checks: a clear error before timing anything
+    DepthEstimator(args.model, threads=args.threads, provider=args.provider)
     roi = None
     if args.bed_crop:
         _, rect, _ = benchmark.bed_roi()

@@ -347,7 +347,7 @@ def worker(mode, model, threads, frames, roi, provider="cpu"):
     from ..recording import Intrinsics
     from .metric import DisparityScale
     from .preprocess import Rect
-    from .session import DepthEstimator, DepthStage, choose_providers, fix_malloc_threshold, session_options
+    from .session import DepthEstimator, DepthStage, fix_malloc_threshold, session_options
 
     g = GEOMETRY
     intr = Intrinsics.from_fov(g["width"], g["height"], g["hfov_deg"])
@@ -356,8 +356,7 @@ def worker(mode, model, threads, frames, roi, provider="cpu"):
     result = {"mode": mode, "threads": threads, "frames": frames, "rss_before_model_mb": rss0}
     stage = DepthStage(DepthEstimator(model, threads=threads, provider=provider),
                        scale=DisparityScale(1.0, 0.0, "bench"))
-    providers = choose_providers(provider)
-    result["providers"] = stage.estimator._session.get_providers()
+    providers = result["providers"] = stage.estimator._session.get_providers()
     if roi:
         stage.set_roi(Rect(*roi))
     rect = stage.estimator.input_rect((g["height"], g["width"]), stage._crop(imgs[0]))
@@ -580,11 +579,16 @@ def compare_models(models, height, width, threads=2, frames=10, flops=None, time
     r = _run_json_worker(cmd, threads, timeout, "compare worker")
     pf = r["peak_flops"]
 
+    def lib_peak(stat, lib):
+        """Per round, GFLOP/s of one library's peak MatMul ("peak_ort", "peak_numpy") by one of the worker's
+        statistics ("best_ms", "ms", "cpu_ms")."""
+        return pf / 1e6 / np.array(r[stat][lib])
+
     def better_peak(stat):
-        """Per round, GFLOP/s of the better library's peak MatMul by one of the worker's statistics."""
-        return np.maximum(pf / 1e6 / np.array(r[stat]["peak_ort"]), pf / 1e6 / np.array(r[stat]["peak_numpy"]))
+        return np.maximum(lib_peak(stat, "peak_ort"), lib_peak(stat, "peak_numpy"))
 
     peak, peak_cpu = better_peak("best_ms"), better_peak("cpu_ms")
+    ort_best, numpy_best = lib_peak("best_ms", "peak_ort"), lib_peak("best_ms", "peak_numpy")
     # The same statistic on both sides: each round's median model run against its median peak run. The
     # round's best peak against the median model run (fraction_of_peak) charges the model for every
     # disturbance on a noisy machine and none to the peak.
@@ -598,10 +602,9 @@ def compare_models(models, height, width, threads=2, frames=10, flops=None, time
                     "best_ms": float(np.min(r["best_ms"][f"m{i}"])), "cpu_ms_per_frame": float(np.median(c)),
                     "achieved_gflops": float(np.median(g)), "peak_gflops": float(np.median(peak)),
                     "peak_best_gflops": float(np.max(peak)),
-                    "peak_ort_best_gflops": pf / 1e6 / float(np.min(r["best_ms"]["peak_ort"])),
-                    "peak_numpy_best_gflops": pf / 1e6 / float(np.min(r["best_ms"]["peak_numpy"])),
-                    "peak_ort_gflops": float(np.median(pf / 1e6 / np.array(r["best_ms"]["peak_ort"]))),
-                    "peak_numpy_gflops": float(np.median(pf / 1e6 / np.array(r["best_ms"]["peak_numpy"]))),
+                    "peak_ort_best_gflops": float(np.max(ort_best)),
+                    "peak_numpy_best_gflops": float(np.max(numpy_best)),
+                    "peak_ort_gflops": float(np.median(ort_best)), "peak_numpy_gflops": float(np.median(numpy_best)),
                     "fraction_of_peak": float(np.median(g / peak)),
                     "fraction_of_peak_median": float(np.median(g / peak_med)),
                     "peak_median_gflops": float(np.median(peak_med)),
