@@ -1264,7 +1264,8 @@ def _motion_status(analyzer):
     cov = ch.coverage
     return {"active": bool(analyzer.motion_active), "samples": analyzer.motion_samples,
             "coverage": None if not math.isfinite(cov) else round(float(cov), 3),
-            "flow_regions": int(np.count_nonzero(ch.flow_regions)), "last_reason": ch.last_reason}
+            "flow_regions": int(np.count_nonzero(ch.flow_regions)), "regions": int(np.size(ch.flow_regions)),
+            "last_reason": ch.last_reason}
 
 
 def _model_input_size(estimator):

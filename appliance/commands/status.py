@@ -199,7 +199,7 @@ def format_status(st):
     if mo and mo.get("active"):
         cov = mo.get("coverage")
         lines.append(f"motion     camera-rate flow: {'-' if cov is None else f'{100 * cov:.0f} %'} of body pixels, "
-                     f"{mo.get('flow_regions')} of 6 regions (the others: depth keyframes)"
+                     f"{mo.get('flow_regions')} of {mo.get('regions')} regions (the others: depth keyframes)"
                      f"{', ' + mo['last_reason'] if mo.get('last_reason') else ''}")
     elif mo:
         lines.append("motion     depth keyframes only (no camera-rate flow)")

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .lift import fused_speeds, lift_plan, vertical_sensitivity
+from .lift import N_REGIONS, fused_speeds, lift_plan, vertical_sensitivity
 
 
 def grid_intrinsics(intrinsics, width, height):
@@ -66,7 +66,7 @@ class MotionChannel:
         self.max_keyframe_age_s = float(max_keyframe_age_s)
         self.min_sensitivity = float(min_sensitivity)
         self.min_region_share = float(min_region_share)
-        self.flow_regions = np.zeros(6, bool)
+        self.flow_regions = np.zeros(N_REGIONS, bool)
         self.keyframe = None
         self.coverage = math.nan
         self.last_reason = ""
