@@ -58,6 +58,10 @@ class DepthSettings:
     spin_threads: bool = opt(False, doc="Let onnxruntime's threads busy-wait between the kernels of a frame (not "
                                         "between frames): faster alone, slower inside the daemon (measured: "
                                         "keyframes 1.1x as long), as it takes the camera and motion threads' cores.")
+    frames_in_flight: int = opt(1, ge=1, le=4,
+                                doc="Keyframes the model works on at once, each with threads / frames_in_flight "
+                                    "intra-op threads. 2 on 2 cores: 1.2x the keyframes per second at 266x266 "
+                                    "(each takes longer) and the other core free while only one is due.")
     keyframe_fps: float = opt(3.0, unit="frames/s", gt=0.0, le=60.0,
                               doc="Most depth frames per second; the camera-rate motion channel fills in.")
     crop_to_bed: bool = opt(True, doc="Once calibrated, run the model on the bed region only (fewer tokens). "

@@ -354,10 +354,14 @@ class Pipeline:
         self._flow_error = ""
         self._analyzer_ready = None
         self.overload_warmup_s = 10.0
-        self.model_q = DropQueue(1)          # keyframe images: depth thread -> model thread (privacy zone)
+        # [depth] frames_in_flight model threads share one session; the depth thread hands out no more
+        # keyframes than there are threads free, so the queue holds at most one per thread.
+        self.model_threads = max(1, int(getattr(settings.depth, "frames_in_flight", 1)))
+        self.model_q = DropQueue(self.model_threads)   # keyframe images: depth -> model threads (privacy zone)
+        self._model_lock = threading.Lock()  # model threads: a bed-crop switch or the calibration, one at a time
         self.model_results = queue.Queue()   # (key id, depth, intrinsics): model thread -> depth thread
         self._key_id = 0
-        self._inflight = None
+        self._inflight = {}          # key id -> monotonic time it went to the model (depth thread only)
         self.keyframes_skipped = 0
         self.keyframes_abandoned = 0
         self.key_latency = LatencyWindow()   # capture -> decision for frames that carried depth
@@ -459,9 +463,10 @@ class Pipeline:
             from .depth.session import DepthStage
             self.estimator = DepthStage.from_settings(self.settings.depth)  # ModelError: refuse to start
         if self.estimator is not None:
-            sm = self._stage("model", self._model_body, 15.0)
-            sm.start()
-            self._undo.append(("model", lambda budget: self._stop_stage(sm, min(budget - 2.0, 1.0))))
+            for k in range(self.model_threads):   # "model", then "model2", ... ([depth] frames_in_flight)
+                sm = self._stage("model" if k == 0 else f"model{k + 1}", self._model_body, 15.0)
+                sm.start()
+                self._undo.append((sm.name, lambda budget, sm=sm: self._stop_stage(sm, min(budget - 2.0, 1.0))))
         st = self._stage("depth", self._depth_body, 5.0)
         st.start()
         self._undo.append(("depth", lambda budget: self._stop_stage(st, min(budget - 2.0, 1.5))))
@@ -484,7 +489,9 @@ class Pipeline:
         self._undo.append(("supervisor", undo))
 
     def _stage(self, name, body, timeout_s, **kw):
-        st = Stage(name, body, self.heartbeat_timeouts.get(name, timeout_s), **kw)
+        # "model2", "model3" (frames_in_flight): the model thread's timeout
+        key = "model" if name.startswith("model") else name
+        st = Stage(name, body, self.heartbeat_timeouts.get(key, timeout_s), **kw)
         if self.restart_policy:
             st.policy = RestartPolicy(**self.restart_policy)
         self.stages[name] = st
@@ -585,7 +592,7 @@ class Pipeline:
         """
         key_dt = 1.0 / self.settings.depth.keyframe_fps
         order = collections.deque()  # [t, depth, intrinsics, motion, captured, awaiting key id or None, camera]
-        self._inflight = None
+        self._inflight = {}
         while stage.running(gen):
             stage.beat()
             self._collect_depth(order)
@@ -611,9 +618,9 @@ class Pipeline:
             due = not keyed or self.last_key_t is None or t < self.last_key_t or \
                 t - self.last_key_t >= key_dt - 0.5 / max(src_fps, 1e-3)
             if due and self.estimator is not None and keyed:
-                if self._inflight is None:   # the model is free: this frame is the next keyframe
+                if len(self._inflight) < self.model_threads:   # a model thread is free: the next keyframe
                     self._key_id += 1
-                    self._inflight = (self._key_id, time.monotonic())
+                    self._inflight[self._key_id] = time.monotonic()
                     self.model_q.put((self._key_id, frame.image, frame.intrinsics))
                     awaiting, camera = self._key_id, frame.intrinsics
                     self.last_key_t = t
@@ -627,8 +634,8 @@ class Pipeline:
             if depth is None and motion is None and awaiting is None:
                 continue
             order.append([t, depth, intr, motion, captured, awaiting, camera])
-            if len(order) > 64:   # the model hangs: give up on its keyframe rather than hold motion back
-                self._give_up_keyframe(order)
+            if len(order) > 64:   # the model hangs: give up on the keyframe that holds motion back
+                self._give_up_keyframe(order, order[0][5])
             if not self._flush_ordered(order, stage, gen):
                 return
             stage.done(time.monotonic() - t0)
@@ -645,16 +652,20 @@ class Pipeline:
                     it[1], it[5] = depth, None
                     if intr is not None:
                         it[2] = intr
-            if self._inflight is not None and self._inflight[0] == key_id:
-                self._inflight = None
-        if self._inflight is not None and "model" in self.stages and \
-                time.monotonic() - self._inflight[1] > self.stages["model"].heartbeat_timeout_s:
-            self._give_up_keyframe(order)
+            self._inflight.pop(key_id, None)
+        if self._inflight and "model" in self.stages:
+            now, limit = time.monotonic(), self.stages["model"].heartbeat_timeout_s
+            for key_id in [k for k, t0 in self._inflight.items() if now - t0 > limit]:
+                self._give_up_keyframe(order, key_id)
 
-    def _give_up_keyframe(self, order):
+    def _give_up_keyframe(self, order, key_id):
+        """Send the items waiting for keyframe `key_id` on without its depth (None: no keyframe waits)."""
+        if key_id is None:
+            return
         for it in order:
-            it[5] = None
-        self._inflight = None
+            if it[5] == key_id:
+                it[5] = None
+        self._inflight.pop(key_id, None)
         self.keyframes_abandoned += 1
 
     def _flush_ordered(self, order, stage, gen):
@@ -680,7 +691,8 @@ class Pipeline:
             except queue.Empty:
                 continue
             t0 = time.monotonic()
-            self._apply_model_roi()
+            with self._model_lock:
+                self._apply_model_roi()
             depth, dintr = self._infer(image, intr, calib_m)
             image = None  # privacy: the keyframe image ends here
             if not stage.running(gen):
@@ -801,7 +813,9 @@ class Pipeline:
         """Run the depth model on a camera image; (depth float32 m, intrinsics) or (None, None) on failure."""
         try:
             if not getattr(self.estimator, "ready", True) and calib_m > 0:
-                self.estimator.calibrate(image, intrinsics, calib_m)
+                with self._model_lock:   # one model thread calibrates; the others then find it ready
+                    if not getattr(self.estimator, "ready", True):
+                        self.estimator.calibrate(image, intrinsics, calib_m)
             out = self.estimator.process(image, intrinsics)
             depth = np.asarray(out.depth, dtype=np.float32)
             if depth.ndim != 2 or not (np.isfinite(depth) & (depth > 0)).any():
@@ -1215,7 +1229,7 @@ class Pipeline:
             self.wait(timeout_s)
             end = time.monotonic() + 5.0
             while time.monotonic() < end and (self.frame_q.qsize() or self.core_q.qsize() or not self.bus_q.empty()
-                                              or self._inflight is not None):
+                                              or self._inflight):
                 time.sleep(0.05)
             time.sleep(0.2)
         finally:

@@ -701,3 +701,61 @@ def test_spinning_workers_stop_when_the_run_ends(models):
         time.sleep(0.3)
         idle.append(time.process_time() - c)
     assert min(idle) < 0.01, idle
+
+
+def test_frames_in_flight_share_one_session_and_a_size_switch_waits_for_the_runs(models):
+    """[depth] frames_in_flight = 2: two threads infer at once on one session (one intra-op thread each, one
+    copy of the weights); a size switch from a third thread never pairs a run with the other size: every
+    map has the shape its intrinsics say and equals what the model gives for that frame at that size alone."""
+    import threading
+
+    est = DepthEstimator(models["metric"], threads=2, frames_in_flight=2)
+    assert est.frames_in_flight == 2 and est.session_threads == 1
+    assert DepthEstimator(models["metric"], threads=3, frames_in_flight=2).session_threads == 1
+    assert DepthEstimator(models["metric"], threads=1, frames_in_flight=2).session_threads == 1
+    frames = _frames(4)
+    roi = Rect(40, 60, 280, 190)
+    sizes = [(SQ, SQ), (70, 126)]
+    ref = {}
+    for hw in sizes:   # each frame at each size, one at a time
+        est.set_input_size(hw)
+        for i, f in enumerate(frames):
+            out = est.infer(f, CAM, roi)
+            ref[(hw, i)] = (out.values.copy(), out.intrinsics)
+    errors, got, stop = [], [], threading.Event()
+
+    def infer(k):
+        try:
+            for j in range(12):
+                i = (j + k) % len(frames)
+                out = est.infer(frames[i], CAM, roi)
+                got.append((i, out.values, out.intrinsics))
+        except Exception as exc:  # noqa: BLE001 - the test reports it
+            errors.append(exc)
+
+    def switch():
+        j = 0
+        while not stop.is_set():
+            est.set_input_size(sizes[j % 2])
+            j += 1
+            time.sleep(0.005)
+    workers = [threading.Thread(target=infer, args=(k,)) for k in range(2)]
+    sw = threading.Thread(target=switch)
+    sw.start()
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join(120)
+    stop.set()
+    sw.join(60)
+    assert not errors, errors
+    assert len(got) == 24
+    seen_sizes = set()
+    for i, values, intr in got:
+        hw = values.shape
+        seen_sizes.add(hw)
+        assert (intr.height, intr.width) == hw
+        want, want_intr = ref[(hw, i)]
+        assert want_intr == intr
+        np.testing.assert_allclose(values, want, rtol=1e-5, atol=1e-6)
+    assert seen_sizes == set(sizes)   # the switch really happened between runs

@@ -101,6 +101,68 @@ def test_model_error_and_hung_model_are_faults_that_clear(tmp_path):
         p.stop()
 
 
+class _HangOnce(FailingEstimator):
+    """One model call hangs `hang_s` (a stuck keyframe); the calls beside and after it are quick."""
+
+    def __init__(self, hang_s):
+        super().__init__()
+        self.hang_once_s = hang_s
+        self.threads_seen = set()
+
+    def process(self, image, intrinsics):
+        import threading
+
+        self.threads_seen.add(threading.current_thread().name)
+        if self.hang_once_s and self.calls >= 5:
+            hang, self.hang_once_s = self.hang_once_s, 0.0
+            self.calls += 1
+            self.hung_at = time.monotonic()
+            time.sleep(hang)
+        return super().process(image, intrinsics)
+
+
+def test_two_frames_in_flight_keep_depth_coming_while_one_keyframe_hangs(tmp_path):
+    """[depth] frames_in_flight = 2: two model threads; a keyframe stuck in one leaves the other serving the
+    next keyframes (one thread skips them as busy), items still reach analysis in time order, and the stuck
+    one is given up as before."""
+    est = _HangOnce(hang_s=4.0)
+    s = settings_for(tmp_path, camera={"stall_timeout_s": 1.5, "frozen_after_s": 1.5},
+                     depth={"keyframe_fps": 5.0, "frames_in_flight": 2})
+    seen = []
+    p, src, out = _start(tmp_path, estimator=est, settings=s, heartbeat_timeouts={"model": 2.0})
+
+    class Tap:   # what the analysis thread is handed, in order
+        def __init__(self, real):
+            self.real = real
+
+        def put(self, item, **kw):
+            seen.append((item.captured, item.t, item.depth is not None))
+            self.real.put(item, **kw)
+
+        def __getattr__(self, name):
+            return getattr(self.real, name)
+    p.core_q = Tap(p.core_q)
+    try:
+        assert set(p.stages) >= {"model", "model2"} and p.model_q.maxsize == 2
+        deadline = time.monotonic() + 10.0
+        while est.hang_once_s and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not est.hang_once_s, "the hanging call never came"
+        time.sleep(6.0)   # the 4 s hang, its give-up after the 2 s model heartbeat, and the burst after it
+        assert p.keyframes_abandoned >= 1
+        # Frames captured while the keyframe hung, before anything was given up or restarted, carry depth:
+        # the other thread took the keyframes due meanwhile (5 per s). One model thread skips them all.
+        during = [x for x in seen if est.hung_at + 0.3 < x[0] < est.hung_at + 1.8 and x[2]]
+        assert len(during) >= 3, seen[-30:]
+        ts = [t for _, t, _ in seen]
+        assert ts == sorted(ts)               # time order, through the hang and its give-up
+        assert est.threads_seen == {"nocturne-model", "nocturne-model2"}, est.threads_seen
+        snap = p.snapshot()
+        assert {"model", "model2"} <= set(snap["stages"])
+    finally:
+        p.stop()
+
+
 def test_crash_looping_stage_is_rate_limited_then_a_fault_and_recovers(tmp_path):
     p, src, out = _start(tmp_path, restart_policy=dict(max_restarts=3, window_s=20.0, base_s=0.1,
                                                        max_backoff_s=0.2, slow_retry_s=1.0))

@@ -6,9 +6,11 @@ normalised input tensor in any attribute (a new input array is made per call and
 about 1 ms at 266², is far below the model's 300 ms and buys the guarantee that no image outlives the call).
 """
 
+import contextlib
 import dataclasses
 import logging
 import os
+import threading
 
 import numpy as np
 
@@ -125,20 +127,76 @@ def fix_malloc_threshold(threshold=128 * 1024):
     return True
 
 
+class _RunGate:
+    """Shared for inferences, exclusive for re-opening the session.
+
+    Several keyframes may be inside the model at once ([depth] frames_in_flight: onnxruntime's `run` is
+    thread-safe on one session, so they share its weights). A size switch re-opens the session: it waits
+    for the runs in progress, and holds new ones back until the new session is in place, so that no run
+    pairs one session with the other's input size.
+    """
+
+    def __init__(self):
+        self._cv = threading.Condition()
+        self._runs = 0
+        self._waiting = 0      # re-opens asked for: new runs wait behind them
+        self._reopening = False
+
+    @contextlib.contextmanager
+    def run(self):
+        with self._cv:
+            while self._waiting or self._reopening:
+                self._cv.wait()
+            self._runs += 1
+        try:
+            yield
+        finally:
+            with self._cv:
+                self._runs -= 1
+                self._cv.notify_all()
+
+    @contextlib.contextmanager
+    def reopen(self):
+        with self._cv:
+            self._waiting += 1
+            try:
+                while self._runs or self._reopening:
+                    self._cv.wait()
+            finally:
+                self._waiting -= 1
+            self._reopening = True
+        try:
+            yield
+        finally:
+            with self._cv:
+                self._reopening = False
+                self._cv.notify_all()
+
+
 class DepthEstimator:
     """A verified model file and its onnxruntime session.
 
     Start-up checks, each a ModelError naming the file: manifest present and valid; .onnx present, of the
     manifest's size (truncation) and SHA-256 (corruption, replacement); onnxruntime can load it; its input is
     (1, 3, H, W) with the manifest's H, W and its output (1, H, W); one inference on a mid-grey frame is finite.
+
+    frames_in_flight : how many threads may call `infer` at once ([depth] frames_in_flight); the session gets
+        threads // frames_in_flight intra-op threads (at least 1), so that together they use `threads` cores.
+        One run on one thread per core wastes no wake-up between kernels: on the 2-core box two 266² frames at
+        once took 0.81x the time per frame of one frame on two threads (docs/depth-model.md §4).
     """
 
-    def __init__(self, model_path, threads=2, provider="cpu", verify=True, spin=False):
+    def __init__(self, model_path, threads=2, provider="cpu", verify=True, spin=False, frames_in_flight=1):
         self.path = os.fspath(model_path)
         self.manifest = manifest_mod.read_manifest(self.path)
         manifest_mod.verify_model_file(self.path, self.manifest)
         self.providers = choose_providers(provider)
-        self._threads, self._spin = threads, spin
+        if int(frames_in_flight) < 1:
+            raise ModelError(f"[depth] frames_in_flight = {frames_in_flight}: at least 1")
+        self.frames_in_flight = int(frames_in_flight)
+        self.session_threads = max(1, int(threads) // self.frames_in_flight)
+        self._threads, self._spin = self.session_threads, spin
+        self._gate = _RunGate()
         fix_malloc_threshold()
         m = self.manifest
         self.default_hw = (m.input_height, m.input_width)
@@ -160,8 +218,6 @@ class DepthEstimator:
         then folds the shape arithmetic and plans memory once, as for a fixed-size export (measured within a
         few % of it; a session left dynamic was 17-37 % slower, docs/depth-model.md).
         """
-        import onnxruntime as ort
-
         m = self.manifest
         so = session_options(self._threads, self._spin)
         if m.dynamic_size:
@@ -169,8 +225,18 @@ class DepthEstimator:
 
             so.add_free_dimension_override_by_name(DYNAMIC_DIMS[0], int(hw[0]))
             so.add_free_dimension_override_by_name(DYNAMIC_DIMS[1], int(hw[1]))
-        # One session at a time: the old one's weights and arena go before the new one loads (peak RSS).
-        self._session = None
+        with self._gate.reopen():   # no run is inside the model while its session changes
+            # One session at a time: the old one's weights and arena go before the new one loads (peak RSS).
+            self._session = None
+            self._load(so, hw)
+        if verify:
+            grey = np.full((*self.input_hw, 3), 128, dtype=np.uint8)
+            self.run_tensor(self._tensor(grey, Rect(0, 0, self.input_hw[1], self.input_hw[0])))
+
+    def _load(self, so, hw):
+        import onnxruntime as ort
+
+        m = self.manifest
         try:
             session = ort.InferenceSession(self.path, sess_options=so, providers=self.providers)
         except Exception as exc:  # noqa: BLE001 (onnxruntime raises many types for a bad graph)
@@ -187,9 +253,6 @@ class DepthEstimator:
                              f"manifest ({m.output_name!r}, [1, {want_in[2]}, {want_in[3]}])")
         self._session = session
         self.input_hw = (int(hw[0]), int(hw[1]))
-        if verify:
-            grey = np.full((*self.input_hw, 3), 128, dtype=np.uint8)
-            self.run_tensor(self._tensor(grey, Rect(0, 0, self.input_hw[1], self.input_hw[0])))
 
     def set_input_size(self, hw=None):
         """Run a dynamic-size model at `hw` = (H, W), multiples of 14 (None: the manifest's whole-view size).
@@ -218,6 +281,10 @@ class DepthEstimator:
 
     def run_tensor(self, tensor):
         """Run the model on a prepared (1, 3, H, W) float32 input; (H, W) float32 output, or ModelError if not finite."""
+        with self._gate.run():
+            return self._run(tensor)
+
+    def _run(self, tensor):
         try:
             out = self._session.run([self._output_name], {self._input_name: tensor})[0]
         except Exception as exc:  # noqa: BLE001 (third-party loaders raise many types)
@@ -252,15 +319,17 @@ class DepthEstimator:
         if (intrinsics.height, intrinsics.width) != tuple(shape[:2]):
             raise CaptureError(f"intrinsics are for {intrinsics.width}x{intrinsics.height}, frame is "
                                f"{shape[1]}x{shape[0]}")
-        rect = self.input_rect(np.shape(frame), roi)
-        values = self.run_tensor(self._tensor(frame, rect))
-        v0, v1, u0, u1 = preprocess.valid_window(rect, intrinsics.width, intrinsics.height, *self.input_hw)
+        with self._gate.run():   # one input size from the crop to the intrinsics, even while a size switch waits
+            rect = self.input_rect(np.shape(frame), roi)
+            values = self._run(self._tensor(frame, rect))
+            v0, v1, u0, u1 = preprocess.valid_window(rect, intrinsics.width, intrinsics.height, *self.input_hw)
+            out_intr = preprocess.crop_intrinsics(intrinsics, rect, *self.input_hw)
         if (v0, v1, u0, u1) != (0, self.input_hw[0], 0, self.input_hw[1]):
             # Padding around a frame of another aspect ratio: the model's guess there is not a measurement.
             keep = np.zeros(values.shape, dtype=bool)
             keep[v0:v1, u0:u1] = True
             values[~keep] = 0.0
-        return ModelOutput(values, preprocess.crop_intrinsics(intrinsics, rect, *self.input_hw), self.kind)
+        return ModelOutput(values, out_intr, self.kind)
 
 
 class DepthStage:
@@ -289,7 +358,8 @@ class DepthStage:
         if not depth_settings.model:
             raise ModelError("[depth] model is empty: no depth model configured")
         return cls(DepthEstimator(depth_settings.model, depth_settings.threads, depth_settings.provider,
-                                  spin=getattr(depth_settings, "spin_threads", False)))
+                                  spin=getattr(depth_settings, "spin_threads", False),
+                                  frames_in_flight=getattr(depth_settings, "frames_in_flight", 1)))
 
     @property
     def ready(self):
