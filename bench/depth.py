@@ -1,7 +1,8 @@
 """Depth-stage speed on this machine: input sizes x precisions of a random full-size DAV2-Small, and the bed crop.
 
     PYTHONPATH=. python bench/depth.py [--sizes 518,308,266,210,bed] [--precisions fp32,dynamic,static]
-                                       [--threads 2] [--frames 10] [--workdir DIR] [--json OUT.json]
+                                       [--threads 2] [--frames 10] [--frames-in-flight 1,2]
+                                       [--workdir DIR] [--json OUT.json]
                                        [--compare 266] [--compare-only]
 
 --compare SIZES: fp32 plain vs fp32 --optimize (and the dynamic-size export of each, fixed per session as the
@@ -86,13 +87,14 @@ def _row(r):
             f"{100 * r['fraction_of_peak']:5.1f} {100 * r['fraction_of_peak_best']:6.1f} "
             f"{100 * r['fraction_of_peak_cpu']:6.1f} "
             f"{rss['min']:5.0f}/{rss['median']:3.0f}/{rss['max']:3.0f} {r['file_mb']:6.1f} "
-            f"{r.get('bed_cm_per_pixel', float('nan')):6.2f} {r['load_avg_1min']:5.2f}")
+            f"{r.get('bed_cm_per_pixel', float('nan')):6.2f} {r['load_avg_1min']:5.2f} {r['frames_in_flight']:3d} "
+            f"{r['latency_ms']:7.1f}")
 
 
 HEADER = (f"{'input':>9} {'prec':>12} {'GFLOP':>6} {'stage':>8} {'bare':>8} {'ortdflt':>8} {'cpu st':>7} "
           f"{'cpu br':>7} {'cpu df':>7} {'ovh%':>6} "
           f"{'pre+po':>6} {'fps':>6} {'GFLOP/s':>7} {'peak':>7} {'%peak':>5} {'%pkbst':>6} {'%pkcpu':>6} "
-          f"{'RSS min/med/max':>15} {'fileMB':>6} {'cm/px':>6} {'load':>5}")
+          f"{'RSS min/med/max':>15} {'fileMB':>6} {'cm/px':>6} {'load':>5} {'fif':>3} {'lat ms':>7}")
 LEGEND = """columns: stage / bare / ortdflt = median ms per frame of the depth stage (pre-processing, inference,
 metric conversion), a bare session with the stage's options on a ready tensor, and onnxruntime with default
 options (threads only) — the three and the matmul peak alternate round by round in one process; cpu st /
@@ -103,7 +105,10 @@ better of onnxruntime MatMul 2048x1024x1024 fp32 and numpy, measured in the same
 median over rounds of model GFLOP/s / that round's peak; %pkbst = best model frame / best peak; %pkcpu = the
 same ratio in GFLOP per CPU-second (robust to load; does not charge idle waits, so an upper bound); RSS = peak
 RSS MB of the stage alone in fresh processes (min/median/max); cm/px = metres on the mattress per model pixel
-in the reference geometry (bed crop rows) or for the full frame."""
+in the reference geometry (bed crop rows) or for the full frame; fif = [depth] frames_in_flight: frames
+at once, threads / fif intra-op threads each, on the stage's one session and on the bare and defaults sessions
+alike (stage / bare / ortdflt, cpu and fps are then per frame of throughput: a batch's wall time over its
+frames); lat ms = a frame's own time in the stage (median)."""
 
 
 def main(argv=None):
@@ -116,6 +121,9 @@ def main(argv=None):
                    help="[depth] provider of the matrix's stage and bare sessions (openvino: needs the "
                         "onnxruntime-openvino package in place of onnxruntime)")
     p.add_argument("--frames", type=int, default=10)
+    p.add_argument("--frames-in-flight", default="1,2",
+                   help="[depth] frames_in_flight values (comma list): frames at once, threads / N intra-op "
+                        "threads each")
     p.add_argument("--rss-runs", type=int, default=3, help="fresh processes for the peak RSS figure")
     p.add_argument("--profile", default="266", help="sizes (comma list, or 'none') whose fp32 time is broken "
                                                     "down per op type with onnxruntime's profiler")
@@ -155,22 +163,26 @@ def main(argv=None):
     _, rect, _ = benchmark.bed_roi()
     results = []
     print(HEADER)
+    in_flight = [int(v) for v in args.frames_in_flight.split(",")]
     for size_name in args.sizes.split(","):
         for prec in args.precisions.split(","):
             path = ensure_model(args.workdir, size_name, prec)
             roi = (rect.x0, rect.y0, rect.x1, rect.y1) if size_name in BED_SIZES else None
-            profile = size_name in profile_sizes and prec.startswith("fp32") and args.provider == "cpu"
-            r = benchmark.bench_model(path, threads=args.threads, frames=args.frames, roi=roi,
-                                      rss_runs=args.rss_runs, profile=profile, provider=args.provider)
-            r["size_name"], r["load_avg_1min"] = size_name, os.getloadavg()[0]
-            if prec == "fp32opt":
-                r["precision"] = "fp32-opt"
-            results.append(r)
-            print(_row(r), flush=True)
-            if "profile" in r:
-                _print_profile(r)
-                print(HEADER)
-    by = {(r["size_name"], r["precision"]): r for r in results}
+            for n in in_flight:
+                profile = size_name in profile_sizes and prec.startswith("fp32") and args.provider == "cpu" \
+                    and n == 1
+                r = benchmark.bench_model(path, threads=args.threads, frames=args.frames, roi=roi,
+                                          rss_runs=args.rss_runs, profile=profile, provider=args.provider,
+                                          in_flight=n)
+                r["size_name"], r["load_avg_1min"] = size_name, os.getloadavg()[0]
+                if prec == "fp32opt":
+                    r["precision"] = "fp32-opt"
+                results.append(r)
+                print(_row(r), flush=True)
+                if "profile" in r:
+                    _print_profile(r)
+                    print(HEADER)
+    by = {(r["size_name"], r["precision"]): r for r in results if r["frames_in_flight"] == in_flight[0]}
     for bed in BED_SIZES:
         for prec in ("fp32", "fp32-opt", "int8-dynamic", "int8-static"):
             if (bed, prec) in by and ("266", prec) in by:

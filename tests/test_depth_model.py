@@ -616,6 +616,7 @@ def test_bench_depth_json_contract(models, capsys):
         assert isinstance(r[key], float) and r[key] > 0, key
     assert r["input"] == "112x84" and r["uncounted_nodes"] == 0
     assert r["provider"] == "cpu" and r["providers"] == ["CPUExecutionProvider"]
+    assert r["frames_in_flight"] == 1 and r["latency_ms"] > 0
     # Interleaved figures: the stage, a bare session with its options, onnxruntime's defaults, the peak.
     for key in ("defaults_ms_per_frame", "cpu_ms_per_frame", "bare_cpu_ms_per_frame", "pre_post_ms",
                 "achieved_gflops", "fraction_of_peak", "peak_ort_gflops", "peak_numpy_gflops"):
@@ -626,6 +627,18 @@ def test_bench_depth_json_contract(models, capsys):
     assert r["pre_post_ms"] < r["ms_per_frame"]
     rss = r["peak_rss_mb_runs"]
     assert 0 < rss["min"] <= rss["median"] <= rss["max"] and rss["median"] == r["peak_rss_mb"]
+
+
+def test_bench_depth_runs_frames_in_flight_together(models, capsys):
+    rc = cli.main(["bench", "depth", "--model", models["fp32"], "--json", "--frames", "3", "--threads", "2",
+                   "--frames-in-flight", "2", "--bed-crop"])
+    assert rc == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert r["frames_in_flight"] == 2 and r["threads"] == 2
+    # Per frame of throughput (a pair's wall time / 2) is well under a frame's own time: the pair overlapped.
+    assert 0 < r["ms_per_frame"] < 0.9 * r["latency_ms"], (r["ms_per_frame"], r["latency_ms"])
+    assert r["pre_post_ms"] < r["latency_ms"] and r["fraction_of_peak"] > 0 and r["bed_cm_per_pixel"] > 0
+    assert r["peak_rss_mb"] > 0
 
 
 def test_compare_models_interleaves_models_and_peaks_in_one_process(models):

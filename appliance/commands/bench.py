@@ -16,6 +16,9 @@ def register(sub):
     d.add_argument("--provider", default="cpu", choices=("cpu", "openvino", "auto"),
                    help="[depth] provider; the bare session gets the same execution providers")
     d.add_argument("--frames", type=int, default=10, help="timed frames per measurement (after 2 warm-up)")
+    d.add_argument("--frames-in-flight", type=int, default=1, metavar="N",
+                   help="[depth] frames_in_flight: N frames at once, threads / N intra-op threads each (times "
+                        "are then per frame of throughput; the latency line gives a frame's own time)")
     d.add_argument("--bed-crop", action="store_true",
                    help="infer on the bed region of the reference geometry (2 m, 70° HFOV, 640x480, 2 x 0.9 m bed)")
     d.add_argument("--json", action="store_true", help="print one JSON object")
@@ -26,8 +29,9 @@ def run_depth(args):
     from ..depth import benchmark
     from ..errors import ModelError, UsageError
 
-    if args.threads < 1 or args.frames < 1:
-        raise UsageError(f"--threads {args.threads} and --frames {args.frames} must be >= 1")
+    if args.threads < 1 or args.frames < 1 or args.frames_in_flight < 1:
+        raise UsageError(f"--threads {args.threads}, --frames {args.frames} and --frames-in-flight "
+                         f"{args.frames_in_flight} must be >= 1")
     try:
         import onnx  # noqa: F401  (FLOP counting reads the graph)
     except ImportError:
@@ -40,14 +44,17 @@ def run_depth(args):
     if args.bed_crop:
         _, rect, _ = benchmark.bed_roi()
         roi = (rect.x0, rect.y0, rect.x1, rect.y1)
-    r = benchmark.bench_model(args.model, threads=args.threads, frames=args.frames, roi=roi, provider=args.provider)
+    r = benchmark.bench_model(args.model, threads=args.threads, frames=args.frames, roi=roi, provider=args.provider,
+                              in_flight=args.frames_in_flight)
     if args.json:
         print(json.dumps(r, sort_keys=True))
         return 0
     print(f"{r['model']}: {r['kind']} {r['input']} {r['precision']}, {r['threads']} threads, {r['frames']} frames, "
-          f"{' + '.join(r['providers'])}")
+          f"{r['frames_in_flight']} in flight, {' + '.join(r['providers'])}")
     print(f"  depth stage     {r['ms_per_frame']:8.1f} ms/frame  {r['frames_per_s']:6.2f} frames/s")
     print(f"  bare session    {r['bare_ms_per_frame']:8.1f} ms/frame  overhead {r['overhead_pct']:+.1f} %")
+    if r["frames_in_flight"] > 1:
+        print(f"  latency         {r['latency_ms']:8.1f} ms per frame, {r['frames_in_flight']} frames at once")
     print(f"  arithmetic      {r['gflops_per_frame']:8.2f} GFLOP/frame  {r['achieved_gflops']:6.1f} GFLOP/s = "
           f"{100 * r['fraction_of_peak']:.0f} % of matmul peak {r['peak_gflops']:.1f} GFLOP/s")
     print(f"  peak RSS        {r['peak_rss_mb']:8.1f} MB (stage alone, fresh process)")

@@ -306,21 +306,49 @@ def _rss_mb():
 
 class _TimedSession:
     """Wraps the stage's onnxruntime session to time session.run alone (bench only), so that the stage's own
-    pre- and post-processing is measured directly: stage time minus the run inside it."""
+    pre- and post-processing is measured directly: stage time minus the run inside it (per calling thread,
+    for frames in flight)."""
 
     def __init__(self, sess):
+        import threading
+
         self._sess = sess
-        self.last = 0.0
+        self._last = threading.local()
+
+    @property
+    def last(self):
+        return getattr(self._last, "s", 0.0)
 
     def run(self, *args, **kwargs):
         t = time.perf_counter()
         try:
             return self._sess.run(*args, **kwargs)
         finally:
-            self.last = time.perf_counter() - t
+            self._last.s = time.perf_counter() - t
 
     def __getattr__(self, name):
         return getattr(self._sess, name)
+
+
+def _concurrently(fn, n):
+    """fn(k) for k < n, in n threads started together ([depth] frames_in_flight); their results in order.
+    n == 1 calls fn(0) in this thread."""
+    if n == 1:
+        return [fn(0)]
+    import threading
+
+    out = [None] * n
+    start = threading.Barrier(n)
+
+    def one(k):
+        start.wait()
+        out[k] = fn(k)
+    threads = [threading.Thread(target=one, args=(k,)) for k in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return out
 
 
 def _defaults_session(model, threads, providers=("CPUExecutionProvider",)):
@@ -332,7 +360,7 @@ def _defaults_session(model, threads, providers=("CPUExecutionProvider",)):
     return ort.InferenceSession(model, sess_options=so, providers=list(providers))
 
 
-def worker(mode, model, threads, frames, roi, provider="cpu"):
+def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
     """Run in a fresh process: time `frames` inferences; returns a dict (JSON-able).
 
     mode "overhead": in ONE process, in rounds whose orders make each configuration follow each other one
@@ -343,6 +371,10 @@ def worker(mode, model, threads, frames, roi, provider="cpu"):
     mode "stage": the stage alone, for its peak RSS.
     `provider`: [depth] provider; the bare and defaults sessions get the same execution providers as the
     stage (the matmul peak stays onnxruntime's CPU MatMul and numpy's: the machine's, not the provider's).
+    `in_flight`: [depth] frames_in_flight. Each round then runs that many frames at once in as many threads,
+    on the stage's one session and on the bare and defaults sessions alike (threads // in_flight intra-op
+    threads each); a configuration's time per frame is the wall time of the whole batch over its frames
+    (throughput), and each frame's own time is kept as its latency.
     """
     from ..recording import Intrinsics
     from .metric import DisparityScale
@@ -353,9 +385,11 @@ def worker(mode, model, threads, frames, roi, provider="cpu"):
     intr = Intrinsics.from_fov(g["width"], g["height"], g["hfov_deg"])
     imgs = _frames(4, g["height"], g["width"])
     rss0 = _rss_mb()
-    result = {"mode": mode, "threads": threads, "frames": frames, "rss_before_model_mb": rss0}
-    stage = DepthStage(DepthEstimator(model, threads=threads, provider=provider),
+    n = int(in_flight)
+    result = {"mode": mode, "threads": threads, "frames": frames, "rss_before_model_mb": rss0, "in_flight": n}
+    stage = DepthStage(DepthEstimator(model, threads=threads, provider=provider, frames_in_flight=n),
                        scale=DisparityScale(1.0, 0.0, "bench"))
+    session_threads = stage.estimator.session_threads
     providers = result["providers"] = stage.estimator._session.get_providers()
     if roi:
         stage.set_roi(Rect(*roi))
@@ -363,7 +397,23 @@ def worker(mode, model, threads, frames, roi, provider="cpu"):
     result["input_rect"] = [rect.x0, rect.y0, rect.x1, rect.y1]
     timed = _TimedSession(stage.estimator._session)
     stage.estimator._session = timed
-    runs = {"stage": lambda i: stage.process(imgs[i % len(imgs)], intr)}
+
+    def stage_frame(i):   # (this frame's own time, the stage's work in it besides session.run)
+        t = time.perf_counter()
+        stage.process(imgs[i % len(imgs)], intr)
+        dt = time.perf_counter() - t
+        return dt, dt - timed.last
+
+    def batch(one):
+        return lambda i: _concurrently(lambda k: one(i + k), n)
+
+    def frame(f):
+        def one(_):
+            t = time.perf_counter()
+            f()
+            return time.perf_counter() - t, 0.0
+        return one
+    runs = {"stage": batch(stage_frame)}
     if mode == "overhead":
         import onnxruntime as ort
 
@@ -371,18 +421,20 @@ def worker(mode, model, threads, frames, roi, provider="cpu"):
 
         m = read_manifest(model)
         fix_malloc_threshold()
-        bare = ort.InferenceSession(model, sess_options=session_options(threads), providers=providers)
-        default = _defaults_session(model, threads, providers)
+        bare = ort.InferenceSession(model, sess_options=session_options(session_threads), providers=providers)
+        default = _defaults_session(model, session_threads, providers)
         feed = {m.input_name: stage.estimator._tensor(imgs[0], rect)}
         peak_run, peak_flops = _peak_session(threads)
         np_run, _ = _numpy_peak_run()
         # The peaks time themselves: best of 10 back to back after a warm run. A single MatMul right after a
         # 100 MB model is cold and measures ~40 % below the steady peak, which would flatter the model.
-        runs.update({"bare": lambda i: bare.run(None, feed), "defaults": lambda i: default.run(None, feed),
+        runs.update({"bare": batch(frame(lambda: bare.run(None, feed))),
+                     "defaults": batch(frame(lambda: default.run(None, feed))),
                      "peak_ort": lambda i: _steady(peak_run), "peak_numpy": lambda i: _steady(np_run)})
         result["peak_flops"] = peak_flops
     times = {k: [] for k in runs}
     cpu = {k: [] for k in runs}
+    latency = {k: [] for k in runs}
     pre_post = []
     orders = interleaved_orders(runs)
     for i in range(frames + 2):  # two warm-up rounds: first runs allocate and pre-pack weights
@@ -393,16 +445,22 @@ def worker(mode, model, threads, frames, roi, provider="cpu"):
             time.sleep(SETTLE_S)
             if name.startswith("peak"):
                 dt, dc = got
+            else:   # a batch of n frames: time per frame
+                dt, dc = dt / n, dc / n
             if i >= 2:
                 times[name].append(dt)
                 cpu[name].append(dc)
+                if not name.startswith("peak"):
+                    latency[name] += [x[0] for x in got]
                 if name == "stage":
-                    pre_post.append(dt - timed.last)
+                    pre_post += [x[1] for x in got]
     for name, ts in times.items():
         result[f"{name}_ms"] = [1e3 * x for x in ts]
         # CPU time of all this process's threads: with workers that sleep instead of spinning, the work the
         # frame cost, which other processes' load hardly changes (wall time on a shared box does).
         result[f"{name}_cpu_ms"] = [1e3 * x for x in cpu[name]]
+        if latency[name]:
+            result[f"{name}_latency_ms"] = [1e3 * x for x in latency[name]]
     result["pre_post_ms"] = [1e3 * x for x in pre_post]
     result["peak_rss_mb"] = _rss_mb()
     return result
@@ -419,10 +477,10 @@ def _steady(run, n=10):
     return best
 
 
-def run_worker(mode, model, threads, frames, roi=None, timeout=1800, provider="cpu"):
+def run_worker(mode, model, threads, frames, roi=None, timeout=1800, provider="cpu", in_flight=1):
     """`worker` in a subprocess; returns its dict. The parent's RSS does not count."""
     cmd = [sys.executable, "-m", "appliance.depth.benchmark", "worker", "--mode", mode, "--model", os.fspath(model),
-           "--threads", str(threads), "--frames", str(frames), "--provider", provider]
+           "--threads", str(threads), "--frames", str(frames), "--provider", provider, "--in-flight", str(in_flight)]
     if roi:
         cmd += ["--roi", ",".join(str(int(v)) for v in roi)]
     return _run_json_worker(cmd, threads, timeout, f"{model}: benchmark worker")
@@ -620,21 +678,25 @@ def _stats(xs):
     return {"min": float(np.min(xs)), "median": float(np.median(xs)), "max": float(np.max(xs))}
 
 
-def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, profile=False, provider="cpu"):
+def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, profile=False, provider="cpu",
+                in_flight=1):
     """All figures for one model file: the dict `nocturne bench depth --json` prints.
 
     Times come from one process where the stage, a bare session (same options), an onnxruntime-defaults
     session and the matmul peak alternate (worker "overhead"); peak RSS from `rss_runs` fresh processes
     running the stage alone (min/median/max). `peak` is ignored for the ratios (the peak is measured in the
-    same rounds as the model); kept for callers that print a separately measured figure.
+    same rounds as the model); kept for callers that print a separately measured figure. `in_flight`:
+    [depth] frames_in_flight (times per frame are then throughput: a batch's wall time over its frames;
+    `latency_ms` is a frame's own time).
     """
     from .manifest import read_manifest
 
     m = read_manifest(model)
     flops, unknown = count_flops(model)
     kinds = flops_by_kind(model)
-    ov = run_worker("overhead", model, threads, frames, roi, provider=provider)
-    rss = [run_worker("stage", model, threads, 3, roi, provider=provider) for _ in range(max(1, int(rss_runs)))]
+    ov = run_worker("overhead", model, threads, frames, roi, provider=provider, in_flight=in_flight)
+    rss = [run_worker("stage", model, threads, 3, roi, provider=provider, in_flight=in_flight)
+           for _ in range(max(1, int(rss_runs)))]
     st, bare, dflt = (np.array(ov[k]) for k in ("stage_ms", "bare_ms", "defaults_ms"))
     pk = ov["peak_flops"] / 1e6 / np.array(ov["peak_ort_ms"])
     pk_np = ov["peak_flops"] / 1e6 / np.array(ov["peak_numpy_ms"])
@@ -647,6 +709,7 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
     out = {
         "model": os.fspath(model), "kind": m.kind, "precision": m.precision,
         "input": f"{m.input_width}x{m.input_height}", "threads": threads, "frames": frames,
+        "frames_in_flight": int(in_flight), "latency_ms": float(np.median(ov["stage_latency_ms"])),
         "provider": provider, "providers": ov["providers"],
         "roi": list(roi) if roi else None, "input_rect": ov.get("input_rect"),
         "ms_per_frame": stage_ms, "bare_ms_per_frame": bare_ms, "defaults_ms_per_frame": float(np.median(dflt)),
@@ -716,6 +779,7 @@ def main(argv=None):
     w.add_argument("--frames", type=int, default=10)
     w.add_argument("--roi", default=None)
     w.add_argument("--provider", default="cpu")
+    w.add_argument("--in-flight", type=int, default=1)
     pk = sub.add_parser("peak")
     pk.add_argument("--threads", type=int, default=2)
     c = sub.add_parser("compare")
@@ -731,7 +795,8 @@ def main(argv=None):
         print(json.dumps(compare_worker(args.models, args.threads, args.frames, h, w, args.repeat, args.peak_repeat)))
     elif args.cmd == "worker":
         roi = tuple(int(v) for v in args.roi.split(",")) if args.roi else None
-        print(json.dumps(worker(args.mode, args.model, args.threads, args.frames, roi, args.provider)))
+        print(json.dumps(worker(args.mode, args.model, args.threads, args.frames, roi, args.provider,
+                                args.in_flight)))
     else:
         print(json.dumps({"ort_matmul_gflops": matmul_peak_gflops(args.threads),
                           "numpy_matmul_gflops": numpy_peak_gflops()}))
