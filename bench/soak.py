@@ -188,6 +188,8 @@ def main(argv=None):
                     help="queues make the simulator wait instead of dropping (accelerated nights: use a big --speed)")
     ap.add_argument("--crop", choices=("on", "off"), default="on", help="[depth] crop_to_bed")
     ap.add_argument("--spin", choices=("on", "off"), default=None, help="[depth] spin_threads (default: the config's)")
+    ap.add_argument("--frames-in-flight", type=int, default=None, metavar="N",
+                    help="[depth] frames_in_flight (default: the config's)")
     ap.add_argument("--provider", choices=("cpu", "openvino", "auto"), default=None,
                     help="[depth] provider (default: the config's)")
     ap.add_argument("--sim-depth-values", action="store_true",
@@ -207,6 +209,8 @@ def main(argv=None):
         tables["depth"]["spin_threads"] = args.spin == "on"
     if args.provider:
         tables["depth"]["provider"] = args.provider
+    if args.frames_in_flight:
+        tables["depth"]["frames_in_flight"] = args.frames_in_flight
     if args.model:
         tables["depth"]["model"] = args.model
         tables["calibration"] = {"camera_to_mattress_m": 2.0}
@@ -304,6 +308,7 @@ def main(argv=None):
         "depth_intrinsics_end": None if pipe.analyzer is None else dataclasses.asdict(pipe.analyzer.intrinsics),
         "keyframes_skipped_busy": snap["model"]["keyframes_skipped_busy"],
         "model": args.model, "keyframe_fps": args.keyframe_fps, "camera_fps": args.fps,
+        "frames_in_flight": settings.depth.frames_in_flight, "keyframes_abandoned": snap["model"]["keyframes_abandoned"],
         "cpu_share_of_one_core": round(cpu / wall, 3), "cpu_share_of_machine": round(cpu / wall / os.cpu_count(), 3),
         "rss_mb_after_warmup": med(head, "rss_mb"), "rss_mb_end": med(tail, "rss_mb"),
         "rss_growth_mb_after_warmup": None if not warm else round(med(tail, "rss_mb") - med(head, "rss_mb"), 2),
