@@ -60,8 +60,9 @@ class DepthSettings:
                                         "keyframes 1.1x as long), as it takes the camera and motion threads' cores.")
     frames_in_flight: int = opt(1, ge=1, le=4,
                                 doc="Keyframes the model works on at once, each with threads / frames_in_flight "
-                                    "intra-op threads. 2 on 2 cores: 1.2x the keyframes per second at 266x266 "
-                                    "(each takes longer) and the other core free while only one is due.")
+                                    "intra-op threads. 2 on 2 cores (measured): 1.06-1.5x the frames per second "
+                                    "at 266x266, each frame 1.8x as long; at the bed crop, keyframes 1.1-1.3x "
+                                    "as long and the daemon ~10 % less CPU.")
     keyframe_fps: float = opt(3.0, unit="frames/s", gt=0.0, le=60.0,
                               doc="Most depth frames per second; the camera-rate motion channel fills in.")
     crop_to_bed: bool = opt(True, doc="Once calibrated, run the model on the bed region only (fewer tokens). "

@@ -12,8 +12,9 @@ depth         frame_q: 2 frames, drop oldest         every get / 5 s            
               from the source, or keyframes handed
               to the model thread; keeps items in
               time order, at most 64 waiting)
-model         model_q: 1 keyframe image, drop oldest every get / 15 s            model_q.get (0.5 s),
-              (only with [depth] model)                                          one inference
+model         model_q: 1 keyframe image per model    every get / 15 s            model_q.get (0.5 s),
+              thread, drop oldest (only with [depth]                             one inference
+              model; model2.. with frames_in_flight)
 analysis      core_q: 2 depth items, drop oldest;    every get / 5 s             core_q.get (0.2 s)
               ctl_q: commands + faults (unbounded)
 bus           bus_q: events (unbounded: never drops) every get / 5 s             bus_q.get (0.5 s)
