@@ -84,7 +84,8 @@ def _row(r):
             f"{r['bare_ms_per_frame']:8.1f} {r['defaults_ms_per_frame']:8.1f} {r['cpu_ms_per_frame']:7.1f} "
             f"{r['bare_cpu_ms_per_frame']:7.1f} {r['defaults_cpu_ms_per_frame']:7.1f} {r['overhead_pct']:+6.1f} "
             f"{r['pre_post_ms']:6.2f} {r['frames_per_s']:6.2f} {r['achieved_gflops']:7.1f} {r['peak_gflops']:7.1f} "
-            f"{100 * r['fraction_of_peak']:5.1f} {100 * r['fraction_of_peak_best']:6.1f} "
+            f"{100 * r['fraction_of_peak']:5.1f} {100 * r['fraction_of_peak_median']:5.1f} "
+            f"{100 * r['fraction_of_peak_best']:6.1f} "
             f"{100 * r['fraction_of_peak_cpu']:6.1f} "
             f"{rss['min']:5.0f}/{rss['median']:3.0f}/{rss['max']:3.0f} {r['file_mb']:6.1f} "
             f"{r.get('bed_cm_per_pixel', float('nan')):6.2f} {r['load_avg_1min']:5.2f} {r['frames_in_flight']:3d} "
@@ -93,7 +94,7 @@ def _row(r):
 
 HEADER = (f"{'input':>9} {'prec':>12} {'GFLOP':>6} {'stage':>8} {'bare':>8} {'ortdflt':>8} {'cpu st':>7} "
           f"{'cpu br':>7} {'cpu df':>7} {'ovh%':>6} "
-          f"{'pre+po':>6} {'fps':>6} {'GFLOP/s':>7} {'peak':>7} {'%peak':>5} {'%pkbst':>6} {'%pkcpu':>6} "
+          f"{'pre+po':>6} {'fps':>6} {'GFLOP/s':>7} {'peak':>7} {'%peak':>5} {'%med':>5} {'%pkbst':>6} {'%pkcpu':>6} "
           f"{'RSS min/med/max':>15} {'fileMB':>6} {'cm/px':>6} {'load':>5} {'fif':>3} {'lat ms':>7}")
 LEGEND = """columns: stage / bare / ortdflt = median ms per frame of the depth stage (pre-processing, inference,
 metric conversion), a bare session with the stage's options on a ready tensor, and onnxruntime with default
@@ -102,7 +103,8 @@ cpu br / cpu df = the same three in CPU ms per frame (all threads; robust to oth
 median over rounds of stage/bare - 1; pre+po = the stage's own work per frame timed directly (stage minus the
 session.run inside it), ms; GFLOP/s = counted MatMul/Conv FLOPs / bare time (median over rounds); peak =
 better of onnxruntime MatMul 2048x1024x1024 fp32 and numpy, measured in the same rounds (median); %peak =
-median over rounds of model GFLOP/s / that round's peak; %pkbst = best model frame / best peak; %pkcpu = the
+median over rounds of model GFLOP/s / that round's peak (its best run); %med = the same against the round's
+median peak run (one statistic on both sides); %pkbst = best model frame / best peak; %pkcpu = the
 same ratio in GFLOP per CPU-second (robust to load; does not charge idle waits, so an upper bound); RSS = peak
 RSS MB of the stage alone in fresh processes (min/median/max); cm/px = metres on the mattress per model pixel
 in the reference geometry (bed crop rows) or for the full frame; fif = [depth] frames_in_flight: frames

@@ -616,13 +616,16 @@ def test_bench_depth_json_contract(models, capsys):
         assert isinstance(r[key], float) and r[key] > 0, key
     assert r["input"] == "112x84" and r["uncounted_nodes"] == 0
     assert r["provider"] == "cpu" and r["providers"] == ["CPUExecutionProvider"]
-    assert r["frames_in_flight"] == 1 and r["latency_ms"] > 0
+    assert r["frames_in_flight"] == 1 and r["max_in_flight"] == 1 and r["latency_ms"] > 0
     # Interleaved figures: the stage, a bare session with its options, onnxruntime's defaults, the peak.
     for key in ("defaults_ms_per_frame", "cpu_ms_per_frame", "bare_cpu_ms_per_frame", "pre_post_ms",
                 "achieved_gflops", "fraction_of_peak", "peak_ort_gflops", "peak_numpy_gflops"):
         assert isinstance(r[key], float) and r[key] > 0, key
     assert r["peak_gflops"] == max(r["peak_gflops"], 0) and r["peak_gflops"] >= 0.99 * min(
         r["peak_ort_gflops"], r["peak_numpy_gflops"])
+    # A round's median peak run is never faster than its best: the like-for-like ratio is the higher one.
+    assert 0 < r["peak_median_gflops"] <= r["peak_gflops"] * (1 + 1e-9)
+    assert r["fraction_of_peak_median"] >= r["fraction_of_peak"] > 0
     # The stage's own work is part of its frame time.
     assert r["pre_post_ms"] < r["ms_per_frame"]
     rss = r["peak_rss_mb_runs"]
@@ -635,9 +638,11 @@ def test_bench_depth_runs_frames_in_flight_together(models, capsys):
     assert rc == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert r["frames_in_flight"] == 2 and r["threads"] == 2
-    # Per frame of throughput (a pair's wall time / 2) is well under a frame's own time: the pair overlapped.
-    assert 0 < r["ms_per_frame"] < 0.9 * r["latency_ms"], (r["ms_per_frame"], r["latency_ms"])
-    assert r["pre_post_ms"] < r["latency_ms"] and r["fraction_of_peak"] > 0 and r["bed_cm_per_pixel"] > 0
+    # The pair was inside the stage at once (speed is the bench's business: on a tiny model the GIL-held
+    # pre-processing dominates and the pair hardly gains).
+    assert r["max_in_flight"] == 2
+    assert 0 < r["ms_per_frame"] and r["pre_post_ms"] < r["latency_ms"] and r["fraction_of_peak"] > 0
+    assert r["bed_cm_per_pixel"] > 0
     assert r["peak_rss_mb"] > 0
 
 

@@ -56,7 +56,8 @@ def run_depth(args):
     if r["frames_in_flight"] > 1:
         print(f"  latency         {r['latency_ms']:8.1f} ms per frame, {r['frames_in_flight']} frames at once")
     print(f"  arithmetic      {r['gflops_per_frame']:8.2f} GFLOP/frame  {r['achieved_gflops']:6.1f} GFLOP/s = "
-          f"{100 * r['fraction_of_peak']:.0f} % of matmul peak {r['peak_gflops']:.1f} GFLOP/s")
+          f"{100 * r['fraction_of_peak']:.0f} % of matmul peak {r['peak_gflops']:.1f} GFLOP/s (its best run; "
+          f"{100 * r['fraction_of_peak_median']:.0f} % of its median run {r['peak_median_gflops']:.1f})")
     print(f"  peak RSS        {r['peak_rss_mb']:8.1f} MB (stage alone, fresh process)")
     if "bed_cm_per_pixel" in r:
         print(f"  bed resolution  {r['bed_cm_per_pixel']:8.2f} cm per model pixel (reference geometry)")

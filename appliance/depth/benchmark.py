@@ -398,10 +398,21 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
     timed = _TimedSession(stage.estimator._session)
     stage.estimator._session = timed
 
+    import threading
+
+    inside, inside_lock = [0, 0], threading.Lock()   # frames inside the stage now, the most at once
+
     def stage_frame(i):   # (this frame's own time, the stage's work in it besides session.run)
+        with inside_lock:
+            inside[0] += 1
+            inside[1] = max(inside)
         t = time.perf_counter()
-        stage.process(imgs[i % len(imgs)], intr)
-        dt = time.perf_counter() - t
+        try:
+            stage.process(imgs[i % len(imgs)], intr)
+        finally:
+            dt = time.perf_counter() - t
+            with inside_lock:
+                inside[0] -= 1
         return dt, dt - timed.last
 
     def batch(one):
@@ -435,6 +446,7 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
     times = {k: [] for k in runs}
     cpu = {k: [] for k in runs}
     latency = {k: [] for k in runs}
+    peak_median = {k: [] for k in runs if k.startswith("peak")}
     pre_post = []
     orders = interleaved_orders(runs)
     for i in range(frames + 2):  # two warm-up rounds: first runs allocate and pre-pack weights
@@ -444,7 +456,9 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
             dt, dc = time.perf_counter() - t, time.process_time() - c
             time.sleep(SETTLE_S)
             if name.startswith("peak"):
-                dt, dc = got
+                dt, dc, med = got
+                if i >= 2:
+                    peak_median[name].append(med)
             else:   # a batch of n frames: time per frame
                 dt, dc = dt / n, dc / n
             if i >= 2:
@@ -461,20 +475,24 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
         result[f"{name}_cpu_ms"] = [1e3 * x for x in cpu[name]]
         if latency[name]:
             result[f"{name}_latency_ms"] = [1e3 * x for x in latency[name]]
+    for name, ts in peak_median.items():
+        result[f"{name}_median_ms"] = [1e3 * x for x in ts]
     result["pre_post_ms"] = [1e3 * x for x in pre_post]
+    result["stage_max_in_flight"] = inside[1]
     result["peak_rss_mb"] = _rss_mb()
     return result
 
 
 def _steady(run, n=10):
-    """(best wall s, its CPU s) of `n` back-to-back calls of `run` after one untimed call."""
+    """(best wall s, its CPU s, median wall s) of `n` back-to-back calls of `run` after one untimed call."""
     run()
-    best = (math.inf, 0.0)
+    best, walls = (math.inf, 0.0), []
     for _ in range(n):
         t, c = time.perf_counter(), time.process_time()
         run()
-        best = min(best, (time.perf_counter() - t, time.process_time() - c))
-    return best
+        walls.append(time.perf_counter() - t)
+        best = min(best, (walls[-1], time.process_time() - c))
+    return best[0], best[1], float(np.median(walls))
 
 
 def run_worker(mode, model, threads, frames, roi=None, timeout=1800, provider="cpu", in_flight=1):
@@ -701,6 +719,10 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
     pk = ov["peak_flops"] / 1e6 / np.array(ov["peak_ort_ms"])
     pk_np = ov["peak_flops"] / 1e6 / np.array(ov["peak_numpy_ms"])
     peak_round = np.maximum(pk, pk_np)  # the better of onnxruntime's and numpy's matmul, per round
+    # ... and each library's median run of the round: a model frame is one sample of its typical speed, so
+    # set against the peak's typical run it is one statistic on both sides (the best run flatters the peak).
+    peak_round_median = np.maximum(ov["peak_flops"] / 1e6 / np.array(ov["peak_ort_median_ms"]),
+                                   ov["peak_flops"] / 1e6 / np.array(ov["peak_numpy_median_ms"]))
     model_gflops_round = flops / 1e6 / bare
     peak_cpu_round = np.maximum(ov["peak_flops"] / 1e6 / np.array(ov["peak_ort_cpu_ms"]),
                                 ov["peak_flops"] / 1e6 / np.array(ov["peak_numpy_cpu_ms"]))
@@ -710,6 +732,7 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
         "model": os.fspath(model), "kind": m.kind, "precision": m.precision,
         "input": f"{m.input_width}x{m.input_height}", "threads": threads, "frames": frames,
         "frames_in_flight": int(in_flight), "latency_ms": float(np.median(ov["stage_latency_ms"])),
+        "max_in_flight": ov["stage_max_in_flight"],
         "provider": provider, "providers": ov["providers"],
         "roi": list(roi) if roi else None, "input_rect": ov.get("input_rect"),
         "ms_per_frame": stage_ms, "bare_ms_per_frame": bare_ms, "defaults_ms_per_frame": float(np.median(dflt)),
@@ -730,6 +753,8 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
         "peak_ort_gflops": float(np.median(pk)), "peak_numpy_gflops": float(np.median(pk_np)),
         "peak_best_gflops": float(np.max(peak_round)),
         "fraction_of_peak": float(np.median(model_gflops_round / peak_round)),
+        "peak_median_gflops": float(np.median(peak_round_median)),
+        "fraction_of_peak_median": float(np.median(model_gflops_round / peak_round_median)),
         # Best frames: on a shared machine the fastest frame is the closest to an uncontended one; the peak's
         # best is its uncontended figure too, so best/best is the like-for-like efficiency.
         # The same ratio in CPU time (GFLOP per CPU-second of the model vs of the peak MatMul, same rounds):
