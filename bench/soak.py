@@ -242,10 +242,13 @@ def main(argv=None):
     print(f"soak: {args.minutes:g} min wall at speed {args.speed:g} ({args.minutes * args.speed / 60:.2f} h "
           f"simulated), model {args.model or 'none (sim depth)'}, state {state}", flush=True)
     next_sample = t_start
+    warm_n = None   # decisions logged when the warm-up ended (the start-up's whole-frame keyframes come before)
     try:
         while True:
             now = time.monotonic()
             el = now - t_start
+            if warm_n is None and el >= args.warmup_min * 60.0:
+                warm_n = log.n
             if el >= wall_s:
                 break
             if faults and el >= faults[0][0]:
@@ -290,6 +293,8 @@ def main(argv=None):
         snap = pipe.snapshot()
         lat = {n: s["latency_ms"] for n, s in snap["stages"].items()}
         decision, key_decision = log.values(), log.values(keyframes_only=True)
+        n0 = warm_n or 0
+        key_warm = [dt for k, dt in zip(log.key[n0:log.n], log.dt[n0:log.n]) if k]
         pipe.stop()
         logs.stop()
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)
@@ -322,6 +327,8 @@ def main(argv=None):
                                 for q in (50, 95, 99)},
         "keyframe_decision_latency_ms": {f"p{q}": None if pct(key_decision, q) is None else
                                          round(pct(key_decision, q) * 1e3, 1) for q in (50, 95, 99)},
+        "keyframe_decision_latency_ms_after_warmup": {
+            f"p{q}": None if pct(key_warm, q) is None else round(pct(key_warm, q) * 1e3, 1) for q in (50, 95, 99)},
         "fault_timings": timings,
         "events": sorted({(e["event"], e["kind"]) for _, e in rec.events}),
         "model_errors": snap["model"]["errors"],
