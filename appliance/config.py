@@ -61,8 +61,8 @@ class DepthSettings:
     frames_in_flight: int = opt(1, ge=1, le=4,
                                 doc="Keyframes the model works on at once, each with threads / frames_in_flight "
                                     "intra-op threads. 2 on 2 cores (measured): 1.06-1.5x the frames per second "
-                                    "at 266x266, each frame 1.8x as long; at the bed crop, keyframes 1.1-1.3x "
-                                    "as long and the daemon ~10 % less CPU.")
+                                    "at 266x266, each frame 1.3-1.8x as long; in the daemon at the bed crop, "
+                                    "fewer keyframes skipped, each 1.1-1.4x as long.")
     keyframe_fps: float = opt(3.0, unit="frames/s", gt=0.0, le=60.0,
                               doc="Most depth frames per second; the camera-rate motion channel fills in.")
     crop_to_bed: bool = opt(True, doc="Once calibrated, run the model on the bed region only (fewer tokens). "
