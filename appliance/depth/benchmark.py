@@ -12,6 +12,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 import numpy as np
@@ -310,8 +311,6 @@ class _TimedSession:
     for frames in flight)."""
 
     def __init__(self, sess):
-        import threading
-
         self._sess = sess
         self._last = threading.local()
 
@@ -335,8 +334,6 @@ def _concurrently(fn, n):
     n == 1 calls fn(0) in this thread."""
     if n == 1:
         return [fn(0)]
-    import threading
-
     out = [None] * n
     start = threading.Barrier(n)
 
@@ -397,9 +394,6 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
     result["input_rect"] = [rect.x0, rect.y0, rect.x1, rect.y1]
     timed = _TimedSession(stage.estimator._session)
     stage.estimator._session = timed
-
-    import threading
-
     inside, inside_lock = [0, 0], threading.Lock()   # frames inside the stage now, the most at once
 
     def stage_frame(i):   # (this frame's own time, the stage's work in it besides session.run)
