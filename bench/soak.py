@@ -134,9 +134,10 @@ class LatencyLog:
             self.key[self.n], self.dt[self.n] = item
             self.n += 1
 
-    def values(self, keyframes_only=False):
-        dt = self.dt[:self.n]
-        return (dt[self.key[:self.n]] if keyframes_only else dt).tolist()
+    def values(self, keyframes_only=False, start=0):
+        """The latencies logged from entry `start` on (all, or those of frames that carried depth)."""
+        dt = self.dt[start:self.n]
+        return (dt[self.key[start:self.n]] if keyframes_only else dt).tolist()
 
 
 class Recorder(Output):
@@ -168,9 +169,12 @@ def proc_sample():
             "fds": len(os.listdir("/proc/self/fd"))}
 
 
-def pct(values, q):
+def pcts_ms(values):
+    """{"p50", "p95", "p99"} of latencies in seconds, as ms (None without values); the percentile rule of
+    supervisor.LatencyWindow."""
     v = sorted(values)
-    return None if not v else v[min(len(v) - 1, round(q / 100.0 * (len(v) - 1)))]
+    return {f"p{q}": None if not v else round(v[min(len(v) - 1, round(q / 100.0 * (len(v) - 1)))] * 1e3, 1)
+            for q in (50, 95, 99)}
 
 
 def main(argv=None):
@@ -293,8 +297,7 @@ def main(argv=None):
         snap = pipe.snapshot()
         lat = {n: s["latency_ms"] for n, s in snap["stages"].items()}
         decision, key_decision = log.values(), log.values(keyframes_only=True)
-        n0 = warm_n or 0
-        key_warm = [dt for k, dt in zip(log.key[n0:log.n], log.dt[n0:log.n]) if k]
+        key_warm = log.values(keyframes_only=True, start=warm_n or 0)
         pipe.stop()
         logs.stop()
     cpu1 = resource.getrusage(resource.RUSAGE_SELF)
@@ -323,12 +326,9 @@ def main(argv=None):
         "frame_drops": snap["queues"]["frame"]["drops"], "core_drops": snap["queues"]["core"]["drops"],
         "frames_in": snap["queues"]["frame"]["puts"], "analysed": snap["stages"]["analysis"]["processed"],
         "stage_latency_ms_last": lat,
-        "decision_latency_ms": {f"p{q}": None if pct(decision, q) is None else round(pct(decision, q) * 1e3, 1)
-                                for q in (50, 95, 99)},
-        "keyframe_decision_latency_ms": {f"p{q}": None if pct(key_decision, q) is None else
-                                         round(pct(key_decision, q) * 1e3, 1) for q in (50, 95, 99)},
-        "keyframe_decision_latency_ms_after_warmup": {
-            f"p{q}": None if pct(key_warm, q) is None else round(pct(key_warm, q) * 1e3, 1) for q in (50, 95, 99)},
+        "decision_latency_ms": pcts_ms(decision),
+        "keyframe_decision_latency_ms": pcts_ms(key_decision),
+        "keyframe_decision_latency_ms_after_warmup": pcts_ms(key_warm),
         "fault_timings": timings,
         "events": sorted({(e["event"], e["kind"]) for _, e in rec.events}),
         "model_errors": snap["model"]["errors"],

@@ -710,16 +710,21 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
     rss = [run_worker("stage", model, threads, 3, roi, provider=provider, in_flight=in_flight)
            for _ in range(max(1, int(rss_runs)))]
     st, bare, dflt = (np.array(ov[k]) for k in ("stage_ms", "bare_ms", "defaults_ms"))
-    pk = ov["peak_flops"] / 1e6 / np.array(ov["peak_ort_ms"])
-    pk_np = ov["peak_flops"] / 1e6 / np.array(ov["peak_numpy_ms"])
-    peak_round = np.maximum(pk, pk_np)  # the better of onnxruntime's and numpy's matmul, per round
+
+    def lib_peak(key):
+        """Per round, GFLOP/s of one library's peak MatMul by one of the worker's statistics."""
+        return ov["peak_flops"] / 1e6 / np.array(ov[key])
+
+    def better_peak(stat):
+        """Per round, the better of onnxruntime's and numpy's MatMul ("_ms": best run, "_median_ms", "_cpu_ms")."""
+        return np.maximum(lib_peak(f"peak_ort{stat}"), lib_peak(f"peak_numpy{stat}"))
+    pk, pk_np = lib_peak("peak_ort_ms"), lib_peak("peak_numpy_ms")
+    peak_round = better_peak("_ms")
     # ... and each library's median run of the round: a model frame is one sample of its typical speed, so
     # set against the peak's typical run it is one statistic on both sides (the best run flatters the peak).
-    peak_round_median = np.maximum(ov["peak_flops"] / 1e6 / np.array(ov["peak_ort_median_ms"]),
-                                   ov["peak_flops"] / 1e6 / np.array(ov["peak_numpy_median_ms"]))
+    peak_round_median = better_peak("_median_ms")
     model_gflops_round = flops / 1e6 / bare
-    peak_cpu_round = np.maximum(ov["peak_flops"] / 1e6 / np.array(ov["peak_ort_cpu_ms"]),
-                                ov["peak_flops"] / 1e6 / np.array(ov["peak_numpy_cpu_ms"]))
+    peak_cpu_round = better_peak("_cpu_ms")
     stage_ms, bare_ms = float(np.median(st)), float(np.median(bare))
     peak_med = float(np.median(peak_round))
     out = {
