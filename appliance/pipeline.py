@@ -465,7 +465,7 @@ class Pipeline:
             self.estimator = DepthStage.from_settings(self.settings.depth)  # ModelError: refuse to start
         if self.estimator is not None:
             for k in range(self.model_threads):   # "model", then "model2", ... ([depth] frames_in_flight)
-                sm = self._stage("model" if k == 0 else f"model{k + 1}", self._model_body, 15.0)
+                sm = self._stage("model" if k == 0 else f"model{k + 1}", self._model_body, 15.0, timeout_key="model")
                 sm.start()
                 self._undo.append((sm.name, lambda budget, sm=sm: self._stop_stage(sm, min(budget - 2.0, 1.0))))
         st = self._stage("depth", self._depth_body, 5.0)
@@ -489,10 +489,9 @@ class Pipeline:
             self._sup_thread.join(min(budget, 1.0))
         self._undo.append(("supervisor", undo))
 
-    def _stage(self, name, body, timeout_s, **kw):
-        # "model2", "model3" (frames_in_flight): the model thread's timeout
-        key = "model" if name.startswith("model") else name
-        st = Stage(name, body, self.heartbeat_timeouts.get(key, timeout_s), **kw)
+    def _stage(self, name, body, timeout_s, timeout_key=None, **kw):
+        """A supervised stage; `heartbeat_timeouts[timeout_key or name]` overrides `timeout_s`."""
+        st = Stage(name, body, self.heartbeat_timeouts.get(timeout_key or name, timeout_s), **kw)
         if self.restart_policy:
             st.policy = RestartPolicy(**self.restart_policy)
         self.stages[name] = st

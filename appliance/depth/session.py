@@ -195,7 +195,7 @@ class DepthEstimator:
             raise ModelError(f"[depth] frames_in_flight = {frames_in_flight}: at least 1")
         self.frames_in_flight = int(frames_in_flight)
         self.session_threads = max(1, int(threads) // self.frames_in_flight)
-        self._threads, self._spin = self.session_threads, spin
+        self._spin = spin
         self._gate = _RunGate()
         fix_malloc_threshold()
         m = self.manifest
@@ -219,7 +219,7 @@ class DepthEstimator:
         few % of it; a session left dynamic was 17-37 % slower, docs/depth-model.md).
         """
         m = self.manifest
-        so = session_options(self._threads, self._spin)
+        so = session_options(self.session_threads, self._spin)
         if m.dynamic_size:
             from .export import DYNAMIC_DIMS   # plain constants: export.py imports torch only when exporting
 
