@@ -7,7 +7,8 @@ thread        input (queue)                          heartbeat / stall timeout  
 ============  =====================================  ==========================  =========================
 capture       frame source                           every read / 5 s            source.read (1 s; V4L2
                                                                                  select 2 s)
-depth         frame_q: 2 frames, drop oldest         every get / 5 s             frame_q.get (0.1-0.5 s)
+depth         frame_q: 2 frames, drop oldest         every get / 5 s             frame_q.get (0.5 s; a model
+                                                                                 result wakes it)
               (motion field on every frame; depth
               from the source, or keyframes handed
               to the model thread; keeps items in
@@ -142,6 +143,7 @@ class DropQueue:
         self.expendable = expendable
         self._items = collections.deque()
         self._cond = threading.Condition()
+        self._woken = False
         self.drops = RateMeter(10.0)
         self.puts = RateMeter(10.0)
 
@@ -161,13 +163,21 @@ class DropQueue:
             self._cond.notify_all()
 
     def get(self, timeout):
-        """The oldest item; `queue.Empty` after `timeout` s without one."""
+        """The oldest item; `queue.Empty` after `timeout` s without one, or at once after a `wake`."""
         with self._cond:
-            if not self._items and not self._cond.wait_for(lambda: bool(self._items), timeout):
+            self._cond.wait_for(lambda: bool(self._items) or self._woken, timeout)
+            self._woken = False
+            if not self._items:
                 raise queue.Empty
             item = self._items.popleft()
             self._cond.notify_all()   # a lossless producer may be waiting for room
             return item
+
+    def wake(self):
+        """End the consumer's wait in `get` now (it gets an item, or `queue.Empty`): news from elsewhere."""
+        with self._cond:
+            self._woken = True
+            self._cond.notify_all()
 
     def qsize(self):
         return len(self._items)
@@ -599,7 +609,9 @@ class Pipeline:
             if not self._flush_ordered(order, stage, gen):
                 return
             try:
-                frame, captured = self.frame_q.get(timeout=0.1 if self._inflight else 0.5)
+                # A model thread's `wake` ends the wait as soon as a keyframe's depth is in: the keyframe and the
+                # motion items behind it go on then, not when the next camera frame comes (up to 1 / fps later).
+                frame, captured = self.frame_q.get(timeout=0.5)
             except queue.Empty:
                 continue
             t0 = time.monotonic()
@@ -698,6 +710,7 @@ class Pipeline:
             if not stage.running(gen):
                 return  # abandoned while the model hung: its result is no longer awaited
             self.model_results.put((key_id, depth, dintr))
+            self.frame_q.wake()
             stage.done(time.monotonic() - t0)
 
     def _flow_field(self, image, t):

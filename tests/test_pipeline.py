@@ -119,6 +119,63 @@ def test_drop_queue_drops_oldest_and_counts():
     assert [q.get(0.1), q.get(0.1)] == [(1, "depth"), (4, "depth")]
 
 
+def test_drop_queue_wake_ends_a_wait_without_losing_an_item():
+    q = DropQueue(2)
+    waited = []
+
+    def consumer():
+        t0 = time.monotonic()
+        try:
+            q.get(5.0)
+        except queue.Empty:
+            waited.append(time.monotonic() - t0)
+    th = threading.Thread(target=consumer)
+    th.start()
+    time.sleep(0.2)
+    q.wake()
+    th.join(2.0)
+    assert not th.is_alive() and waited and waited[0] < 2.0, waited   # not the 5 s timeout
+    q.wake()
+    q.put("frame")
+    assert q.get(0.1) == "frame"       # a wake never hides an item
+    with pytest.raises(queue.Empty):   # and is used up by the get it ended
+        q.get(0.05)
+
+
+class _SlowModel(FailingEstimator):
+    delay_s = 0.15
+
+    def process(self, image, intrinsics):
+        time.sleep(self.delay_s)
+        return super().process(image, intrinsics)
+
+
+def test_a_keyframe_goes_on_when_its_depth_is_in_not_with_the_next_camera_frame(tmp_path):
+    """With a 1 frame/s camera the next frame is 1 s away: the model thread wakes the depth thread, so the
+    keyframe reaches analysis about one model call after capture (the depth thread's own poll is 0.5 s)."""
+    s = settings_for(tmp_path, depth={"keyframe_fps": 1.0})
+    src = FaultySource(BedScene(seizure=None, gray=True), fps=1.0)
+    p = Pipeline(s, source=src, analyzer_factory=MotionAnalyzer, outputs=[ListOutput()], estimator=_SlowModel())
+    delays = []
+    real_put = p.core_q.put
+
+    def spy(item, **kw):
+        if item.depth is not None:
+            delays.append(time.monotonic() - item.captured)
+        real_put(item, **kw)
+    p.core_q.put = spy
+    p.start()
+    try:
+        end = time.monotonic() + 12.0
+        while len(delays) < 4 and time.monotonic() < end:
+            time.sleep(0.05)
+    finally:
+        p.stop()
+    assert len(delays) >= 4, delays
+    # One model call is 0.15 s; waiting for the poll or the next frame would be >= 0.5 s.
+    assert sorted(delays)[len(delays) // 2] < 0.4, delays
+
+
 def test_depth_item_refuses_anything_but_floating_point_data():
     DepthItem(0.0, np.zeros((4, 4), np.float32), INTR)
     with pytest.raises(TypeError, match="depth-derived data only"):
