@@ -176,6 +176,18 @@ def test_a_keyframe_goes_on_when_its_depth_is_in_not_with_the_next_camera_frame(
     assert sorted(delays)[len(delays) // 2] < 0.4, delays
 
 
+def test_model_threads_follow_frames_in_flight_up_to_the_threads(tmp_path):
+    """[depth] frames_in_flight (default 2) model threads, but never more than [depth] threads: 1 is one core."""
+    def threads_of(**depth):
+        p = Pipeline(settings_for(tmp_path, depth=depth), source=FaultySource(BedScene(seizure=None, gray=True)),
+                     analyzer_factory=MotionAnalyzer, outputs=[ListOutput()], estimator=FailingEstimator())
+        return p.model_threads, p.model_q.maxsize
+    assert threads_of() == (2, 2)
+    assert threads_of(threads=1) == (1, 1)
+    assert threads_of(frames_in_flight=1) == (1, 1)
+    assert threads_of(threads=4, frames_in_flight=3) == (3, 3)
+
+
 def test_depth_item_refuses_anything_but_floating_point_data():
     DepthItem(0.0, np.zeros((4, 4), np.float32), INTR)
     with pytest.raises(TypeError, match="depth-derived data only"):

@@ -16,9 +16,10 @@ def register(sub):
     d.add_argument("--provider", default="cpu", choices=("cpu", "openvino", "auto"),
                    help="[depth] provider; the bare session gets the same execution providers")
     d.add_argument("--frames", type=int, default=10, help="timed frames per measurement (after 2 warm-up)")
-    d.add_argument("--frames-in-flight", type=int, default=1, metavar="N",
-                   help="[depth] frames_in_flight: N frames at once, threads / N intra-op threads each (times "
-                        "are then per frame of throughput; the latency line gives a frame's own time)")
+    d.add_argument("--frames-in-flight", type=int, default=None, metavar="N",
+                   help="[depth] frames_in_flight: N frames at once (at most --threads), threads / N intra-op "
+                        "threads each (times are then per frame of throughput; the latency line gives a frame's "
+                        "own time); default: the config's default")
     d.add_argument("--bed-crop", action="store_true",
                    help="infer on the bed region of the reference geometry (2 m, 70° HFOV, 640x480, 2 x 0.9 m bed)")
     d.add_argument("--json", action="store_true", help="print one JSON object")
@@ -29,6 +30,9 @@ def run_depth(args):
     from ..depth import benchmark
     from ..errors import ModelError, UsageError
 
+    if args.frames_in_flight is None:
+        from ..config import DepthSettings
+        args.frames_in_flight = DepthSettings().frames_in_flight
     if args.threads < 1 or args.frames < 1 or args.frames_in_flight < 1:
         raise UsageError(f"--threads {args.threads}, --frames {args.frames} and --frames-in-flight "
                          f"{args.frames_in_flight} must be >= 1")

@@ -382,7 +382,7 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
     intr = Intrinsics.from_fov(g["width"], g["height"], g["hfov_deg"])
     imgs = _frames(4, g["height"], g["width"])
     rss0 = _rss_mb()
-    n = int(in_flight)
+    n = max(1, min(int(in_flight), int(threads)))   # as DepthEstimator: no more frames at once than threads
     result = {"mode": mode, "threads": threads, "frames": frames, "rss_before_model_mb": rss0, "in_flight": n}
     stage = DepthStage(DepthEstimator(model, threads=threads, provider=provider, frames_in_flight=n),
                        scale=DisparityScale(1.0, 0.0, "bench"))
@@ -730,7 +730,7 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
     out = {
         "model": os.fspath(model), "kind": m.kind, "precision": m.precision,
         "input": f"{m.input_width}x{m.input_height}", "threads": threads, "frames": frames,
-        "frames_in_flight": int(in_flight), "latency_ms": float(np.median(ov["stage_latency_ms"])),
+        "frames_in_flight": ov["in_flight"], "latency_ms": float(np.median(ov["stage_latency_ms"])),
         "max_in_flight": ov["stage_max_in_flight"],
         "provider": provider, "providers": ov["providers"],
         "roi": list(roi) if roi else None, "input_rect": ov.get("input_rect"),

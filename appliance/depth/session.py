@@ -180,8 +180,8 @@ class DepthEstimator:
     manifest's size (truncation) and SHA-256 (corruption, replacement); onnxruntime can load it; its input is
     (1, 3, H, W) with the manifest's H, W and its output (1, H, W); one inference on a mid-grey frame is finite.
 
-    frames_in_flight : how many threads may call `infer` at once ([depth] frames_in_flight); the session gets
-        threads // frames_in_flight intra-op threads (at least 1), so that together they use `threads` cores.
+    frames_in_flight : how many threads may call `infer` at once ([depth] frames_in_flight, at most `threads`);
+        the session gets threads // frames_in_flight intra-op threads, so that together they use `threads` cores.
         One run on one thread per core wastes no wake-up between kernels: on the 2-core box two 266² frames at
         once took 0.81x the time per frame of one frame on two threads (docs/depth-model.md §4).
     """
@@ -193,7 +193,8 @@ class DepthEstimator:
         self.providers = choose_providers(provider)
         if int(frames_in_flight) < 1:
             raise ModelError(f"[depth] frames_in_flight = {frames_in_flight}: at least 1")
-        self.frames_in_flight = int(frames_in_flight)
+        # No more frames at once than threads: `threads = 1` means one core (the pipeline caps its threads alike).
+        self.frames_in_flight = max(1, min(int(frames_in_flight), int(threads)))
         self.session_threads = max(1, int(threads) // self.frames_in_flight)
         self._spin = spin
         self._gate = _RunGate()
