@@ -30,8 +30,11 @@ CAM = Intrinsics.from_fov(320, 240, 70.0)
 
 
 def _export(out, *extra, size=f"{W}x{H}"):
+    # The graph as traced unless asked (the default, --optimize, is exported by the checkpoint and ROI tests and
+    # tested in test_depth_optimize.py): these tests are about the stage, on the plain graph.
+    plain = () if "--optimize" in extra else ("--no-optimize",)
     rc = cli.main(["model", "export", "--random-weights", "--config", "tiny", "--size", size,
-                   "--out", os.fspath(out), *extra])
+                   "--out", os.fspath(out), *plain, *extra])
     assert rc == 0
     return os.fspath(out)
 
@@ -730,7 +733,8 @@ def test_frames_in_flight_share_one_session_and_a_size_switch_waits_for_the_runs
     est = DepthEstimator(models["metric"], threads=2, frames_in_flight=2)
     assert est.frames_in_flight == 2 and est.session_threads == 1
     assert DepthEstimator(models["metric"], threads=3, frames_in_flight=2).session_threads == 1
-    assert DepthEstimator(models["metric"], threads=1, frames_in_flight=2).session_threads == 1
+    one_core = DepthEstimator(models["metric"], threads=1, frames_in_flight=2)
+    assert one_core.session_threads == 1 and one_core.frames_in_flight == 1   # threads = 1: one core
     frames = _frames(4)
     roi = Rect(40, 60, 280, 190)
     sizes = [(SQ, SQ), (70, 126)]

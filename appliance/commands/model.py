@@ -1,5 +1,6 @@
 """`nocturne model export ...` (workstation: DAV2 -> ONNX + manifest) and `nocturne model check FILE.onnx`."""
 
+import argparse
 import json
 
 
@@ -29,10 +30,11 @@ def register(sub):
                    help="fix the graph at --size (the bed crop is then letterboxed into it: no speed-up)")
     e.add_argument("--quantize", choices=("none", "dynamic", "static"), default="none",
                    help="int8: dynamic (weights) or static QDQ calibrated on simulator grey/IR bedroom renders")
-    e.add_argument("--optimize", action="store_true",
+    e.add_argument("--optimize", action=argparse.BooleanOptionalAction, default=True,
                    help="fold LayerScale into the linear layers, drop the all-zero attention mask, fuse Gelu and "
-                        "each attention block into one kernel; checked against the unoptimised graph "
-                        "(0.90x the time per frame at 266², docs/depth-model.md)")
+                        "each attention block into one kernel; checked against the unoptimised graph, or the "
+                        "export fails (0.87-0.93x the time per frame at 266², docs/depth-model.md). On by "
+                        "default; --no-optimize exports the graph as traced")
     e.add_argument("--calibration-frames", type=int, default=8, metavar="N", help="frames for --quantize static")
     e.add_argument("--seed", type=int, default=0, help="seed for random weights and calibration frames")
     e.add_argument("--out", required=True, metavar="FILE.onnx")

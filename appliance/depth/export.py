@@ -508,7 +508,7 @@ def optimize_graph(in_path, out_path, num_heads, hidden_size, work_dir, attentio
     stats["max_rel_diff"] = max(compare_outputs(in_path, out_path, size=s) for s in sizes)
     if not stats["max_rel_diff"] <= 1e-4:
         raise ModelError(f"{out_path}: optimised graph disagrees with the exported one (max relative difference "
-                         f"{stats['max_rel_diff']:.2g} > 1e-4); export without --optimize")
+                         f"{stats['max_rel_diff']:.2g} > 1e-4); export with --no-optimize")
     return stats
 
 
