@@ -618,6 +618,8 @@ def test_bench_depth_json_contract(models, capsys):
     for key in ("ms_per_frame", "bare_ms_per_frame", "gflops_per_frame", "peak_gflops", "peak_rss_mb"):
         assert isinstance(r[key], float) and r[key] > 0, key
     assert r["input"] == "112x84" and r["uncounted_nodes"] == 0
+    # The bare session runs the stage's graph as the stage does: a dynamic-size one fixed at the stage's size.
+    assert mf.read_manifest(models["fp32"]).dynamic_size and r["bare_input_shape"] == [1, 3, 84, 112]
     assert r["provider"] == "cpu" and r["providers"] == ["CPUExecutionProvider"]
     assert r["frames_in_flight"] == 1 and r["max_in_flight"] == 1 and r["latency_ms"] > 0
     # Interleaved figures: the stage, a bare session with its options, onnxruntime's defaults, the peak.

@@ -426,7 +426,17 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
 
         m = read_manifest(model)
         fix_malloc_threshold()
-        bare = ort.InferenceSession(model, sess_options=session_options(session_threads), providers=providers)
+        # The bare session is the stage's session without the stage: the same options, and for a dynamic-size
+        # graph the same free-dimension overrides (left symbolic it ran 1.12-1.15x as long as the stage did,
+        # which read as a negative overhead and charged the model's GFLOP/s for it).
+        so = session_options(session_threads)
+        if m.dynamic_size:
+            from .export import DYNAMIC_DIMS
+
+            for dim, value in zip(DYNAMIC_DIMS, stage.estimator.input_hw):
+                so.add_free_dimension_override_by_name(dim, int(value))
+        bare = ort.InferenceSession(model, sess_options=so, providers=providers)
+        result["bare_input_shape"] = list(bare.get_inputs()[0].shape)
         default = _defaults_session(model, session_threads, providers)
         feed = {m.input_name: stage.estimator._tensor(imgs[0], rect)}
         peak_run, peak_flops = _peak_session(threads)
@@ -731,7 +741,7 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
         "model": os.fspath(model), "kind": m.kind, "precision": m.precision,
         "input": f"{m.input_width}x{m.input_height}", "threads": threads, "frames": frames,
         "frames_in_flight": ov["in_flight"], "latency_ms": float(np.median(ov["stage_latency_ms"])),
-        "max_in_flight": ov["stage_max_in_flight"],
+        "max_in_flight": ov["stage_max_in_flight"], "bare_input_shape": ov["bare_input_shape"],
         "provider": provider, "providers": ov["providers"],
         "roi": list(roi) if roi else None, "input_rect": ov.get("input_rect"),
         "ms_per_frame": stage_ms, "bare_ms_per_frame": bare_ms, "defaults_ms_per_frame": float(np.median(dflt)),
