@@ -649,6 +649,16 @@ def test_bench_depth_runs_frames_in_flight_together(models, capsys):
     assert 0 < r["ms_per_frame"] and r["pre_post_ms"] < r["latency_ms"] and r["fraction_of_peak"] > 0
     assert r["bed_cm_per_pixel"] > 0
     assert r["peak_rss_mb"] > 0
+    # A dynamic-size model runs the bed crop at the size the daemon gives it ([depth] crop_pixel_m), and its
+    # FLOPs and bed resolution are counted at that size.
+    from appliance.config import DepthSettings
+    from appliance.depth.benchmark import GEOMETRY, bed_roi, count_flops
+    from appliance.depth.preprocess import crop_input_size
+
+    intr, rect, _ = bed_roi()
+    hw, _ = crop_input_size(rect, intr, GEOMETRY["distance_m"], DepthSettings().crop_pixel_m, W * H)
+    assert hw != (H, W) and r["input"] == f"{hw[1]}x{hw[0]}"
+    assert r["gflops_per_frame"] == count_flops(models["fp32"], hw)[0] / 1e9
 
 
 def test_compare_models_interleaves_models_and_peaks_in_one_process(models):

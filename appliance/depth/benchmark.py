@@ -142,11 +142,12 @@ def count_flops(model_path, size=None):
     return int(sum(f for _, _, f in nodes if f)), sum(1 for _, _, f in nodes if f is None)
 
 
-def flops_by_kind(model_path):
+def flops_by_kind(model_path, size=None):
     """FLOPs split into `matmul` (MatMul/Gemm: the ViT's linear layers and attention) and `conv` (Conv and
-    ConvTranspose: patch embedding and the DPT head). The two categories of `op_category`."""
+    ConvTranspose: patch embedding and the DPT head). The two categories of `op_category`. `size`: (H, W) of
+    a dynamic-size graph, as in `count_flops`."""
     out = {"matmul": 0, "conv": 0}
-    for _, op, f in node_flops(model_path):
+    for _, op, f in node_flops(model_path, size):
         if f:
             out["conv" if "Conv" in op else "matmul"] += int(f)
     return out
@@ -389,7 +390,15 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
     session_threads = stage.estimator.session_threads
     providers = result["providers"] = stage.estimator._session.get_providers()
     if roi:
-        stage.set_roi(Rect(*roi))
+        hw = None
+        if stage.estimator.dynamic:   # the size the daemon gives the crop ([depth] crop_pixel_m at the bed's depth)
+            from ..config import DepthSettings
+            from .preprocess import crop_input_size
+
+            dh, dw = stage.estimator.default_hw
+            hw, _ = crop_input_size(Rect(*roi), intr, g["distance_m"], DepthSettings().crop_pixel_m, dh * dw)
+        stage.set_roi(Rect(*roi), input_hw=hw)
+    result["input_hw"] = [int(v) for v in stage.estimator.input_hw]
     rect = stage.estimator.input_rect((g["height"], g["width"]), stage._crop(imgs[0]))
     result["input_rect"] = [rect.x0, rect.y0, rect.x1, rect.y1]
     timed = _TimedSession(stage.estimator._session)
@@ -714,9 +723,12 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
     from .manifest import read_manifest
 
     m = read_manifest(model)
-    flops, unknown = count_flops(model)
-    kinds = flops_by_kind(model)
     ov = run_worker("overhead", model, threads, frames, roi, provider=provider, in_flight=in_flight)
+    # The size the model ran at: the manifest's, or a dynamic-size model's bed crop (worker: crop_pixel_m).
+    hw = tuple(ov["input_hw"])
+    size = None if hw == (m.input_height, m.input_width) else hw
+    flops, unknown = count_flops(model, size)
+    kinds = flops_by_kind(model, size)
     rss = [run_worker("stage", model, threads, 3, roi, provider=provider, in_flight=in_flight)
            for _ in range(max(1, int(rss_runs)))]
     st, bare, dflt = (np.array(ov[k]) for k in ("stage_ms", "bare_ms", "defaults_ms"))
@@ -739,7 +751,7 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
     peak_med = float(np.median(peak_round))
     out = {
         "model": os.fspath(model), "kind": m.kind, "precision": m.precision,
-        "input": f"{m.input_width}x{m.input_height}", "threads": threads, "frames": frames,
+        "input": f"{hw[1]}x{hw[0]}", "threads": threads, "frames": frames,
         "frames_in_flight": ov["in_flight"], "latency_ms": float(np.median(ov["stage_latency_ms"])),
         "max_in_flight": ov["stage_max_in_flight"], "bare_input_shape": ov["bare_input_shape"],
         "provider": provider, "providers": ov["providers"],
@@ -799,7 +811,7 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
         intr = Intrinsics.from_fov(g["width"], g["height"], g["hfov_deg"])
         x0, _y0, x1, _y1 = ov["input_rect"]
         # Metres on the mattress per model pixel: camera pixels per model pixel × metres per camera pixel.
-        out["bed_cm_per_pixel"] = 100.0 * (x1 - x0) / m.input_width * g["distance_m"] / intr.fx
+        out["bed_cm_per_pixel"] = 100.0 * (x1 - x0) / hw[1] * g["distance_m"] / intr.fx
     return out
 
 
