@@ -367,9 +367,10 @@ class Pipeline:
         self.overload_warmup_s = 10.0
         # [depth] frames_in_flight model threads share one session; the depth thread hands out no more
         # keyframes than there are threads free, so the queue holds at most one per thread.
-        # (No more frames in flight than threads: `threads = 1` means one core, DepthEstimator does the same.)
-        self.model_threads = max(1, min(int(getattr(settings.depth, "frames_in_flight", 1)),
-                                        int(getattr(settings.depth, "threads", 1))))
+        from .depth.session import frames_at_once  # (no more than [depth] threads, as the estimator's)
+
+        self.model_threads = frames_at_once(getattr(settings.depth, "frames_in_flight", 1),
+                                            getattr(settings.depth, "threads", 1))
         self.model_q = DropQueue(self.model_threads)   # keyframe images: depth -> model threads (privacy zone)
         self._model_lock = threading.Lock()  # model threads: a bed-crop switch or the calibration, one at a time
         self.model_results = queue.Queue()   # (key id, depth, intrinsics): model thread -> depth thread

@@ -377,13 +377,20 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
     from ..recording import Intrinsics
     from .metric import DisparityScale
     from .preprocess import Rect
-    from .session import DepthEstimator, DepthStage, fix_malloc_threshold, session_options
+    from .session import (
+        DepthEstimator,
+        DepthStage,
+        fix_malloc_threshold,
+        frames_at_once,
+        pin_input_size,
+        session_options,
+    )
 
     g = GEOMETRY
     intr = Intrinsics.from_fov(g["width"], g["height"], g["hfov_deg"])
     imgs = _frames(4, g["height"], g["width"])
     rss0 = _rss_mb()
-    n = max(1, min(int(in_flight), int(threads)))   # as DepthEstimator: no more frames at once than threads
+    n = frames_at_once(in_flight, threads)   # as DepthEstimator
     result = {"mode": mode, "threads": threads, "frames": frames, "rss_before_model_mb": rss0, "in_flight": n}
     stage = DepthStage(DepthEstimator(model, threads=threads, provider=provider, frames_in_flight=n),
                        scale=DisparityScale(1.0, 0.0, "bench"))
@@ -440,10 +447,7 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
         # which read as a negative overhead and charged the model's GFLOP/s for it).
         so = session_options(session_threads)
         if m.dynamic_size:
-            from .export import DYNAMIC_DIMS
-
-            for dim, value in zip(DYNAMIC_DIMS, stage.estimator.input_hw):
-                so.add_free_dimension_override_by_name(dim, int(value))
+            pin_input_size(so, stage.estimator.input_hw)
         bare = ort.InferenceSession(model, sess_options=so, providers=providers)
         result["bare_input_shape"] = list(bare.get_inputs()[0].shape)
         default = _defaults_session(model, session_threads, providers)
@@ -724,11 +728,11 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
 
     m = read_manifest(model)
     ov = run_worker("overhead", model, threads, frames, roi, provider=provider, in_flight=in_flight)
-    # The size the model ran at: the manifest's, or a dynamic-size model's bed crop (worker: crop_pixel_m).
+    # The size the model ran at: the manifest's, or a dynamic-size model's bed crop (worker: crop_pixel_m); a
+    # fixed-size graph is counted at its own size whatever `size` says.
     hw = tuple(ov["input_hw"])
-    size = None if hw == (m.input_height, m.input_width) else hw
-    flops, unknown = count_flops(model, size)
-    kinds = flops_by_kind(model, size)
+    flops, unknown = count_flops(model, hw)
+    kinds = flops_by_kind(model, hw)
     rss = [run_worker("stage", model, threads, 3, roi, provider=provider, in_flight=in_flight)
            for _ in range(max(1, int(rss_runs)))]
     st, bare, dflt = (np.array(ov[k]) for k in ("stage_ms", "bare_ms", "defaults_ms"))

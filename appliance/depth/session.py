@@ -99,6 +99,20 @@ def session_options(threads, spin=False):
 _MALLOC_FIXED = []
 
 
+def frames_at_once(frames_in_flight, threads):
+    """[depth] frames_in_flight as run: never more frames at once than `threads` (threads = 1 is one core)."""
+    return max(1, min(int(frames_in_flight), int(threads)))
+
+
+def pin_input_size(so, hw):
+    """Fix a dynamic-size graph's symbolic sides (export.DYNAMIC_DIMS) to `hw` = (H, W) in session options
+    `so` (onnxruntime free-dimension overrides): it then folds the shape arithmetic and plans memory once."""
+    from .export import DYNAMIC_DIMS  # plain constants: export.py imports torch only when exporting
+
+    for dim, value in zip(DYNAMIC_DIMS, hw):
+        so.add_free_dimension_override_by_name(dim, int(value))
+
+
 def fix_malloc_threshold(threshold=128 * 1024):
     """Pin glibc's mmap threshold (process-wide, once): makes the stage's peak RSS small and repeatable.
 
@@ -193,8 +207,7 @@ class DepthEstimator:
         self.providers = choose_providers(provider)
         if int(frames_in_flight) < 1:
             raise ModelError(f"[depth] frames_in_flight = {frames_in_flight}: at least 1")
-        # No more frames at once than threads: `threads = 1` means one core (the pipeline caps its threads alike).
-        self.frames_in_flight = max(1, min(int(frames_in_flight), int(threads)))
+        self.frames_in_flight = frames_at_once(frames_in_flight, threads)
         self.session_threads = max(1, int(threads) // self.frames_in_flight)
         self._spin = spin
         self._gate = _RunGate()
@@ -222,10 +235,7 @@ class DepthEstimator:
         m = self.manifest
         so = session_options(self.session_threads, self._spin)
         if m.dynamic_size:
-            from .export import DYNAMIC_DIMS   # plain constants: export.py imports torch only when exporting
-
-            so.add_free_dimension_override_by_name(DYNAMIC_DIMS[0], int(hw[0]))
-            so.add_free_dimension_override_by_name(DYNAMIC_DIMS[1], int(hw[1]))
+            pin_input_size(so, hw)
         with self._gate.reopen():   # no run is inside the model while its session changes
             # One session at a time: the old one's weights and arena go before the new one loads (peak RSS).
             self._session = None
