@@ -31,6 +31,8 @@ import cv2
 import numpy as np
 
 from .bedrect import (
+    align_to_outline,
+    UP_FACING_COS,
     BedRect,
     bed_outline,
     bed_rectangle,
@@ -39,7 +41,7 @@ from .bedrect import (
     extend_along_bed,
     refine_direction,
 )
-from .geometry import FailedFit, _check_depth, _check_intrinsics, pixel_rays, valid_points
+from .geometry import FailedFit, _check_depth, _check_intrinsics, facing_cosine, pixel_rays, valid_points
 from .ransac import extract_planes, lstsq_plane
 from .rotation import angle_between_deg, rotation_to_gravity, tilt_roll_deg
 
@@ -69,6 +71,8 @@ class BedCalibration:
     image_shape : (H, W).
     normal_source : "floor" (the bed's normal is the floor's: a level bed, see `_bed_from_floor`) or
         "mattress" (fitted to the mattress pixels alone, when no floor is in view).
+    structure_mask : ndarray (H, W) bool or None, pixels that showed something standing at the bed's long
+        sides at calibration (a wall, a headboard's post, a bedside table): never body (`structure_mask`).
     """
 
     normal: np.ndarray
@@ -84,6 +88,7 @@ class BedCalibration:
     mattress_mask: np.ndarray
     image_shape: tuple
     normal_source: str = "mattress"
+    structure_mask: np.ndarray = None
 
     def __bool__(self):
         return True
@@ -507,6 +512,7 @@ def _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_matt
     if not rect:
         return rect
     outline = pts[outline]
+    rect = align_to_outline(rect, outline, n, d)
     rect = extend_along_bed(extend_across_bed(extend_along_bed(rect, outline), outline), outline)
     rect = refine_direction(rect, outline, n, d)
     rect = complete_rect(rect, pts, n, d, size[2], size[0], size[1])
@@ -514,7 +520,50 @@ def _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_matt
     return BedCalibration(normal=n, d=float(d), R=rotation_to_gravity(n), rect=rect, tilt_deg=tilt,
                           roll_deg=roll, inlier_ratio=ratio, rmse_m=rmse, scale_source=source,
                           depth_scale=float(scale), mattress_mask=region, image_shape=z.shape,
-                          normal_source=normal_source)
+                          normal_source=normal_source, structure_mask=structure_mask(pts, n, d, rect))
+
+
+STRUCTURE_INSIDE_M = 0.06    # how far inside the fitted long side a standing surface is still structure
+STRUCTURE_OUTSIDE_M = 0.25   # ... and how far outside (past the body's overhang margin)
+
+
+def structure_mask(points, normal, d, rect):
+    """Pixels that show something standing at the bed's long sides: (H, W) bool.
+
+    Why: the body is what rises above the mattress inside its footprint, plus a small overhang at the long
+    sides for an arm or a leg over the edge. A wall the bed stands against, a headboard's post or a bedside
+    table touching the bed rise in exactly that strip, often to well above a lying body, and were measured
+    as the body's top. What stood there at calibration is structure: beyond the fitted side anything
+    raised; up to `STRUCTURE_INSIDE_M` inside it (the fitted width is a few cm off) surfaces that do not
+    face up (a wall's face) and belong to something that reaches out past the side or above any lying
+    body. Dilated by one pixel for the smear a depth network puts at the edge. The ends need no mask: the body mask keeps off them (`END_INSET_M`).
+
+    Parameters
+    ----------
+    points : ndarray (H, W, 3) float32, metres, camera frame (depth_scale applied); NaN invalid.
+    normal, d : the bed plane.
+    rect : BedRect.
+    """
+    n = np.asarray(normal, dtype=np.float32)
+    p = np.asarray(points, dtype=np.float32)
+    with np.errstate(invalid="ignore"):
+        h = p @ n + np.float32(d)
+        q = p - rect.centre.astype(np.float32)
+        s_len = np.abs(q @ rect.e_len.astype(np.float32))
+        s_wid = np.abs(q @ rect.e_wid.astype(np.float32))
+        band = (s_len < rect.half_length + 0.1) & (s_wid > rect.half_width - STRUCTURE_INSIDE_M) \
+            & (s_wid < rect.half_width + STRUCTURE_OUTSIDE_M) & (h > 0.04)
+        outside = s_wid > rect.half_width
+        m = band & (outside | ~(facing_cosine(p, n) > UP_FACING_COS))
+        # Inside the fitted side only what belongs to something standing: a surface reaching out past the
+        # side or above any lying body (a sleeper's flank at the edge, a box on the mattress, is not).
+        anchor = m & ((s_wid > rect.half_width + 0.03) | (h > 0.6))
+    k, lab = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
+    keep = np.zeros(k, bool)
+    keep[np.unique(lab[anchor])] = True
+    keep[0] = False
+    m = (keep[lab] | (m & outside))
+    return cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
 
 
 

@@ -129,6 +129,65 @@ def bed_outline(points, normal, d, region, intrinsics):
     return out, flat
 
 
+ALIGN_MIN_ASPECT = 1.2       # the outline's rectangle must be this elongated to say which way the bed lies
+ALIGN_AGREE_DEG = 45.0       # the flat level turned by more than this from the outline is across the bed
+RAISED_M = 0.08              # outline points this high are what lies on the bed (a sleeper, a pillow)
+
+
+def align_to_outline(rect, points, normal, d):
+    """The flat level's rectangle turned to the direction the whole bed outline shows, when they disagree.
+
+    Why: the flat level is often a piece of the bed lying across it -- the bare head end of a wide bed
+    above the pillows, or the strip between a sleeper and a wall -- and its minimum-area rectangle then has
+    its long side across the bed; the later steps only stretch and turn by a few degrees, so the bed came out
+    square and turned by 90 degrees. The outline (mattress with its load: sleeper, pillow, blanket) is the
+    whole bed, and its long side is the bed's when it is clearly elongated. When it is nearly square (a king
+    size bed seen whole) the sleeper says it: a lying person's long axis runs along the bed.
+
+    Parameters
+    ----------
+    rect : BedRect of the flat level (`bed_rectangle`).
+    points : ndarray (N, 3) metres, camera frame, the outline's points (`bed_outline`).
+    normal, d : the bed plane.
+
+    Returns
+    -------
+    BedRect: `rect` itself, or the bounding rectangle of its corners in the new direction.
+    """
+    n = np.asarray(normal, dtype=np.float64)
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) < 50:
+        return rect
+    out = bed_rectangle(p, n, d)
+    if not out:
+        return rect
+    agree = math.cos(math.radians(ALIGN_AGREE_DEG))
+    if out.half_length >= ALIGN_MIN_ASPECT * out.half_width:
+        e = out.e_len
+    else:
+        h = p @ n + d
+        raised = p[h > RAISED_M]
+        if len(raised) < 50:
+            return rect
+        q = raised - np.outer(raised @ n + d, n)
+        q -= q.mean(axis=0)
+        w, v = np.linalg.eigh(q.T @ q)
+        if not w[2] >= 4.0 * w[1]:     # axis ratio >= 2: elongated enough to be a lying body
+            return rect
+        e = v[:, 2] - (v[:, 2] @ n) * n
+        e /= np.linalg.norm(e)
+    if abs(float(e @ rect.e_len)) >= agree:
+        return rect
+    e_len = orient_e_len(e)
+    e_wid = np.cross(n, e_len)
+    corners = np.array([rect.centre + a * rect.half_length * rect.e_len + b * rect.half_width * rect.e_wid
+                        for a in (-1, 1) for b in (-1, 1)]) - rect.centre
+    sl, sw = corners @ e_len, corners @ e_wid
+    return BedRect(centre=rect.centre + 0.5 * (sl.max() + sl.min()) * e_len + 0.5 * (sw.max() + sw.min()) * e_wid,
+                   e_len=e_len, e_wid=e_wid, half_length=0.5 * float(sl.max() - sl.min()),
+                   half_width=0.5 * float(sw.max() - sw.min()))
+
+
 def extend_along_bed(rect, points, margin_m=0.05):
     """The flat region's rectangle stretched along the bed to the outline points lying across it.
 

@@ -43,6 +43,7 @@ class BedGeometry:
     ref_index : ndarray (M,) int64, flat indices of the mattress reference pixels (calibration plane
         inliers, subsampled), used for the per-frame scale and the moved-camera check.
     ref_rays : ndarray (M, 3) float32, ``depth_scale · ray`` at the reference pixels.
+    structure : ndarray (H, W) bool or None, pixels never taken as body (`BedCalibration.structure_mask`).
     """
 
     nr: np.ndarray
@@ -56,6 +57,7 @@ class BedGeometry:
     area_coef: np.ndarray
     ref_index: np.ndarray
     ref_rays: np.ndarray
+    structure: np.ndarray = None
 
 
 def bed_geometry(cal, intrinsics, max_ref=3000, rng=0):
@@ -90,6 +92,7 @@ def bed_geometry(cal, intrinsics, max_ref=3000, rng=0):
         area_coef=footprint_coef(cal.normal, intrinsics, rays) * np.float32(cal.depth_scale ** 2),
         ref_index=ref.astype(np.int64),
         ref_rays=np.ascontiguousarray(rays.reshape(-1, 3)[ref] * k),
+        structure=None if cal.structure_mask is None else np.asarray(cal.structure_mask, bool),
     )
 
 
@@ -239,6 +242,8 @@ def body_mask(height, s_len, s_wid, geom, pixel_area, min_height_m=0.04, max_hei
     m = (height > min_height_m) & (height < max_height_m)
     m &= np.abs(s_len) < np.float32(geom.half_length - END_INSET_M)
     m &= np.abs(s_wid) < np.float32(geom.half_width + margin_m)
+    if geom.structure is not None and geom.structure.shape == m.shape:
+        m &= ~geom.structure
     m8 = cv2.morphologyEx(m.view(np.uint8), cv2.MORPH_OPEN, _OPEN_KERNEL)
     n, lab = cv2.connectedComponents(m8, connectivity=8)
     if n <= 1:

@@ -256,7 +256,10 @@ class CoreMonitor:
         self._unit_since = -math.inf          # measure the new unit on the next frame
         if self.calibration is not None:
             mask = _reproject_mask(self.calibration.mattress_mask, old, intrinsics)
-            self.calibration = dataclasses.replace(self.calibration, mattress_mask=mask, image_shape=self.shape)
+            st = self.calibration.structure_mask
+            st = None if st is None else _reproject_mask(st, old, intrinsics, erode=False)
+            self.calibration = dataclasses.replace(self.calibration, mattress_mask=mask, image_shape=self.shape,
+                                                   structure_mask=st)
             self.geom = bed_geometry(self.calibration, intrinsics, rng=self.params.seed)
 
     def _measure_unit(self, depth, t, vf):
@@ -582,14 +585,14 @@ class CoreMonitor:
         self._prev = None
 
 
-def _reproject_mask(mask, src, dst):
+def _reproject_mask(mask, src, dst, erode=True):
     """A per-pixel mask of intrinsics `src` on the pixels of `dst` (same camera; nearest pixel; False outside).
 
-    The source mask is eroded by one pixel first when it keeps enough pixels, so that the finer pixels of a
-    crop do not pick up the rim of a coarse mask (bed edge, blanket folds) as mattress.
+    With `erode`, the source mask is eroded by one pixel first when it keeps enough pixels, so that the finer
+    pixels of a crop do not pick up the rim of a coarse mask (bed edge, blanket folds) as mattress.
     """
     m = np.asarray(mask, dtype=np.uint8)
-    eroded = cv2.erode(m, np.ones((3, 3), np.uint8))
+    eroded = cv2.erode(m, np.ones((3, 3), np.uint8)) if erode else m
     if np.count_nonzero(eroded) >= 100:
         m = eroded
     u = np.rint((np.arange(dst.width) - dst.cx) / dst.fx * src.fx + src.cx).astype(np.int64)
