@@ -37,6 +37,12 @@ def register(sub):
     p.add_argument("--no-blanket", dest="blanket", action="store_false", help="no blanket")
     p.add_argument("--posture", choices=("supine", "left", "right"), help="starting posture (default: drawn)")
     p.add_argument("--clean", action="store_true", help="no depth-network noise (truth comparisons)")
+    p.add_argument("--noise", choices=("legacy", "envelope"), default=None,
+                   help="depth-error model: legacy (the fixed mild model, default) or envelope (randomised per "
+                        "recording from the seed; level 1 unless --noise-level)")
+    p.add_argument("--noise-level", type=float, metavar="L",
+                   help="depth-error envelope level: 0 clean depth, 1 the envelope, 1.5 beyond (max 3); "
+                        "implies --noise envelope")
     p.add_argument("--gray", action="store_true", help="also store synthetic grey/IR frames (gray.npy)")
     p.add_argument("--seizure", choices=("gtcs", "gtcs-no-tonic", "clonic", "hypermotor"),
                    help="for 'night': add a seizure of this kind")
@@ -67,6 +73,13 @@ def run(args):
         raise UsageError("--seizure-at needs --seizure KIND")
     if args.light_events and not args.gray:
         raise UsageError("--light-events needs --gray (they only change the grey image)")
+    if args.noise_level is not None and not 0.0 <= args.noise_level <= 3.0:
+        raise UsageError(f"--noise-level must be within 0..3, got {args.noise_level}")
+    if args.noise == "legacy" and args.noise_level is not None:
+        raise UsageError("--noise-level selects the envelope: it cannot go with --noise legacy")
+    if args.clean and (args.noise or args.noise_level is not None):
+        raise UsageError("--clean means no depth noise: it cannot go with --noise / --noise-level")
+    level = args.noise_level if args.noise_level is not None else (1.0 if args.noise == "envelope" else None)
     lights = [e.strip() for e in args.light_events.split(",") if e.strip()] if args.light_events else None
     tty = sys.stderr.isatty()
 
@@ -78,7 +91,8 @@ def run(args):
                    fps=args.fps, res=args.res, tilt_deg=args.tilt_deg, roll_deg=args.roll_deg,
                    yaw_deg=args.yaw_deg, placement=args.placement, blanket=args.blanket, clean=args.clean,
                    gray=args.gray, posture=args.posture, seizure=args.seizure, seizure_at_min=args.seizure_at,
-                   light_events=lights, progress=progress, motion_truth=args.motion_truth)
+                   light_events=lights, progress=progress, motion_truth=args.motion_truth,
+                   noise_level=level)
     print(out)
     if args.preview:
         print(preview(out))

@@ -4,7 +4,10 @@ Public API
 ----------
 simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10, res=(160, 120), tilt_deg=0, roll_deg=0,
          yaw_deg=0, placement='foot', blanket=True, clean=False, gray=False, ...) -> Path
-    Write a `nocturne-depth/1` recording with `truth.json` beside `meta.json`.
+    Write a `nocturne-depth/1` recording with `truth.json` beside `meta.json`. `noise_level=L` selects the
+    randomised depth-error envelope at level L (default: the legacy noise model, as before).
+simulate_levels(scenario, outs={level: dir, ...}, **simulate's keywords) -> {level: Path}
+    Render once, write every level of the same envelope draws (docs/simulator.md).
 Simulation(scenario, seed, duration_s, fps, res, placement, ...).frames() -> iterator of Frame
     The same, in process (clean and noisy depth, labels, per-frame truth).
 list_scenarios() -> [(name, default_seconds, description)]
@@ -13,7 +16,8 @@ preview(rec_or_sim, index=None, out=None) -> Path of a PNG (colour-mapped height
 truth.json (format "nocturne-sim-truth/1")
 ------------------------------------------
 scenario, seed, duration_s, fps, width, height, placement, tilt_deg, roll_deg, yaw_deg, blanket, clean,
-noise {...}, person {scale, breath_rate_hz, breath_depth_m, posture, x}, room {...},
+noise {...} (legacy: NoiseParams fields; envelope: preset "envelope", level, the effective parameters at
+        that level, drawn {level-1 draws}, light_steps [[start, end, step]]), person {scale, breath_rate_hz, breath_depth_m, posture, x}, room {...},
 camera {position (world m), R_wc (3x3 world->camera), plane_normal, plane_d, camera_height_above_bed_m,
         optical_axis_pitch_down_deg, image_roll_deg},
 bed_plane {normal (camera frame, unit, toward the camera), d}: height above the mattress top = n·p + d,
@@ -32,14 +36,15 @@ World frame: z up, floor 0, mattress top 0.5 m, bed centred at x = y = 0, head t
 Speed figures: `python -m appliance.sim.benchmark [--json]`.
 """
 
-from .generate import Frame, Simulation, simulate
-from .noise import NoiseParams
+from .generate import Frame, Simulation, simulate, simulate_levels
+from .noise import EnvelopeParams, NoiseParams
 from .preview import preview
 from .scenarios import SCENARIOS, list_scenarios
 from .writer import SyntheticRecordingWriter
 
 __all__ = [
            "SCENARIOS",
+           "EnvelopeParams",
            "Frame",
            "NoiseParams",
            "Simulation",
@@ -47,4 +52,5 @@ __all__ = [
            "list_scenarios",
            "preview",
            "simulate",
+           "simulate_levels",
 ]

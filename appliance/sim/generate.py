@@ -4,6 +4,7 @@
 `simulate()` writes a `nocturne-depth/1` recording plus `truth.json` beside `meta.json`.
 """
 
+import contextlib
 import dataclasses
 import math
 from pathlib import Path
@@ -15,7 +16,7 @@ from ..recording import RecordingWriter, write_json_atomic
 from . import raycast
 from .body import body_primitives, chest_top, pet_primitives
 from .camera import PLACEMENTS, bumped, make_camera
-from .noise import DepthNoise, NoiseParams
+from .noise import check_level, make_noise
 from .scenarios import SCENARIOS, build_script
 from .scene import L_CAREGIVER, L_PATIENT, L_PET, Bedroom, Blanket, Renderer, body_height_p95
 from .writer import SyntheticRecordingWriter
@@ -39,6 +40,7 @@ class Frame:
     velocity: object = None      # (H, W, 3) float32 world m/s of the surface each pixel shows (motion_truth)
     motion_mps: object = None    # mean |vertical speed| of the visible body over the bed (motion_truth)
     region_vz_mps: object = None  # (6,) signed mean vertical speed per bed region, None where empty
+    levels: object = None        # envelope noise: {level: (depth, scale)} for every level written
 
 
 class Simulation:
@@ -55,7 +57,11 @@ class Simulation:
     tilt_deg, roll_deg, yaw_deg : camera attitude offsets about the nominal aim (degrees).
     blanket : bool, a blanket over the person up to the chest.
     clean : bool, no noise at all (truth comparisons).
-    noise : NoiseParams overriding the default (ignored when `clean`).
+    noise : NoiseParams overriding the legacy default (ignored when `clean`), or with `noise_level`
+        EnvelopeParams fixing the envelope's draws.
+    noise_level : None (the legacy noise model) or the depth-error envelope's level (0 clean, 1, 1.5 ...), or
+        a sequence of levels written from the same render and draws (each Frame's `levels`; `depth` is the
+        first level's).
     posture, seizure, seizure_at_s : forwarded to `build_script`.
     gray : bool, also render grey/IR frames (phase 2; see render_gray).
     light_events : with gray, names from render_gray.LIGHT_EVENTS.
@@ -66,7 +72,7 @@ class Simulation:
     def __init__(self, scenario="quiet", seed=0, duration_s=None, fps=10.0, res=(160, 120), placement="foot",
                  tilt_deg=0.0, roll_deg=0.0, yaw_deg=0.0, blanket=True, clean=False, noise=None, posture=None,
                  seizure=None, seizure_at_s=None, gray=False, hfov_deg=70.0, light_events=None,
-                 motion_truth=False):
+                 motion_truth=False, noise_level=None):
         if not 1.0 <= float(fps) <= 60.0:
             raise SimulationError(f"fps must be within 1..60, got {fps}")
         if placement not in PLACEMENTS:
@@ -89,8 +95,8 @@ class Simulation:
         self.blanket = Blanket(self.room, rng=r_scene) if blanket else None
         self.renderer = Renderer(self.room, self.camera0,
                                  self.blanket.drape_boxes() if self.blanket is not None else ())
-        self.noise_params = NoiseParams.clean() if clean else (noise or NoiseParams())
-        self.noise = DepthNoise(self.noise_params, (self.res[1], self.res[0]), self.fps, rng=r_noise)
+        self.noise = make_noise(clean, noise, noise_level, (self.res[1], self.res[0]), self.fps, r_noise)
+        self.noise_params = self.noise.p
         self.clean = bool(clean)
         self.motion_truth = bool(motion_truth)
         self.gray = None
@@ -259,9 +265,10 @@ class Simulation:
             vel = self._velocity(t_nom, prims, bf, clean) if self.motion_truth else None
             mot, reg = self._motion_stats(clean, label, vel) if vel is not None else (None, None)
             yield Frame(i, t, depth, clean, label, body_height_p95(self.renderer, clean, label),
-                        self._chest_vz(t_nom), self.noise.last_scale, gray, vel, mot, reg)
+                        self._chest_vz(t_nom), self.noise.last_scale, gray, vel, mot, reg,
+                        self.noise.last_levels)
 
-    def truth(self, frames_t, heights, vz, scales, extra_frames=None):
+    def truth(self, frames_t, heights, vz, scales, extra_frames=None, noise_level=None):
         """The truth.json dict (see the module docstring of appliance.sim for the schema)."""
         top = self.room.mattress_top
         cam = self.camera_segments[0]
@@ -275,7 +282,7 @@ class Simulation:
             "format": TRUTH_FORMAT, "scenario": self.scenario, "seed": self.seed,
             "duration_s": self.script.duration, "fps": self.fps, "width": self.res[0], "height": self.res[1],
             "placement": self.placement, **self.attitude, "blanket": self.blanket is not None,
-            "clean": self.clean, "noise": dataclasses.asdict(self.noise_params),
+            "clean": self.clean, "noise": self.noise.truth(*(() if noise_level is None else (noise_level,))),
             "person": dict(self.script.params), "room": dataclasses.asdict(self.room),
             "camera": cam,
             "bed_plane": {"normal": cam["plane_normal"], "d": cam["plane_d"],
@@ -316,50 +323,101 @@ def _carry(q, p, p2):
 def simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10.0, res=(160, 120), tilt_deg=0.0,
              roll_deg=0.0, yaw_deg=0.0, placement="foot", blanket=True, clean=False, gray=False, noise=None,
              posture=None, seizure=None, seizure_at_min=None, light_events=None, dtype=None, progress=None,
-             motion_truth=False):
+             motion_truth=False, noise_level=None):
     """Simulate `scenario` and write the recording directory `out` (+ truth.json); returns its Path.
 
     `minutes` or `seconds` set the length (default: the scenario's). `dtype` of depth defaults to float16,
-    float32 for `clean` recordings (truth comparisons at sub-mm level). `progress(i, n)` is called per frame.
-    `motion_truth` adds per-frame `motion_mps` and `region_vz_mps` (the core's motion signals, true) to
-    truth.json (slower: the scene is posed three times per frame).
+    float32 for `clean` recordings and noise level 0 (truth comparisons at sub-mm level). `progress(i, n)` is
+    called per frame. `motion_truth` adds per-frame `motion_mps` and `region_vz_mps` (the core's motion
+    signals, true) to truth.json (slower: the scene is posed three times per frame).
+    `noise_level` None keeps the legacy noise model (`noise` or `NoiseParams()`); a number selects the
+    depth-error envelope at that level (0 clean depth, 1 the envelope, 1.5 beyond; see appliance.sim.noise).
+    `out` may also be a {level: directory} mapping: that is `simulate_levels` (returns {level: Path}).
     """
     if minutes is not None and seconds is not None:
         raise SimulationError("give minutes or seconds, not both")
     dur = seconds if seconds is not None else (minutes * 60.0 if minutes is not None else None)
     if scenario not in SCENARIOS:
         raise SimulationError(f"scenario {scenario!r} unknown; allowed: {', '.join(SCENARIOS)}")
+    if isinstance(out, dict):
+        if noise_level is not None:
+            raise SimulationError("give the levels as the keys of the output mapping, not noise_level")
+        outs = _level_outs(out)
+        noise_level = list(outs)
+    else:
+        if noise_level is not None:
+            noise_level = check_level(noise_level)
+        outs = {noise_level: Path(out)}
     sim = Simulation(scenario, seed, dur, fps, res, placement, tilt_deg, roll_deg, yaw_deg, blanket, clean,
                      noise, posture, seizure, None if seizure_at_min is None else 60.0 * seizure_at_min, gray,
-                     light_events=light_events, motion_truth=motion_truth)
-    out = Path(out)
-    dtype = dtype or (np.float32 if clean else np.float16)
-    meta = {"simulated": True, "scenario": scenario, "seed": int(seed)}
-    if gray:
-        g = sim.gray.shape
-        writer = SyntheticRecordingWriter(out, sim.intrinsics, sim.fps, meta=meta,
-                                          streams={"gray": (g, np.uint8)}, dtype=dtype, sync_every=1000)
-    else:
-        writer = RecordingWriter(out, sim.intrinsics, sim.fps, meta=meta, dtype=dtype, sync_every=1000)
-    ts, hs, vz, sc, mot, reg = [], [], [], [], [], []
-    n = sim.n_frames
-    with writer:
-        for f in sim.frames():
-            if f.gray is not None:
-                writer.append(f.t, f.depth, gray=f.gray)
+                     light_events=light_events, motion_truth=motion_truth, noise_level=noise_level)
+    with contextlib.ExitStack() as stack:
+        writers = {}
+        for lv, path in outs.items():
+            meta = {"simulated": True, "scenario": scenario, "seed": int(seed),
+                    **({} if lv is None else {"noise_level": lv})}
+            dt = dtype or (np.float32 if clean or lv == 0 else np.float16)
+            if gray:
+                g = sim.gray.shape
+                w = SyntheticRecordingWriter(path, sim.intrinsics, sim.fps, meta=meta,
+                                             streams={"gray": (g, np.uint8)}, dtype=dt, sync_every=1000)
             else:
-                writer.append(f.t, f.depth)
+                w = RecordingWriter(path, sim.intrinsics, sim.fps, meta=meta, dtype=dt, sync_every=1000)
+            writers[lv] = stack.enter_context(w)
+        ts, hs, vz, mot, reg = [], [], [], [], []
+        sc = {lv: [] for lv in outs}
+        n = sim.n_frames
+        for f in sim.frames():
+            for lv, w in writers.items():
+                depth, scale = (f.depth, f.scale) if f.levels is None else f.levels[lv]
+                if f.gray is not None:
+                    w.append(f.t, depth, gray=f.gray)
+                else:
+                    w.append(f.t, depth)
+                sc[lv].append(scale)
             ts.append(f.t)
             hs.append(f.body_height_m)
             vz.append(f.chest_vz_mps)
-            sc.append(f.scale)
             if motion_truth:
                 mot.append(None if f.motion_mps is None else round(f.motion_mps, 6))
                 reg.append([None if v is None else round(v, 6) for v in f.region_vz_mps])
             if progress is not None:
                 progress(f.index + 1, n)
         if not ts:
-            raise SimulationError(f"{out}: no frame was rendered (duration {sim.script.duration} s too short)")
+            raise SimulationError(f"{', '.join(map(str, outs.values()))}: no frame was rendered "
+                                  f"(duration {sim.script.duration} s too short)")
         extra = {"motion_mps": mot, "region_vz_mps": reg} if motion_truth else None
-        write_json_atomic(out / "truth.json", sim.truth(ts, hs, vz, sc, extra))
-    return out
+        for lv, path in outs.items():
+            write_json_atomic(path / "truth.json", sim.truth(ts, hs, vz, sc[lv], extra, noise_level=lv))
+    return outs if isinstance(out, dict) else outs[noise_level]
+
+
+def simulate_levels(scenario, outs, **kwargs):
+    """Simulate `scenario` once and write it at several depth-error envelope levels; returns {level: Path}.
+
+    `outs` maps level (0 clean depth, 0.5, 1 the envelope, 1.5 beyond; any within 0..3) to the recording
+    directory to create; the other keyword arguments are `simulate`'s (not `noise_level`, nor `clean`).
+    Every frame is rendered once; each level applies the SAME drawn envelope (the recording's parameters
+    drawn from `seed`, and the same per-frame random draws) with its magnitudes multiplied by the level, so
+    the recordings differ only in how large the depth errors are. Frame drops and timestamp jitter are the
+    same at every level, so frames, timestamps and truth (except `noise` and `frames.depth_scale`) are shared.
+    `simulate(..., noise_level=L, seed=s)` writes the same recording as `simulate_levels(..., {L: dir}, seed=s)`.
+    """
+    if not isinstance(outs, dict):
+        raise SimulationError(f"outs must map noise level -> output directory, got {type(outs).__name__}")
+    return simulate(scenario, outs, **kwargs)
+
+
+def _level_outs(outs):
+    if not outs:
+        raise SimulationError("outs is empty: give at least one noise level -> output directory")
+    res = {}
+    for k, v in outs.items():
+        lv = check_level(k)
+        if lv in res:
+            raise SimulationError(f"noise level {k!r} given twice")
+        res[lv] = Path(v)
+    paths = [p.resolve() for p in res.values()]
+    if len(set(paths)) != len(paths):
+        raise SimulationError("two noise levels share one output directory")
+    return res
