@@ -122,12 +122,14 @@ def test_bumped_camera_is_a_fault_then_recalibrated_never_motion():
     assert kinds == [("calibrated", "bed-plane"), ("fault", "camera-moved"), ("calibrated", "bed-plane"),
                      ("fault_clear", "camera-moved")]
     fault_t, cal_t = evs[1]["t"], evs[2]["t"]
-    assert t_bump <= fault_t <= t_bump + 2.0
+    # Raised on persistent evidence (the whole image shifted, the plane settled at a new pose), and
+    # re-calibrated well within 10 s of the knock.
+    assert t_bump <= fault_t <= t_bump + 5.0
     assert evs[1]["angle_deg"] == pytest.approx(math.hypot(3, 2), abs=1.0)
-    assert evs[2]["reason"] == "camera-moved" and cal_t <= fault_t + 3.0
+    assert evs[2]["reason"] == "camera-moved" and cal_t <= t_bump + 10.0
     for s in sigs:
-        if t_bump <= s.t < cal_t:
-            assert not s.valid
+        # Withheld only from the knock (the whole image jumped) until the new view is calibrated.
+        assert s.valid == (s.t >= 0.35 and not t_bump <= s.t < cal_t - 1e-9), s.t
         if s.valid and math.isfinite(s.motion_mps):
             assert s.motion_mps < 1e-3           # the bump never shows up as motion
     _, d_after = plane_truth(pos, after)
@@ -220,8 +222,9 @@ def test_parameters_are_validated_by_name():
 
 
 def test_simulated_camera_bump_with_network_noise():
-    """End to end on the simulator's noisy depth: a knock of ~5° is a fault and a re-calibration; the
-    frames in between are invalid and nothing valid shows the knock as motion."""
+    """End to end on the simulator's noisy depth: a knock of ~5° is a fault and a re-calibration within
+    10 s; the frames in between are withheld (the new view is not yet calibrated) and no valid frame shows
+    the knock as motion."""
     from appliance.sim import Simulation
 
     sim = Simulation("camera-bump", seed=2, duration_s=26, fps=10)
@@ -237,8 +240,8 @@ def test_simulated_camera_bump_with_network_noise():
                      ("fault", "camera-moved", None), ("calibrated", "bed-plane", "camera-moved"),
                      ("fault_clear", "camera-moved", None), ("calibrated", "bed-plane", "refined")]
     t_fault, t_cal = evs[2]["t"], evs[3]["t"]
-    assert bump["start"] < t_fault < bump["end"] + 2.5
-    assert t_cal < t_fault + 5.0
+    assert bump["start"] < t_fault < bump["start"] + 6.0
+    assert t_cal < bump["start"] + 10.0
     assert evs[2]["angle_deg"] > 2.0
     for s in sigs:
         if bump["start"] + 0.1 <= s.t < t_cal:

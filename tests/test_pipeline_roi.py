@@ -94,8 +94,10 @@ def test_analyzer_follows_a_change_of_intrinsics_without_spurious_events_and_ala
     assert an.core.depth_unit == pytest.approx(1.0, abs=0.02)   # the whole frame's units once more
 
 
-def test_without_the_unit_measurement_the_crop_would_look_like_a_moved_camera():
-    """The check above can fail: the same depth with the unit left at 1 raises a false 'camera-moved'."""
+def test_a_depth_scale_step_is_never_a_moved_camera():
+    """The same depth with the crop's unit left at 1 (a global scale step of the whole depth map) raised a
+    false 'camera-moved' when the watch trusted the mattress residual; a scale step shifts nothing in the
+    image, so now it cannot (the per-frame scale correction absorbs it)."""
     s = config.from_dict({}, source="<test>")
     sim = Simulation("quiet", seed=1, duration_s=14.0, fps=10.0, res=(160, 120))
     cam = sim.intrinsics
@@ -114,7 +116,8 @@ def test_without_the_unit_measurement_the_crop_would_look_like_a_moved_camera():
                 an.set_intrinsics(intr, cam)
                 an.core._unit_since = None   # what the core did before it measured the unit
         events += an.process(f.t, depth)
-    assert ("fault", "camera-moved") in [(e["event"], e.get("kind")) for e in events]
+    assert crop is not None
+    assert ("fault", "camera-moved") not in [(e["event"], e.get("kind")) for e in events]
 
 
 # ------------------------------------------------------------------ a relative model's scale on the crop

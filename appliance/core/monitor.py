@@ -64,8 +64,11 @@ class CoreParams:
     recheck_s : s, period of the bed-normal check.                         (calibration.recheck_s)
     moved_angle_deg : deg, bed-normal change meaning the camera moved.     (calibration.moved_angle_deg)
     moved_offset_m : m, bed-plane offset change meaning the camera moved.  (calibration.moved_offset_m)
-    moved_residual_m : m, median |height| of the mattress meaning the plane no longer fits.
-    moved_confirm_s : s, how long a suspicion must last before the plane is re-fitted.
+    moved_residual_m : m, median |height| of the mattress that puts the plane in doubt.
+    moved_confirm_s : s, how long a doubt must last, with consistent evidence of a new pose, before the
+        plane is re-fitted (and 'camera-moved' raised if it differs).
+    moved_shift_deg : deg, a shift of the whole static depth image this large (as a view angle) is evidence
+        that the camera turned.
     min_body_height_m : m, lowest height of a body pixel.                   (detector.min_body_height_m)
     max_body_height_m : m, highest.
     bed_length_m, bed_width_m : m, the mattress size the technician measured (0: unknown; ends the camera
@@ -97,7 +100,8 @@ class CoreParams:
     moved_angle_deg: float = 2.0
     moved_offset_m: float = 0.05
     moved_residual_m: float = 0.03
-    moved_confirm_s: float = 1.0
+    moved_confirm_s: float = 3.0
+    moved_shift_deg: float = 1.0
     min_body_height_m: float = 0.04
     max_body_height_m: float = 1.2
     camera_to_mattress_m: float = 0.0
@@ -118,6 +122,7 @@ class CoreParams:
 
     def __post_init__(self):
         for name in ("plane_threshold_m", "recheck_s", "moved_angle_deg", "moved_offset_m", "moved_residual_m",
+                     "moved_shift_deg",
                      "min_body_height_m", "max_body_height_m", "recalib_interval_s", "occupied_min_area_m2",
                      "max_dt_s"):
             v = getattr(self, name)
@@ -231,6 +236,13 @@ class CoreMonitor:
         self._refine_until = math.inf
         self.depth_unit = 1.0       # incoming depth x depth_unit = depth in the calibration's units
         self._unit_since = None     # t of the intrinsics change whose unit is still to be measured (or -inf)
+        self._watch = deque(maxlen=512)   # (t, reference-plane normal or None) of the frames in doubt
+        self._ref_depth = None      # (H, W) float32 m, the view at calibration, for the image-shift test
+        self._next_evidence = -math.inf
+        self._ref_edges = None      # _edges of _ref_depth, computed when first needed
+        self._edges_prev = None     # (t, _edges) of the latest frame in doubt
+        self._jump_t = None         # t of a jump of the whole image, while it is being confirmed
+        self.in_doubt = False       # the last frame was analysed while the plane was in doubt
 
     # ------------------------------------------------------------------ intrinsics change
     def set_intrinsics(self, intrinsics):
@@ -253,6 +265,9 @@ class CoreMonitor:
         self._pixel_area = None
         self._bg_t = -math.inf
         self._next_normal_check = -math.inf   # verify the normal (scale-free) on the first new frame
+        self._watch.clear()
+        self._ref_depth = self._ref_edges = None   # taken again from the first new frame not in doubt
+        self._edges_prev = self._jump_t = None
         self._unit_since = -math.inf          # measure the new unit on the next frame
         if self.calibration is not None:
             mask = _reproject_mask(self.calibration.mattress_mask, old, intrinsics)
@@ -357,6 +372,9 @@ class CoreMonitor:
         self._k_slow = None
         self._suspect_since = None
         self._in_doubt = False
+        self._watch.clear()
+        if reason != "refined":
+            self._ref_depth = self._ref_edges = None   # the next frame not in doubt is the new view
         self._next_normal_check = t + self.params.recheck_s
         self.background = None
         self.body = None
@@ -438,6 +456,8 @@ class CoreMonitor:
         if self.calibration is None or self.fault == "camera-moved":
             self._try_calibrate(t, events)
             if self.calibration is None or self.fault is not None or not events:
+                # Only after a real move (the whole image shifted): until the new view is calibrated, its
+                # depth says nothing against the old calibration (1-3 s; the detector bridges the gap).
                 return FrameSignals.invalid(t, vf), events
             # fall through: the frame that completed the calibration is processed too
         if vf < p.min_valid_fraction:
@@ -449,6 +469,12 @@ class CoreMonitor:
         if self.body is not None:
             exclude = cv2.dilate(self.body.view(np.uint8), _DILATE).view(bool)
         k, n_used = scale_correction(depth, g, exclude) if p.scale_correction else (1.0, -1)
+        if n_used == 0:
+            # No scale from this frame (the mattress covered or garbage there): the recent scale stands in.
+            if self._k_slow is None:
+                self._prev = None
+                return FrameSignals.invalid(t, vf), events
+            k = self._k_slow
         zk = depth * np.float32(k) if k != 1.0 else depth
         h = zk * g.nr
         h += np.float32(g.d)
@@ -459,36 +485,45 @@ class CoreMonitor:
         okr = np.isfinite(hr)
         ref_frac = float(np.count_nonzero(okr)) / max(len(g.ref_index), 1)
         residual = fast_median(np.abs(hr[okr])) if np.count_nonzero(okr) >= 20 else math.nan
+        if self._garbage(h, t):
+            return FrameSignals.invalid(t, vf, residual, k * self.depth_unit), events
+        # Doubt about the plane (never a reason to stop analysing: see `_watch_plane`).
         suspect = not (residual <= p.moved_residual_m) or ref_frac < 0.3 or n_used == 0
         if not suspect and self._k_slow is not None and abs(k / self._k_slow - 1.0) * g.d > p.moved_offset_m:
             suspect = True
         refining = self._refine is not None
-        if not suspect and (refining or t >= self._next_normal_check or self._in_doubt):
+        plane = None
+        if suspect or refining or t >= self._next_normal_check or self._in_doubt:
             self._next_normal_check = t + p.recheck_s
             sel = idx[okr]
             pts = g.ref_rays[np.searchsorted(g.ref_index, sel)] * zk.ravel()[sel][:, None]
             plane = self._ref_plane(pts, hr[okr])
             ang = angle_between_deg(plane[0], self.calibration.normal) if plane else math.nan
             self._in_doubt = not (ang <= p.moved_angle_deg)
-            suspect = self._in_doubt
+            suspect = suspect or self._in_doubt
             if refining and not suspect:
                 # Accumulate this frame's plane in raw depth units (undo the per-frame scale, so the average
                 # offset is the metric camera height with the scale jitter averaged out).
                 self._refine[0] += plane[0]
                 self._refine[1] += plane[1] / k
                 self._refine[2] += 1
+        self.in_doubt = suspect
         if suspect:
-            if self._suspect_since is None:
-                self._suspect_since = t
-            self._prev = None
-            if t - self._suspect_since >= p.moved_confirm_s:
-                self._confirm_moved(t, events)
-            return FrameSignals.invalid(t, vf, residual, k * self.depth_unit), events
-        self._suspect_since = None
+            self._watch_plane(t, plane, events)
+            if self.geom is not g or self.fault is not None or self._jump_t is not None:
+                # Re-calibrated (this frame starts the new calibration's history), or the whole image just
+                # jumped (for the `JUMP_CONFIRM_S` until it is a move or swung back, its heights against the
+                # old calibration are not the body's).
+                self._prev = None
+                return FrameSignals.invalid(t, vf, residual, k * self.depth_unit), events
+        else:
+            self._suspect_since = None
+            if self._ref_depth is None and self.fault is None:
+                self._ref_depth = depth.copy()
         if self._refine is not None and t >= self._refine_until:
             self._finish_refine(t, events)
             return FrameSignals.invalid(t, vf, residual, k * self.depth_unit), events
-        if p.scale_correction:
+        if p.scale_correction and not suspect:
             a = min(1.0, 0.05 if self._k_slow is not None else 1.0)
             self._k_slow = k if self._k_slow is None else (1 - a) * self._k_slow + a * k
 
@@ -525,6 +560,22 @@ class CoreMonitor:
             self._bg_t = t
         return FrameSignals(t=t, valid=True, plane_residual_m=residual, valid_fraction=vf,
                             scale_correction=float(k * self.depth_unit), beside_area_m2=beside, **sig), events
+
+    def _garbage(self, h, t):
+        """Whether this frame is depth garbage: a large share of the mattress reference jumped, since the
+        last frame, faster than any body surface moves (`GARBAGE_SPEED_MPS`). A limb, a caregiver or a pet
+        covers a few per cent of the mattress per frame; a garbage frame of a network replaces a whole block
+        of the image at once. The frame is dropped and the next one is compared with the one before it."""
+        if self.height is None or self._prev is None or self.height.shape != h.shape:
+            return False
+        ref = self.geom.ref_index
+        dh = h.ravel()[ref] - self.height.ravel()[ref]
+        ok = np.isfinite(dh)
+        n = int(np.count_nonzero(ok))
+        if n < 50:
+            return False
+        jump = max(GARBAGE_MIN_JUMP_M, GARBAGE_SPEED_MPS * (t - self._prev[0]))
+        return np.count_nonzero(np.abs(dh[ok]) > jump) > GARBAGE_SHARE * n
 
     def _ref_plane(self, pts, hr):
         """Least-squares plane (n toward the camera, d) of the reference points, or None when too few."""
@@ -563,26 +614,133 @@ class CoreMonitor:
         events.append(self._adopt(cal, t, "refined", refine=False))
         events[-1]["frames_averaged"] = int(cnt)
 
-    def _confirm_moved(self, t, events):
-        cal = self._calibrate_recent(since=self._suspect_since)
-        same = False
-        if cal:
-            same, ang, off = self._same_plane(cal, self.calibration)
-        if same:
-            events.append(self._adopt(cal, t, "refresh"))
+    def _watch_plane(self, t, plane, events):
+        """A frame analysed in doubt: look for evidence that the camera moved, and decide.
+
+        Doubt (the mattress residual, a scale jump, a tilted per-frame plane) is what depth flicker, a
+        lens-like distortion, a moving duvet and a seizure shaking the mattress all produce, so it never
+        withholds a frame and never raises 'camera-moved' by itself. The evidence of a move is the whole
+        static image shifted: a bumped camera moves everything at once, a body moves only itself and its
+        bedding, and depth errors move nothing sideways (`_image_shift_deg`). A jump between two frames that
+        still stands `JUMP_CONFIRM_S` later against the view at calibration, or a shift against that view
+        after `moved_confirm_s` of doubt (a bracket sagging), raises 'camera-moved' (`_confirm_moved`).
+        Without it, after `DOUBT_REFRESH_S` of doubt the plane is re-fitted and adopted quietly when it is
+        the same, or when two re-fits agree on a new one (a mattress settling, a roll about the optical axis
+        that shifts nothing).
+        """
+        p = self.params
+        if self._suspect_since is None:
+            self._suspect_since = t
+            self._watch.clear()
+        self._watch.append((t, None if not plane else plane[0]))
+        if self.fault is not None or len(self._frames) < 2:
             return
+        cur = _edges(self._frames[-1][1])
+        prev = self._edges_prev if self._edges_prev is not None and self._edges_prev[0] == self._frames[-2][0] \
+            else (self._frames[-2][0], _edges(self._frames[-2][1]))
+        self._edges_prev = (self._frames[-1][0], cur)
+        jump = _shift_deg(prev[1], cur, self.intrinsics)
+        if jump is not None and jump >= p.moved_shift_deg:
+            self._jump_t = t
+            self._prev = None          # the whole image jumped: no speed across the knock
+        moved = False
+        if self._jump_t is not None and t - self._jump_t >= JUMP_CONFIRM_S:
+            moved = self._shift_from_view(cur)
+            if not moved:
+                self._jump_t = None    # it swung back: no move
+        elif t - self._suspect_since >= p.moved_confirm_s and t >= self._next_evidence:
+            self._next_evidence = t + 1.0
+            moved = self._shift_from_view(cur)
+        if moved:
+            self._confirm_moved(t, events, True)
+        elif t - self._suspect_since >= DOUBT_REFRESH_S:
+            self._confirm_moved(t, events, False)
+
+    def _shift_from_view(self, cur_edges):
+        """Whether the latest frame is shifted by >= `moved_shift_deg` against the view at calibration."""
+        if self._ref_depth is None or self._ref_depth.shape != cur_edges.shape:
+            return False
+        if self._ref_edges is None:
+            self._ref_edges = _edges(self._ref_depth)
+        shift = _shift_deg(self._ref_edges, cur_edges, self.intrinsics)
+        return shift is not None and shift >= self.params.moved_shift_deg
+
+    def _confirm_moved(self, t, events, moved):
+        """`moved`: 'camera-moved', and re-calibration on the frames after the knock. Otherwise re-fit the
+        plane on the frames in doubt: the same plane -> the mattress reference is refreshed quietly (a duvet
+        spread, a pillow moved); a new plane that the previous re-fit agreed with -> adopted quietly; else
+        the calibration stands and the watch goes on."""
+        if not moved:
+            cal = self._calibrate_recent(since=self._suspect_since)
+            if cal and (self._same_plane(cal, self.calibration)[0]
+                        or (self._candidate is not None and self._same_plane(cal, self._candidate, loose=0.5)[0])):
+                self._candidate = None
+                events.append(self._adopt(cal, t, "refresh"))
+                return
+            self._candidate = cal or None
+            self._suspect_since = t
+            self._watch.clear()
+            return
+        since = self._jump_t if self._jump_t is not None else self._suspect_since
+        cal = self._calibrate_recent(since=since)
         self.fault = "camera-moved"
         ev = {"t": float(t), "event": "fault", "kind": "camera-moved"}
         if cal:
+            _, ang, off = self._same_plane(cal, self.calibration)
             ev.update(angle_deg=round(ang, 3), offset_m=round(off, 4))
         else:
             ev["reason"] = cal.reason
         events.append(ev)
+        # Re-calibration uses only frames of the new view.
+        kept = [(tt, d) for tt, d in self._frames if tt >= since]
+        self._frames.clear()
+        self._frames.extend(kept)
         self._candidate = cal or None
         self._last_attempt = t
         self._suspect_since = None
-        self.body = None
+        self._jump_t = None
+        self._ref_depth = self._ref_edges = None
         self._prev = None
+
+
+JUMP_CONFIRM_S = 0.3      # s a jump of the whole image must stand before it is a move, not a swing
+GARBAGE_SPEED_MPS = 5.0   # no body surface moves faster (hypermotor limbs: ~2 m/s)
+GARBAGE_MIN_JUMP_M = 0.3
+GARBAGE_SHARE = 0.15       # share of the mattress reference that jumped in a garbage frame
+DOUBT_REFRESH_S = 20.0   # s of doubt without evidence of a move after which the mattress reference is re-fitted
+
+
+def _edges(depth):
+    """Gradient magnitude of log depth (H, W) float32, 0 where invalid: the image's edges, scale-free."""
+    ok = np.isfinite(depth) & (depth > 0)
+    lz = np.log(np.where(ok, depth, np.float32(1.0)).astype(np.float32))
+    fill = float(np.median(lz[ok])) if ok.any() else 0.0
+    lz[~ok] = fill
+    # Invalid pixels take their neighbourhood's median (isolated holes would otherwise be the sharpest
+    # "edges" of the image), and a light blur keeps pixel noise from whitening the correlation.
+    lz = np.where(ok, lz, cv2.medianBlur(lz, 5))
+    lz = cv2.GaussianBlur(lz, (0, 0), 1.0)
+    gx = cv2.Sobel(lz, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(lz, cv2.CV_32F, 0, 1, ksize=3)
+    return np.minimum(np.hypot(gx, gy), np.float32(1.0))
+
+
+_HANN = {}
+
+
+def _shift_deg(ref_edges, cur_edges, intrinsics):
+    """View angle (deg) of the shift between two edge images (`_edges`) by phase correlation, or None when
+    the correlation finds no clear peak."""
+    (dx, dy), resp = cv2.phaseCorrelate(ref_edges, cur_edges, _hann(ref_edges.shape))
+    if not resp > 0.05:
+        return None
+    return math.degrees(math.hypot(math.atan(dx / intrinsics.fx), math.atan(dy / intrinsics.fy)))
+
+
+def _hann(shape):
+    if shape not in _HANN:
+        _HANN[shape] = cv2.createHanningWindow((shape[1], shape[0]), cv2.CV_32F)
+    return _HANN[shape]
 
 
 def _reproject_mask(mask, src, dst, erode=True):
