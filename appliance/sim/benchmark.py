@@ -3,7 +3,8 @@
 Figures (best of several repeats, wall and process CPU time, so other processes on a shared machine
 inflate them less):
 full render of a still person (bare / under a blanket), a whole simulated frame of a quiet night (script,
-incremental render, truth, noise), the same with the grey/IR image, at 160x120 and 320x240.
+incremental render, truth, noise), the same with the grey/IR image, and the depth-noise models alone (legacy;
+envelope at one level and at four levels from the same draws), at 160x120 and 320x240.
 """
 
 import argparse
@@ -44,6 +45,17 @@ def measure(res, repeats=15, frames=80):
         name = "sim_frame_gray" if gray else "sim_frame"
         out[f"{name}_ms"] = 1000.0 * (time.perf_counter() - t0) / sim.n_frames
         out[f"{name}_cpu_ms"] = 1000.0 * (time.process_time() - c0) / sim.n_frames
+    # The depth-noise models alone, on rendered frames: legacy, and the envelope at one and at four levels
+    # (0, 0.5, 1, 1.5 from the same draws, as simulate_levels writes them).
+    clean = [f.clean for f in Simulation("quiet", seed=1, duration_s=frames / 10.0, res=res, clean=True).frames()]
+    for name, kw in (("noise_legacy", {}), ("noise_envelope", {"noise_level": 1.0}),
+                     ("noise_envelope_4_levels", {"noise_level": (0.0, 0.5, 1.0, 1.5)})):
+        def apply(kw=kw):
+            nz = Simulation("quiet", seed=1, duration_s=1.0, res=res, **kw).noise
+            for i, c in enumerate(clean):
+                nz.apply(c, i / 10.0)
+        out[f"{name}_ms"] = _best(apply, max(3, repeats // 3)) / len(clean)
+        out[f"{name}_cpu_ms"] = _best(apply, max(3, repeats // 3), time.process_time) / len(clean)
     return out
 
 

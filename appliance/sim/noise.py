@@ -160,7 +160,7 @@ ENVELOPE_RANGES = {
     "radial_corner": (0.005, 0.03),       # lens-like depth distortion at the image corners (fraction, +-)
     "radial_period_s": (60.0, 600.0),     # its slow drift (between 60 and 100 % of the amplitude)
     "pixel_sigma_m": (0.002, 0.008),      # white pixel noise std
-    "outlier_fraction": (0.0005, 0.003),  # pixels off by 10-100 %
+    "outlier_fraction": (0.0005, 0.003),  # pixels x or / by 1.1-2
     "invalid_fraction": (0.001, 0.01),    # pixels 0 (invalid)
     "edge_blur_px": (1.0, 3.0),           # Gaussian smear at depth discontinuities (px)
     "flatten_px": (5, 10, "int"),         # relief narrower than this box (px) ...
@@ -297,6 +297,7 @@ class EnvelopeNoise:
         n = max(2, self.p.field_cells)
         g = self._r_frame.standard_normal((max(2, round(n * h / w)), n)).astype(np.float32)
         f = cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)
+        f -= f.mean()          # zero mean: the global scale is the jitter's and the drift's alone
         return f / (f.std() + 1e-9)
 
     def keep_frame(self):
@@ -341,8 +342,12 @@ class EnvelopeNoise:
         edge = None
         hp = None
         if p.edge_blur_px and any(self.levels):
-            grad = cv2.morphologyEx(clean, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))
-            edge = (grad > EDGE_JUMP_M).astype(np.uint8)
+            # A discontinuity is a jump in the slope (second difference), not a steep slope: a surface seen
+            # at a grazing angle is no edge.
+            lap = np.abs(cv2.Laplacian(clean, cv2.CV_32F, ksize=1))
+            # At the border the mirrored neighbour turns a slope into a jump: take the inner neighbour's.
+            lap[0], lap[-1], lap[:, 0], lap[:, -1] = lap[1], lap[-2], lap[:, 1], lap[:, -2]
+            edge = (lap > EDGE_JUMP_M).astype(np.uint8)
         if p.flatten_fraction and any(self.levels):
             hp = np.clip(clean - cv2.blur(clean, (p.flatten_px, p.flatten_px)), -FLATTEN_CLIP_M, FLATTEN_CLIP_M)
         out = {}
@@ -373,10 +378,10 @@ class EnvelopeNoise:
         u = dr["u"]
         if p.outlier_fraction:
             o = u > 1.0 - L * p.outlier_fraction
-            # Off by 10-100 % (sign and size from this pixel's noise draw, which the outlier replaces).
+            # x or / by 1.1-2 (direction and size from this pixel's noise draw, which the outlier replaces).
             n = dr["pixel"][o]
-            off = np.minimum(0.1 + 0.3 * np.abs(n), 1.0)
-            d[o] = clean[o] * np.where(n < 0, 1.0 - 0.5 * off, 1.0 + off)
+            off = 1.0 + np.minimum(0.1 + 0.3 * np.abs(n), 1.0)
+            d[o] = clean[o] * np.where(n < 0, 1.0 / off, off)
         g_u, g_scale, y0, x0, g_val = dr["glitch"]
         if g_u < L * p.glitch_prob:
             h, w = d.shape
