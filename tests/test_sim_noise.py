@@ -190,14 +190,15 @@ def test_edge_smear_only_near_discontinuities_and_wider_with_level(rendered):
 
 def test_small_relief_is_flattened_by_its_fraction(rendered):
     p = only(EnvelopeParams.draw(9), flatten_fraction=0.2)
-    clean, noisy, _ = run(p, rendered, 10)
-    c, d = clean[3], noisy[1.0][3]
+    clean, noisy, _ = run(p, rendered, 10, levels=(1.0, 1.5))
+    c = clean[3]
     k = p.flatten_px
     relief = c - cv2.blur(c, (k, k))
     small = (np.abs(relief) > 0.005) & (np.abs(relief) < 0.1)
     assert small.sum() > 50
-    kept = (d - cv2.blur(c, (k, k)))[small] / relief[small]         # relief left, per pixel
-    assert np.median(kept) == pytest.approx(0.8, abs=0.01)
+    for lv in (1.0, 1.5):
+        kept = (noisy[lv][3] - cv2.blur(c, (k, k)))[small] / relief[small]     # relief left, per pixel
+        assert np.median(kept) == pytest.approx(1 - 0.2 * lv, abs=0.01)
 
 
 def test_garbage_frames_rate_and_level(rendered):
@@ -259,24 +260,31 @@ def test_level_zero_is_clean_and_levels_scale_the_same_draws(levels_sim):
     assert inv[1.5] / inv[1.0] == pytest.approx(1.5, rel=0.1) and inv[0.5] / inv[1.0] == pytest.approx(0.5, rel=0.1)
 
 
-def test_full_envelope_statistics_on_rendered_frames(levels_sim):
-    """All components on at once: what still reads cleanly off noisy vs clean depth."""
-    sim, frames = levels_sim
-    p = sim.noise.p
-    d = np.array([f.levels[1.0][0] for f in frames])
-    c = np.array([f.clean for f in frames])
-    assert (d == 0).mean() == pytest.approx(p.invalid_fraction, rel=0.15, abs=2e-4)
-    # Pixel noise: the fourth difference along a row of the error, where the clean depth is smooth, is the white
-    # noise's (std sqrt(70) sigma); the smooth field, scale and distortion cancel in it.
-    e = d - c
+def fourth_difference_noise(d, c):
+    """Std of white noise in d - c, from the fourth difference along rows where c is smooth (the smooth field,
+    scale and distortion cancel in it; white noise's has std sqrt(70) sigma)."""
     k = np.array([1, -4, 6, -4, 1], np.float32)
     d4 = lambda x: sum(k[i] * x[:, :, i:x.shape[2] - 4 + i] for i in range(5))
     ok = np.all([d[:, :, i:d.shape[2] - 4 + i] > 0 for i in range(5)], axis=0)
     ok &= np.abs(d4(c)) < 0.001
-    de = d4(e)
+    ok &= np.array([far_from(discontinuities(x), 8) for x in c])[:, :, 2:-2]     # away from the smear
+    de = d4(d - c)
     ok &= np.abs(de) < 0.2                                              # not an outlier
     assert ok.mean() > 0.3
-    assert np.std(de[ok]) / np.sqrt(70) == pytest.approx(p.pixel_sigma_m, rel=0.1)
+    return np.std(de[ok]) / np.sqrt(70)
+
+
+def test_full_envelope_statistics_on_rendered_frames(levels_sim):
+    """All components on at once: what still reads cleanly off noisy vs clean depth, at every level."""
+    sim, frames = levels_sim
+    p = sim.noise.p
+    c = np.array([f.clean for f in frames])
+    for lv in (0.5, 1.0, 1.5):
+        d = np.array([f.levels[lv][0] for f in frames])
+        assert (d == 0).mean() == pytest.approx(lv * p.invalid_fraction, rel=0.15, abs=2e-4)
+        assert fourth_difference_noise(d, c) == pytest.approx(lv * p.pixel_sigma_m, rel=0.1)
+        s = np.array([f.levels[lv][1] for f in frames]) - 1                # global scale, as truth says
+        assert s.std() == pytest.approx(lv * p.scale_sigma, rel=0.3)      # 12 s of a 0.3-3 s process
 
 
 def test_simulate_levels_equals_simulate_per_level_and_shares_the_truth(tmp_path):
