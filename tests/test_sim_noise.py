@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from appliance.cli import main
-from appliance.errors import SimulationError
+from appliance.errors import RecordingError, SimulationError
 from appliance.recording import open_recording
 from appliance.sim import EnvelopeParams, NoiseParams, Simulation, simulate, simulate_levels
 from appliance.sim.noise import ENVELOPE_RANGES, MAGNITUDES, DepthNoise, EnvelopeNoise
@@ -311,6 +311,9 @@ def test_simulate_levels_equals_simulate_per_level_and_shares_the_truth(tmp_path
     for bad in ({}, {-1: tmp_path / "x"}, {"one": tmp_path / "y"}, {1: tmp_path / "w", 2: tmp_path / "w"}):
         with pytest.raises(SimulationError):
             simulate_levels("quiet", bad, **kw)
+    with pytest.raises(RecordingError, match="l1: exists and is not empty"):
+        simulate_levels("quiet", {0.5: tmp_path / "new", 1: tmp_path / "l1"}, **kw)
+    assert not (tmp_path / "new").exists()
     with pytest.raises(SimulationError):
         simulate("quiet", tmp_path / "c", clean=True, noise_level=1, **kw)
     with pytest.raises(SimulationError):

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SimulationError
-from ..recording import RecordingWriter, write_json_atomic
+from ..recording import RecordingError, RecordingWriter, write_json_atomic
 from . import raycast
 from .body import body_primitives, chest_top, pet_primitives
 from .camera import PLACEMENTS, bumped, make_camera
@@ -420,4 +420,7 @@ def _level_outs(outs):
     paths = [p.resolve() for p in res.values()]
     if len(set(paths)) != len(paths):
         raise SimulationError("two noise levels share one output directory")
+    for p in res.values():     # before any is created: one bad directory must not leave the others half-made
+        if p.exists() and any(p.iterdir()):
+            raise RecordingError(f"{p}: exists and is not empty; refusing to overwrite a recording")
     return res
