@@ -639,30 +639,32 @@ class CoreMonitor:
         prev = self._edges_prev if self._edges_prev is not None and self._edges_prev[0] == self._frames[-2][0] \
             else (self._frames[-2][0], _edges(self._frames[-2][1]))
         self._edges_prev = (self._frames[-1][0], cur)
-        jump = _shift_deg(prev[1], cur, self.intrinsics)
+        body = None if self.body is None or self.body.shape != cur.shape else \
+            cv2.dilate(self.body.view(np.uint8), np.ones((9, 9), np.uint8)).view(bool)
+        jump = _shift_deg(prev[1], cur, self.intrinsics, body)
         if jump is not None and jump >= p.moved_shift_deg:
             self._jump_t = t
             self._prev = None          # the whole image jumped: no speed across the knock
         moved = False
         if self._jump_t is not None and t - self._jump_t >= JUMP_CONFIRM_S:
-            moved = self._shift_from_view(cur)
+            moved = self._shift_from_view(cur, body)
             if not moved:
                 self._jump_t = None    # it swung back: no move
         elif t - self._suspect_since >= p.moved_confirm_s and t >= self._next_evidence:
             self._next_evidence = t + 1.0
-            moved = self._shift_from_view(cur)
+            moved = self._shift_from_view(cur, body)
         if moved:
             self._confirm_moved(t, events, True)
         elif t - self._suspect_since >= DOUBT_REFRESH_S:
             self._confirm_moved(t, events, False)
 
-    def _shift_from_view(self, cur_edges):
+    def _shift_from_view(self, cur_edges, exclude=None):
         """Whether the latest frame is shifted by >= `moved_shift_deg` against the view at calibration."""
         if self._ref_depth is None or self._ref_depth.shape != cur_edges.shape:
             return False
         if self._ref_edges is None:
             self._ref_edges = _edges(self._ref_depth)
-        shift = _shift_deg(self._ref_edges, cur_edges, self.intrinsics)
+        shift = _shift_deg(self._ref_edges, cur_edges, self.intrinsics, exclude)
         return shift is not None and shift >= self.params.moved_shift_deg
 
     def _confirm_moved(self, t, events, moved):
@@ -716,10 +718,10 @@ def _edges(depth):
     lz = np.log(np.where(ok, depth, np.float32(1.0)).astype(np.float32))
     fill = float(np.median(lz[ok])) if ok.any() else 0.0
     lz[~ok] = fill
-    # Invalid pixels take their neighbourhood's median (isolated holes would otherwise be the sharpest
-    # "edges" of the image), and a light blur keeps pixel noise from whitening the correlation.
-    lz = np.where(ok, lz, cv2.medianBlur(lz, 5))
-    lz = cv2.GaussianBlur(lz, (0, 0), 1.0)
+    # A median takes out holes and outlier pixels (they would be the sharpest "edges" of the image), and a
+    # blur keeps pixel noise from whitening the correlation: what remains are the scene's real edges.
+    lz = cv2.medianBlur(np.where(ok, lz, cv2.medianBlur(lz, 5)), 5)
+    lz = cv2.GaussianBlur(lz, (0, 0), 1.5)
     gx = cv2.Sobel(lz, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(lz, cv2.CV_32F, 0, 1, ksize=3)
     return np.minimum(np.hypot(gx, gy), np.float32(1.0))
@@ -728,11 +730,18 @@ def _edges(depth):
 _HANN = {}
 
 
-def _shift_deg(ref_edges, cur_edges, intrinsics):
-    """View angle (deg) of the shift between two edge images (`_edges`) by phase correlation, or None when
-    the correlation finds no clear peak."""
-    (dx, dy), resp = cv2.phaseCorrelate(ref_edges, cur_edges, _hann(ref_edges.shape))
-    if not resp > 0.05:
+def _shift_deg(ref_edges, cur_edges, intrinsics, exclude=None):
+    """View angle (deg) by which the whole image shifted between two edge images (`_edges`), by phase
+    correlation, or None when the correlation finds no clear peak. `exclude` (H, W) bool pixels (the body,
+    dilated) take no part: a large thrashing body can otherwise be what the correlation follows."""
+    a, b = ref_edges, cur_edges
+    win = _hann(a.shape)
+    if exclude is not None:
+        # A smooth window, not a hole: a sharp mask common to both images would itself correlate at zero.
+        keep = cv2.GaussianBlur((~exclude).astype(np.float32), (0, 0), 4.0)
+        win = (win * keep).astype(np.float32)
+    (dx, dy), resp = cv2.phaseCorrelate(a - np.float32(a.mean()), b - np.float32(b.mean()), win)
+    if not resp > 0.1:
         return None
     return math.degrees(math.hypot(math.atan(dx / intrinsics.fx), math.atan(dy / intrinsics.fy)))
 
