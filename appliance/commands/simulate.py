@@ -30,6 +30,9 @@ def register(sub):
     p.add_argument("--fps", type=float, default=10.0, help="frames per second (default 10)")
     p.add_argument("--res", type=_res, default=(160, 120), help="WxH depth resolution (default 160x120)")
     p.add_argument("--placement", choices=PLACEMENTS, default="foot", help="camera mount (default foot)")
+    p.add_argument("--room", choices=("legacy", "random"), default="legacy",
+                   help="legacy: the one bedroom of old (default); random: bedroom, bed, body, lens and camera "
+                        "mount drawn from the seed (the placement picks the mount kind)")
     p.add_argument("--tilt-deg", type=float, default=0.0, help="extra camera pitch (deg, + = further down)")
     p.add_argument("--roll-deg", type=float, default=0.0, help="extra camera roll about the optical axis (deg)")
     p.add_argument("--yaw-deg", type=float, default=0.0, help="extra camera yaw (deg, + = to the right)")
@@ -78,7 +81,7 @@ def run(args):
                    fps=args.fps, res=args.res, tilt_deg=args.tilt_deg, roll_deg=args.roll_deg,
                    yaw_deg=args.yaw_deg, placement=args.placement, blanket=args.blanket, clean=args.clean,
                    gray=args.gray, posture=args.posture, seizure=args.seizure, seizure_at_min=args.seizure_at,
-                   light_events=lights, progress=progress, motion_truth=args.motion_truth)
+                   light_events=lights, progress=progress, motion_truth=args.motion_truth, room=args.room)
     print(out)
     if args.preview:
         print(preview(out))

@@ -18,6 +18,7 @@ DOFS = {
     "x": 0.0, "y": 0.12, "z_off": 0.0,          # pelvis position in the world (m); z from the support
     "yaw": 0.0, "pitch": 0.0, "roll": 0.0,      # root: heading, trunk raised toward upright, roll about y
     "standing": 0.0,                            # 0: trunk on the mattress, 1: feet on the floor
+    "rest_lowest": 0.0,                         # 1: whatever is lowest over the mattress rests on it (kneeling)
     "lift": 0.0,                                # trunk arch off the mattress (m), tonic phase
     "breath": 0.0, "abd_breath": 0.0,           # chest / abdomen top displacement (m)
     "neck_flex": 22.0, "neck_turn": 0.0, "neck_side": 0.0,
@@ -29,6 +30,7 @@ DOFS = {
 }
 
 SINK_M = 0.015      # how far the trunk presses into the mattress
+STATURE_M = 1.69    # standing height (floor to the top of the head) at scale 1.0, measured on the model
 
 
 class Prim(NamedTuple):
@@ -94,7 +96,7 @@ def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_h
     Parameters
     ----------
     dofs : mapping of DOF name -> value (degrees / metres), see `DOFS`.
-    scale : body size factor (1.0 ≈ 1.72 m adult; 0.75 ≈ a 12-year-old).
+    scale : body size factor (1.0: `STATURE_M` = 1.69 m standing; 0.75 ≈ a 12-year-old).
     label : integer label written in the render's label image for this person.
     mattress_top, floor : support heights (m, world z).
     bed_half : (half width, half length) of the mattress (m): limbs over it cannot sink into it.
@@ -125,7 +127,8 @@ def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_h
     parts.append(("c", neck0, neck0 + 0.08 * s * ndir, 0.05 * s, "neck"))
     parts.append(("e", neck0 + 0.15 * s * ndir, head_axes, s * np.array([0.075, 0.10, 0.09]), "head"))
     st = min(max(q["standing"], 0.0), 1.0)
-    for side, tag in ((-1, "l"), (1, "r")) if (not trunk_only or st > 0) else ():
+    # Standing or resting on the lowest part, the limbs place the body: trunk_only poses them too.
+    for side, tag in ((-1, "l"), (1, "r")) if (not trunk_only or st > 0 or q["rest_lowest"] > 0) else ():
         sh = np.array([side * 0.19 * s, 0.45 * s, -0.035 * s]) + 0.9 * up
         segs = _limb(sh, q[f"sh_flex_{tag}"], q[f"sh_abd_{tag}"], q[f"elb_{tag}"], side,
                      0.29 * s, 0.29 * s, 0.042 * s, 0.036 * s, leg=False)
@@ -145,6 +148,12 @@ def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_h
     feet = [p for p in parts if p[4].startswith("foot") or p[4].startswith("shin")]
     lowest_feet = min(min((R @ p[1])[2], (R @ p[2])[2]) - p[3] for p in feet) if st > 0 else 0.0
     z = (1 - st) * (mattress_top - SINK_M - lowest_trunk) + st * (floor - lowest_feet) + q["z_off"]
+    rl = min(max(q["rest_lowest"], 0.0), 1.0)
+    if rl > 0:
+        # Kneeling, crouching, sitting on the heels: the lowest point over the mattress (knees, shins,
+        # buttocks) rests on it; limbs hanging over the edge do not hold the body up.
+        z = (1 - rl) * z + rl * (mattress_top - SINK_M - _lowest_over_bed(parts, R, q, bed_half, lowest_trunk)
+                                 + q["z_off"])
     root = np.array([q["x"], q["y"], z])
     prims = []
     floor_z = mattress_top - SINK_M
@@ -164,6 +173,19 @@ def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_h
         else:
             prims.append(capsule(clamp(root + R @ p[1], p[3]), clamp(root + R @ p[2], p[3]), p[3], label, p[4]))
     return prims
+
+
+def _lowest_over_bed(parts, R, q, bed_half, lowest_trunk):
+    """Lowest z (root-relative, rotated) of the trunk and of the leg capsule ends over the mattress."""
+    low = lowest_trunk
+    for p in parts:
+        if p[0] != "c" or not p[4].startswith(("thigh", "shin", "foot")):
+            continue
+        for end in (p[1], p[2]):
+            w = R @ end
+            if abs(q["x"] + w[0]) <= bed_half[0] and abs(q["y"] + w[1]) <= bed_half[1]:
+                low = min(low, w[2] - p[3])
+    return low
 
 
 def chest_top(prims):

@@ -157,3 +157,121 @@ def bumped(camera, dpitch_deg, dyaw_deg, droll_deg):
     """The same camera after a knock: its attitude turned by the given offsets, position unchanged."""
     return Camera(camera.position, attitude_offset(dpitch_deg, droll_deg, dyaw_deg) @ camera.R_wc,
                   camera.intrinsics)
+
+
+# Drawn mounts (room="random"): which corner a 'corner' camera is in, with weights (why: a foot corner is
+# the common shelf / wall spot; a head corner above a bedside table happens too).
+CORNERS = {"foot-left": 0.375, "foot-right": 0.375, "head-left": 0.125, "head-right": 0.125}
+
+
+def draw_camera(room, placement, res, rng, hfov_deg=None, tilt_deg=0.0, roll_deg=0.0, yaw_deg=0.0, tries=400):
+    """Draw a camera for a `DrawnBedroom`: mount point, lens and aim from `rng`, then the given offsets.
+
+    Height 1.2-2.6 m above the floor (a ceiling mount just under the ceiling), horizontal FOV 60-110° (unless
+    `hfov_deg`), aimed at the bed with a random aim point and ±10° pitch, ±12° roll, ±10° yaw. A draw is
+    kept only if the camera stands clear of walls, furniture and the space a person uses above and beside
+    the bed, sees ≥ 92 % of the mattress top inside the image and ≥ 75 % unhidden by furniture (55 % in a cot), and has the
+    sleeper's head and pelvis in view; otherwise it is drawn again (same `rng`, so per seed).
+
+    Returns (Camera, mount dict for truth.json).
+    """
+    from . import raycast
+    u = rng.uniform
+    w, hl, top = room.bed_width / 2, room.bed_length / 2, room.mattress_top
+    (x_lo, y_lo, _), (x_hi, y_hi, ceil) = room.room_lo, room.room_hi
+    wres, hres = int(res[0]), int(res[1])
+    edge = w + room.frame_margin_m + (0.05 if room.cot else 0.0)
+    gx, gy = np.meshgrid(np.linspace(-w + 0.02, w - 0.02, 9), np.linspace(-hl + 0.02, hl - 0.02, 15))
+    grid = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, top)], axis=1)
+    occ = room.occluders()
+    pers = room.person
+    person = np.array([[pers["x"], pers["y"], top + 0.1],
+                       [pers["x"], pers["y"] + 0.64 * pers["scale"], top + 0.12]])
+    for attempt in range(1, tries + 1):
+        kind = placement
+        zmax = min(2.6, ceil - 0.08)
+        z = u(1.2, zmax)
+        if placement == "foot":
+            x = u(max(x_lo + 0.1, -w - 0.3), min(x_hi - 0.1, w + 0.3))
+            y = u(y_lo + 0.06, max(y_lo + 0.06, -hl - room.frame_margin_m - 0.35))
+        elif placement == "side":
+            sd = room.free_side
+            wall = x_hi if sd > 0 else -x_lo
+            x = sd * u(edge + 0.5, wall - 0.06)
+            y = u(-0.7 * hl, 0.5 * hl)
+        elif placement == "corner":
+            names = [k for k in CORNERS if not (k.startswith("head") and _side(k) == room.wall_side)]
+            p = np.array([CORNERS[k] for k in names])
+            kind = "corner-" + str(rng.choice(names, p=p / p.sum()))
+            sd = _side(kind)
+            x = (x_hi if sd > 0 else x_lo) - sd * u(0.06, 0.3)
+            y = y_lo + u(0.06, 0.3) if "foot" in kind else y_hi - u(0.06, 0.3)
+        elif placement == "ceiling":
+            z = min(2.6, ceil - u(0.03, 0.12))
+            x = u(-0.4, 0.4) * w
+            y = u(-0.6, 0.3) * hl
+        else:
+            raise SimulationError(f"placement {placement!r} unknown; allowed: {', '.join(PLACEMENTS)}")
+        pos = np.array([x, y, z])
+        target = np.array([u(-0.15, 0.15) * 2 * w, u(-0.2, 0.2) * 2 * hl, top + u(0.0, 0.15)])
+        if placement == "ceiling" and rng.random() < 0.5:
+            target = np.array([x, y, top])         # straight down
+        hfov = float(hfov_deg) if hfov_deg is not None else u(60.0, 110.0)
+        off = {"tilt_deg": u(-10.0, 10.0), "roll_deg": u(-12.0, 12.0), "yaw_deg": u(-10.0, 10.0)}
+        if placement == "ceiling" and rng.random() < 0.5:
+            off["roll_deg"] += 90.0                # the bed's long axis across the image
+        if not _clear(room, pos, edge, placement):
+            continue
+        R = attitude_offset(off["tilt_deg"], off["roll_deg"], off["yaw_deg"]) @ look_at(pos, target)
+        cam = Camera(pos, R, Intrinsics.from_fov(wres, hres, hfov))
+        if _in_view(cam, grid, 0.0).mean() < 0.92 or not _in_view(cam, person, 2.0).all():
+            continue
+        d = grid - pos
+        t = np.linalg.norm(d, axis=1)
+        d = d / t[:, None]
+        hidden = np.zeros(len(grid), bool)
+        for lo, hi in occ:
+            hidden |= raycast.ray_aabb(pos, d, np.array(lo), np.array(hi)) < t - 0.01
+        # A cot's slatted sides hide much of its mattress from anywhere but above: 55 % there (after half
+        # the draws failed, 15 % less: a far corner of a nursery sees a cot badly, and that happens).
+        need = (0.55 if room.cot else 0.75) - (0.15 if attempt > tries // 2 else 0.0)
+        if (~hidden).mean() < need:
+            continue
+        user = attitude_offset(tilt_deg, roll_deg, yaw_deg)
+        cam = Camera(pos, user @ R, cam.intrinsics)
+        mount = {"placement": kind, "position": [round(float(v), 4) for v in pos],
+                 "target": [round(float(v), 4) for v in target], "hfov_deg": round(hfov, 3),
+                 **{k: round(v, 3) for k, v in off.items()}, "draws": attempt}
+        return cam, mount
+    raise SimulationError(f"no valid {placement} camera in this room after {tries} draws")
+
+
+def _side(name):
+    return 1 if name.endswith("right") else -1
+
+
+def _clear(room, pos, edge, placement):
+    """Whether a camera at `pos` is inside the room, off the furniture and out of a person's way."""
+    (x_lo, y_lo, _), (x_hi, y_hi, ceil) = room.room_lo, room.room_hi
+    x, y, z = pos
+    if not (x_lo + 0.04 <= x <= x_hi - 0.04 and y_lo + 0.04 <= y <= y_hi - 0.04 and 1.2 - 1e-9 <= z <= ceil - 0.02):
+        return False
+    for lo, hi, *_ in room.boxes:
+        if all(lo[i] - 0.08 <= pos[i] <= hi[i] + 0.08 for i in range(3)):
+            return False
+    hl = room.bed_length / 2
+    # Above or right beside the bed only on the ceiling, where a kneeling adult's head is ~0.3 m below.
+    if abs(x) < edge + 0.3 and y > -hl - 0.3:
+        return placement == "ceiling" and z > room.mattress_top + 1.5
+    return True
+
+
+def _in_view(cam, pts, margin_px):
+    """Which world points project inside the image (with a margin) in front of the camera."""
+    pc = cam.to_camera(pts)
+    k = cam.intrinsics
+    ok = pc[:, 2] > 0.05
+    zc = np.where(ok, pc[:, 2], 1.0)
+    u = k.fx * pc[:, 0] / zc + k.cx
+    v = k.fy * pc[:, 1] / zc + k.cy
+    return ok & (u >= margin_px) & (u <= k.width - 1 - margin_px) & (v >= margin_px) & (v <= k.height - 1 - margin_px)

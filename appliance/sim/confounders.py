@@ -158,7 +158,7 @@ def _walk_layer(s, t0, t1, rate=0.9):
                                "knee_r": 12 * (1 - math.sin(2 * math.pi * rate * t + 1))})
 
 
-DOOR = (1.75, -0.9)          # where people leave the room (x = +2 wall)
+DOOR = (1.75, -0.9)          # where people leave the legacy room (x = +2 wall); see motions.Layout
 
 
 def add_bed_exit(s, t0, rng, away=None):
@@ -167,14 +167,16 @@ def add_bed_exit(s, t0, rng, away=None):
     lying = dict(s.keys.at(t0))
     k = s.keys
     t = t0
+    lay = s.layout
+    sd = lay.side                   # the free side; every x and heading is mirrored for -x
     sit = {"roll": 0.0, "pitch": 80.0, "hip_flex_l": 80.0, "hip_flex_r": 80.0, "neck_flex": 5.0,
            "knee_l": 10.0, "knee_r": 10.0}
-    edge = {"yaw": 90.0, "x": 0.33, "y": 0.0, "hip_flex_l": 85.0, "hip_flex_r": 85.0, "knee_l": 85.0,
+    edge = {"yaw": sd * 90.0, "x": sd * lay.edge_x, "y": 0.0, "hip_flex_l": 85.0, "hip_flex_r": 85.0, "knee_l": 85.0,
             "knee_r": 85.0}
-    stand = {"pitch": 90.0, "standing": 1.0, "x": 0.75, "hip_flex_l": 0.0, "hip_flex_r": 0.0, "knee_l": 3.0,
+    stand = {"pitch": 90.0, "standing": 1.0, "x": sd * lay.beside_x, "hip_flex_l": 0.0, "hip_flex_r": 0.0, "knee_l": 3.0,
              "knee_r": 3.0, "sh_flex_l": 0.0, "sh_flex_r": 0.0, "elb_l": 10.0, "elb_r": 10.0}
-    walk = {"yaw": 55.0, "x": DOOR[0], "y": DOOR[1]}
-    for dt, ch in ((3.0, sit), (2.5, edge), (2.0, stand), (0.8, {"yaw": 55.0})):
+    walk = {"yaw": sd * lay.walk_yaw, "x": lay.door[0], "y": lay.door[1]}
+    for dt, ch in ((3.0, sit), (2.5, edge), (2.0, stand), (0.8, {"yaw": sd * lay.walk_yaw})):
         k.move(t, t + dt, ch)
         t += dt
     k.move(t, t + 3.5, walk)
@@ -183,12 +185,12 @@ def add_bed_exit(s, t0, rng, away=None):
     k.move(t, t + 0.05, {"present": 0.0})
     t_out = t
     t += away
-    k.move(t, t + 0.05, {"present": 1.0, "yaw": 235.0})
+    k.move(t, t + 0.05, {"present": 1.0, "yaw": sd * (lay.walk_yaw + 180.0)})
     t += 0.05
-    k.move(t, t + 3.5, {"x": 0.75, "y": 0.0})
+    k.move(t, t + 3.5, {"x": sd * lay.beside_x, "y": 0.0})
     _walk_layer(s, t, t + 3.5)
     t += 3.5
-    k.move(t, t + 1.0, {"yaw": 90.0})
+    k.move(t, t + 1.0, {"yaw": sd * 90.0})
     t += 1.0
     for dt, ch in ((2.0, {**edge, "pitch": 90.0, "standing": 0.0}), (2.5, {**sit, "yaw": 0.0, "x": lying["x"],
                                                                           "y": lying["y"], "knee_l": 10.0,
@@ -207,21 +209,24 @@ def add_caregiver(s, t0, rng, duration=None, tuck_hz=None):
     dur = _u(rng, 10.0, 30.0, duration)
     f = _u(rng, 0.5, 1.2, tuck_hz)
     lean = float(rng.uniform(30, 50))
-    stand = dict(posture("supine"), pitch=90.0, standing=1.0, yaw=235.0, x=DOOR[0], y=DOOR[1],
+    lay = s.layout
+    sd = lay.side                   # the free side (never the wall's), mirrored for -x
+    stand = dict(posture("supine"), pitch=90.0, standing=1.0, yaw=sd * (lay.walk_yaw + 180.0), x=lay.door[0],
+                 y=lay.door[1],
                  hip_flex_l=0.0, hip_flex_r=0.0, knee_l=3.0, knee_r=3.0, sh_flex_l=0.0, sh_flex_r=0.0,
                  neck_flex=0.0)
     from .motions import Keyframes
     k = Keyframes(stand)
-    k.move(t0, t0 + 4.0, {"x": 0.78, "y": float(rng.uniform(-0.4, 0.2))})
-    k.move(t0 + 4.0, t0 + 5.0, {"yaw": 270.0})
+    k.move(t0, t0 + 4.0, {"x": sd * lay.caregiver_x, "y": float(rng.uniform(-0.4, 0.2)) * lay.half_length})
+    k.move(t0 + 4.0, t0 + 5.0, {"yaw": sd * 270.0})
     # Leaning forward: the trunk pitches past upright (anterior is where pitch grows); the hips flex back
     # by the same angle so the legs stay vertical.
     bend = {"pitch": 90.0 + lean, "hip_flex_l": lean, "hip_flex_r": lean, "sh_flex_l": 60.0 + lean,
             "sh_flex_r": 60.0 + lean, "elb_l": 20.0, "elb_r": 20.0, "neck_flex": 20.0}
     k.move(t0 + 5.0, t0 + 7.0, bend)
     k.move(t0 + 7.0 + dur, t0 + 9.0 + dur, {kk: stand[kk] for kk in bend})
-    k.move(t0 + 9.0 + dur, t0 + 10.0 + dur, {"yaw": 55.0})
-    k.move(t0 + 10.0 + dur, t0 + 14.0 + dur, {"x": DOOR[0], "y": DOOR[1]})
+    k.move(t0 + 9.0 + dur, t0 + 10.0 + dur, {"yaw": sd * lay.walk_yaw})
+    k.move(t0 + 10.0 + dur, t0 + 14.0 + dur, {"x": lay.door[0], "y": lay.door[1]})
     t_end = t0 + 14.0 + dur
     walk = [(t0, t0 + 4.0), (t0 + 10.0 + dur, t_end)]
     ph = rng.uniform(0, 6.28)
@@ -253,9 +258,11 @@ def add_pet(s, t0, rng, stay=None, speed=None):
     """A cat jumps onto the bed, walks over the legs, curls up and stays `stay` s (or to the end)."""
     v = _u(rng, 0.15, 0.35, speed)
     stay = _u(rng, 20.0, 120.0, stay)
-    x0, y0 = 0.6, float(rng.uniform(-0.9, -0.4))
-    pts = [(x0, y0), (0.25, y0), (float(rng.uniform(-0.25, 0.25)), float(rng.uniform(-0.8, -0.3))),
-           (float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-0.9, -0.5)))]
+    lay = s.layout
+    sd, k, fy = lay.side, lay.side * lay.pet_spread, lay.foot_y
+    x0, y0 = sd * lay.pet_from_x, float(rng.uniform(-0.9, -0.4)) + fy
+    pts = [(x0, y0), (sd * lay.pet_in_x, y0), (k * float(rng.uniform(-0.25, 0.25)), float(rng.uniform(-0.8, -0.3)) + fy),
+           (k * float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-0.9, -0.5)) + fy)]
     seg_t = [t0 + 1.0]
     for a, b in itertools.pairwise(pts):
         seg_t.append(seg_t[-1] + math.hypot(b[0] - a[0], b[1] - a[1]) / v)
@@ -268,7 +275,7 @@ def add_pet(s, t0, rng, stay=None, speed=None):
             return None
         if t < seg_t[0]:                        # jumping up from the floor beside the bed
             frac = (t - t0) / (seg_t[0] - t0)
-            return {"x": x0, "y": y0, "yaw": 90.0, "curl": 0.0, "phase": 0.0, "jump": frac}
+            return {"x": x0, "y": y0, "yaw": sd * 90.0, "curl": 0.0, "phase": 0.0, "jump": frac}
         if t < t_curl:
             i = int(np.searchsorted(seg_t, t, side="right")) - 1
             a, b = pts[i], pts[i + 1]
@@ -279,7 +286,7 @@ def add_pet(s, t0, rng, stay=None, speed=None):
         c = min(1.0, (t - t_curl) / 3.0)
         x, y = pts[-1]
         if leave and t > t_end:                  # jumps off: gone after 2 s
-            x = x + (t - t_end) * 0.5
+            x = x + sd * (t - t_end) * 0.5
         return {"x": x, "y": y, "yaw": 30.0, "curl": c, "phase": 0.0, "jump": 1.0,
                 "breath": 0.003 * math.sin(2 * math.pi * 0.5 * t)}
 

@@ -14,13 +14,24 @@ from ..errors import SimulationError
 from ..recording import RecordingWriter, write_json_atomic
 from . import raycast
 from .body import body_primitives, chest_top, pet_primitives
-from .camera import PLACEMENTS, bumped, make_camera
+from .camera import PLACEMENTS, bumped, draw_camera, make_camera
 from .noise import DepthNoise, NoiseParams
 from .scenarios import SCENARIOS, build_script
-from .scene import L_CAREGIVER, L_PATIENT, L_PET, Bedroom, Blanket, Renderer, body_height_p95
+from .scene import (
+    L_CAREGIVER,
+    L_PATIENT,
+    L_PET,
+    Bedroom,
+    Blanket,
+    Renderer,
+    body_height_p95,
+    body_top,
+    draw_bedroom,
+)
 from .writer import SyntheticRecordingWriter
 
 TRUTH_FORMAT = "nocturne-sim-truth/1"
+ROOMS = ("legacy", "random")
 
 
 @dataclasses.dataclass
@@ -39,6 +50,7 @@ class Frame:
     velocity: object = None      # (H, W, 3) float32 world m/s of the surface each pixel shows (motion_truth)
     motion_mps: object = None    # mean |vertical speed| of the visible body over the bed (motion_truth)
     region_vz_mps: object = None  # (6,) signed mean vertical speed per bed region, None where empty
+    body_top_m: object = None    # highest visible body pixel over the mattress footprint (m above it), None
 
 
 class Simulation:
@@ -61,12 +73,18 @@ class Simulation:
     light_events : with gray, names from render_gray.LIGHT_EVENTS.
     motion_truth : bool, give each Frame the true 3-D velocity of the surface seen at every pixel (world
         frame, z up, m/s; 0 for the room) — the truth a motion-field benchmark compares against.
+    hfov_deg : horizontal field of view (None: 70° in the legacy room, drawn 60–110° in a random one).
+    room : 'legacy' (the one bedroom, camera mounts and body sizes of old: bit-identical recordings) or
+        'random' (bedroom, bed, bedding, furniture, body and camera mount drawn from the seed; the
+        `placement` picks the mount kind, the attitude offsets are added to the drawn aim; see
+        docs/simulator.md), or a dict of draws to fix in a random room (`scene.FIXABLE`, e.g.
+        {"wall_side": 1, "headboard_m": 0.6}).
     """
 
     def __init__(self, scenario="quiet", seed=0, duration_s=None, fps=10.0, res=(160, 120), placement="foot",
                  tilt_deg=0.0, roll_deg=0.0, yaw_deg=0.0, blanket=True, clean=False, noise=None, posture=None,
-                 seizure=None, seizure_at_s=None, gray=False, hfov_deg=70.0, light_events=None,
-                 motion_truth=False):
+                 seizure=None, seizure_at_s=None, gray=False, hfov_deg=None, light_events=None,
+                 motion_truth=False, room="legacy"):
         if not 1.0 <= float(fps) <= 60.0:
             raise SimulationError(f"fps must be within 1..60, got {fps}")
         if placement not in PLACEMENTS:
@@ -74,18 +92,33 @@ class Simulation:
         for name, v in (("tilt_deg", tilt_deg), ("roll_deg", roll_deg), ("yaw_deg", yaw_deg)):
             if not -60.0 <= float(v) <= 60.0:
                 raise SimulationError(f"{name} must be within -60..60 degrees, got {v}")
+        fixed = None
+        if isinstance(room, dict):
+            room, fixed = "random", dict(room)
+        if room not in ROOMS:
+            raise SimulationError(f"room {room!r} unknown; allowed: {', '.join(ROOMS)} (or a dict of fixed draws)")
         self.scenario = scenario
         self.seed = int(seed)
         ss = np.random.SeedSequence(self.seed)
         r_script, r_noise, r_scene, r_gray = (np.random.default_rng(s) for s in ss.spawn(4))
-        self.script = build_script(scenario, r_script, duration_s, posture=posture, seizure=seizure,
-                                   seizure_at_s=seizure_at_s)
         self.fps = float(fps)
         self.res = (int(res[0]), int(res[1]))
         self.placement = placement
         self.attitude = {"tilt_deg": float(tilt_deg), "roll_deg": float(roll_deg), "yaw_deg": float(yaw_deg)}
-        self.room = Bedroom()
-        self.camera0 = make_camera(placement, self.res, tilt_deg, roll_deg, yaw_deg, hfov_deg=hfov_deg)
+        self.room_kind = room
+        self.mount = None
+        if room == "legacy":
+            self.room = Bedroom()
+            self.camera0 = make_camera(placement, self.res, tilt_deg, roll_deg, yaw_deg,
+                                       hfov_deg=70.0 if hfov_deg is None else hfov_deg)
+        else:
+            # A fifth stream (the first four are unchanged): the room, the person in it, the camera mount.
+            r_room = np.random.default_rng(ss.spawn(1)[0])
+            self.room = draw_bedroom(r_room, blanket=blanket, fixed=fixed)
+            self.camera0, self.mount = draw_camera(self.room, placement, self.res, r_room, hfov_deg, tilt_deg,
+                                                   roll_deg, yaw_deg)
+        self.script = build_script(scenario, r_script, duration_s, posture=posture, seizure=seizure,
+                                   seizure_at_s=seizure_at_s, room=None if room == "legacy" else self.room)
         self.blanket = Blanket(self.room, rng=r_scene) if blanket else None
         self.renderer = Renderer(self.room, self.camera0,
                                  self.blanket.drape_boxes() if self.blanket is not None else ())
@@ -105,6 +138,8 @@ class Simulation:
         elif light_events:
             raise SimulationError("light events change only the grey image: they need gray=True")
         self.camera_segments = [{"t_from": 0.0, **self.camera0.truth(self.room.mattress_top)}]
+        if self.mount is not None:
+            self.camera_segments[0]["mount"] = self.mount
         self._offset = (0.0, 0.0, 0.0)
 
     @property
@@ -117,7 +152,11 @@ class Simulation:
 
     def patient_prims(self, t, trunk_only=False):
         return body_primitives(self.script.patient(t), self.script.scale, L_PATIENT, self.room.mattress_top,
-                               trunk_only=trunk_only)
+                               bed_half=self._bed_half, trunk_only=trunk_only)
+
+    @property
+    def _bed_half(self):
+        return (self.room.bed_width / 2, self.room.bed_length / 2)
 
     def scene_at(self, t):
         """(patient prims, all moving prims, blanket field or None) at time t."""
@@ -126,7 +165,7 @@ class Simulation:
         for track in self.script.caregivers:
             q = track(t)
             if q is not None:
-                prims += body_primitives(q, 1.0, L_CAREGIVER, self.room.mattress_top)
+                prims += body_primitives(q, 1.0, L_CAREGIVER, self.room.mattress_top, bed_half=self._bed_half)
         bf = self.blanket.field(pat) if self.blanket is not None else None
         for track in self.script.pets:
             st = track(t)
@@ -259,7 +298,8 @@ class Simulation:
             vel = self._velocity(t_nom, prims, bf, clean) if self.motion_truth else None
             mot, reg = self._motion_stats(clean, label, vel) if vel is not None else (None, None)
             yield Frame(i, t, depth, clean, label, body_height_p95(self.renderer, clean, label),
-                        self._chest_vz(t_nom), self.noise.last_scale, gray, vel, mot, reg)
+                        self._chest_vz(t_nom), self.noise.last_scale, gray, vel, mot, reg,
+                        body_top(self.renderer, clean, label))
 
     def truth(self, frames_t, heights, vz, scales, extra_frames=None):
         """The truth.json dict (see the module docstring of appliance.sim for the schema)."""
@@ -316,13 +356,14 @@ def _carry(q, p, p2):
 def simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10.0, res=(160, 120), tilt_deg=0.0,
              roll_deg=0.0, yaw_deg=0.0, placement="foot", blanket=True, clean=False, gray=False, noise=None,
              posture=None, seizure=None, seizure_at_min=None, light_events=None, dtype=None, progress=None,
-             motion_truth=False):
+             motion_truth=False, room="legacy"):
     """Simulate `scenario` and write the recording directory `out` (+ truth.json); returns its Path.
 
     `minutes` or `seconds` set the length (default: the scenario's). `dtype` of depth defaults to float16,
     float32 for `clean` recordings (truth comparisons at sub-mm level). `progress(i, n)` is called per frame.
     `motion_truth` adds per-frame `motion_mps` and `region_vz_mps` (the core's motion signals, true) to
-    truth.json (slower: the scene is posed three times per frame).
+    truth.json (slower: the scene is posed three times per frame). `room` 'random' draws the bedroom, the
+    person and the camera mount from the seed (see `Simulation`); truth.json then also has frames.body_top_m.
     """
     if minutes is not None and seconds is not None:
         raise SimulationError("give minutes or seconds, not both")
@@ -331,7 +372,7 @@ def simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10.0, res=(1
         raise SimulationError(f"scenario {scenario!r} unknown; allowed: {', '.join(SCENARIOS)}")
     sim = Simulation(scenario, seed, dur, fps, res, placement, tilt_deg, roll_deg, yaw_deg, blanket, clean,
                      noise, posture, seizure, None if seizure_at_min is None else 60.0 * seizure_at_min, gray,
-                     light_events=light_events, motion_truth=motion_truth)
+                     light_events=light_events, motion_truth=motion_truth, room=room)
     out = Path(out)
     dtype = dtype or (np.float32 if clean else np.float16)
     meta = {"simulated": True, "scenario": scenario, "seed": int(seed)}
@@ -341,7 +382,7 @@ def simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10.0, res=(1
                                           streams={"gray": (g, np.uint8)}, dtype=dtype, sync_every=1000)
     else:
         writer = RecordingWriter(out, sim.intrinsics, sim.fps, meta=meta, dtype=dtype, sync_every=1000)
-    ts, hs, vz, sc, mot, reg = [], [], [], [], [], []
+    ts, hs, vz, sc, mot, reg, tops = [], [], [], [], [], [], []
     n = sim.n_frames
     with writer:
         for f in sim.frames():
@@ -353,6 +394,7 @@ def simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10.0, res=(1
             hs.append(f.body_height_m)
             vz.append(f.chest_vz_mps)
             sc.append(f.scale)
+            tops.append(None if f.body_top_m is None else round(f.body_top_m, 5))
             if motion_truth:
                 mot.append(None if f.motion_mps is None else round(f.motion_mps, 6))
                 reg.append([None if v is None else round(v, 6) for v in f.region_vz_mps])
@@ -361,5 +403,7 @@ def simulate(scenario, out, seed=0, minutes=None, seconds=None, fps=10.0, res=(1
         if not ts:
             raise SimulationError(f"{out}: no frame was rendered (duration {sim.script.duration} s too short)")
         extra = {"motion_mps": mot, "region_vz_mps": reg} if motion_truth else None
+        if sim.room_kind != "legacy":
+            extra = {**(extra or {}), "body_top_m": tops}
         write_json_atomic(out / "truth.json", sim.truth(ts, hs, vz, sc, extra))
     return out

@@ -7,6 +7,7 @@ with parameters drawn from `rng` inside the clinical ranges (overridable by keyw
 ground-truth event dict. Build scripts in time order: posture keyframes must be appended chronologically.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -131,17 +132,55 @@ class Breathing:
         return chest, 0.7 * chest
 
 
+@dataclasses.dataclass
+class Layout:
+    """Where things are around the bed for the scripted people and pets (m, world frame).
+
+    The defaults are the legacy bedroom's (0.92 x 2.0 m bed, door at the +x wall); `Layout.for_room` fits
+    a drawn one. `side` (+1 / -1) is the free side: getting out of bed, a caregiver, a pet jumping up.
+    """
+
+    side: int = 1
+    half_width: float = 0.46
+    half_length: float = 1.0
+    edge_x: float = 0.33            # |pelvis x| sitting on the edge of the bed
+    beside_x: float = 0.75          # |x| standing beside the bed
+    caregiver_x: float = 0.78       # |x| a caregiver stands at (outside the mattress footprint)
+    door: tuple = (1.75, -0.9)      # where people leave the room
+    walk_yaw: float = 55.0          # heading from beside the bed to the door
+    pet_from_x: float = 0.6         # |x| a pet jumps up from
+    pet_in_x: float = 0.25          # |x| of its first step onto the bed
+    pet_spread: float = 1.0         # its walk's x range relative to the legacy bed
+    foot_y: float = 0.0             # shift of foot-end positions from the legacy bed's (foot at y = -1)
+
+    @classmethod
+    def for_room(cls, room):
+        """The layout of a `DrawnBedroom`."""
+        sd = int(room.free_side)
+        hw, hl = room.bed_width / 2, room.bed_length / 2
+        outer = hw + room.frame_margin_m + (0.05 if room.cot else 0.0)
+        wall = room.room_hi[0] if sd > 0 else -room.room_lo[0]
+        door = (sd * (wall - 0.25), max(room.room_lo[1] + 0.35, -hl - 0.3))
+        beside = outer + 0.29
+        yaw = math.degrees(math.atan2(abs(door[0]) - beside, -door[1]))
+        return cls(side=sd, half_width=hw, half_length=hl, edge_x=hw - 0.13, beside_x=beside,
+                   caregiver_x=outer + 0.32, door=door, walk_yaw=yaw, pet_from_x=outer + 0.14,
+                   pet_in_x=min(0.25, hw - 0.15), pet_spread=min(1.0, (hw - 0.1) / 0.36), foot_y=1.0 - hl)
+
+
 class Script:
     """Everything that moves in one recording, as functions of time."""
 
     def __init__(self, duration, rng, start_posture="supine", scale=1.0, breath_rate=0.25, breath_depth=0.007,
-                 x=0.0, y=None):
+                 x=0.0, y=None, rest=None, layout=None):
         self.duration = float(duration)
         self.rng = rng
         self.scale = float(scale)
         y = 0.77 - 0.64 * scale if y is None else y
         self.base_posture = start_posture
-        self.keys = Keyframes(posture(start_posture, x=x, y=y))
+        self.layout = layout or Layout()
+        self.drawn = layout is not None      # a drawn bedroom (room="random"): the newer kinematics
+        self.keys = Keyframes(posture(start_posture, x=x, y=y, **(rest or {})))
         self.layers = []              # (t0, t1, fn(t) -> {dof: delta})
         # Own stream: the breathing wobble's length depends on the duration, the other draws must not.
         self.breath = Breathing(duration, breath_rate, breath_depth, np.random.default_rng(rng.integers(2**63)))

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..errors import SimulationError
 from .confounders import CONFOUNDERS
-from .motions import POSTURES, Script
+from .motions import POSTURES, Layout, Script
 from .seizures import SEIZURES
 
 # name -> (default duration s, one-line description)
@@ -58,7 +58,7 @@ def _check(scenario, posture, seizure):
         raise SimulationError(f"seizure {seizure!r} unknown; allowed: {', '.join(SEIZURES)}")
 
 
-def build_script(scenario, rng, duration_s=None, posture=None, seizure=None, seizure_at_s=None):
+def build_script(scenario, rng, duration_s=None, posture=None, seizure=None, seizure_at_s=None, room=None):
     """Build the `Script` of a scenario.
 
     Parameters
@@ -68,6 +68,8 @@ def build_script(scenario, rng, duration_s=None, posture=None, seizure=None, sei
     duration_s : length of the script (s); None: the scenario's default.
     posture : starting lying posture ('supine', 'left', 'right'); None: drawn (60 % supine).
     seizure, seizure_at_s : for 'night': add this seizure kind (a key of `SEIZURES`) at this time.
+    room : a `DrawnBedroom` (None: the legacy bedroom): its person (size, place on the bed, head on the
+        pillows) and layout replace the drawn ones, and the hypermotor seizure is the one that rises.
 
     Returns
     -------
@@ -83,8 +85,20 @@ def build_script(scenario, rng, duration_s=None, posture=None, seizure=None, sei
     params = {"scale": float(rng.uniform(0.8, 1.0)), "breath_rate_hz": float(rng.uniform(0.2, 0.3)),
               "breath_depth_m": float(rng.uniform(0.005, 0.010)), "posture": posture,
               "x": float(rng.uniform(-0.05, 0.05))}
+    y, rest, layout = None, None, None
+    if room is not None:
+        # The same draws are made (every later draw stays where it was), then the room's person wins.
+        pr = room.person
+        x, sc, hw = float(pr["x"]), float(pr["scale"]), room.bed_width / 2
+        if posture != "supine":
+            # On a side the arms and knees reach ~0.55 * scale forward, the back ~0.2 * scale behind the
+            # pelvis: keep that span on the mattress (centred when the bed is narrower).
+            fwd, back = (0.55 * sc, 0.2 * sc) if posture == "right" else (0.2 * sc, 0.55 * sc)
+            x = float(np.clip(x, -hw + back, hw - fwd)) if fwd + back < 2 * hw else 0.5 * (back - fwd)
+        params.update(scale=sc, x=x, height_m=float(pr["height_m"]))
+        y, rest, layout = pr["y"], {"pitch": pr["pitch_deg"], "neck_flex": pr["neck_flex_deg"]}, Layout.for_room(room)
     s = Script(dur, rng, start_posture=posture, scale=params["scale"], breath_rate=params["breath_rate_hz"],
-               breath_depth=params["breath_depth_m"], x=params["x"])
+               breath_depth=params["breath_depth_m"], x=params["x"], y=y, rest=rest, layout=layout)
     s.params = params
     if scenario in SEIZURE_SCENARIOS:
         t0 = min(float(rng.uniform(30.0, 45.0)), 0.3 * dur)
