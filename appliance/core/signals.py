@@ -18,6 +18,7 @@ import math
 import numpy as np
 
 N_REGIONS = 6
+BESIDE_MIN_HEIGHT_M = 0.5
 _NAN6 = np.full(N_REGIONS, np.nan)
 
 
@@ -49,7 +50,7 @@ class FrameSignals:
     valid_fraction : float in [0, 1], valid depth pixels / all pixels.
     scale_correction : float, the per-frame depth scale factor applied (1 = none).
     beside_area_m2 : float, m² (pixel footprints as if on the bed plane), of something new standing beside
-        the bed's long sides (0.3-2 m above the mattress, up to 1 m out, and 10 cm above the temporal
+        the bed's long sides (0.5-2 m above the mattress, up to 1 m out, and 10 cm above the temporal
         background): a caregiver leaning over, the sleeper getting up. The body mask does not exclude a
         caregiver's arms over the bed; this lets the detector know someone else may be moving there. 0 on
         the first frame after a calibration and with `background_tau_s` = 0 (no background to compare).
@@ -96,7 +97,9 @@ class FrameSignals:
 
 def beside_area(height, s_len, s_wid, pixel_area, half_length, half_width, background=None, margin_m=0.10):
     """`FrameSignals.beside_area_m2` of one frame (see there); inputs (H, W) float32 as for `body_signals`."""
-    m = (height > 0.3) & (height < 2.0)
+    # A second person stands there: their torso is 0.5-1.5 m above the mattress, where a patient's arm or
+    # leg thrown over the edge does not reach (it hangs down, or stays within a limb's length of the edge).
+    m = (height > BESIDE_MIN_HEIGHT_M) & (height < 2.0)
     aw = np.abs(s_wid)
     m &= (aw > np.float32(half_width + margin_m)) & (aw < np.float32(half_width + 1.0))
     m &= np.abs(s_len) < np.float32(half_length + 0.3)

@@ -52,9 +52,13 @@ class ClassifierConfig:
     tonic_window_s: float = 30.0        # a tonic phase this recent makes a clonic alarm 'tonic-clonic'
     tonic_boost_factor: float = 1.0     # and scales the rhythmic paths' durations (1: not at all; the
     #                                     simulated tonic rise is ~1 cm of region mean, too weak to trust)
-    upright_rise_m: float = 0.30        # body top this far above its lying baseline: sitting up, a caregiver
+    upright_rise_m: float = 0.30        # body top this far above its lying baseline: reported, never a veto
     lying_max_m: float = 0.60           # the lying baseline learns only from body tops below this
     beside_max_m2: float = 0.08         # someone this large standing beside the bed: a caregiver
+    active_min_mps: float = 0.03        # sustained vigorous motion: mean surface speed (absolute) ...
+    active_floor_ratio: float = 3.0     # ... and relative to the quiet motion floor ...
+    active_min_regions: int = 2         # ... in this many regions ...
+    alarm_active_s: float = 25.0        # ... for this long: ALARM (longer than any normal sleep movement)
     move_mps: float = 0.02              # "moving" for the alarm's auto-clear (and 2x the motion floor)
 
     def validate(self):
@@ -75,7 +79,7 @@ def _finite(x, default=0.0):
     return default if math.isnan(x) else x
 
 
-def conditions(f, cfg, upright=False):
+def conditions(f, cfg, upright=False, caregiver=None):
     """Per-window conditions (booleans) from one window's features.
 
     Parameters
@@ -84,7 +88,12 @@ def conditions(f, cfg, upright=False):
         Output of `appliance.detect.features.window_features` (+ ``motion_floor_mps``).
     cfg : ClassifierConfig
     upright : bool
-        The body (or something) rose far above its lying height: sitting up, a caregiver.
+        Someone else is there (`caregiver`); kept as the positional name of older callers.
+    caregiver : bool or None
+        A second person stands beside the bed (outside the mattress footprint, `beside_area_m2`): they are
+        there and will see a seizure, and their arms over the bed move the body mask. The patient's own
+        body rising (sitting up, kneeling, thrashing up off the mattress: hypermotor seizures do) is never a
+        veto. None: `upright`.
 
     Returns
     -------
@@ -94,6 +103,7 @@ def conditions(f, cfg, upright=False):
         thrashing), ``convulsive`` (any of those: carries the seizure's duration), ``tonic`` (torso held
         risen, slow), ``moving``.
     """
+    upright = upright if caregiver is None else caregiver
     snr = f.get("snr", float("nan"))
     peak = f.get("peak_snr", float("nan"))
     loud = snr >= cfg.snr_min if not math.isnan(snr) else f["band_rms_mps"] >= 2 * cfg.clonic_min_band_mps
@@ -116,11 +126,17 @@ def conditions(f, cfg, upright=False):
     tonic = (cfg.tonic_min_m <= torso <= cfg.tonic_max_m and f["motion_mps"] <= cfg.tonic_max_mps
              and not upright)
     moving = f["motion_mps"] >= max(cfg.move_mps, 2.0 * mfloor) or (not math.isnan(snr) and snr >= cfg.snr_min)
+    # Sustained vigorous motion of several regions, far above the noise, whatever its rhythm: a seizure
+    # the rhythm and thrashing paths mis-read (a clonus seen in one region, an aliased rhythm at 5 fps, a
+    # child thrashing slower than an adult) still alarms once it has lasted longer than any normal sleep
+    # movement (`alarm_active_s`).
+    active = (f["motion_mps"] >= max(cfg.active_min_mps, cfg.active_floor_ratio * mfloor)
+              and f.get("n_moving", f["n_active"]) >= cfg.active_min_regions and not upright)
     # Tone without rhythm: a torso held risen while no rhythmic or thrashing condition holds (during the
     # clonic phase the torso bounces, which is not a tonic phase).
     tonic = tonic and not (single or clonic or hyper)
     return {"single": single, "clonic": clonic, "strong": strong, "hyper": hyper,
-            "convulsive": single or clonic or hyper, "tonic": tonic, "moving": moving}
+            "convulsive": single or clonic or hyper, "tonic": tonic, "moving": moving, "active": active}
 
 
 def evidence_rate(cond, cfg, boost=1.0):
@@ -139,6 +155,8 @@ def evidence_rate(cond, cfg, boost=1.0):
         rate = max(rate, 1.0 / (cfg.alarm_single_s * boost))
     if cond.get("hyper"):
         rate = max(rate, 1.0 / cfg.hyper_alarm_s)
+    if cond.get("active"):
+        rate = max(rate, 1.0 / cfg.alarm_active_s)
     return rate
 
 
@@ -166,6 +184,7 @@ def decide(f, sustained, cfg, since_tonic_s=float("inf"), evidence=0.0):
     g = sustained.get
     single, clon, strong, hyp, conv = g("single", 0.0), g("clonic", 0.0), g("strong", 0.0), g("hyper", 0.0), \
         g("convulsive", 0.0)
+    act = g("active", 0.0)
     tonic = since_tonic_s <= cfg.tonic_window_s
     if conv <= 0 and evidence <= 0:
         return "none", None, 0.0, ()
@@ -174,13 +193,15 @@ def decide(f, sustained, cfg, since_tonic_s=float("inf"), evidence=0.0):
         return "none", None, 0.0, ()
     # Rhythm-led unless thrashing clearly dominated: clonic jerks are intense enough to satisfy the
     # thrashing condition too, but thrashing is rarely rhythmic for long.
-    if max(single, clon) * 2.0 >= hyp:
+    if max(single, clon) * 2.0 >= max(hyp, act):
         kind = "tonic-clonic" if tonic else "clonic"
         fired = ["rhythmicity", "freq_hz", "n_rhythmic", "snr" if clon > 0 else "peak_snr"]
         if strong > 0:
             fired.append("bilateral")
     else:
         kind, fired = "hypermotor", ["motion_mps", "n_moving"]
+        if hyp <= 0:
+            fired.append("path:active")
     if tonic:
         fired.append("tonic_phase")
     fired += [f"path:{p}" for p, v in (("strong", strong), ("clonic", clon), ("single", single), ("hyper", hyp))

@@ -51,6 +51,7 @@ class DetectorConfig:
     floor_history_s: float = 300.0  # noise floor: a low percentile of the band RMS over this long ...
     floor_percentile: float = 20.0  # ... so a 90 s seizure in 5 min cannot raise it
     floor_max_mps: float = 0.06     # and never above this: a recording that starts mid-seizure still alarms
+    floor_min_mps: float = 0.004    # and never below this: clean depth has no noise, yet SNRs stay finite
     bed_empty_after_s: float = 120.0
     rules: ClassifierConfig = field(default_factory=ClassifierConfig)
 
@@ -238,7 +239,7 @@ class Detector:
             return None, math.nan
         if self._floor_cache is None or self._hist_n - self._floor_at >= 10:
             q = np.percentile(self._hist[:k], self.cfg.floor_percentile, axis=0)
-            q = np.minimum(q, self.cfg.floor_max_mps)
+            q = np.clip(q, self.cfg.floor_min_mps, self.cfg.floor_max_mps)
             self._floor_cache, self._floor_at = (q[:N_REGIONS], float(q[N_REGIONS])), self._hist_n
         return self._floor_cache
 
@@ -275,12 +276,12 @@ class Detector:
         f["body_height_m"] = top
         beside = float(w[-int(self.fs):, _BESIDE].max())
         f["beside_area_m2"] = beside
-        # Upright: the body top far above its lying baseline, or someone standing beside the bed (a
-        # caregiver's arms over the bed move the body mask; they are there and will see a seizure).
-        upright = (self._bh_base is not None and top - self._bh_base > r.upright_rise_m) \
-            or beside > r.beside_max_m2
-        cond = conditions(f, r, upright=upright)
-
+        # A caregiver: someone standing beside the bed (their arms over the bed move the body mask; they are
+        # there and will see a seizure). The body top far above its lying baseline (sitting up, kneeling,
+        # a hypermotor seizure) is reported as `upright`, and vetoes nothing.
+        upright = self._bh_base is not None and top - self._bh_base > r.upright_rise_m
+        caregiver = beside > r.beside_max_m2
+        cond = conditions(f, r, caregiver=caregiver)
 
         # Region-height baseline: only quiet windows teach it, so a seizure cannot become "normal".
         if not cond["moving"] and body_h.size and top < r.lying_max_m:
@@ -323,7 +324,8 @@ class Detector:
         rate = evidence_rate(cond, r, boost)
         if rate > 0:
             self._evidence += rate * dt
-        elif not cond["convulsive"] and sustained["convulsive"] == 0.0:
+        elif not (cond["convulsive"] or cond["active"]) and sustained["convulsive"] == 0.0 \
+                and sustained["active"] == 0.0:
             self._evidence = 0.0
         else:
             self._evidence = max(0.0, self._evidence - c.leak * dt / r.alarm_multi_s)
@@ -332,6 +334,7 @@ class Detector:
         f["evidence"] = self._evidence
         f["duration_s"] = sustained["convulsive"]
         f["upright"] = int(upright)
+        f["caregiver"] = int(caregiver)
         obs = Observation(t=t, level=level, kind=kind, confidence=conf,
                           features={k: (round(v, 4) if isinstance(v, float) and not math.isnan(v) else v)
                                     for k, v in f.items()},
