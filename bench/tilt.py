@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from appliance.core import CoreMonitor, CoreParams, angle_between_deg
 from appliance.sim import Simulation
@@ -28,15 +27,27 @@ from appliance.sim import Simulation
 
 def render(pitch, roll, clean, args):
     """Frames (t, depth with NaN invalid, truth body height) and the truth plane of one pose, in memory."""
+    level = None if clean or args.level is None else args.level
     sim = Simulation("quiet", seed=args.seed, duration_s=args.clean_seconds if clean else args.seconds, fps=10,
-                     res=args.res_wh, placement=args.placement, tilt_deg=pitch, roll_deg=roll, blanket=False, clean=clean,
-                     hfov_deg=args.hfov)
+                     res=args.res_wh, placement=args.placement, tilt_deg=pitch, roll_deg=roll,
+                     blanket=args.room == "random", clean=clean and args.level is None,
+                     hfov_deg=args.hfov if args.room == "legacy" else None, room=args.room,
+                     noise_level=0.0 if clean and args.level is not None else level)
     frames = []
     for f in sim.frames():
         d = f.depth.astype(np.float32)
         frames.append((f.t, np.where(d > 0, d, np.float32(np.nan)), f.body_height_m))
     n, d = sim.camera0.bed_plane(sim.room.mattress_top)
+    args.last_truth_rect = sim.truth([0.0], [None], [0.0], [1.0])["bed_rect"]
     return sim.intrinsics, frames, np.asarray(n, float), float(d)
+
+
+def rect_errors(cal, tr):
+    """(centre error m, yaw error deg, length error m, width error m) of a calibration's bed rectangle."""
+    r = cal.rect
+    yaw = math.degrees(math.acos(min(1.0, abs(float(r.e_len @ np.array(tr["e_len"]))))))
+    return (float(np.linalg.norm(r.centre - np.array(tr["center"]))), yaw,
+            2 * r.half_length - 2 * tr["half_length"], 2 * r.half_width - 2 * tr["half_width"])
 
 
 def measure(intr, frames, params, t_from):
@@ -65,14 +76,16 @@ def run_condition(offsets, clean, args):
             row[wt] = h
             row["truth"] = th
             if cal is None:
-                row.update(normal_err=math.nan, height_err=math.nan)
+                row.update(normal_err=math.nan, height_err=math.nan, rect=(math.nan,) * 4)
             else:
                 row["normal_err"] = angle_between_deg(cal.normal, n_true)
                 row["height_err"] = (cal.d - d_true) / d_true
+                row["rect"] = rect_errors(cal, args.last_truth_rect)
         rows.append(row)
         print(f"  pitch {pitch:+5.0f} roll {roll:+5.0f}: body_height area {row['area']:.4f} pixel {row['pixel']:.4f} "
               f"truth {row['truth']:.4f} m | normal err {row['normal_err']:.3f} deg | camera height err "
-              f"{100 * row['height_err']:+.2f} %", flush=True)
+              f"{100 * row['height_err']:+.2f} % | bed rect centre {row['rect'][0]:.3f} m yaw {row['rect'][1]:.1f} deg "
+              f"length {row['rect'][2]:+.3f} width {row['rect'][3]:+.3f} m", flush=True)
     return rows
 
 
@@ -88,6 +101,10 @@ def summarise(rows, band):
             out[f"{wt}_err_max_pct"] = 100 * float(np.max(np.abs(err)))
     out["normal_err_max_deg"] = float(np.max([r["normal_err"] for r in sel]))
     out["height_err_max_pct"] = 100 * float(np.max(np.abs([r["height_err"] for r in sel])))
+    out["top_err_max_m"] = float(np.max([abs(r["area"] - r["truth"]) for r in sel]))
+    rect = np.array([r["rect"] for r in sel])
+    out["rect_centre_max_m"], out["rect_yaw_max_deg"] = float(rect[:, 0].max()), float(rect[:, 1].max())
+    out["rect_size_max_m"] = float(np.abs(rect[:, 2:]).max())
     out["n"] = len(sel)
     return out
 
@@ -103,6 +120,11 @@ def main(argv=None):
     ap.add_argument("--refine-s", type=float, default=60.0, help="plane refinement window, noisy (s)")
     ap.add_argument("--noise", choices=("both", "clean", "noisy"), default="both")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--room", choices=("legacy", "random"), default="legacy",
+                    help="random: a drawn bedroom (walls, headboard, furniture, duvet, person, camera mount)")
+    ap.add_argument("--level", type=float, default=None,
+                    help="depth-error envelope level of the noisy condition (default: the legacy noise model); "
+                         "the clean condition is level 0")
     ap.add_argument("--hfov", type=float, default=100.0,
                     help="lens horizontal field of view (deg); a 70° lens loses the chest out of the frame "
                          "at the ±30° offsets of the foot placement, and then the truth itself changes")
@@ -125,6 +147,8 @@ def main(argv=None):
                   f"pixel mean {s['pixel_err_mean_pct']:+.2f} % max {s['pixel_err_max_pct']:.2f} %")
             print(f"   bed-normal error max {s['normal_err_max_deg']:.3f} deg | camera-height error max "
                   f"{s['height_err_max_pct']:.3f} %")
+            print(f"   body top error max {s['top_err_max_m']:.3f} m | bed rectangle: centre max {s['rect_centre_max_m']:.3f} m, "
+                  f"yaw max {s['rect_yaw_max_deg']:.1f} deg, size max {s['rect_size_max_m']:.3f} m")
         print(f" ({time.perf_counter() - t0:.0f} s)")
     return 0
 

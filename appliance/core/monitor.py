@@ -507,9 +507,13 @@ class CoreMonitor:
                 self._refine[0] += plane[0]
                 self._refine[1] += plane[1] / k
                 self._refine[2] += 1
+        # Every frame: did the whole image jump since the last one (a knock that leaves the mattress looking
+        # level to the plane checks, a roll about the optical axis)? Cheap at the edge images' low resolution.
+        edges, body = self._jump_check(depth, t)
+        suspect = suspect or self._jump_t is not None
         self.in_doubt = suspect
         if suspect:
-            self._watch_plane(t, plane, events)
+            self._watch_plane(t, plane, events, edges, body)
             if self.geom is not g or self.fault is not None or self._jump_t is not None:
                 # Re-calibrated (this frame starts the new calibration's history), or the whole image just
                 # jumped (for the `JUMP_CONFIRM_S` until it is a move or swung back, its heights against the
@@ -614,7 +618,26 @@ class CoreMonitor:
         events.append(self._adopt(cal, t, "refined", refine=False))
         events[-1]["frames_averaged"] = int(cnt)
 
-    def _watch_plane(self, t, plane, events):
+    def _jump_check(self, depth, t):
+        """Edge image of this frame and the dilated body mask at its size; sets `_jump_t` on a jump."""
+        if self.fault is not None:
+            return None, None
+        cur = _edges(depth)
+        body = None
+        if self.body is not None:
+            body = cv2.dilate(self.body.view(np.uint8), np.ones((9, 9), np.uint8))
+            if body.shape != cur.shape:
+                body = cv2.resize(body, (cur.shape[1], cur.shape[0]), interpolation=cv2.INTER_NEAREST)
+            body = body.view(bool)
+        last, self._edges_prev = self._edges_prev, (t, cur)
+        if last is not None and last[1].shape == cur.shape and t - last[0] <= self.params.max_dt_s:
+            jump = _shift_deg(last[1], cur, self.intrinsics, body)
+            if jump is not None and jump >= self.params.moved_shift_deg:
+                self._jump_t = t
+                self._prev = None          # the whole image jumped: no speed across the knock
+        return cur, body
+
+    def _watch_plane(self, t, plane, events, cur, body):
         """A frame analysed in doubt: look for evidence that the camera moved, and decide.
 
         Doubt (the mattress residual, a scale jump, a tilted per-frame plane) is what depth flicker, a
@@ -633,18 +656,8 @@ class CoreMonitor:
             self._suspect_since = t
             self._watch.clear()
         self._watch.append((t, None if not plane else plane[0]))
-        if self.fault is not None or len(self._frames) < 2:
+        if self.fault is not None or cur is None:
             return
-        cur = _edges(self._frames[-1][1])
-        prev = self._edges_prev if self._edges_prev is not None and self._edges_prev[0] == self._frames[-2][0] \
-            else (self._frames[-2][0], _edges(self._frames[-2][1]))
-        self._edges_prev = (self._frames[-1][0], cur)
-        body = None if self.body is None or self.body.shape != cur.shape else \
-            cv2.dilate(self.body.view(np.uint8), np.ones((9, 9), np.uint8)).view(bool)
-        jump = _shift_deg(prev[1], cur, self.intrinsics, body)
-        if jump is not None and jump >= p.moved_shift_deg:
-            self._jump_t = t
-            self._prev = None          # the whole image jumped: no speed across the knock
         moved = False
         if self._jump_t is not None and t - self._jump_t >= JUMP_CONFIRM_S:
             moved = self._shift_from_view(cur, body)
@@ -660,10 +673,12 @@ class CoreMonitor:
 
     def _shift_from_view(self, cur_edges, exclude=None):
         """Whether the latest frame is shifted by >= `moved_shift_deg` against the view at calibration."""
-        if self._ref_depth is None or self._ref_depth.shape != cur_edges.shape:
+        if self._ref_depth is None:
             return False
         if self._ref_edges is None:
             self._ref_edges = _edges(self._ref_depth)
+        if self._ref_edges.shape != cur_edges.shape:
+            return False
         shift = _shift_deg(self._ref_edges, cur_edges, self.intrinsics, exclude)
         return shift is not None and shift >= self.params.moved_shift_deg
 
@@ -712,8 +727,20 @@ GARBAGE_SHARE = 0.15       # share of the mattress reference that jumped in a ga
 DOUBT_REFRESH_S = 20.0   # s of doubt without evidence of a move after which the mattress reference is re-fitted
 
 
+EDGE_MAX_WIDTH = 96       # edge images are made at most this wide (the shift test's cost; ~0.5° per pixel)
+
+
 def _edges(depth):
-    """Gradient magnitude of log depth (H, W) float32, 0 where invalid: the image's edges, scale-free."""
+    """Gradient magnitude of log depth, float32, 0 where invalid: the image's edges, scale-free; reduced to at
+    most `EDGE_MAX_WIDTH` pixels wide (area average)."""
+    if depth.shape[1] > EDGE_MAX_WIDTH:
+        f = EDGE_MAX_WIDTH / depth.shape[1]
+        size = (EDGE_MAX_WIDTH, max(8, round(depth.shape[0] * f)))
+        ok = np.isfinite(depth) & (depth > 0)
+        z = np.where(ok, depth, 0).astype(np.float32)
+        w = cv2.resize(ok.astype(np.float32), size, interpolation=cv2.INTER_AREA)
+        z = cv2.resize(z, size, interpolation=cv2.INTER_AREA)
+        depth = np.where(w > 0.5, z / np.maximum(w, 1e-6), 0).astype(np.float32)
     ok = np.isfinite(depth) & (depth > 0)
     lz = np.log(np.where(ok, depth, np.float32(1.0)).astype(np.float32))
     fill = float(np.median(lz[ok])) if ok.any() else 0.0
@@ -743,7 +770,8 @@ def _shift_deg(ref_edges, cur_edges, intrinsics, exclude=None):
     (dx, dy), resp = cv2.phaseCorrelate(a - np.float32(a.mean()), b - np.float32(b.mean()), win)
     if not resp > 0.1:
         return None
-    return math.degrees(math.hypot(math.atan(dx / intrinsics.fx), math.atan(dy / intrinsics.fy)))
+    f = a.shape[1] / intrinsics.width    # the edge image may be reduced
+    return math.degrees(math.hypot(math.atan(dx / (f * intrinsics.fx)), math.atan(dy / (f * intrinsics.fy))))
 
 
 def _hann(shape):
