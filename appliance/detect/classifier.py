@@ -59,6 +59,9 @@ class ClassifierConfig:
     active_floor_ratio: float = 3.0     # ... and relative to the quiet motion floor ...
     active_min_regions: int = 2         # ... in this many regions ...
     alarm_active_s: float = 25.0        # ... for this long: ALARM (longer than any normal sleep movement)
+    power_ratio_min: float = 6.0        # band power over 10 s this far above its quiet floor (pooled) ...
+    power_min_regions: int = 2          # ... and in this many regions each ...
+    alarm_power_s: float = 12.0         # ... for this long: ALARM
     move_mps: float = 0.02              # "moving" for the alarm's auto-clear (and 2x the motion floor)
 
     def validate(self):
@@ -132,11 +135,17 @@ def conditions(f, cfg, upright=False, caregiver=None):
     # movement (`alarm_active_s`).
     active = (f["motion_mps"] >= max(cfg.active_min_mps, cfg.active_floor_ratio * mfloor)
               and f.get("n_moving", f["n_active"]) >= cfg.active_min_regions and not upright)
+    # Band power over a longer window against its own quiet floor (a Kalitzin-style detector made
+    # noise-adaptive): a rhythm buried in depth flicker within 4 s stands out over 10 s.
+    pr = f.get("power_ratio", float("nan"))
+    power = (not math.isnan(pr) and pr >= cfg.power_ratio_min and f.get("n_power", 0) >= cfg.power_min_regions
+             and not upright)
     # Tone without rhythm: a torso held risen while no rhythmic or thrashing condition holds (during the
     # clonic phase the torso bounces, which is not a tonic phase).
     tonic = tonic and not (single or clonic or hyper)
     return {"single": single, "clonic": clonic, "strong": strong, "hyper": hyper,
-            "convulsive": single or clonic or hyper, "tonic": tonic, "moving": moving, "active": active}
+            "convulsive": single or clonic or hyper, "tonic": tonic, "moving": moving, "active": active,
+            "power": power}
 
 
 def evidence_rate(cond, cfg, boost=1.0):
@@ -157,6 +166,8 @@ def evidence_rate(cond, cfg, boost=1.0):
         rate = max(rate, 1.0 / cfg.hyper_alarm_s)
     if cond.get("active"):
         rate = max(rate, 1.0 / cfg.alarm_active_s)
+    if cond.get("power"):
+        rate = max(rate, 1.0 / cfg.alarm_power_s)
     return rate
 
 

@@ -53,6 +53,8 @@ class DetectorConfig:
     floor_max_mps: float = 0.06     # and never above this: a recording that starts mid-seizure still alarms
     floor_min_mps: float = 0.004    # and never below this: clean depth has no noise, yet SNRs stay finite
     bed_empty_after_s: float = 120.0
+    power_window_s: float = 10.0    # the band-power path's window (a Kalitzin-style detector's)
+    power_lo_hz: float = 1.5        # its band's low end (breathing and slow movements stay below)
     rules: ClassifierConfig = field(default_factory=ClassifierConfig)
 
     @classmethod
@@ -109,7 +111,7 @@ class Detector:
         self._dts = []                   # recent frame intervals, for the input rate
         self._baseline = None            # (6,) region heights of quiet windows
         self._bh_base = None             # body top height of quiet windows (lying), m
-        self._hist = np.zeros((max(8, int(c.floor_history_s / c.hop_s)), N_REGIONS + 1))
+        self._hist = np.zeros((max(8, int(c.floor_history_s / c.hop_s)), 2 * N_REGIONS + 1))
         self._hist_n = 0                 # analysis steps recorded in _hist (band RMS per region, motion)
         self._floor_cache, self._floor_at = None, 0
         self._acc = {}                   # condition -> leaky sustained duration, s
@@ -187,11 +189,16 @@ class Detector:
         self.fs = float(fs)
         self._dt = 1.0 / self.fs
         self._n = int(round(self.cfg.window_s * self.fs))
+        self._long_win = np.hanning(int(round(self.cfg.power_window_s * self.fs)))
         self._hop = max(1, int(round(self.cfg.hop_s * self.fs)))
         if self._n < 16:
             raise ValueError(f"`window_s` * grid rate must give >= 16 samples, got {self._n}")
         self._buf = np.zeros((2 * self._n, _NCH))
         self._pos = 0
+        self._n_long = int(round(self.cfg.power_window_s * self.fs))
+        self._long = np.zeros((2 * self._n_long, N_REGIONS))
+        self._long_pos = 0
+        self._long_count = 0
 
     def _pick_grid(self):
         """Switch to the camera-rate grid when the input runs that fast (and back, with hysteresis)."""
@@ -208,6 +215,7 @@ class Detector:
             self._restart()
 
     def _restart(self):
+        self._long_count = 0
         self._count = 0
         self._since_hop = 0
         self._prev = None
@@ -220,6 +228,23 @@ class Detector:
         self._pos = (i + 1) % self._n
         self._count += 1
         self._since_hop += 1
+        j = self._long_pos
+        self._long[j] = v[_VZ]
+        self._long[j + self._n_long] = v[_VZ]
+        self._long_pos = (j + 1) % self._n_long
+        self._long_count += 1
+
+    def _band_power(self, band):
+        """Per-region power (6,) of the signed speed in `band` over the last `power_window_s` (m²/s²), or None
+        before a full window."""
+        if self._long_count < self._n_long:
+            return None
+        x = self._long[self._long_pos:self._long_pos + self._n_long]
+        x = (x - x.mean(axis=0)) * self._long_win[:, None]
+        spec = np.abs(np.fft.rfft(x, axis=0)) ** 2 / self._n_long
+        f = np.fft.rfftfreq(self._n_long, 1.0 / self.fs)
+        sel = (f >= max(band[0], self.cfg.power_lo_hz)) & (f <= band[1])
+        return spec[sel].sum(axis=0) if sel.any() else None
 
     def _window(self):
         # Double-written ring: the last n samples, oldest first, are one contiguous slice.
@@ -239,8 +264,12 @@ class Detector:
             return None, math.nan
         if self._floor_cache is None or self._hist_n - self._floor_at >= 10:
             q = np.percentile(self._hist[:k], self.cfg.floor_percentile, axis=0)
-            q = np.clip(q, self.cfg.floor_min_mps, self.cfg.floor_max_mps)
+            p = q[N_REGIONS + 1:]
+            q = np.clip(q[:N_REGIONS + 1], self.cfg.floor_min_mps, self.cfg.floor_max_mps)
+            # The band-power floor follows the same bounds, as a power.
+            p = np.clip(p, self.cfg.floor_min_mps ** 2, self.cfg.floor_max_mps ** 2)
             self._floor_cache, self._floor_at = (q[:N_REGIONS], float(q[N_REGIONS])), self._hist_n
+            self._power_floor = p
         return self._floor_cache
 
     def _band(self):
@@ -267,9 +296,20 @@ class Detector:
                             height_baseline=self._baseline, min_active_mps=r.min_active_mps, floor=floor,
                             floor_ratio=r.floor_ratio, rhythm_regions=self._rhythm_regions)
         brms = f.pop("_band_rms")
-        self._hist[self._hist_n % self._hist.shape[0]] = np.r_[brms, f["motion_mps"]]
-        self._hist_n += 1
+        power = self._band_power(band)
+        pw = np.full(N_REGIONS, np.nan) if power is None else power
+        if power is not None or self._hist_n == 0:
+            self._hist[self._hist_n % self._hist.shape[0]] = np.r_[brms, f["motion_mps"],
+                                                                   np.nan_to_num(pw, nan=0.0)]
+            self._hist_n += 1
         f["motion_floor_mps"] = motion_floor
+        pfloor = getattr(self, "_power_floor", None) if floor is not None else None
+        if power is not None and pfloor is not None:
+            ratio = power / pfloor
+            f["power_ratio"] = float(power.sum() / pfloor.sum())
+            f["n_power"] = int(np.count_nonzero(ratio >= r.power_ratio_min))
+        else:
+            f["power_ratio"], f["n_power"] = math.nan, 0
         body_h = w[-int(self.fs):, _BODY_H]
         body_h = body_h[np.isfinite(body_h)]
         top = float(body_h.max()) if body_h.size else 0.0
@@ -324,8 +364,8 @@ class Detector:
         rate = evidence_rate(cond, r, boost)
         if rate > 0:
             self._evidence += rate * dt
-        elif not (cond["convulsive"] or cond["active"]) and sustained["convulsive"] == 0.0 \
-                and sustained["active"] == 0.0:
+        elif not (cond["convulsive"] or cond["active"] or cond["power"]) and sustained["convulsive"] == 0.0 \
+                and sustained["active"] == 0.0 and sustained["power"] == 0.0:
             self._evidence = 0.0
         else:
             self._evidence = max(0.0, self._evidence - c.leak * dt / r.alarm_multi_s)
