@@ -214,3 +214,66 @@ def test_cli_room_random(tmp_path):
     assert len(truth["frames"]["body_top_m"]) == len(truth["frames"]["t"])
     with pytest.raises(SystemExit):
         main(["simulate", "quiet", "--out", str(tmp_path / "x"), "--room", "attic"])
+
+
+def _event(sim, kind):
+    return next(e for e in sim.script.events if e["kind"] == kind)
+
+
+def test_hypermotor_in_a_drawn_room_rises_and_moves_fast_at_every_placement():
+    kinds, risen, fast = set(), 0, 0
+    seeds = range(10)
+    for seed in seeds:
+        placement = list(PLACEMENTS)[seed % 4]
+        sim = Simulation("hypermotor", seed=seed, duration_s=110, fps=3, res=(64, 48), placement=placement,
+                         clean=True, room="random")
+        ev = _event(sim, "hypermotor")
+        assert ev["seizure"] and 20.0 <= ev["end"] - ev["start"] <= 60.0
+        assert ev["phases"]["postictal"][0] == ev["end"]
+        pats = ev["params"]["patterns"]
+        assert pats[0][1] == pytest.approx(ev["start"], abs=1e-3) and all(a < b <= ev["end"] for _, a, b in pats)
+        kinds |= {k for k, _, _ in pats}
+        hs, vz = [], []
+        for f in sim.frames():
+            if ev["start"] <= f.t <= ev["end"]:
+                hs.append(f.body_height_m or 0.0)
+                vz.append(abs(f.chest_vz_mps))
+        # The rendered body (today's truth: 95th percentile of body pixels over the bed) rises, and the
+        # chest moves up or down at > 1 m/s; the event's kinematic truth agrees with both.
+        risen += max(hs) > 0.5
+        fast += max(vz) > 1.0
+        assert ev["params"]["max_head_rise_m"] >= max(hs) - 0.05
+        assert 1.0 < ev["params"]["max_trunk_speed_mps"] < 5.0
+        assert max(vz) <= ev["params"]["max_trunk_speed_mps"] * 1.1 + 0.1
+        # The patient stays on the bed (pelvis over the mattress) whatever the limbs do.
+        for t in np.arange(ev["start"], ev["end"], 0.5):
+            pelvis = next(p for p in sim.patient_prims(float(t), trunk_only=True) if p.part == "pelvis")
+            assert sim.room.in_bed(pelvis.a[0], pelvis.a[1])
+    assert risen >= 7 and fast >= 7
+    assert kinds == {"thrash", "kick", "sit-rock", "kneel", "edge", "arch"}
+
+
+def test_caregiver_and_bed_exit_use_the_free_side_outside_the_mattress():
+    sides = set()
+    for seed in range(12):
+        sim = Simulation("caregiver", seed=seed, duration_s=80, fps=2, res=(32, 24), room="random")
+        r = sim.room
+        ev = _event(sim, "caregiver")
+        t_lean = ev["start"] + 8.0
+        q = sim.script.caregivers[0](t_lean)
+        from appliance.sim.body import body_primitives
+        prims = body_primitives(q, 1.0, 6, r.mattress_top, bed_half=(r.bed_width / 2, r.bed_length / 2))
+        feet = [p for p in prims if p.part.startswith("foot")]
+        for p in feet:
+            for e in (p.a, p.b):
+                assert not r.in_bed(e[0], e[1]) and np.sign(e[0]) == r.free_side
+                assert r.room_lo[0] < e[0] < r.room_hi[0] and r.room_lo[1] < e[1] < r.room_hi[1]
+        sides.add(r.free_side)
+        exit_ = Simulation("bed-exit", seed=seed, duration_s=150, fps=2, res=(32, 24), room="random")
+        for t in np.arange(0.0, 150.0, 0.5):
+            pr = exit_.patient_prims(float(t), trunk_only=True)
+            if pr:
+                pel = next(p for p in pr if p.part == "pelvis").a
+                rr = exit_.room
+                assert rr.room_lo[0] < pel[0] < rr.room_hi[0] and rr.room_lo[1] < pel[1] < rr.room_hi[1]
+    assert sides == {-1, 1}

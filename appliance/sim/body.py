@@ -150,10 +150,11 @@ def body_primitives(dofs, scale=1.0, label=3, mattress_top=0.5, floor=0.0, bed_h
     z = (1 - st) * (mattress_top - SINK_M - lowest_trunk) + st * (floor - lowest_feet) + q["z_off"]
     rl = min(max(q["rest_lowest"], 0.0), 1.0)
     if rl > 0:
-        # Kneeling, crouching, sitting on the heels: the lowest point over the mattress (knees, shins,
-        # buttocks) rests on it; limbs hanging over the edge do not hold the body up.
-        z = (1 - rl) * z + rl * (mattress_top - SINK_M - _lowest_over_bed(parts, R, q, bed_half, lowest_trunk)
-                                 + q["z_off"])
+        # Kneeling, sitting on the heels: the lowest point over the mattress (knees, shins, buttocks) rests
+        # on it; limbs hanging over the edge do not hold the body up, and it never rises higher than
+        # upright on the knees (half a scale above sitting: a crouch in between sinks its feet instead).
+        low = max(_lowest_over_bed(parts, R, q, bed_half, lowest_trunk), lowest_trunk - 0.5 * s)
+        z = (1 - rl) * z + rl * (mattress_top - SINK_M - low + q["z_off"])
     root = np.array([q["x"], q["y"], z])
     prims = []
     floor_z = mattress_top - SINK_M
