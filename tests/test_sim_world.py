@@ -216,6 +216,15 @@ def test_cli_room_random(tmp_path):
         main(["simulate", "quiet", "--out", str(tmp_path / "x"), "--room", "attic"])
 
 
+def _clearance(p, x):
+    """Distance (m) from point x to a primitive's surface (ellipsoids: to their largest-radius sphere)."""
+    if p.kind == "capsule":
+        ab = p.b - p.a
+        u = np.clip(np.dot(x - p.a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0)
+        return float(np.linalg.norm(x - (p.a + u * ab)) - p.c)
+    return float(np.linalg.norm(x - p.a) - np.max(p.c))
+
+
 def _event(sim, kind):
     return next(e for e in sim.script.events if e["kind"] == kind)
 
@@ -256,9 +265,13 @@ def test_hypermotor_in_a_drawn_room_rises_and_moves_fast_at_every_placement():
 def test_caregiver_and_bed_exit_use_the_free_side_outside_the_mattress():
     sides = set()
     for seed in range(12):
-        sim = Simulation("caregiver", seed=seed, duration_s=80, fps=2, res=(32, 24), room="random")
+        sim = Simulation("caregiver", seed=seed, duration_s=80, fps=2, res=(32, 24), room="random",
+                         placement=list(PLACEMENTS)[(seed + 1) % 4])
         r = sim.room
         ev = _event(sim, "caregiver")
+        for t in np.arange(ev["start"], ev["end"], 0.5):
+            _, prims, _ = sim.scene_at(float(t))
+            assert min(_clearance(p, sim.camera0.position) for p in prims) > 0.3
         t_lean = ev["start"] + 8.0
         q = sim.script.caregivers[0](t_lean)
         from appliance.sim.body import body_primitives
@@ -269,11 +282,14 @@ def test_caregiver_and_bed_exit_use_the_free_side_outside_the_mattress():
                 assert not r.in_bed(e[0], e[1]) and np.sign(e[0]) == r.free_side
                 assert r.room_lo[0] < e[0] < r.room_hi[0] and r.room_lo[1] < e[1] < r.room_hi[1]
         sides.add(r.free_side)
-        exit_ = Simulation("bed-exit", seed=seed, duration_s=150, fps=2, res=(32, 24), room="random")
+        exit_ = Simulation("bed-exit", seed=seed, duration_s=150, fps=2, res=(32, 24), room="random",
+                           placement=list(PLACEMENTS)[seed % 4])
         for t in np.arange(0.0, 150.0, 0.5):
             pr = exit_.patient_prims(float(t), trunk_only=True)
             if pr:
                 pel = next(p for p in pr if p.part == "pelvis").a
                 rr = exit_.room
                 assert rr.room_lo[0] < pel[0] < rr.room_hi[0] and rr.room_lo[1] < pel[1] < rr.room_hi[1]
+                # Walking out and back, nobody runs into the camera.
+                assert min(_clearance(p, exit_.camera0.position) for p in pr) > 0.3
     assert sides == {-1, 1}

@@ -169,9 +169,10 @@ def draw_camera(room, placement, res, rng, hfov_deg=None, tilt_deg=0.0, roll_deg
 
     Height 1.2-2.6 m above the floor (a ceiling mount just under the ceiling), horizontal FOV 60-110° (unless
     `hfov_deg`), aimed at the bed with a random aim point and ±10° pitch, ±12° roll, ±10° yaw. A draw is
-    kept only if the camera stands clear of walls, furniture and the space a person uses above and beside
-    the bed, sees ≥ 92 % of the mattress top inside the image and ≥ 75 % unhidden by furniture (55 % in a cot), and has the
-    sleeper's head and pelvis in view; otherwise it is drawn again (same `rng`, so per seed).
+    kept only if the camera stands clear of walls, furniture, the space a person uses above and beside
+    the bed and where people walk to the door (below 2 m), sees ≥ 92 % of the mattress top inside the
+    image and ≥ 75 % unhidden by furniture (55 % in a cot), and has the sleeper's head and pelvis in
+    view; otherwise it is drawn again (same `rng`, so per seed).
 
     Returns (Camera, mount dict for truth.json).
     """
@@ -263,7 +264,26 @@ def _clear(room, pos, edge, placement):
     # Above or right beside the bed only on the ceiling, where a kneeling adult's head is ~0.3 m below.
     if abs(x) < edge + 0.3 and y > -hl - 0.3:
         return placement == "ceiling" and z > room.mattress_top + 1.5
+    # Not where people walk and stand (a caregiver beside the bed, the way to the door) below head height.
+    if z < 2.0 and _path_distance(room, x, y) < 0.5:
+        return False
     return True
+
+
+def _path_distance(room, x, y):
+    """Floor distance (m) from (x, y) to where people stand and walk on the free side of the bed."""
+    from .motions import Layout
+    lay = Layout.for_room(room)
+    hl = room.bed_length / 2
+    sx = lay.side * lay.caregiver_x
+    pts = [np.array([sx, -0.4 * hl]), np.array([sx, 0.2 * hl]), np.array(lay.door)]
+    q = np.array([x, y])
+    best = np.inf
+    for a, b in zip(pts[:-1], pts[1:]):
+        ab = b - a
+        u = float(np.clip(np.dot(q - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+        best = min(best, float(np.linalg.norm(q - (a + u * ab))))
+    return best
 
 
 def _in_view(cam, pts, margin_px):

@@ -19,6 +19,7 @@ from .scene import (
     L_CAREGIVER,
     L_FURNITURE,
     L_MATTRESS,
+    L_OBJECT,
     L_PATIENT,
     L_PET,
     L_PILLOW,
@@ -32,6 +33,7 @@ MATERIALS = {
     L_ROOM: (0.55, 0.05, 0.0), L_MATTRESS: (0.75, 0.08, 0.0), L_PILLOW: (0.8, 0.06, 0.0),
     L_PATIENT: (0.55, 0.25, 0.035), L_BLANKET: (0.6, 0.2, 0.09), L_BLANKET_BODY: (0.6, 0.2, 0.09),
     L_CAREGIVER: (0.35, 0.2, 0.05), L_PET: (0.3, 0.35, 0.0), L_FURNITURE: (0.45, 0.15, 0.12),
+    L_OBJECT: (0.5, 0.3, 0.0),
 }
 
 
