@@ -264,9 +264,9 @@ def test_hypermotor_in_a_drawn_room_rises_and_moves_fast_at_every_placement():
 
 def test_caregiver_and_bed_exit_use_the_free_side_outside_the_mattress():
     sides = set()
-    for seed in range(12):
+    for seed in range(16):
         sim = Simulation("caregiver", seed=seed, duration_s=80, fps=2, res=(32, 24), room="random",
-                         placement=list(PLACEMENTS)[(seed + 1) % 4])
+                         placement=list(PLACEMENTS)[seed % 4])
         r = sim.room
         ev = _event(sim, "caregiver")
         for t in np.arange(ev["start"], ev["end"], 0.5):
