@@ -6,6 +6,7 @@ camera vectors: p_cam = R_wc (p_world - position).
 """
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -265,9 +266,7 @@ def _clear(room, pos, edge, placement):
     if abs(x) < edge + 0.3 and y > -hl - 0.3:
         return placement == "ceiling" and z > room.mattress_top + 1.5
     # Not where people walk and stand (a caregiver beside the bed, the way to the door) below head height.
-    if z < 2.0 and _path_distance(room, x, y) < 0.5:
-        return False
-    return True
+    return z >= 2.0 or _path_distance(room, x, y) >= 0.5
 
 
 def _path_distance(room, x, y):
@@ -279,7 +278,7 @@ def _path_distance(room, x, y):
     pts = [np.array([sx, -0.4 * hl]), np.array([sx, 0.2 * hl]), np.array(lay.door)]
     q = np.array([x, y])
     best = np.inf
-    for a, b in zip(pts[:-1], pts[1:]):
+    for a, b in itertools.pairwise(pts):
         ab = b - a
         u = float(np.clip(np.dot(q - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
         best = min(best, float(np.linalg.norm(q - (a + u * ab))))
