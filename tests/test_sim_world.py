@@ -10,7 +10,7 @@ import pytest
 from appliance.cli import main
 from appliance.errors import SimulationError
 from appliance.recording import open_recording
-from appliance.sim import Simulation, simulate
+from appliance.sim import SCENARIOS, Simulation, simulate
 from appliance.sim.body import SINK_M
 from appliance.sim.camera import PLACEMENTS
 from appliance.sim.scene import (
@@ -293,3 +293,19 @@ def test_caregiver_and_bed_exit_use_the_free_side_outside_the_mattress():
                 # Walking out and back, nobody runs into the camera.
                 assert min(_clearance(p, exit_.camera0.position) for p in pr) > 0.3
     assert sides == {-1, 1}
+
+
+@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
+def test_every_scenario_in_a_drawn_room_writes_a_valid_recording(tmp_path, scenario):
+    secs = 200.0 if scenario == "night" else min(SCENARIOS[scenario][0], 100.0)
+    seed = sorted(SCENARIOS).index(scenario)
+    out = simulate(scenario, tmp_path / scenario, seed=seed, seconds=secs, fps=1, res=(32, 24), clean=True,
+                   placement=list(PLACEMENTS)[seed % 4], room="random")
+    rec = open_recording(out)
+    truth = rec.truth()
+    assert truth["room"]["kind"] == "random" and len(truth["frames"]["body_top_m"]) == len(rec)
+    for i in range(len(rec)):
+        d = rec.frame(i)
+        assert np.all(np.isfinite(d)) and d.min() > 0.03
+    for e in truth["events"]:
+        assert e["start"] <= e["end"] <= secs + 1e-6
