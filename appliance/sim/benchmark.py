@@ -5,6 +5,7 @@ inflate them less):
 full render of a still person (bare / under a blanket), a whole simulated frame of a quiet night (script,
 incremental render, truth, noise), the same with the grey/IR image, and the depth-noise models alone (legacy;
 envelope at one level and at four levels from the same draws), at 160x120 and 320x240.
+`--rooms`: the legacy vs drawn bedroom (`room="random"`) per frame, over whole recordings at 160x120.
 """
 
 import argparse
@@ -59,10 +60,46 @@ def measure(res, repeats=15, frames=80):
     return out
 
 
+def rooms(res=(160, 120), seeds=4, cases=(("quiet", 20.0, 10.0), ("hypermotor", 90.0, 4.0))):
+    """Legacy vs drawn bedroom (`room="random"`): process CPU ms per frame over whole recordings (every
+    placement x `seeds`, the two rooms run alternately so the machine's load hits both alike), and the
+    median / range of the per-recording ratio."""
+    from .generate import Simulation
+    out = {}
+    for scen, dur, fps in cases:
+        cpu = {"legacy": 0.0, "random": 0.0}
+        n = 0
+        ratios = []
+        for seed in range(seeds):
+            for pl in ("foot", "side", "corner", "ceiling"):
+                per = {}
+                for room in ("legacy", "random"):
+                    sim = Simulation(scen, seed=seed, duration_s=dur, fps=fps, placement=pl, room=room, res=res)
+                    c0 = time.process_time()
+                    k = sum(1 for _ in sim.frames())
+                    per[room] = time.process_time() - c0
+                    cpu[room] += per[room]
+                n += k
+                ratios.append(per["random"] / per["legacy"])
+        out[scen] = {"legacy_cpu_ms": 1000.0 * cpu["legacy"] / n, "random_cpu_ms": 1000.0 * cpu["random"] / n,
+                     "ratio_median": float(np.median(ratios)), "ratio_min": min(ratios), "ratio_max": max(ratios),
+                     "frames": n}
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--rooms", action="store_true",
+                    help="only the legacy vs drawn bedroom cost at 160x120 (quiet and hypermotor, ~2 min)")
     args = ap.parse_args(argv)
+    if args.rooms:
+        res = rooms()
+        print(json.dumps(res) if args.json else "\n".join(
+            f"{k}: legacy {v['legacy_cpu_ms']:.2f} ms, drawn {v['random_cpu_ms']:.2f} ms CPU/frame, per recording "
+            f"x{v['ratio_median']:.2f} ({v['ratio_min']:.2f}-{v['ratio_max']:.2f}), {v['frames']} frames"
+            for k, v in res.items()))
+        return 0
     res = {f"{w}x{h}": measure((w, h)) for w, h in ((160, 120), (320, 240))}
     if args.json:
         print(json.dumps(res))
