@@ -114,6 +114,7 @@ class Detector:
         self._hist = np.zeros((max(8, int(c.floor_history_s / c.hop_s)), 2 * N_REGIONS + 1))
         self._hist_n = 0                 # analysis steps recorded in _hist (band RMS per region, motion)
         self._floor_cache, self._floor_at = None, 0
+        self._power_floor = None
         self._acc = {}                   # condition -> leaky sustained duration, s
         self._lapse = {}                 # condition -> time it last held
         self._last_step = None
@@ -261,15 +262,20 @@ class Detector:
         """
         k = min(self._hist_n, self._hist.shape[0])
         if k < 8:
-            return None, math.nan
+            # Not yet learned: assume the noisiest floor allowed (a recording that starts mid-seizure still
+            # alarms, flicker on the first seconds does not).
+            return np.full(N_REGIONS, self.cfg.floor_max_mps), self.cfg.floor_max_mps
         if self._floor_cache is None or self._hist_n - self._floor_at >= 10:
-            q = np.percentile(self._hist[:k], self.cfg.floor_percentile, axis=0)
-            p = q[N_REGIONS + 1:]
-            q = np.clip(q[:N_REGIONS + 1], self.cfg.floor_min_mps, self.cfg.floor_max_mps)
-            # The band-power floor follows the same bounds, as a power.
-            p = np.clip(p, self.cfg.floor_min_mps ** 2, self.cfg.floor_max_mps ** 2)
+            h = self._hist[:k]
+            q = np.percentile(h[:, :N_REGIONS + 1], self.cfg.floor_percentile, axis=0)
+            q = np.clip(q, self.cfg.floor_min_mps, self.cfg.floor_max_mps)
+            # The band-power floor, once 8 full windows are in (its own scale: a sum over the band's bins; only
+            # kept off zero, for clean depth).
+            pw = h[:, N_REGIONS + 1:]
+            full = np.isfinite(pw[:, 0])
+            self._power_floor = None if np.count_nonzero(full) < 8 else np.maximum(
+                np.percentile(pw[full], self.cfg.floor_percentile, axis=0), self.cfg.floor_min_mps ** 2)
             self._floor_cache, self._floor_at = (q[:N_REGIONS], float(q[N_REGIONS])), self._hist_n
-            self._power_floor = p
         return self._floor_cache
 
     def _band(self):
@@ -298,12 +304,10 @@ class Detector:
         brms = f.pop("_band_rms")
         power = self._band_power(band)
         pw = np.full(N_REGIONS, np.nan) if power is None else power
-        if power is not None or self._hist_n == 0:
-            self._hist[self._hist_n % self._hist.shape[0]] = np.r_[brms, f["motion_mps"],
-                                                                   np.nan_to_num(pw, nan=0.0)]
-            self._hist_n += 1
+        self._hist[self._hist_n % self._hist.shape[0]] = np.r_[brms, f["motion_mps"], pw]
+        self._hist_n += 1
         f["motion_floor_mps"] = motion_floor
-        pfloor = getattr(self, "_power_floor", None) if floor is not None else None
+        pfloor = self._power_floor
         if power is not None and pfloor is not None:
             ratio = power / pfloor
             f["power_ratio"] = float(power.sum() / pfloor.sum())
