@@ -80,6 +80,22 @@ def test_default_config_with_temp_state_dir(state):
     assert order[0] == "config"
 
 
+def test_disk_threshold_is_the_daemons_min_free_mb(tmp_path, state):
+    # doctor and the daemon ('disk-full' below general.min_free_mb) judge free space by the same number.
+    import shutil
+    free_mb = shutil.disk_usage(state).free / 1e6
+    def config(name, min_free):
+        path = tmp_path / name
+        path.write_text(f'[general]\nstate_dir = "{state}"\nmin_free_mb = {min_free}\n'
+                        '[http]\nenabled = false\n[clips]\nenabled = false\n')
+        return path
+
+    _, checks, _ = doctor("--config", str(config("hi.toml", free_mb + 10_000.0)))
+    assert checks["disk"][0] == "FAIL" and "general.min_free_mb" in checks["disk"][1], checks["disk"]
+    _, checks, _ = doctor("--config", str(config("lo.toml", 0.0)))
+    assert checks["disk"][0] == "PASS", checks["disk"]
+
+
 def test_human_output_is_one_line_per_check(state):
     proc = subprocess.run(
         [

@@ -3,6 +3,7 @@
 import json
 import re
 import time
+from pathlib import Path
 
 import pytest
 
@@ -84,6 +85,33 @@ def test_the_entities_the_issue_asks_for(messages):
         parsed = parse_command(cmd, payload["payload_press"].encode())
         assert parsed["cmd"] == cmd
     assert parse_command("mute", by_uid["mute"][1]["payload_press"].encode())["duration_s"] == 900.0
+
+
+def test_the_problem_sensor_is_a_normal_entity_only_the_test_button_is_diagnostic(messages):
+    # HA's generated dashboards hide diagnostic entities: a monitoring problem is a safety signal.
+    by_obj = {t.split("/")[3]: p for t, p in messages}
+    assert "entity_category" not in by_obj["monitoring_problem"]
+    assert "entity_category" not in by_obj["seizure_alarm"] and "entity_category" not in by_obj["state"]
+    assert {k for k, p in by_obj.items() if "entity_category" in p} == {"test_alarm"}
+
+
+def test_the_documented_automation_uses_the_discovered_ids_and_names_the_version_it_needs():
+    # `default_entity_id` sets the entity ids from HA 2025.10 on; before that HA derives them from the
+    # device and entity names, and the automation's ids would not exist.
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "home-assistant.md").read_text(encoding="utf-8")
+    messages = discovery_messages("nocturne/bedroom", room="Bedroom")   # the docs' prefix and room
+    ids = {p["default_entity_id"] for _, p in messages}
+    section = doc[doc.index("### Automation"):]
+    yaml = "".join(re.findall(r"```yaml\n(.*?)```", section, re.S))
+    used = set(re.findall(r"\b(?:binary_sensor|sensor|event|button)\.nocturne_[a-z0-9_]+", yaml))
+    assert used and used <= ids, used - ids
+    assert "2025.10" in section[:section.index("```")], "the automation must say which HA version it needs"
+    # The ids HA < 2025.10 gives (device name + entity name) are spelled out for older installations.
+    for _, p in messages:
+        if p["default_entity_id"] in used:
+            comp = p["default_entity_id"].split(".")[0]
+            old = comp + "." + re.sub(r"[^a-z0-9]+", "_", (p["device"]["name"] + " " + p["name"]).lower())
+            assert old in section, old
 
 
 def _render(template, value):

@@ -14,7 +14,6 @@ import sys
 PASS, WARN, FAIL = "PASS", "WARN", "FAIL"
 DEFAULT_CONFIG = "/etc/nocturne/nocturne.toml"
 SERVICE_USER = "nocturne"
-MIN_FREE_MB = 200.0  # below this the outbox and event log may fail to write: FAIL
 V4L_MAJOR = 81  # char-video4linux
 
 
@@ -264,9 +263,12 @@ def check_disk(report, settings):
     detail = (
         f"{free_mb:.0f} MB free at {probe}; clips use {used_mb:.0f} of {settings.clips.max_total_mb:.0f} MB"
     )
-    if free_mb < MIN_FREE_MB:
-        report.add("disk", FAIL, detail + f"; below {MIN_FREE_MB:.0f} MB the outbox and event log may fail")
-    elif free_mb < budget_left + MIN_FREE_MB:
+    # The daemon's own threshold (it raises 'disk-full' below it): one number for both.
+    min_free = settings.general.min_free_mb
+    if free_mb < min_free:
+        report.add("disk", FAIL, detail + f"; below general.min_free_mb = {min_free:.0f} MB the daemon raises "
+                                          "'disk-full' and the outbox and event log may fail")
+    elif free_mb < budget_left + min_free:
         report.add("disk", WARN, detail + "; not enough for the clip budget (lower clips.max_total_mb)")
     else:
         report.add("disk", PASS, detail)

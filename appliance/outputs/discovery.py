@@ -5,6 +5,9 @@ documented schemas (binary_sensor.mqtt, sensor.mqtt, event.mqtt, button.mqtt and
 availability options): `unique_id`, `default_entity_id` (which replaced `object_id` in HA 2025.10),
 `state_topic`, `value_template`, `payload_on`/`payload_off`, `availability`, `device`, `command_topic`,
 `payload_press`, `event_types`. Discovery topic: `<discovery_prefix>/<component>/<node_id>/<object_id>/config`.
+
+Only the test button is `entity_category: diagnostic`: HA's generated dashboards hide diagnostic entities, and
+the monitoring-problem sensor is a safety signal a caregiver must see.
 """
 
 import re
@@ -63,7 +66,7 @@ def discovery_messages(topic_prefix, *, discovery_prefix="homeassistant", room="
                value_template="{{ 'ON' if value_json.state == 'ALARM' else 'OFF' }}",
                payload_on="ON", payload_off="OFF", icon="mdi:alarm-light", **attributes),
         entity("binary_sensor", "monitoring_problem", "Monitoring problem", device_class="problem",
-               state_topic=state_topic, entity_category="diagnostic",
+               state_topic=state_topic,
                value_template="{{ 'ON' if value_json.state == 'FAULT' or not value_json.health.ok "
                               "else 'OFF' }}",
                payload_on="ON", payload_off="OFF",
