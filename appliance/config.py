@@ -174,7 +174,25 @@ class HttpSettings:
     bind: str = opt("127.0.0.1", doc="Address to bind; 0.0.0.0 exposes it to the home network.")
     port: int = opt(8080, ge=1, le=65535,
                     doc="Port of /status, /metrics and the OpenSeizureDetector-compatible /data.")
-    token_file: str = opt("", doc="If set, requests must carry this token (?token= or Authorization: Bearer).")
+    token_file: str = opt("", doc="File holding the token that grants every endpoint (?token= or Authorization: "
+                                  "Bearer), /acceptalarm included. Without one, only this machine (loopback) "
+                                  "reads /status, /metrics and /data, and nothing else changes state.")
+    read_token_file: str = opt("", doc="File holding a second token that grants only /status, /metrics and "
+                                       "/data (a metrics scraper, a dashboard); never /acceptalarm.")
+    osd_clients: list = opt([], doc="IP addresses of OpenSeizureDetector phones (give each a fixed DHCP "
+                                    "lease): they may poll /data without a token, since OSD cannot send one.")
+    osd_accept: bool = opt(False, doc="Let the listed phones acknowledge an alarm with OSD's GET /acceptalarm "
+                                      "(no token). Off by default: OSD's 'latch alarms' timer calls it with no "
+                                      "human; see docs/home-assistant.md before turning it on.")
+    hosts: list = opt([], doc="Host names accepted in the Host header besides IP addresses, localhost and "
+                              "this machine's own name; any other is refused (DNS-rebinding web pages).")
+    max_connections: int = opt(32, ge=4, le=1024,
+                               doc="HTTP connections served at once (a quarter kept for osd_clients); more "
+                                   "are closed at once. Also capped by the open-file limit, whose rest the "
+                                   "outputs and state files keep.")
+    request_timeout_s: float = opt(5.0, unit="s", ge=0.5, le=60.0,
+                                   doc="Whole-request deadline: a connection that has not sent its request and "
+                                       "taken the answer within this is closed.")
 
 
 @dataclass(frozen=True)
@@ -304,6 +322,24 @@ def _check_cross(s):
         pass  # the simulated source can still be pushed through a model (grey frames) — allowed
     if s.mqtt.tls_cert_file and not s.mqtt.tls_key_file:
         raise ConfigError(f"{src}: mqtt.tls_key_file: must be set when mqtt.tls_cert_file is set")
+    _check_http(s.http, src)
+
+
+def _check_http(h, src):
+    import ipaddress
+    for i, addr in enumerate(h.osd_clients):
+        try:
+            ipaddress.ip_address(addr)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{src}: http.osd_clients[{i}]: {addr!r} is not an IP address; allowed: list of "
+                              "IP addresses (a phone's fixed DHCP lease), no names") from None
+    for i, name in enumerate(h.hosts):
+        if not isinstance(name, str) or not name or any(c in name for c in "/:@ "):
+            raise ConfigError(f"{src}: http.hosts[{i}]: {name!r} is not a host name; allowed: list of names "
+                              "such as nocturne.lan")
+    if h.osd_accept and not h.osd_clients:
+        raise ConfigError(f"{src}: http.osd_accept: true needs http.osd_clients (the phones allowed to "
+                          "acknowledge); none listed")
 
 
 def load(path):

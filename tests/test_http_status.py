@@ -72,7 +72,7 @@ def get(out, path, headers=None):
 def osd_poll(port):
     """What an OSD phone does: GET /data, read at most 2048 bytes of body, parse one JSON object."""
     with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
-        s.sendall(b"GET /data HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+        s.sendall(b"GET /data HTTP/1.1\r\nHost: 127.0.0.1:%d\r\nConnection: close\r\n\r\n" % port)
         raw = b""
         while chunk := s.recv(4096):
             raw += chunk
@@ -166,17 +166,27 @@ def test_metrics_prometheus_text(server):
     assert 'nocturne_http_requests_total{path="/data",code="200"} 1' in text
 
 
-def test_acceptalarm_sends_one_ack_per_request(server):
+def test_acceptalarm_with_the_token_sends_one_ack_per_request(server):
     got = []
-    out = server(provider=Provider(), on_command=got.append)
-    assert get(out, "/acceptalarm")[0] == 200
-    assert get(out, "/acceptalarm")[0] == 200
-    assert got == [{"cmd": "ack", "source": "http"}] * 2
+    out = server(token="correct-horse-battery", provider=Provider(), on_command=got.append)
+    auth = {"Authorization": "Bearer correct-horse-battery"}
+    assert get(out, "/acceptalarm", auth)[0] == 200
+    assert get(out, "/acceptalarm", auth)[0] == 200
+    assert got == [{"cmd": "ack", "source": "http", "client": "127.0.0.1"}] * 2
     # A retried request with the same id acts once.
-    get(out, "/acceptalarm?id=phone-1")
-    code, _, body = get(out, "/acceptalarm?id=phone-1")
+    get(out, "/acceptalarm?id=phone-1", auth)
+    code, _, body = get(out, "/acceptalarm?id=phone-1", auth)
     assert code == 200 and json.loads(body)["duplicate"] is True
     assert len(got) == 3 and got[2]["id"] == "phone-1"
+
+
+def test_without_a_token_nobody_acknowledges_by_default(server):
+    # The shipped defaults: no token, http.osd_accept off. Even this machine cannot change state over HTTP.
+    got = []
+    out = server(provider=Provider(), on_command=got.append)
+    code, _, body = get(out, "/acceptalarm")
+    assert code == 403 and "osd_accept" in json.loads(body)["error"]
+    assert got == []
 
 
 def test_token_is_required_when_configured(server):

@@ -145,7 +145,9 @@ class Rig:
                   "discovery": False, "reconnect_min_s": 0.2, "reconnect_max_s": 1.0, "keepalive_s": 5,
                   "client_id": "nocturne-itest"},
             bedside={"enabled": True, "port": self.relay.link_path, "link_lost_s": 2.0},
-            http={"enabled": True, "bind": "127.0.0.1", "port": self.http_port},
+            # 127.0.0.1 stands for the carer's OSD phone: it polls /data (alarm_state) and may accept.
+            http={"enabled": True, "bind": "127.0.0.1", "port": self.http_port, "osd_clients": ["127.0.0.1"],
+                  "osd_accept": True},
             clips={"pre_s": 5.0, "post_s": 5.0})
         self.daemon = None
         self.runs = 0

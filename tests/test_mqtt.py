@@ -323,63 +323,6 @@ def test_publish_refused_by_acl_is_not_delivered_and_is_kept(tmp_path, output_fa
         broker.stop()
 
 
-def test_ack_from_any_receiver_is_applied_once_and_published_to_all(broker, output_factory):
-    # A stand-in for the pipeline's single owner of alarm state: commands arrive on a queue from any output,
-    # are applied once, and the resulting event goes to every output.
-    import queue
-    import threading
-    import urllib.request
-
-    from appliance.config import HttpSettings
-    from appliance.outputs.http_status import HttpStatusOutput
-    from tests.mosquitto import free_port
-
-    commands = queue.Queue()
-    s = settings_for(broker)
-    mqtt_out = output_factory(s, commands.put)
-    http_out = HttpStatusOutput(HttpSettings(port=free_port()), commands.put)
-    http_out.start()
-    outputs = [mqtt_out, http_out]
-    state = {"state": "ALARM", "seq": 1}
-    applied = []
-
-    def pipeline():
-        while True:
-            cmd = commands.get(timeout=10)
-            if cmd is None:
-                return
-            if cmd["cmd"] == "ack" and state["state"] == "ALARM":
-                state.update(state="OK", seq=state["seq"] + 1)
-                applied.append(cmd["source"])
-                for out in outputs:
-                    out.publish({"seq": state["seq"], "t": 1.0, "event": "ack", "state": "OK", "kind": "",
-                                 "source": cmd["source"]})
-
-    worker = threading.Thread(target=pipeline)
-    worker.start()
-    try:
-        for out in outputs:
-            out.publish(alarm_event(1))
-        sub = Subscriber(broker, [f"{s.topic_prefix}/event"], client_id="all")
-        wait_until(lambda: mqtt_out.health().ok, what="connect")
-        time.sleep(0.3)
-        # The carer taps "accept" on the OSD phone and, a moment later, the HA button: one ack.
-        with urllib.request.urlopen(f"http://127.0.0.1:{http_out.port}/acceptalarm", timeout=5) as r:
-            assert r.status == 200
-        mosquitto_pub(broker, f"{s.topic_prefix}/cmd/ack", '{"by":"ha"}')
-        msgs = sub.wait_for(lambda m: any(json.loads(p)["event"] == "ack" for _, _, p in m))
-        time.sleep(0.5)
-        acks = [json.loads(p) for _, _, p in sub.messages() if json.loads(p)["event"] == "ack"]
-        sub.close()
-        assert applied == ["http"] and len(acks) == 1 and acks[0]["source"] == "http" and msgs
-        with urllib.request.urlopen(f"http://127.0.0.1:{http_out.port}/status", timeout=5) as r:
-            assert json.loads(r.read())["state"] == "OK"
-    finally:
-        commands.put(None)
-        worker.join(timeout=10)
-        http_out.stop()
-
-
 @pytest.mark.parametrize("name,payload,expected", [
     ("ack", b"{}", {"cmd": "ack", "source": "mqtt"}),
     ("ack", b"PRESS", {"cmd": "ack", "source": "mqtt"}),

@@ -136,6 +136,7 @@ REQUIRED = [
     ("Service", "WatchdogSec", "30"),
     ("Service", "Restart", "always"),
     ("Service", "RestartSec", "10"),
+    ("Service", "LimitNOFILE", "4096"),
     ("Service", "ExecStartPre", "/opt/nocturne/venv/bin/nocturne config check /etc/nocturne/nocturne.toml"),
     ("Service", "ExecStart", "/opt/nocturne/venv/bin/nocturne run --config /etc/nocturne/nocturne.toml"),
     ("Service", "User", "nocturne"),
@@ -164,6 +165,18 @@ REQUIRED = [
 @pytest.mark.parametrize("section, key, value", REQUIRED, ids=[f"{k}={v}" for _, k, v in REQUIRED])
 def test_unit_sets(section, key, value):
     assert (section, key, value) in parse_unit((REPO / "systemd/nocturne.service").read_text())
+
+
+def test_open_file_limit_holds_the_largest_http_server_and_the_reserve():
+    # HTTP never takes the descriptors the outputs and state files need (appliance/outputs/http_status.py).
+    import dataclasses
+
+    from appliance.config import HttpSettings
+    from appliance.outputs.http_status import FD_RESERVE
+    limit = int(dict((k, v) for s, k, v in parse_unit((REPO / "systemd/nocturne.service").read_text())
+                     if s == "Service")["LimitNOFILE"])
+    largest = next(f for f in dataclasses.fields(HttpSettings) if f.name == "max_connections").metadata["le"]
+    assert largest + FD_RESERVE + 1 <= limit
 
 
 def test_devices_are_only_camera_and_bedside_unit():

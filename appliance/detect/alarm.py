@@ -201,8 +201,8 @@ def _on_command(st, c, now, actions):
 
 def _ack(st, now, actions, source):
     if st.alarm_kind is None and st.warning_kind is None:
-        # Acknowledging nothing is harmless, and the caller still learns it arrived.
-        actions.append(_event(now, "ack", st, "none", source=source))
+        # Nothing stands (a second carer, a retry): no event, so no output announces a second ack; the
+        # sender's own verdict says it had no effect (MQTT cmd_result, the HTTP answer).
         return st
     kind = st.alarm_kind or st.warning_kind
     st = _settle(replace(st, alarm_kind=None, alarm_confidence=None, alarm_since=None, warning_kind=None,

@@ -555,5 +555,9 @@ class MqttOutput(Output):
                 "wall": wall_clock_iso()}), qos=1)
             return
         self.commands_accepted += 1
-        client.publish(self.topics["cmd_result"], _json({
-            "event": "command_accepted", "cmd": cmd["cmd"], "id": cid, "wall": wall_clock_iso()}), qos=1)
+        verdict = {"event": "command_accepted", "cmd": cmd["cmd"], "id": cid, "wall": wall_clock_iso()}
+        shown = (self._last_state or {}).get("state")
+        if cmd["cmd"] == "ack" and shown not in ("ALARM", "WARNING"):
+            # A repeated acknowledgement (HTTP, then the HA button) changes nothing and raises no event.
+            verdict.update(effect="none", detail=f"nothing to acknowledge: the state is {shown}")
+        client.publish(self.topics["cmd_result"], _json(verdict), qos=1)
