@@ -305,8 +305,9 @@ class HostLink:
         if not msg:
             self.counters["rejected"] += 1
             logger.debug("bedside frame rejected: %r", msg)
-            if msg.mtype & M.RELIABLE and msg.mtype & M.FROM_UNIT and seq:
-                self._send_now(seq, M.H_NAK, reason=msg.reason, info=0)
+            reason = M.nak_for(mtype, seq, msg.reason, "host")
+            if reason is not None:
+                self._send_now(seq, M.H_NAK, reason=reason, info=0)
             return
         self._heard(now)
         self.counters["rx_" + msg.name.lower()] += 1

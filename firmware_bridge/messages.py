@@ -52,6 +52,7 @@ FAULT_KINDS = ("other", "camera-lost", "camera-frozen", "camera-moved", "model-e
                "stage-stalled", "broker-unreachable", "bedside-lost", "pipeline-error")
 
 CONFIG_MAX_STEPS = 8
+STEP_MAX_MS = 10000     # CONFIG pattern steps: on 1..STEP_MAX_MS ms, off 0..STEP_MAX_MS ms (u16 each)
 
 
 def _rng(lo, hi):
@@ -86,6 +87,7 @@ SPECS = {
 _STRUCTS = {t: struct.Struct(spec[1]) for t, spec in SPECS.items()}
 TYPE_BY_NAME = {("unit" if t & FROM_UNIT else "host", spec[0]): t for t, spec in SPECS.items()}
 _PATTERN_HEAD = struct.Struct("<BH")
+_STEP = struct.Struct("<HH")
 
 
 class Message:
@@ -157,6 +159,19 @@ class Rejected:
         return "Rejected(%s, type=0x%02x, seq=%d)" % (self.detail, self.mtype, self.seq)
 
 
+def nak_for(mtype, seq, reason, receiver):
+    """The NAK reason `receiver` ("host" or "unit") sends for a rejected frame, or None (PROTOCOL.md §2.3).
+
+    Only a reliable type of the peer's range (host 0x10..0x3F, unit 0x50..0x7F) with SEQ != 0 is NAKed:
+    a frame of the receiver's own direction (an echo), of no direction (0x00, 0x40, 0x80..0xFF) or with
+    SEQ 0 is rejected silently, since its SEQ cannot be answered meaningfully.
+    """
+    peer_bits = 0x40 if receiver == "host" else 0x00
+    if mtype & 0xC0 == peer_bits and mtype & RELIABLE and seq:
+        return reason
+    return None
+
+
 def seq_ok(mtype, seq):
     """Sequence rule (PROTOCOL.md §3): reliable 1..255, ACK 1..255, NAK any, the rest 0."""
     low = mtype & ~FROM_UNIT
@@ -183,10 +198,13 @@ def encode_payload(msg):
         steps = msg.fields.get("pattern_steps", ())
         if not 1 <= msg.fields["pattern_id"] <= 5 or not 200 <= msg.fields.get("freq_hz", 0) <= 8000:
             raise ValueError("CONFIG `pattern_id` must be 1..5 and `freq_hz` 200..8000")
-        if not 1 <= len(steps) <= CONFIG_MAX_STEPS or not all(1 <= a <= 255 and 0 <= b <= 255 for a, b in steps):
-            raise ValueError("CONFIG `pattern_steps` must be 1..8 (on_cs 1..255, off_cs 0..255) pairs")
+        if not 1 <= len(steps) <= CONFIG_MAX_STEPS or not all(
+                isinstance(a, int) and isinstance(b, int) and 1 <= a <= STEP_MAX_MS and 0 <= b <= STEP_MAX_MS
+                for a, b in steps):
+            raise ValueError("CONFIG `pattern_steps` must be 1..8 (on_ms 1..%d, off_ms 0..%d) pairs" % (
+                STEP_MAX_MS, STEP_MAX_MS))
         out += _PATTERN_HEAD.pack(msg.fields["pattern_id"], msg.fields["freq_hz"])
-        out += bytes(b for step in steps for b in step)
+        out += b"".join(_STEP.pack(a, b) for a, b in steps)
     return out
 
 
@@ -215,12 +233,13 @@ def decode(seq, mtype, payload, expect_from):
             return Rejected(NAK_BAD_PAYLOAD, "field %s out of range" % field, mtype, seq)
         fields[field] = value
     if extra:
-        n_steps = (len(extra) - _PATTERN_HEAD.size) // 2
-        if len(extra) != _PATTERN_HEAD.size + 2 * n_steps or not 1 <= n_steps <= CONFIG_MAX_STEPS:
+        n_steps = (len(extra) - _PATTERN_HEAD.size) // _STEP.size
+        if len(extra) != _PATTERN_HEAD.size + _STEP.size * n_steps or not 1 <= n_steps <= CONFIG_MAX_STEPS:
             return Rejected(NAK_BAD_PAYLOAD, "bad CONFIG pattern length", mtype, seq)
         pid, freq = _PATTERN_HEAD.unpack_from(extra)
-        steps = tuple((extra[3 + 2 * k], extra[4 + 2 * k]) for k in range(n_steps))
-        if not 1 <= pid <= 5 or not 200 <= freq <= 8000 or any(on == 0 for on, _ in steps):
+        steps = tuple(_STEP.unpack_from(extra, _PATTERN_HEAD.size + _STEP.size * k) for k in range(n_steps))
+        if not 1 <= pid <= 5 or not 200 <= freq <= 8000 or \
+                any(not 1 <= on <= STEP_MAX_MS or off > STEP_MAX_MS for on, off in steps):
             return Rejected(NAK_BAD_PAYLOAD, "bad CONFIG pattern", mtype, seq)
         fields.update(pattern_id=pid, freq_hz=freq, pattern_steps=steps)
     return Message(mtype, seq, **fields)

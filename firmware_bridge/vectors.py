@@ -24,7 +24,9 @@ MESSAGES = [
     ("TEST alarm pattern 3 s", M.Message(M.H_TEST, 6, pattern=M.PATTERN_ALARM, duration_ds=30, event_seq=60)),
     ("CONFIG volume 80, fail-safe 4 s", M.Message(M.H_CONFIG, 255, volume=80, failsafe_ds=40)),
     ("CONFIG with a warning pattern", M.Message(M.H_CONFIG, 8, volume=55, failsafe_ds=30, pattern_id=1,
-                                                freq_hz=2400, pattern_steps=((10, 5), (10, 200)))),
+                                                freq_hz=2400, pattern_steps=((100, 50), (100, 2000)))),
+    ("CONFIG with the default warning pattern (2900 ms off)", M.Message(
+        M.H_CONFIG, 9, volume=80, failsafe_ds=40, pattern_id=1, freq_hz=2000, pattern_steps=((100, 2900),))),
     ("unit HELLO", M.Message(M.U_HELLO, 0, proto=1, fw_major=1, fw_minor=0, fw_patch=0, boot_id=0xCAFEF00D,
                              session=0x12345678)),
     ("unit HEARTBEAT", M.Message(M.U_HEARTBEAT, 0, uptime_ms=123456, fw_major=1, fw_minor=0, fw_patch=0,
@@ -65,19 +67,35 @@ def build():
         {"name": "too long: 70 bytes without a delimiter then one", "wire_hex": "01" * 70 + "00"},
         {"name": "valid frame with one byte dropped", "wire_hex": (alarm[:5] + alarm[6:]).hex()},
     ]
+    # `reason`: what the message check reports; `nak`: the NAK reason the receiver sends, or null where
+    # PROTOCOL.md §2.3 says it sends none (not a reliable type of the peer's range, or SEQ 0).
     reject = [
         {"name": "unknown type 0x1f", "receiver": "unit", "wire_hex": _frame_with(5, 0x1F, b"").hex(),
-         "nak": M.NAK_UNKNOWN_TYPE},
+         "reason": M.NAK_UNKNOWN_TYPE, "nak": M.NAK_UNKNOWN_TYPE},
         {"name": "unit type sent to the unit (echo)", "receiver": "unit",
-         "wire_hex": M.encode(MESSAGES[14][1]).hex(), "nak": M.NAK_UNKNOWN_TYPE},
+         "wire_hex": M.encode(MESSAGES[15][1]).hex(), "reason": M.NAK_UNKNOWN_TYPE, "nak": None},
+        {"name": "reliable unit type sent to the unit (echo of a BUTTON)", "receiver": "unit",
+         "wire_hex": M.encode(MESSAGES[19][1]).hex(), "reason": M.NAK_UNKNOWN_TYPE, "nak": None},
+        {"name": "type 0x90 (no direction) with the RELIABLE bit", "receiver": "unit",
+         "wire_hex": _frame_with(5, 0x90, b"").hex(), "reason": M.NAK_UNKNOWN_TYPE, "nak": None},
         {"name": "ALARM level 3", "receiver": "unit", "wire_hex": _frame_with(5, M.H_ALARM, bytes([3, 1, 1, 0, 0, 0])).hex(),
-         "nak": M.NAK_BAD_PAYLOAD},
+         "reason": M.NAK_BAD_PAYLOAD, "nak": M.NAK_BAD_PAYLOAD},
         {"name": "ALARM with seq 0", "receiver": "unit", "wire_hex": _frame_with(0, M.H_ALARM, bytes([2, 1, 1, 0, 0, 0])).hex(),
-         "nak": M.NAK_BAD_PAYLOAD},
+         "reason": M.NAK_BAD_PAYLOAD, "nak": None},
         {"name": "ALARM payload one byte short", "receiver": "unit",
-         "wire_hex": _frame_with(5, M.H_ALARM, bytes([2, 1, 1, 0, 0])).hex(), "nak": M.NAK_BAD_PAYLOAD},
-        {"name": "BUTTON 3", "receiver": "host", "wire_hex": _frame_with(4, M.U_BUTTON, bytes([3, 1, 0, 0, 0, 0])).hex(),
+         "wire_hex": _frame_with(5, M.H_ALARM, bytes([2, 1, 1, 0, 0])).hex(), "reason": M.NAK_BAD_PAYLOAD,
          "nak": M.NAK_BAD_PAYLOAD},
+        {"name": "CONFIG pattern step of 0 ms on", "receiver": "unit",
+         "wire_hex": _frame_with(5, M.H_CONFIG, bytes([80, 40, 0, 1, 0xD0, 0x07, 0, 0, 100, 0])).hex(),
+         "reason": M.NAK_BAD_PAYLOAD, "nak": M.NAK_BAD_PAYLOAD},
+        {"name": "BUTTON 3", "receiver": "host", "wire_hex": _frame_with(4, M.U_BUTTON, bytes([3, 1, 0, 0, 0, 0])).hex(),
+         "reason": M.NAK_BAD_PAYLOAD, "nak": M.NAK_BAD_PAYLOAD},
+        {"name": "unknown reliable unit type 0x5f", "receiver": "host", "wire_hex": _frame_with(4, 0x5F, b"").hex(),
+         "reason": M.NAK_UNKNOWN_TYPE, "nak": M.NAK_UNKNOWN_TYPE},
+        {"name": "host ALARM sent to the host (echo)", "receiver": "host",
+         "wire_hex": M.encode(MESSAGES[4][1]).hex(), "reason": M.NAK_UNKNOWN_TYPE, "nak": None},
+        {"name": "type 0xd0 (no direction) with the RELIABLE bit", "receiver": "host",
+         "wire_hex": _frame_with(4, 0xD0, b"").hex(), "reason": M.NAK_UNKNOWN_TYPE, "nak": None},
     ]
     hb = M.encode(MESSAGES[1][1])
     streams = [

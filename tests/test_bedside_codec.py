@@ -83,9 +83,12 @@ def test_reject_vectors(case):
     seq, mtype, payload = F.decode_frame(wire)
     expect_from = "host" if case["receiver"] == "unit" else "unit"
     res = M.decode(seq, mtype, payload, expect_from=expect_from)
-    assert not res and res.reason == case["nak"]        # ... the message is not
+    assert not res and res.reason == case["reason"]     # ... the message is not
+    # A NAK only where §2.3 allows one: a reliable type of the peer's range, SEQ != 0.
+    assert M.nak_for(mtype, seq, res.reason, case["receiver"]) == case["nak"]
     if case["receiver"] == "unit":
-        assert P.decode_host(seq, mtype, payload) == case["nak"]
+        assert P.decode_host(seq, mtype, payload) == case["reason"]
+        assert (P.nak_for(mtype, seq, case["reason"]) or None) == case["nak"]
 
 
 @pytest.mark.parametrize("case", VECTORS["streams"], ids=lambda c: c["name"])

@@ -211,7 +211,7 @@ def test_config_pattern_and_clear_targets():
     b = Bench()
     b.hello()
     b.host(M.H_CONFIG, volume=55, failsafe_ds=40, pattern_id=FW.PATTERN_FAULT, freq_hz=900,
-           pattern_steps=((30, 70),))
+           pattern_steps=((300, 700),))
     b.host(M.H_FAULT, kind=1, event_seq=7)
     b.run(5)
     assert b.hal.buzzer.played[-1][1:] == ("fault", 900, ((300, 700),), 55)

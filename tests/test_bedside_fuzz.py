@@ -28,7 +28,8 @@ def messages(draw, mtype=None):
     fields = {f: draw(_field_strategy(mtype, f)) for f, _ in M.SPECS[mtype][2]}
     if mtype == M.H_CONFIG and draw(st.booleans()):
         fields.update(pattern_id=draw(st.integers(1, 5)), freq_hz=draw(st.integers(200, 8000)),
-                      pattern_steps=tuple(draw(st.lists(st.tuples(st.integers(1, 255), st.integers(0, 255)),
+                      pattern_steps=tuple(draw(st.lists(st.tuples(st.integers(1, M.STEP_MAX_MS),
+                                                                   st.integers(0, M.STEP_MAX_MS)),
                                                         min_size=1, max_size=8))))
     if mtype & M.RELIABLE or mtype & ~M.FROM_UNIT == M.H_ACK:
         seq = draw(st.integers(1, 255))

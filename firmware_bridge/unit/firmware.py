@@ -14,8 +14,8 @@ HEARTBEAT_MS = 1000         # unit heartbeat period
 FAILSAFE_MS = 4000          # default host silence before "monitor lost" (CONFIG may change it)
 RTO_INITIAL_MS = 100        # first retransmit timeout; doubles per try
 RTO_MAX_MS = 400
-RETRANSMIT_TRIES = 5        # after this many unacknowledged tries: "retransmit-exhausted" (keeps trying)
-COPIES = 2                  # each transmission is sent twice back to back (PROTOCOL.md §3)
+RETRANSMIT_TRIES = 5        # this many transmissions unacknowledged: "retransmit-exhausted" (keeps trying)
+COPIES = 2                  # reliable messages, ACKs and HELLO replies go twice back to back; NAKs once
 MAX_PENDING = 8             # queued button presses; the oldest is dropped beyond this
 MIN_ALARM_VOLUME = 30       # an alarm or monitor-lost pattern is never quieter than this (%)
 IDLE_MS = 5                 # longest sleep between loop passes
@@ -78,7 +78,7 @@ class Unit:
         self.rx = b""
         self.host_session = 0
         self.host_last_seq = -1
-        self.last_rx_at = now           # boot counts as contact: the host gets FAILSAFE_MS to appear
+        self.last_rx_at = now           # last contact: boot counts, then only frames of an established session
         self.heard = False
         self.failsafe_ms = FAILSAFE_MS
         self.failsafe = False
@@ -90,7 +90,7 @@ class Unit:
         self.fault = None               # (kind, event_seq)
         self.test = None                # (pattern, until_ms, event_seq)
         self.tx_seq = 0
-        self.pending = []               # [(seq, mtype, values)] button presses awaiting ACK
+        self.pending = []               # [[seq, mtype, values]] button presses awaiting ACK; seq 0 until sent
         self.tries = 0
         self.rto = RTO_INITIAL_MS
         self.next_tx_at = now
@@ -107,11 +107,10 @@ class Unit:
         self.hal.uart.write(b"\x00" + P.encode_unit(seq, mtype, *values))
 
     def queue_button(self, code, action, event_seq, now):
-        self.tx_seq = self.tx_seq % 255 + 1
-        self.pending.append((self.tx_seq, P.U_BUTTON, (code, action, event_seq)))
+        # The SEQ is given at the first transmission, so a press dropped from a full queue uses none.
+        self.pending.append([0, P.U_BUTTON, (code, action, event_seq)])
         if len(self.pending) > MAX_PENDING:
-            self.pending.pop(0)
-            self.tries = 0
+            self.pending.pop(1 if self.pending[0][0] else 0)   # never the one in flight: it may be acted on
         if len(self.pending) == 1:
             self.tries = 0
             self.rto = RTO_INITIAL_MS
@@ -127,13 +126,18 @@ class Unit:
             return
         if self.hal.ticks_diff(now, self.next_tx_at) < 0:
             return
-        seq, mtype, values = self.pending[0]
+        head = self.pending[0]
+        if not head[0]:
+            self.tx_seq = self.tx_seq % 255 + 1
+            head[0] = self.tx_seq
+        seq, mtype, values = head
+        if self.tries == RETRANSMIT_TRIES:
+            # The timeout of the last of RETRANSMIT_TRIES transmissions ran out unacknowledged (1.5 s).
+            self.counters["exhausted"] += 1
+            self.hal.report("ERROR", "retransmit-exhausted seq=%d tries=%d" % (seq, self.tries))
         for _ in range(COPIES):
             self.send(seq, mtype, *values)
         self.tries += 1
-        if self.tries == RETRANSMIT_TRIES:
-            self.counters["exhausted"] += 1
-            self.hal.report("ERROR", "retransmit-exhausted seq=%d tries=%d" % (seq, self.tries))
         self.next_tx_at = self.hal.ticks_add(now, self.rto)
         self.rto = min(self.rto * 2, RTO_MAX_MS)
 
@@ -162,19 +166,23 @@ class Unit:
         res = P.decode_host(seq, mtype, payload)
         if isinstance(res, int):
             self.counters["rejected"] += 1
-            if mtype & P.RELIABLE and not mtype & P.FROM_UNIT and seq:
-                self.send(seq, P.U_NAK, res, 0)
+            reason = P.nak_for(mtype, seq, res)
+            if reason:
+                self.send(seq, P.U_NAK, reason, 0)
             return
         values, extra = res
-        self.last_rx_at = now
-        if not self.heard:
-            self.heard = True
         if mtype == P.H_HELLO:
-            self.on_hello(values)
+            if self.on_hello(values):
+                self.contact(now)
             return
+        if not self.host_session:
+            # No session: nothing this host says is contact, or a host that cannot finish the handshake
+            # (wrong version, a bug) would keep the fail-safe quiet while nobody is monitoring.
+            if mtype == P.H_HEARTBEAT or mtype & P.RELIABLE:
+                self.send(seq, P.U_NAK, P.NAK_NOT_READY, 0)
+            return
+        self.contact(now)
         if mtype == P.H_HEARTBEAT:
-            if not self.host_session:
-                self.send(0, P.U_NAK, P.NAK_NOT_READY, 0)
             return
         if mtype == P.H_ACK:
             if self.pending and self.pending[0][0] == seq:
@@ -188,9 +196,6 @@ class Unit:
                 self.hal.report("ERROR", "host-nak seq=%d reason=%d" % (seq, values[0]))
                 self.pending.pop(0)
             return
-        if not self.host_session:
-            self.send(seq, P.U_NAK, P.NAK_NOT_READY, 0)
-            return
         if seq == self.host_last_seq:
             self.counters["duplicates"] += 1      # our ACK was lost: acknowledge again, do not act twice
         else:
@@ -199,20 +204,29 @@ class Unit:
         for _ in range(COPIES):
             self.send(seq, P.U_ACK)
 
+    def contact(self, now):
+        self.last_rx_at = now
+        self.heard = True
+
     def on_hello(self, values):
+        """Answer a HELLO; True when a session is established (or confirmed) with it."""
         proto_min, proto_max, session = values
         version = min(P.PROTO_MAX, proto_max)
         if version < max(P.PROTO_MIN, proto_min):
             self.send(0, P.U_NAK, P.NAK_UNSUPPORTED_VERSION, P.PROTO_MAX)
-            return
+            # A host that says HELLO starts anew: whatever session stood before is over.
+            self.host_session = 0
+            return False
         if session != self.host_session:
             # A new host process: its sequence numbers start afresh.
             self.host_session = session
             self.host_last_seq = -1
-        self.send(0, P.U_HELLO, version, FW_VERSION[0], FW_VERSION[1], FW_VERSION[2], self.boot_id, session)
+        for _ in range(COPIES):
+            self.send(0, P.U_HELLO, version, FW_VERSION[0], FW_VERSION[1], FW_VERSION[2], self.boot_id, session)
         self.tries = 0
         self.rto = RTO_INITIAL_MS
         self.next_tx_at = self.hal.ticks_ms()
+        return True
 
     def apply(self, mtype, values, extra, now):
         if mtype == P.H_ALARM:
@@ -238,7 +252,7 @@ class Unit:
             self.failsafe_ms = values[1] * 100
             if extra:
                 pid, freq, steps = extra
-                self.patterns[pid] = (freq, tuple((on * 10, off * 10) for on, off in steps))
+                self.patterns[pid] = (freq, tuple(steps))
                 self.shown = None        # re-play the current pattern with its new definition
 
     # ---- buttons, fail-safe, sounder ------------------------------------------------------------

@@ -58,6 +58,7 @@ NAK_NOT_READY = 4
 N_ALARM_KINDS = 4
 N_FAULT_KINDS = 10
 CONFIG_MAX_STEPS = 8
+STEP_MAX_MS = 10000
 
 
 def _make_table():
@@ -168,6 +169,14 @@ UNIT_FORMATS = {
 }
 
 
+def nak_for(mtype, seq, reason):
+    """The NAK reason a unit sends for a rejected frame, or 0 for none (PROTOCOL.md §2.3): only a reliable
+    type of the host's range (0x10..0x3F) with SEQ != 0 is NAKed; 0x00, 0x40..0xFF and SEQ 0 never are."""
+    if mtype & 0xC0 == 0 and mtype & RELIABLE and seq:
+        return reason
+    return 0
+
+
 def seq_ok(mtype, seq):
     low = mtype & ~FROM_UNIT
     if mtype & RELIABLE or low == H_ACK:
@@ -188,15 +197,16 @@ def decode_host(seq, mtype, payload):
     if mtype == H_CONFIG and len(payload) > size:
         tail = payload[size:]
         payload = payload[:size]
-        n_steps = (len(tail) - 3) // 2
-        if len(tail) != 3 + 2 * n_steps or n_steps < 1 or n_steps > CONFIG_MAX_STEPS:
+        n_steps = (len(tail) - 3) // 4
+        if len(tail) != 3 + 4 * n_steps or n_steps < 1 or n_steps > CONFIG_MAX_STEPS:
             return NAK_BAD_PAYLOAD
         pid, freq = struct.unpack("<BH", tail[:3])
         steps = []
         for k in range(n_steps):
-            steps.append((tail[3 + 2 * k], tail[4 + 2 * k]))
-            if tail[3 + 2 * k] == 0:
+            on_ms, off_ms = struct.unpack("<HH", tail[3 + 4 * k:7 + 4 * k])
+            if on_ms < 1 or on_ms > STEP_MAX_MS or off_ms > STEP_MAX_MS:
                 return NAK_BAD_PAYLOAD
+            steps.append((on_ms, off_ms))
         if pid < 1 or pid > 5 or freq < 200 or freq > 8000:
             return NAK_BAD_PAYLOAD
         extra = (pid, freq, steps)
