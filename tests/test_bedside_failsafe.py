@@ -204,3 +204,63 @@ def test_version_mismatch_for_30_s_over_a_pty_the_unit_sounds_throughout(tmp_pat
             port.close()
         unit.stop()
         relay.stop()
+
+
+@pytest.mark.timeout(60)
+def test_after_a_rehandshake_the_message_in_flight_goes_first_with_its_seq(tmp_path):
+    """PROTOCOL.md §5.4: a scripted unit on the pty acts on ALARM but its ACKs are lost; the cable is pulled
+    and put back. After the new handshake the host's first reliable frame is that ALARM with its old SEQ
+    (the unit recognises the duplicate), and only then CONFIG/state with new SEQs."""
+    import time
+
+    import serial
+
+    from firmware_bridge import framing as F
+    from firmware_bridge.link import HostLink
+    from firmware_bridge.ptyrelay import PtyRelay
+
+    relay = PtyRelay(str(tmp_path / "bedside"), rate=0.0, seed=1).start()
+    unit = serial.Serial(relay.unit_path, 115200, timeout=0.02)
+    reader = F.FrameReader()
+    seen = []                                 # (phase, message) of every host frame the unit received
+
+    def pump(phase, seconds, ack=False):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            for s, t, p in reader.feed(unit.read(4096)):
+                m = M.decode(s, t, p, expect_from="host")
+                if not m:
+                    continue
+                seen.append((phase, m))
+                if m.mtype == M.H_HELLO:
+                    for _ in range(2):
+                        unit.write(b"\x00" + M.encode(M.Message(M.U_HELLO, 0, proto=1, fw_major=1, fw_minor=0,
+                                                                fw_patch=0, boot_id=7, session=m.session)))
+                elif m.reliable and ack:
+                    unit.write(b"\x00" + M.encode(M.Message(M.U_ACK, m.seq)))
+            unit.write(b"\x00" + M.encode(M.Message(M.U_HEARTBEAT, 0, uptime_ms=int(time.monotonic() * 1000),
+                                                    fw_major=1, fw_minor=0, fw_patch=0, pattern=0)))
+
+    resync = [(M.H_CONFIG, {"volume": 80, "failsafe_ds": 40})]
+    link = HostLink(relay.link_path, on_link_up=lambda: list(resync))
+    link.start()
+    try:
+        pump("up", 1.0, ack=True)             # handshake, CONFIG acknowledged
+        assert link.status().up
+        link.send(M.H_ALARM, level=2, kind=1, event_seq=42)
+        pump("lost-acks", 0.6)                 # the unit acts on it; every ACK is lost
+        relay.unplug()
+        time.sleep(0.3)
+        relay.replug()
+        pump("again", 2.0, ack=True)
+    finally:
+        link.stop()
+        unit.close()
+        relay.stop()
+    alarm_seq = next(m.seq for ph, m in seen if ph == "lost-acks" and m.mtype == M.H_ALARM)
+    after = [m for ph, m in seen if ph == "again"]
+    hello_at = max(i for i, m in enumerate(after) if m.mtype == M.H_HELLO)
+    reliable = [m for m in after[hello_at:] if m.reliable]
+    assert reliable and reliable[0].mtype == M.H_ALARM and reliable[0].seq == alarm_seq, reliable
+    config = next(m for m in reliable if m.mtype == M.H_CONFIG)
+    assert config.seq != alarm_seq

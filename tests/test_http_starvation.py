@@ -4,6 +4,7 @@ real backlog, and descriptors kept for everything else — real sockets, a real 
 As in test_http_accept.py, 127.0.0.2 is the listed OSD phone and 127.0.0.3 (and up) other devices.
 """
 
+import errno
 import json
 import os
 import socket
@@ -30,8 +31,11 @@ def slow_clients(port, n, sources=("127.0.0.3",)):
         s = socket.socket()
         s.bind((sources[i % len(sources)], 0))
         s.settimeout(5)
-        s.connect(("127.0.0.1", port))
-        s.sendall(b"GET /data HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+        try:
+            s.connect(("127.0.0.1", port))
+            s.sendall(b"GET /data HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+        except (BrokenPipeError, ConnectionResetError):
+            pass                             # closed unserved (reset) at once: the server is full
         socks.append(s)
     return socks
 
@@ -149,7 +153,9 @@ def test_a_burst_of_connections_is_queued_not_refused(server):
             _, w, _ = select.select([], list(pending), [], 0.05)
             for s in w:
                 pending.discard(s)
-                refused += s.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR) != 0
+                # ECONNRESET is a connection accepted and closed unserved (over the cap): not refused
+                refused += s.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR) in (errno.ECONNREFUSED,
+                                                                                 errno.ETIMEDOUT)
         assert not pending, f"{len(pending)} of 400 not connected within 3.5 s"
     finally:
         for s in socks:

@@ -34,6 +34,7 @@ import json
 import logging
 import math
 import socket
+import struct
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -381,6 +382,31 @@ class _Server(ThreadingHTTPServer):
         if ":" in str(address[0]):
             self.address_family = socket.AF_INET6
         super().__init__(address, handler)
+
+    def server_activate(self):
+        super().server_activate()
+        self.socket.setblocking(False)        # _handle_request_noblock drains the queue until EAGAIN
+
+    def _handle_request_noblock(self):
+        # socketserver accepts one connection per select(); under a connection flood the kernel's accept
+        # queue then overflows and drops SYNs, a phone's among them. Drain it (bounded) on each pass.
+        for _ in range(64):
+            try:
+                request, client_address = self.get_request()
+            except OSError:                   # EAGAIN: drained; EMFILE cannot be ours (fd_budget)
+                return
+            if self.verify_request(request, client_address):
+                try:
+                    self.process_request(request, client_address)
+                except Exception:
+                    self.handle_error(request, client_address)
+                    self.shutdown_request(request)
+            else:
+                try:                          # reset, not FIN: no TIME_WAIT left behind per refusal
+                    request.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                except OSError:
+                    pass
+                self.shutdown_request(request)
 
     def verify_request(self, request, client_address):
         ip = _norm_ip(client_address[0])
