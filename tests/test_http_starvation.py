@@ -124,7 +124,8 @@ def test_one_address_cannot_take_every_connection(server):
     try:
         time.sleep(0.3)
         assert out._server.connections() == 2           # an eighth of 16 per address
-        assert request(out.port, "/status", "127.0.0.1")[0] == 200
+        _, _, body = request(out.port, "/metrics", "127.0.0.1")
+        assert "nocturne_http_refused_total 14" in body.decode(), body
     finally:
         for s in socks:
             s.close()

@@ -144,6 +144,8 @@ def prometheus_text(status, counters):
            [({"event": k}, v) for k, v in sorted(counters.get("events", {}).items())])
     metric("nocturne_http_requests_total", "counter", "HTTP requests served, by path and status code.",
            [({"path": p, "code": c}, v) for (p, c), v in sorted(counters.get("requests", {}).items())])
+    metric("nocturne_http_refused_total", "counter", "HTTP connections closed unserved (connection cap).",
+           [({}, counters.get("refused", 0))])
     return "\n".join(out) + "\n"
 
 
