@@ -179,13 +179,14 @@ class HttpSettings:
                                   "reads /status, /metrics and /data, and nothing else changes state.")
     read_token_file: str = opt("", doc="File holding a second token that grants only /status, /metrics and "
                                        "/data (a metrics scraper, a dashboard); never /acceptalarm.")
-    osd_clients: list = opt([], doc="IP addresses of OpenSeizureDetector phones (give each a fixed DHCP "
-                                    "lease): they may poll /data without a token, since OSD cannot send one.")
+    # opt() turns a list default into a default_factory
+    osd_clients: list = opt([], doc="IP addresses of OpenSeizureDetector phones (give each a fixed "  # noqa: RUF009
+                                    "DHCP lease): they may poll /data without a token, since OSD cannot send one.")
     osd_accept: bool = opt(False, doc="Let the listed phones acknowledge an alarm with OSD's GET /acceptalarm "
                                       "(no token). Off by default: OSD's 'latch alarms' timer calls it with no "
                                       "human; see docs/home-assistant.md before turning it on.")
-    hosts: list = opt([], doc="Host names accepted in the Host header besides IP addresses, localhost and "
-                              "this machine's own name; any other is refused (DNS-rebinding web pages).")
+    hosts: list = opt([], doc="Host names accepted in the Host header besides IP addresses, localhost "  # noqa: RUF009
+                              "and this machine's own name; any other is refused (DNS-rebinding web pages).")
     max_connections: int = opt(32, ge=4, le=1024,
                                doc="HTTP connections served at once (a quarter kept for osd_clients); more "
                                    "are closed at once. Also capped by the open-file limit, whose rest the "

@@ -190,14 +190,12 @@ def run(recording, tmp, slow, hold, nofile, loaded):
         clips={"pre_s": 5.0, "post_s": 5.0})
     log = tmp / "daemon.log"
 
-    def limit():
-        if loaded:
-            resource.setrlimit(resource.RLIMIT_NOFILE, (nofile, nofile))
-
     with open(log, "w") as err:
         daemon = subprocess.Popen([sys.executable, "-m", "appliance", "run", "--config", str(cfg), "--speed", "1"],
                                   cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.DEVNULL,
-                                  stderr=err, preexec_fn=limit)
+                                  stderr=err)
+    if loaded:   # before the interpreter has even imported the daemon; no preexec_fn with threads running
+        resource.prlimit(daemon.pid, resource.RLIMIT_NOFILE, (nofile, nofile))
     offset = time.time() - time.monotonic()
     res = {"loaded": loaded}
     loris = None
@@ -257,9 +255,8 @@ def run(recording, tmp, slow, hold, nofile, loaded):
                 probes["head"] = request(port, "/acceptalarm", PHONE, method="HEAD")[0]
                 probes["unlisted_get"] = request(port, "/acceptalarm", UNLISTED,
                                                  headers={"User-Agent": "Dalvik/2.1.0"})[0]
-            if alarm is not None and not loaded and now > 5.0 + 0 and sub.first("alarm"):
-                if unit.find("BUZZER", pattern="alarm"):
-                    break
+            if alarm is not None and not loaded and sub.first("alarm") and unit.find("BUZZER", pattern="alarm"):
+                break
             time.sleep(0.2)
         stop_phone.set()
         if loris is not None:

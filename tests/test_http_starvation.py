@@ -46,7 +46,7 @@ def closed_by_server(s, timeout):
         return s.recv(1024) == b""
     except ConnectionResetError:
         return True
-    except (TimeoutError, socket.timeout):
+    except TimeoutError:
         return False
 
 

@@ -102,7 +102,7 @@ def test_the_documented_automation_uses_the_discovered_ids_and_names_the_version
     messages = discovery_messages("nocturne/bedroom", room="Bedroom")   # the docs' prefix and room
     ids = {p["default_entity_id"] for _, p in messages}
     section = doc[doc.index("### Automation"):]
-    yaml = "".join(re.findall(r"```yaml\n(.*?)```", section, re.S))
+    yaml = "".join(re.findall(r"```yaml\n(.*?)```", section, re.DOTALL))
     used = set(re.findall(r"\b(?:binary_sensor|sensor|event|button)\.nocturne_[a-z0-9_]+", yaml))
     assert used and used <= ids, used - ids
     assert "2025.10" in section[:section.index("```")], "the automation must say which HA version it needs"

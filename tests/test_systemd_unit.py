@@ -173,8 +173,8 @@ def test_open_file_limit_holds_the_largest_http_server_and_the_reserve():
 
     from appliance.config import HttpSettings
     from appliance.outputs.http_status import FD_RESERVE
-    limit = int(dict((k, v) for s, k, v in parse_unit((REPO / "systemd/nocturne.service").read_text())
-                     if s == "Service")["LimitNOFILE"])
+    limit = int({k: v for s, k, v in parse_unit((REPO / "systemd/nocturne.service").read_text())
+                 if s == "Service"}["LimitNOFILE"])
     largest = next(f for f in dataclasses.fields(HttpSettings) if f.name == "max_connections").metadata["le"]
     assert largest + FD_RESERVE + 1 <= limit
 

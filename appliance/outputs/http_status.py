@@ -400,7 +400,7 @@ class _Server(ThreadingHTTPServer):
             if self.verify_request(request, client_address):
                 try:
                     self.process_request(request, client_address)
-                except Exception:
+                except Exception:  # noqa: BLE001 - as socketserver does: one connection's failure is logged
                     self.handle_error(request, client_address)
                     self.shutdown_request(request)
             else:
