@@ -285,6 +285,11 @@ def run(recording, tmp, slow, hold, nofile, loaded):
         res["broker_reconnected"] = any(e["event"] == "fault_clear" and e.get("kind") == "broker-unreachable"
                                         for e in evs) if loaded else None
         res["peak_fds"] = peak_fd
+        try:
+            res["nofile_limit"] = next(ln.split()[3] for ln in Path(f"/proc/{daemon.pid}/limits").read_text()
+                                       .splitlines() if ln.startswith("Max open files"))
+        except (OSError, StopIteration, IndexError):
+            res["nofile_limit"] = None
         if loris is not None:
             res["slow_opened"] = loris.opened
             res["slow_closed_by_server"] = loris.closed_by_server
