@@ -14,11 +14,13 @@ Stage 2 (fast, every run): the cached samples through a fresh `appliance.detect.
 scored against truth.json exactly as bench/detector_eval.py scores (a seizure is detected by an alarm in
 [start, end + 30 s]; every other alarm is false):
 
-- the baseline (`band_power_alarms`) is what a plain video seizure detector does (Kalitzin-style): the power
-  in 2-6 Hz (up to 0.45 x the frame rate) of the mean motion of the whole image over a 10 s window, one
-  threshold. Its motion is the mean signed depth change per second of every pixel (depth configuration) or
-  the mean absolute grey change per second (two-rate: the camera image). Its threshold is tuned on the TUNE
-  split only: the lowest that gives no false alarm there (x 1.05), one per configuration for every level.
+- two baselines (`band_power_alarms`) do what a plain video seizure detector does (Kalitzin-style): the
+  power in 2-6 Hz (up to 0.45 x the frame rate) of a mean motion over a 10 s window, one threshold.
+  ``base-body``: the mean body motion of the very samples our detector consumed (`motion_mps`: the same
+  core, so it tests our rules, vetoes and thresholds against a single band-power threshold);
+  ``base-image``: the whole image's mean signed depth change per second (depth) or mean absolute grey change
+  per second (two-rate), independent of our core. Each threshold is tuned on the TUNE split only: the lowest
+  that gives no false alarm there (x 1.05), one per configuration for every level.
 - time blind: the share of time, after the first calibration and outside 10 s from the start of each real
   camera bump, in which the detector was given no sample (depth frames withheld by the core) or a
   ``camera-moved`` / ``no-plane`` fault stood.
@@ -44,6 +46,7 @@ BAND_HZ = (2.0, 6.0)
 BASE_WINDOW_S = 10.0
 BASE_HOP_S = 0.5
 BASE_REFRACTORY_S = 30.0
+BASELINES = ("body", "image")
 
 
 def _level_dir(cache, case, level):
@@ -211,6 +214,17 @@ def run_detector(a, faults, detector_config=None, alarm_config=None):
     return events
 
 
+def baseline_signal(a, which):
+    """(2, N) array (t, x) of a baseline's motion signal: ``body`` the mean body motion of the samples the
+    detector consumed (`motion_mps`), ``image`` the whole image's (stage 1)."""
+    if which == "image":
+        return a["baseline"]
+    if "t" not in a:
+        return np.zeros((2, 0))
+    t, x = a["t"], np.where(a["valid"], np.nan_to_num(a["motion_mps"]), 0.0)
+    return np.array([t, x])
+
+
 def band_power(baseline):
     """(times, power) of the baseline every BASE_HOP_S: 2-6 Hz power of its motion signal over 10 s."""
     t, x = baseline
@@ -366,35 +380,38 @@ def main(argv=None):
     figures = {}
     for config in configs:
         cc = [c for c in cases if c["config"] == config]
-        thr = tune_baseline([(c, x, tr) for lv in suite.LEVELS for c, x, tr, _ in
-                             load([c for c in cc if c["split"] == "tune"], a.cache, lv)])
-        print(f"\n##### configuration {config}: baseline threshold (tuned on TUNE) {thr}")
+        tune = [(c, x, tr) for lv in suite.LEVELS for c, x, tr, _ in load([c for c in cc if c["split"] == "tune"],
+                                                                         a.cache, lv)]
+        thr = {b: tune_baseline([(c, {"baseline": baseline_signal(x, b)}, tr) for c, x, tr in tune])
+               for b in BASELINES}
+        print(f"\n##### configuration {config}: baseline thresholds (tuned on TUNE) {thr}")
         for split in splits:
             for lv in suite.LEVELS:
                 data = load([c for c in cc if c["split"] == split], a.cache, lv)
                 if not data:
                     continue
-                ours, base, blinds, moved = [], [], [], 0
+                ours, base, blinds, moved = [], {b: [] for b in BASELINES}, [], 0
                 for case, arr, truth, faults in data:
                     case = {"tilt_deg": 0.0, **case}
                     ours.append(score_case(case, truth, run_detector(arr, faults)))
-                    if thr is not None:
-                        ts, ps = band_power(arr["baseline"])
-                        base.append(score_case(case, truth, band_power_alarms(ts, ps, thr)))
+                    for b in BASELINES:
+                        if thr[b] is not None:
+                            ts, ps = band_power(baseline_signal(arr, b))
+                            base[b].append(score_case(case, truth, band_power_alarms(ts, ps, thr[b])))
                     blinds.append(blind_share(arr, faults, truth))
                     if case["group"] == "seizure":
                         moved += sum(1 for f in faults if f["active"] and f["kind"] == "camera-moved")
                 so = summarise(ours, float(np.mean(blinds)), moved)
-                sb = summarise(base) if base else None
+                sb = {b: summarise(v) for b, v in base.items() if v}
                 print(f"{split.upper():8s} level {lv:g}")
                 print(_fmt("ours", so))
-                if sb:
-                    print(_fmt("baseline", sb))
+                for b, v in sb.items():
+                    print(_fmt(f"base-{b}", v))
                 if a.verbose:
                     print(f"    ours missed: {so['missed']}\n    ours false: {so['false']}")
-                    if sb:
-                        print(f"    baseline missed: {sb['missed']}")
-                figures[f"{config}/{split}/{lv:g}"] = {"ours": so, "baseline": sb}
+                    for b, v in sb.items():
+                        print(f"    base-{b} missed: {v['missed']}  false: {v['false']}")
+                figures[f"{config}/{split}/{lv:g}"] = {"ours": so, **{f"baseline-{b}": v for b, v in sb.items()}}
     if a.json:
         Path(a.json).write_text(json.dumps(figures, indent=1, default=str))
     return 0

@@ -91,6 +91,10 @@ class CoreParams:
         both frames), "surface" (body in both and off depth edges in both: the true vertical speed of a
         smooth surface, but a limb only a few pixels wide at 160x120 is nearly all edge and vanishes).
         Default "union": for seizure detection a limb must never be invisible.
+    flicker_correction : bool, subtract from every frame's height change the spatially smooth change of the
+        static scene around the body (`flicker_field`): a monocular network's error field flickers by
+        centimetres per frame with sub-second correlation, as much as a clonic jerk, and it moves the
+        mattress and the room beside the body as it moves the body.
     seed : int, seed of the RANSAC draws (reproducible replays).
     """
 
@@ -118,6 +122,7 @@ class CoreParams:
     refine_s: float = 60.0
     height_weighting: str = "area"
     motion_pixels: str = "union"
+    flicker_correction: bool = True
     seed: int = 0
 
     def __post_init__(self):
@@ -548,6 +553,10 @@ class CoreMonitor:
             if dt <= p.max_dt_s:
                 prev_h, prev_b = self._prev[1], self._prev[2]
                 motion_mask = smooth & self._prev[3]
+                if p.flicker_correction:
+                    # The depth network's error moves whole areas of the image together, the body's
+                    # surroundings with it; the body's own motion is what its surroundings did not do.
+                    prev_h = prev_h + flicker_field(hs, prev_h, body | prev_b)
         sig = body_signals(hs, body, s_len, s_wid, pix_area, g.half_length, prev_h, prev_b, dt,
                            p.occupied_min_area_m2, height=h, pixel_weights=p.height_weighting == "pixel",
                            motion_mask=motion_mask if p.motion_pixels == "surface" else None,
@@ -721,6 +730,34 @@ class CoreMonitor:
 
 
 JUMP_CONFIRM_S = 0.3      # s a jump of the whole image must stand before it is a move, not a swing
+FLICKER_SIGMA_FRACTION = 1.0 / 16   # fine scale of the static-change map, as a share of the image's larger side
+FLICKER_MAX_M = 0.05                 # a static pixel changing more than this in a frame is not flicker
+
+
+def flicker_field(height_s, prev_height_s, body):
+    """The smooth height change (H, W) float32 m of the static scene between two frames, everywhere.
+
+    Static pixels are those valid in both frames, outside the body (dilated) and changing by less than
+    `FLICKER_MAX_M`; their change is spread by normalised Gaussian convolution at two scales: fine (1/16 of
+    the image), where static pixels are near, and coarse (1/4), across the body's interior where they are
+    not. What a depth network's smooth error field does to the body, its surroundings show.
+    """
+    dh = height_s - prev_height_s
+    far = cv2.dilate(body.view(np.uint8), np.ones((7, 7), np.uint8)).view(bool)
+    with np.errstate(invalid="ignore"):
+        m = (np.abs(dh) < FLICKER_MAX_M) & ~far
+    v = np.where(m, dh, 0).astype(np.float32)
+    mf = m.astype(np.float32)
+    side = max(dh.shape)
+    out_num = np.zeros_like(v)
+    out_den = np.zeros_like(v)
+    for frac, weight in ((FLICKER_SIGMA_FRACTION, 1.0), (0.25, 0.02)):
+        sigma = max(1.0, side * frac)
+        out_num += weight * cv2.GaussianBlur(v, (0, 0), sigma)
+        out_den += weight * cv2.GaussianBlur(mf, (0, 0), sigma)
+    return np.where(out_den > 1e-6, out_num / np.maximum(out_den, 1e-6), 0).astype(np.float32)
+
+
 GARBAGE_SPEED_MPS = 5.0   # no body surface moves faster (hypermotor limbs: ~2 m/s)
 GARBAGE_MIN_JUMP_M = 0.3
 GARBAGE_SHARE = 0.15       # share of the mattress reference that jumped in a garbage frame
