@@ -174,6 +174,63 @@ def test_quantised_models_agree_with_fp32(models):
         assert np.abs(v - ref).max() < 0.05 * np.abs(ref).mean()
 
 
+def _int8_weights(path):
+    """(op, int32 array) of every int8 weight initialiser of a quantised graph (symmetric: zero point 0)."""
+    import onnx
+    from onnx import numpy_helper
+
+    g = onnx.load(path).graph
+    inits = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+    out = []
+    for node in g.node:
+        # MatMulInteger (dynamic int8) has its weights as input 1; DequantizeLinear (static QDQ) as input 0.
+        name = node.input[1] if node.op_type == "MatMulInteger" else node.input[0] \
+            if node.op_type == "DequantizeLinear" else None
+        w = inits.get(name)
+        if w is not None and w.ndim >= 2:
+            assert w.dtype == np.int8, (node.name, w.dtype)
+            out.append((node.op_type, w.astype(np.int32)))
+    return out
+
+
+def _avx2_u8s8_dot(a_u8, w_s8):
+    """a·w as onnxruntime's x86 u8s8 kernels without VNNI compute it: VPMADDUBSW adds each pair of u8·s8
+    products into a saturating int16, then the pairs are summed in int32."""
+    a, w = a_u8.astype(np.int64), w_s8.astype(np.int64)
+    k = (a.shape[-1] // 2) * 2
+    pairs = a[..., :k:2, None] * w[:k:2] + a[..., 1:k:2, None] * w[1:k:2]
+    return np.clip(pairs, -32768, 32767).sum(axis=-2) + (a[..., k:, None] * w[k:]).sum(axis=-2)
+
+
+def test_default_int8_scheme_cannot_saturate_without_vnni(models, tmp_path):
+    # The exported int8 models record their scheme, and their weights are in [-64, 64]: 2·255·64 = 32640 fits
+    # the int16 pair sums of the AVX2/AVX-512 (no VNNI) u8s8 kernels, so every CPU computes the same
+    # integers as this one (VNNI accumulates in int32), and the accuracy measured here holds there.
+    for name in ("dynamic", "static"):
+        m = mf.read_manifest(models[name])
+        assert m.int8_scheme == "u8s8-reduce-range" and "no CPU saturates" in m.int8_scheme_reason
+        weights = _int8_weights(models[name])
+        assert len(weights) >= 8, name
+        for op, w in weights:
+            assert np.abs(w).max() <= 64, (name, op, int(np.abs(w).max()))
+    # The emulated AVX2 dot product of the worst-case activations (255) with the real weights is exact; with the
+    # full-range scheme it saturates (which is what the 7.8 % error on an AVX2 box was).
+    ones = np.full((1, 4096), 255, dtype=np.int64)
+    for op, w in _int8_weights(models["dynamic"]):
+        a = ones[:, : w.shape[0]]
+        assert np.array_equal(_avx2_u8s8_dot(a, w), a @ w)
+    full = str(tmp_path / "full.onnx")
+    from appliance.depth import quantize
+
+    quantize.quantize_dynamic_model(_export(tmp_path / "fp32.onnx"), full, scheme="u8s8")
+    saturated = 0
+    for op, w in _int8_weights(full):
+        assert np.abs(w).max() == 127
+        a = ones[:, : w.shape[0]]
+        saturated += int(np.count_nonzero(_avx2_u8s8_dot(a, w) != a @ w))
+    assert saturated > 0
+
+
 def test_quantised_models_track_fp32_inside_the_network(models):
     # A random relative model's output is nearly constant (ReLU head on its bias), so the output comparison
     # above proves little; the residual stream after every block does not hide errors. Inputs: simulator
@@ -183,9 +240,13 @@ def test_quantised_models_track_fp32_inside_the_network(models):
     tensors = quantize.calibration_tensors(quantize.calibration_frames(2, 240, 320, seed=11), H, W)
     dyn = max(export.compare_outputs(models["fp32"], models["dynamic"], x=t) for t in tensors)
     static = max(export.compare_outputs(models["fp32"], models["static"], x=t) for t in tensors)
-    # Measured: dynamic 0.9 %, static 11 % (3 calibration renders, a 32-wide random network: int8 steps are
-    # coarse next to its activations). Thresholds leave room for other seeds, not for a quantiser gone wrong.
-    assert 0 < dyn < 0.02 and 0 < static < 0.2, (dyn, static)
+    # Tolerance from the int8 steps: one quantised product is off by at most half a weight step (1/128 of a
+    # channel's largest weight, 7-bit range) plus half an activation step (1/510 of the range): 0.98 %; twice
+    # that for what the blocks add up. Measured 1.35 % dynamic (0.85 % full-range u8s8 on VNNI, 7.8 % on an
+    # AVX2 box). Static ranges come from 3 calibration renders and clip beyond them: measured 11 %, a 32-wide
+    # random network's activations are coarse next to its int8 steps.
+    tol = 2 * (1 / 128 + 1 / 510)
+    assert 0.1 * tol < dyn < tol and 0 < static < 0.2, (dyn, static)
 
 
 def test_relative_model_is_metric_after_calibration(models):

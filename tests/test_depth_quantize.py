@@ -148,3 +148,76 @@ def test_optimize_refuses_a_graph_that_changes_the_output(tiny_fp32, tmp_path, m
     monkeypatch.setattr(export, "drop_zero_adds", corrupt)
     with pytest.raises(ModelError, match="disagrees"):
         export.optimize_graph(tiny_fp32, tmp_path / "bad.onnx", 2, 32, tmp_path)
+
+
+# ------------------------------------------------------------------------------- int8 scheme and the CPU
+
+
+def test_cpu_flags_read_x86_and_arm_cpuinfo(tmp_path):
+    from appliance.depth import quantize
+
+    x86 = tmp_path / "x86"
+    x86.write_text("processor\t: 0\nvendor_id\t: GenuineIntel\nflags\t\t: fpu sse4_1 avx2 fma\n\nprocessor\t: 1\n"
+                   "flags\t\t: fpu sse4_1 avx2 fma avx512_vnni\n")
+    arm = tmp_path / "arm"
+    arm.write_text("processor\t: 0\nBogoMIPS\t: 108.00\nFeatures\t: fp asimd asimddp\n")
+    assert quantize.cpu_flags(x86) == {"fpu", "sse4_1", "avx2", "fma"}
+    assert quantize.cpu_flags(arm) == {"fp", "asimd", "asimddp"}
+    assert quantize.cpu_flags(tmp_path / "absent") == set()
+
+
+@pytest.mark.parametrize("precision,scheme,flags,machine,warns", [
+    ("int8-dynamic", "u8s8", {"avx2", "sse4_1"}, "x86_64", True),          # an AVX2 box: saturates
+    ("int8-static", "", {"avx2"}, "x86_64", True),                         # unrecorded: the old full range
+    ("int8-dynamic", "u8s8", {"avx2", "avx512_vnni"}, "x86_64", False),    # VNNI accumulates in int32
+    ("int8-dynamic", "u8s8", {"avx2", "avx_vnni"}, "x86_64", False),
+    ("int8-dynamic", "u8s8", {"asimd"}, "aarch64", False),                 # ARM: no int16 pair sums
+    ("int8-dynamic", "u8s8-reduce-range", {"avx2"}, "x86_64", False),
+    ("int8-dynamic", "u8u8", {"avx2"}, "x86_64", False),
+    ("fp32", "", {"avx2"}, "x86_64", False),
+])
+def test_saturation_warning_names_the_cpu_and_the_fix(precision, scheme, flags, machine, warns):
+    from appliance.depth import quantize
+
+    w = quantize.saturation_warning(precision, scheme, flags, machine)
+    assert bool(w) == warns, w
+    if warns:
+        assert "without VNNI" in w and "u8s8-reduce-range" in w
+
+
+def test_model_check_warns_on_a_cpu_where_the_int8_scheme_saturates(tmp_path, monkeypatch, capsys):
+    import json
+
+    from appliance import cli
+    from appliance.depth import manifest as mf
+    from appliance.depth import oracle, quantize
+
+    path = str(tmp_path / "m.onnx")
+    oracle.write_model(path, "relative", (84, 112))
+    raw = json.loads(open(mf.manifest_path(path)).read())
+    monkeypatch.setattr(quantize, "cpu_flags", lambda *a: {"sse4_1", "avx2"})
+    monkeypatch.setattr(quantize.platform, "machine", lambda: "x86_64")
+    for scheme, warns in (("u8s8", True), (None, True), ("u8s8-reduce-range", False)):
+        manifest = {**raw, "precision": "int8-dynamic"}
+        if scheme:
+            manifest["int8_scheme"] = scheme
+        with open(mf.manifest_path(path), "w") as f:
+            json.dump(manifest, f)
+        assert cli.main(["model", "check", path, "--threads", "1"]) == 0
+        out, err = capsys.readouterr()
+        assert ("WARNING" in err and "saturates on this CPU" in err) == warns, (scheme, err)
+        assert f"int8 scheme: {scheme or 'unrecorded'}" in out
+
+
+def test_manifest_rejects_an_unknown_int8_scheme(tmp_path):
+    from appliance.depth import manifest as mf
+    from appliance.depth import oracle
+    from appliance.errors import ModelError
+
+    path = str(tmp_path / "m.onnx")
+    oracle.write_model(path, "relative", (84, 112))
+    with pytest.raises(ModelError, match="int8_scheme"):
+        mf.write_manifest(path, kind="relative", input_height=84, input_width=112, precision="int8-dynamic",
+                          int8_scheme="s8s8")
+    with pytest.raises(ModelError, match="int8_scheme"):
+        mf.write_manifest(path, kind="relative", input_height=84, input_width=112, int8_scheme="u8s8")

@@ -35,6 +35,9 @@ def register(sub):
                         "each attention block into one kernel; checked against the unoptimised graph, or the "
                         "export fails (0.87-0.93x the time per frame at 266², docs/depth-model.md). On by "
                         "default; --no-optimize exports the graph as traced")
+    e.add_argument("--int8-scheme", choices=("u8s8-reduce-range", "u8s8", "u8u8"), default=None,
+                   help="int8 arithmetic for --quantize (default u8s8-reduce-range: accurate on every CPU; u8s8 "
+                        "saturates on x86 without VNNI; u8u8 is slower on x86); recorded in the manifest")
     e.add_argument("--calibration-frames", type=int, default=8, metavar="N", help="frames for --quantize static")
     e.add_argument("--seed", type=int, default=0, help="seed for random weights and calibration frames")
     e.add_argument("--out", required=True, metavar="FILE.onnx")
@@ -79,17 +82,22 @@ def run_export(args):
         raise UsageError("--config small|tiny only goes with --random-weights")
     if not args.out.endswith(".onnx"):
         raise UsageError(f"--out {args.out!r}: must end in .onnx (the manifest is written beside it as .json)")
+    if args.int8_scheme and args.quantize == "none":
+        raise UsageError("--int8-scheme only goes with --quantize dynamic|static")
     if args.calibration_frames < 1:
         raise UsageError(f"--calibration-frames {args.calibration_frames}: must be >= 1")
     m = export.export_model(args.out, height, width, checkpoint=args.checkpoint, random_arch=random_arch,
                             kind=args.kind, quantize=args.quantize, optimize=args.optimize,
                             calibration_frames=args.calibration_frames, seed=args.seed,
-                            dynamic=not args.fixed_size)
+                            dynamic=not args.fixed_size, int8_scheme=args.int8_scheme)
     print(json.dumps({"model": args.out, **m.to_json()}, indent=2, sort_keys=True))
     return 0
 
 
 def run_check(args):
+    import sys
+
+    from ..depth.quantize import saturation_warning
     from ..depth.session import DepthEstimator
 
     est = DepthEstimator(args.file, threads=args.threads)
@@ -97,4 +105,9 @@ def run_check(args):
     size = f"{m.input_width}x{m.input_height}" + (" (dynamic size)" if m.dynamic_size else "")
     print(f"{args.file}: OK ({m.kind}, {size}, {m.precision}, sha256 {m.sha256[:12]}…, "
           f"provider {est.providers[0]})")
+    if m.precision.startswith("int8"):
+        print(f"int8 scheme: {m.int8_scheme or 'unrecorded (an older export: full-range u8s8)'}")
+    warning = saturation_warning(m.precision, m.int8_scheme)
+    if warning:
+        print(f"WARNING: {args.file}: {warning}", file=sys.stderr)
     return 0

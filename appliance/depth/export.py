@@ -558,7 +558,7 @@ def compare_outputs(path_a, path_b, seed=0, x=None, size=None):
 
 
 def export_model(out_path, height, width, *, checkpoint=None, random_arch=None, kind=None, quantize="none",
-                 optimize=False, calibration_frames=8, seed=0, opset=OPSET, dynamic=True):
+                 optimize=False, calibration_frames=8, seed=0, opset=OPSET, dynamic=True, int8_scheme=None):
     """The whole `nocturne model export`: model -> ONNX [-> fused] [-> int8] -> manifest. Returns the Manifest."""
     from . import quantize as quant
 
@@ -593,21 +593,25 @@ def export_model(out_path, height, width, *, checkpoint=None, random_arch=None, 
                                    attention=None if quantize == "dynamic" else "Attention")
             logger.info("--optimize: %s", stats)
             current = fused
-        precision = "fp32"
+        precision, scheme, reason = "fp32", "", ""
+        if quantize != "none":
+            scheme = int8_scheme or quant.DEFAULT_SCHEME
+            reason = quant.scheme_reason(scheme)
+            logger.info("int8 scheme %s: %s", scheme, reason)
         if quantize == "dynamic":
             q = os.path.join(tmp, "int8.onnx")
-            quant.quantize_dynamic_model(current, q)
+            quant.quantize_dynamic_model(current, q, scheme)
             current, precision = q, "int8-dynamic"
         elif quantize == "static":
             q = os.path.join(tmp, "int8.onnx")
             frames = quant.calibration_frames(calibration_frames, seed=seed)
             logger.info("static int8: activation ranges from %d simulator renders (full view and bed crop "
                         "each): %s", len(frames), ", ".join(f.scene for f in frames))
-            quant.quantize_static_model(current, q, frames, height, width, tmp)
+            quant.quantize_static_model(current, q, frames, height, width, tmp, scheme=scheme)
             current, precision = q, "int8-static"
         os.replace(current, out_path)
     m = manifest_mod.write_manifest(out_path, kind=kind, input_height=height, input_width=width,
                                     precision=precision, source=source, opset=opset, max_depth_m=max_depth,
-                                    dynamic_size=bool(dynamic))
+                                    dynamic_size=bool(dynamic), int8_scheme=scheme, int8_scheme_reason=reason)
     logger.info("exported %s (%s, %dx%d, %s)", out_path, kind, width, height, precision)
     return m

@@ -11,6 +11,7 @@ from ..errors import ModelError
 FORMAT = "nocturne-depth-model/1"
 KINDS = ("relative", "metric")
 PRECISIONS = ("fp32", "int8-dynamic", "int8-static")
+INT8_SCHEMES = ("u8s8-reduce-range", "u8s8", "u8u8")  # see quantize.SCHEMES
 PATCH = 14  # ViT-S/14 patch: the model's input sides must be multiples of it
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -28,6 +29,8 @@ class Manifest:
         runs at its own size (fewer tokens). Absent in manifests written before this field: False.
     mean, std : per-channel RGB normalisation applied after scaling 0..255 to 0..1.
     sha256, size_bytes : of the .onnx file, checked before it is loaded.
+    int8_scheme, int8_scheme_reason : how an int8 model was quantised (quantize.SCHEMES) and why; '' for fp32
+        and in manifests written before these fields (their int8 models are full-range u8s8).
     """
 
     kind: str
@@ -44,6 +47,8 @@ class Manifest:
     source: str = ""
     max_depth_m: float = 0.0
     dynamic_size: bool = False
+    int8_scheme: str = ""
+    int8_scheme_reason: str = ""
     format: str = FORMAT
 
     def to_json(self):
@@ -74,13 +79,14 @@ def sha256_file(path, chunk=1 << 20):
 
 def write_manifest(model_path, *, kind, input_height, input_width, precision="fp32", source="", opset=18,
                    max_depth_m=0.0, input_name="pixel_values", output_name="predicted_depth",
-                   mean=IMAGENET_MEAN, std=IMAGENET_STD, dynamic_size=False):
+                   mean=IMAGENET_MEAN, std=IMAGENET_STD, dynamic_size=False, int8_scheme="", int8_scheme_reason=""):
     """Hash `model_path` and write its manifest beside it; returns the Manifest."""
     m = Manifest(kind=kind, input_height=int(input_height), input_width=int(input_width),
                  sha256=sha256_file(model_path), size_bytes=os.path.getsize(model_path),
                  mean=tuple(float(x) for x in mean), std=tuple(float(x) for x in std),
                  input_name=input_name, output_name=output_name, precision=precision, opset=int(opset),
-                 source=source, max_depth_m=float(max_depth_m), dynamic_size=bool(dynamic_size))
+                 source=source, max_depth_m=float(max_depth_m), dynamic_size=bool(dynamic_size),
+                 int8_scheme=int8_scheme, int8_scheme_reason=int8_scheme_reason)
     _validate(m, manifest_path(model_path))
     tmp = manifest_path(model_path) + ".tmp"
     with open(tmp, "w", encoding="utf-8") as f:
@@ -116,6 +122,8 @@ def _validate(m, where):
         bad("size_bytes", m.size_bytes, "a positive integer")
     if not isinstance(m.dynamic_size, bool):
         bad("dynamic_size", m.dynamic_size, "true | false")
+    if m.int8_scheme not in ("",) + INT8_SCHEMES or (m.int8_scheme and not m.precision.startswith("int8")):
+        bad("int8_scheme", m.int8_scheme, " | ".join(INT8_SCHEMES) + " for an int8 model, empty for fp32")
     if m.kind == "metric" and not (isinstance(m.max_depth_m, (int, float)) and m.max_depth_m > 0):
         bad("max_depth_m", m.max_depth_m, "> 0 for a metric model")
 

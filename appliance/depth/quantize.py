@@ -8,23 +8,93 @@ bedroom (appliance.sim), full frame and bed crop, pre-processed exactly as the d
 
 import dataclasses
 import os
+import platform
 
 import numpy as np
 
 from . import manifest as manifest_mod
 from . import preprocess
 
+# int8 schemes: (activation, weight) types and weight range. onnxruntime's x86 u8s8 kernels without VNNI
+# (SSE4.1/AVX2/AVX-512 without VNNI) multiply with VPMADDUBSW, which adds each pair of u8·s8 products in a
+# saturating int16: 2·255·127 = 64770 overflows, 2·255·64 = 32640 does not (onnxruntime's quantisation docs:
+# use reduce_range or U8U8 there). VNNI (VPDPBUSD) and ARM accumulate in int32 and never saturate.
+SCHEMES = {
+    "u8s8-reduce-range": "uint8 activations, int8 weights in [-64, 64] (7 bits): the u8s8 pair sums fit int16, so "
+                         "no CPU saturates, and u8s8 keeps the VNNI/ARM fast kernels; costs one bit of weight "
+                         "precision",
+    "u8s8": "uint8 activations, int8 weights in [-127, 127]: accurate on x86 with VNNI and on ARM; on x86 without "
+            "VNNI the pair sums saturate",
+    "u8u8": "uint8 activations and weights: no CPU saturates, but x86 runs it on the slower u8u8 kernels",
+}
+# Chosen because the appliance's CPU is not known when the model is exported (x86 with and without VNNI,
+# ARM64): the one scheme that is accurate on all of them and keeps the u8s8 speed (bench/int8_schemes.py).
+DEFAULT_SCHEME = "u8s8-reduce-range"
+# What the quantiser did before the scheme was recorded in the manifest.
+LEGACY_SCHEME = "u8s8"
+VNNI_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")
 
-def quantize_dynamic_model(in_path, out_path):
-    """Weights of MatMul/Gemm to int8, activations quantised at run time.
+
+def scheme_reason(scheme):
+    if scheme not in SCHEMES:
+        raise ValueError(f"int8 scheme {scheme!r}; allowed: {', '.join(SCHEMES)}")
+    why = "default: the target CPU is unknown at export" if scheme == DEFAULT_SCHEME else "chosen with --int8-scheme"
+    return f"{SCHEMES[scheme]} ({why})"
+
+
+def _scheme_args(scheme):
+    from onnxruntime.quantization import QuantType
+
+    if scheme not in SCHEMES:
+        raise ValueError(f"int8 scheme {scheme!r}; allowed: {', '.join(SCHEMES)}")
+    return {"weight_type": QuantType.QUInt8 if scheme == "u8u8" else QuantType.QInt8,
+            "reduce_range": scheme == "u8s8-reduce-range"}
+
+
+def cpu_flags(cpuinfo="/proc/cpuinfo"):
+    """The CPU feature flags of the first processor in /proc/cpuinfo (x86 `flags`, ARM `Features`), or an empty set."""
+    try:
+        with open(cpuinfo, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() in ("flags", "Features"):
+                    return set(value.split())
+    except OSError:
+        pass
+    return set()
+
+
+def saturation_warning(precision, scheme, flags=None, machine=None):
+    """Why an int8 model's scheme saturates on this CPU ('' when it does not, or the model is fp32).
+
+    precision : the manifest's precision; scheme : its int8_scheme ('' in manifests written before the field:
+        those models were quantised full-range u8s8).
+    flags : CPU flags (default: /proc/cpuinfo); machine : platform.machine() (default: this one).
+    """
+    if not precision.startswith("int8"):
+        return ""
+    scheme = scheme or LEGACY_SCHEME
+    machine = (machine or platform.machine()).lower()
+    if scheme != "u8s8" or machine not in ("x86_64", "amd64", "i686", "i386", "x86"):
+        return ""
+    flags = cpu_flags() if flags is None else set(flags)
+    if flags & set(VNNI_FLAGS):
+        return ""
+    return (f"int8 scheme {scheme} saturates on this CPU (x86 without VNNI: no {'/'.join(VNNI_FLAGS)} in "
+            f"/proc/cpuinfo): onnxruntime's u8s8 kernels add weight pairs in int16, the depth is then wrong by "
+            f"several %; re-export with the default scheme ({DEFAULT_SCHEME})")
+
+
+def quantize_dynamic_model(in_path, out_path, scheme=DEFAULT_SCHEME):
+    """Weights of MatMul/Gemm to int8, activations quantised at run time, in int8 `scheme` (see SCHEMES).
 
     Only the transformer's matrix products: they hold ~90 % of DAV2-S's weights and FLOPs; ConvInteger on the
     small DPT convolutions is slower than fp32 Conv in onnxruntime's CPU kernels.
     """
-    from onnxruntime.quantization import QuantType, quantize_dynamic
+    from onnxruntime.quantization import quantize_dynamic
 
-    quantize_dynamic(os.fspath(in_path), os.fspath(out_path), weight_type=QuantType.QInt8,
-                     per_channel=True, op_types_to_quantize=["MatMul", "Gemm"])
+    quantize_dynamic(os.fspath(in_path), os.fspath(out_path), per_channel=True,
+                     op_types_to_quantize=["MatMul", "Gemm"], **_scheme_args(scheme))
 
 
 # Calibration scenes: a sleeper in bed (quiet breathing, a roll-over, a caregiver or a cat in view), seen from
@@ -129,8 +199,10 @@ class _Reader:
         self._i = 0
 
 
-def quantize_static_model(in_path, out_path, frames, height, width, work_dir, input_name="pixel_values"):
-    """Static int8 in QDQ format (portable: every runtime that reads QDQ can fuse it), per-channel weights.
+def quantize_static_model(in_path, out_path, frames, height, width, work_dir, input_name="pixel_values",
+                          scheme=DEFAULT_SCHEME):
+    """Static int8 in QDQ format (portable: every runtime that reads QDQ can fuse it), per-channel weights,
+    in int8 `scheme` (see SCHEMES).
 
     Activation ranges by MinMax over `frames` (CalibrationFrame list, see calibration_frames), each used as
     a full view and as a bed crop. `work_dir` receives the pre-processed model
@@ -155,7 +227,7 @@ def quantize_static_model(in_path, out_path, frames, height, width, work_dir, in
         # place the quantisation nodes.
         quant_pre_process(os.fspath(in_path), prepped, skip_symbolic_shape=True)
     quantize_static(prepped, os.fspath(out_path), _Reader(calibration_tensors(frames, height, width), input_name),
-                    quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                    per_channel=True, calibrate_method=CalibrationMethod.MinMax,
+                    quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8, per_channel=True,
+                    **_scheme_args(scheme), calibrate_method=CalibrationMethod.MinMax,
                     op_types_to_quantize=["MatMul", "Gemm", "Conv"],
                     extra_options={"CalibTensorRangeSymmetric": False})

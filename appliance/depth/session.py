@@ -219,6 +219,11 @@ class DepthEstimator:
         self._open(self.default_hw, verify)
         logger.info("depth model %s: %s %dx%d%s %s on %s", self.path, m.kind, m.input_width, m.input_height,
                     " (dynamic size)" if m.dynamic_size else "", m.precision, self.providers[0])
+        from .quantize import saturation_warning
+
+        warning = saturation_warning(m.precision, m.int8_scheme)
+        if warning:
+            logger.warning("depth model %s: %s", self.path, warning)
 
     @property
     def dynamic(self):
