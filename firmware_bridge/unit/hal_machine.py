@@ -1,7 +1,8 @@
 """MicroPython HAL for a board with `machine` (e.g. RP2040): UART0, two buttons, PWM buzzer, three LEDs.
 
-Pin numbers are this reference design's (see PROTOCOL.md §6.2); change PINS for another board. Not
-exercised by the test suite (no board here): the CPython HAL in hal_cpython.py is what the tests run.
+Pin numbers are this reference design's (see PROTOCOL.md §6.2); change PINS for another board. Not run by
+the test suite (no board here; it is compiled by mpy-cross there): the tests run the same core on CPython
+(hal_cpython.py) and on the MicroPython Unix port (hal_unix.py).
 """
 
 import os
