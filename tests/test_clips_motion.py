@@ -121,9 +121,9 @@ def test_replay_of_the_clip_reproduces_the_alarm_and_depth_at_3fps_does_not(seiz
     assert r.returncode == 0, r.stderr
     replayed = [json.loads(line) for line in out.read_text().splitlines()]
     alarms = [e for e in replayed if e["event"] == "alarm"]
-    # The replay starts PRE_S before the warning with no history, so times may differ by a frame or two and
-    # the kind may be named from less context (today it is the same).
-    assert len(alarms) == 1 and alarms[0]["kind"] in ("tonic-clonic", "clonic", "hypermotor")
+    # The replay starts PRE_S before the warning with no history, so times may differ by a frame or two; the
+    # kind is named from less context, but the same.
+    assert len(alarms) == 1 and alarms[0]["kind"] == live_alarm["kind"], (alarms, live_alarm)
     assert abs(alarms[0]["t"] - live_alarm["t"]) <= 0.5, (alarms, live_alarm)
     warn = [e for e in replayed if e["event"] == "warning"]
     live_warn = next(e for e in seizure_clip["events"] if e["event"] == "warning")

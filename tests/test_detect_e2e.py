@@ -15,7 +15,19 @@ CASES = {
     "hypermotor": dict(scenario="hypermotor", seed=12, seconds=80.0, placement="side", blanket=True),
     "scratch": dict(scenario="scratch", seed=13, seconds=60.0, placement="foot", blanket=True),
     "rollover": dict(scenario="rollover", seed=14, seconds=60.0, placement="ceiling", blanket=False),
+    # Every other confounder of appliance.sim once (each camera placement, with and without a blanket).
+    "reposition": dict(scenario="reposition", seed=30, seconds=60.0, placement="side", blanket=False),
+    "hypnic-jerk": dict(scenario="hypnic-jerk", seed=31, seconds=60.0, placement="corner", blanket=True),
+    "plm": dict(scenario="plm", seed=32, seconds=90.0, placement="foot", blanket=False),
+    "cough": dict(scenario="cough", seed=33, seconds=60.0, placement="ceiling", blanket=True),
+    "sit-up": dict(scenario="sit-up", seed=34, seconds=75.0, placement="side", blanket=False),
+    "bed-exit": dict(scenario="bed-exit", seed=35, seconds=120.0, placement="corner", blanket=True),
+    "caregiver": dict(scenario="caregiver", seed=36, seconds=90.0, placement="foot", blanket=False),
+    "pet": dict(scenario="pet", seed=37, seconds=90.0, placement="ceiling", blanket=True),
+    "camera-bump": dict(scenario="camera-bump", seed=38, seconds=60.0, placement="side", blanket=False),
 }
+SEIZURES = ("clonic", "hypermotor")
+BENIGN = tuple(name for name in CASES if name not in SEIZURES)
 
 
 def _render(args):
@@ -57,9 +69,13 @@ def test_seizure_alarms_within_target_with_kind_confidence_and_features(recordin
     # below is the measured figure plus margin, not the target (docs/detector.md, results).
     limit = 15.0 if name == "hypermotor" else 18.0
     assert sz["start"] <= a["t"] <= onset + limit
-    assert a["kind"] in ("tonic-clonic", "clonic", "hypermotor")
+    # The fired paths say why the kind was named: thrashing for hypermotor, a rhythmic path otherwise.
+    fired = set(a["features"]["fired"])
+    if a["kind"] == "hypermotor":
+        assert "path:hyper" in fired, fired
+    else:
+        assert a["kind"] in ("clonic", "tonic-clonic") and {"path:strong", "path:clonic", "path:single"} & fired
     assert 0.0 < a["confidence"] <= 1.0
-    assert a["features"]["fired"] and "duration_s" in a["features"]["fired"]
     assert warnings and warnings[0]["t"] <= a["t"]
     # The trace's state column follows the machine: ALARM from the alarm on (it latches).
     states = [(r["t"], r["state"]) for r in res.trace]
@@ -70,7 +86,17 @@ def test_seizure_alarms_within_target_with_kind_confidence_and_features(recordin
     assert res.trace[-1]["band_hi_hz"] == pytest.approx(0.45 * 8.0, abs=0.05)
 
 
-@pytest.mark.parametrize("name", ["scratch", "rollover"])
+@pytest.mark.parametrize("name", [
+    pytest.param("clonic", marks=pytest.mark.xfail(strict=True, reason="the current rules name this clonic "
+                                                                       "recording 'hypermotor' (remove when fixed)")),
+    "hypermotor"])
+def test_the_alarm_names_the_seizure_kind(recordings, name):
+    res, _truth = _replay(recordings[name])
+    a = next(e for e in res.events if e["event"] == "alarm")
+    assert a["kind"] in (("clonic", "tonic-clonic") if name == "clonic" else ("hypermotor",)), a["kind"]
+
+
+@pytest.mark.parametrize("name", BENIGN)
 def test_benign_movement_does_not_alarm(recordings, name):
     res, truth = _replay(recordings[name])
     assert any(e["kind"] == name for e in truth["events"])

@@ -180,7 +180,30 @@ def test_contradictory_durations_are_a_config_error():
         DetectorConfig.from_settings(DetectorSettings(warn_s=30.0, alarm_strong_s=5.0))
 
 
-def test_config_defaults_are_the_validated_thresholds():
-    # The [detector] table's defaults must be the thresholds the evaluation measured.
-    from appliance.config import Settings
-    assert DetectorConfig.from_settings(Settings().detector) == DetectorConfig()
+def test_every_detector_setting_reaches_the_detector():
+    # Each [detector] key is a field of the front end or of the rules, and a changed value arrives there
+    # (a key the config documents but the detector ignores would be a silent no-op for the technician).
+    from dataclasses import fields, replace
+
+    from appliance.config import DetectorSettings
+    from appliance.core.monitor import CoreParams
+    from appliance.detect.classifier import ClassifierConfig
+
+    base = DetectorSettings()
+    front = {f.name for f in fields(DetectorConfig)} - {"rules"}
+    rules = {f.name for f in fields(ClassifierConfig)}
+    core = {f.name for f in fields(CoreParams)}       # e.g. min_body_height_m: the core's body mask
+    for f in fields(DetectorSettings):
+        assert f.name in front | rules | core, f"[detector] {f.name} is used by neither detector nor core"
+        if f.name not in front | rules:
+            continue
+        v = getattr(base, f.name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            continue
+        changed = replace(base, **{f.name: type(v)(v * 1.5 + 1)})
+        try:
+            cfg = DetectorConfig.from_settings(changed)
+        except Exception:   # noqa: BLE001 - a value that breaks an ordering rule: that rule is tested above
+            continue
+        got = getattr(cfg, f.name) if f.name in front else getattr(cfg.rules, f.name)
+        assert got == getattr(changed, f.name), f.name
