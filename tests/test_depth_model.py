@@ -166,12 +166,7 @@ def test_static_export_is_calibrated_on_simulator_renders(models):
     assert STATIC_EXPORT_CWD == []   # nothing written beside the user (a dynamic graph once left model copies)
 
 
-def test_quantised_models_agree_with_fp32(models):
-    frame = _frames(1, seed=3)[0]
-    ref = DepthEstimator(models["fp32"], threads=1).infer(frame, CAM).values
-    for q in ("dynamic", "static"):
-        v = DepthEstimator(models[q], threads=1).infer(frame, CAM).values
-        assert np.abs(v - ref).max() < 0.05 * np.abs(ref).mean()
+# int8 against fp32 on a model whose output varies, within a bound from the int8 steps: test_depth_oracle.py.
 
 
 def _int8_weights(path):

@@ -238,3 +238,81 @@ def test_core_calibration_on_oracle_depth(oracles, how):
     assert angle <= 0.2, angle
     h = SCENE.height_above_mattress_m
     assert abs(cal.camera_height_above_bed_m - h) <= 0.005 * h, (cal.camera_height_above_bed_m, h)
+
+
+# ------------------------------------------------------------------ int8 against a model that says something
+
+MIX = [[0.8, 0.3], [-0.4, 0.9]]
+
+
+def _weight_scales(path):
+    """{weight name: per-column scales} of the MatMulInteger weights of a dynamic-int8 graph."""
+    import onnx
+    from onnx import numpy_helper
+
+    g = onnx.load(path).graph
+    inits = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+    return {node.input[1].removesuffix("_quantized"): inits[node.input[1].removesuffix("_quantized") + "_scale"]
+            for node in g.node if node.op_type == "MatMulInteger"}
+
+
+def int8_depth_bound(model_input, checked, z, scales):
+    """Largest |z_int8 - z_fp32| (m) the int8 steps allow on the oracle with MIX, at the `checked` pixels.
+
+    Dynamic int8: activations uint8 with scale (max(0, max) - min(0, min)) / 255 over the tensor, weights
+    int8 with the model's per-column scales; each rounding is at most half a step. The errors of the two
+    MatMuls are bounded term by term, become a phase error through the fine channels' amplitude, a level
+    error through the period, and a depth error through z² · dw.
+    """
+    W = np.asarray(MIX)
+    V = np.linalg.inv(W)
+    gb = model_input[1:, :, :]                                  # G, B levels at model resolution
+    x_max, x_min = float(gb.max()), float(gb.min())
+    s1 = (max(0.0, x_max) - min(0.0, x_min)) / 255
+    sw, sv = scales["mix"], scales["unmix"]
+    xa = max(abs(x_max), abs(x_min))
+    dy = np.array([sum(abs(W[i, j]) * s1 / 2 + (xa + s1 / 2) * sw[j] / 2 for i in range(2)) for j in range(2)])
+    y_hi = np.array([sum(max(0.0, W[i, j] * x_max, W[i, j] * x_min) for i in range(2)) for j in range(2)]) + dy
+    y_lo = np.array([sum(min(0.0, W[i, j] * x_max, W[i, j] * x_min) for i in range(2)) for j in range(2)]) - dy
+    s2 = (max(0.0, y_hi.max()) - min(0.0, y_lo.min())) / 255
+    ya = max(abs(y_hi).max(), abs(y_lo).max())
+    du = np.array([sum(abs(V[j, c]) * (dy[j] + s2 / 2) + (ya + s2 / 2) * sv[c] / 2 for j in range(2))
+                   for c in range(2)])
+    amplitude = np.hypot(gb[0] - oracle.CENTRE, gb[1] - oracle.CENTRE)[checked].min()
+    dphi = np.arcsin(min(1.0, float(np.hypot(*du)) / amplitude))
+    dw = oracle.level_step_inverse_m() * oracle.PERIOD * dphi / (2 * np.pi)
+    zc = z[checked]
+    return float(np.max(zc * zc * dw / (1 - zc * dw)))
+
+
+def _levels(frame, hw):
+    """The model input of the whole view as the stage builds it, back in 0..255 levels (C, H, W)."""
+    from appliance.depth import manifest as mf
+
+    border = preprocess.dark_border_bbox(preprocess.luminance(frame))
+    rect = preprocess.model_rect(frame.shape, border, *hw)
+    x = preprocess.make_input(frame, rect, *hw, mf.IMAGENET_MEAN, mf.IMAGENET_STD)[0]
+    return x * (255 * np.asarray(mf.IMAGENET_STD)[:, None, None]) + 255 * np.asarray(mf.IMAGENET_MEAN)[:, None, None]
+
+
+@pytest.mark.parametrize("scheme", ["u8s8-reduce-range", "u8s8", "u8u8"])
+def test_int8_oracle_depth_stays_within_the_bound_of_its_int8_steps(tmp_path, scheme):
+    from appliance.depth import manifest as mf
+    from appliance.depth import quantize
+
+    fp32, q = str(tmp_path / "fp32.onnx"), str(tmp_path / "int8.onnx")
+    oracle.write_model(fp32, "metric", (266, 266), True, mix=MIX)
+    quantize.quantize_dynamic_model(fp32, q, scheme)
+    mf.write_manifest(q, kind="metric", input_height=266, input_width=266, dynamic_size=True, max_depth_m=20.0,
+                      precision="int8-dynamic", int8_scheme=scheme, int8_scheme_reason="test")
+    ref, res = _run(fp32, "whole"), _run(q, "whole")
+    assert depth_error(ref)[0] <= TOL_M          # the mix is the identity in fp32
+    z_true, label = SCENE.depth(ref.intrinsics)
+    size = 2 * (int(np.ceil(2 * max(1.0, ref.intrinsics.fx / CAM.fx))) + 1) + 1
+    checked = (minimum_filter(label, size, mode="constant", cval=-3)
+               == maximum_filter(label, size, mode="constant", cval=-3)) & (label >= 0)
+    bound = int8_depth_bound(_levels(SCENE.frame(), (266, 266)), checked, z_true, _weight_scales(q))
+    err = float(np.abs(res.depth.astype(np.float64) - ref.depth)[checked].max())
+    # The int8 steps really move the depth, and never beyond what they allow. Measured (max over the checked
+    # pixels, bound): reduce-range 1.23 mm (7.1), u8s8 1.06 (4.1), u8u8 0.61 (3.0).
+    assert 0.05 * bound < err <= bound, (scheme, 1e3 * err, 1e3 * bound)

@@ -51,12 +51,16 @@ def level_step_inverse_m():
 
 
 def build_graph(kind="metric", hw=(266, 266), dynamic=True, scale=1.0, shift=0.0, mean=manifest_mod.IMAGENET_MEAN,
-                std=manifest_mod.IMAGENET_STD):
+                std=manifest_mod.IMAGENET_STD, mix=None):
     """The oracle as an onnx.ModelProto (opset 18).
 
     kind : "metric" (output z = 1/w, metres) or "relative" (output scale·w + shift, an affine disparity that
         the stage must calibrate).
     hw : (H, W) of the graph when not `dynamic`; dynamic graphs get the exporter's symbolic sides.
+    mix : optional invertible (2, 2) matrix: the fine-phase levels (G, B) pass through MatMul(mix) then
+        MatMul(mix⁻¹) before the decode: the identity in fp32, but two weight matrices an int8 quantiser
+        quantises, so a quantised oracle's depth error follows from its int8 steps (R, which picks the
+        period, stays exact).
     """
     import onnx
     from onnx import TensorProto, helper, numpy_helper
@@ -78,7 +82,7 @@ def build_graph(kind="metric", hw=(266, 266), dynamic=True, scale=1.0, shift=0.0
     nodes = [
         # Undo the normalisation: levels 0..255 per channel (what make_input started from).
         n("Mul", ["pixel_values", "std255"], ["e0"]), n("Add", ["e0", "mean255"], ["e"]),
-        n("Split", ["e"], ["r", "g", "b"], axis=1, num_outputs=3),
+        n("Split", ["e"], ["r", "g0", "b0"], axis=1, num_outputs=3),
         n("Sub", ["g", "centre"], ["sn"]), n("Sub", ["b", "centre"], ["cs"]),
         # atan2(sn, cs) in (-pi, pi] from Atan (ONNX has no Atan2).
         n("Abs", ["cs"], ["acs"]), n("Max", ["acs", "tiny"], ["acs1"]), n("Div", ["sn", "acs1"], ["ratio"]),
@@ -93,6 +97,15 @@ def build_graph(kind="metric", hw=(266, 266), dynamic=True, scale=1.0, shift=0.0
         n("Sub", ["y", "y0"], ["y1"]), n("Mul", ["y1", "k"], ["w1"]), n("Add", ["w1", "w0"], ["w2"]),
         n("Max", ["w2", "w_floor"], ["w"]), n("Squeeze", ["w", "axis1"], ["inv_depth"]),
     ]
+    if mix is None:
+        nodes[3:3] = [n("Identity", ["g0"], ["g"]), n("Identity", ["b0"], ["b"])]
+    else:
+        m = np.asarray(mix, dtype=np.float64).reshape(2, 2)
+        inits += [const("mix", m), const("unmix", np.linalg.inv(m))]
+        nodes[3:3] = [n("Concat", ["g0", "b0"], ["gb"], axis=1), n("Transpose", ["gb"], ["gb_hwc"], perm=[0, 2, 3, 1]),
+                      n("MatMul", ["gb_hwc", "mix"], ["mixed"]), n("MatMul", ["mixed", "unmix"], ["unmixed"]),
+                      n("Transpose", ["unmixed"], ["gb_out"], perm=[0, 3, 1, 2]),
+                      n("Split", ["gb_out"], ["g", "b"], axis=1, num_outputs=2)]
     if kind == "metric":
         nodes.append(n("Reciprocal", ["inv_depth"], ["predicted_depth"]))
     else:
@@ -107,11 +120,11 @@ def build_graph(kind="metric", hw=(266, 266), dynamic=True, scale=1.0, shift=0.0
     return model
 
 
-def write_model(path, kind="metric", hw=(266, 266), dynamic=True, scale=1.0, shift=0.0):
+def write_model(path, kind="metric", hw=(266, 266), dynamic=True, scale=1.0, shift=0.0, mix=None):
     """Save the oracle and its manifest (as `nocturne model export` would); returns the Manifest."""
     import onnx
 
     path = os.fspath(path)
-    onnx.save(build_graph(kind, hw, dynamic, scale, shift), path)
+    onnx.save(build_graph(kind, hw, dynamic, scale, shift, mix=mix), path)
     return manifest_mod.write_manifest(path, kind=kind, input_height=hw[0], input_width=hw[1], dynamic_size=dynamic,
                                        max_depth_m=20.0 if kind == "metric" else 0.0, source="oracle")
