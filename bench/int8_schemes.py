@@ -21,9 +21,9 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from appliance.depth import export, quantize  # noqa: E402
+from appliance.depth import export, quantize
 
 
 def _session(path, threads, hw):

@@ -9,9 +9,9 @@ import subprocess
 
 import pytest
 
+from firmware_bridge.link import HostLink
 from firmware_bridge.ptyrelay import PtyRelay
 from firmware_bridge.unitproc import ROOT, UnitProcess, micropython_path
-from firmware_bridge.link import HostLink
 
 # The same tests, collected here, run against this module's `rig` (the firmware on MicroPython).
 from tests.test_bedside_link import (  # noqa: F401
@@ -63,7 +63,7 @@ def rig(tmp_path):
 
 def test_it_is_micropython():
     out = subprocess.run([_micropython(), "-c", "import sys; print(sys.implementation.name, sys.implementation.version)"],
-                         capture_output=True, text=True, timeout=10)
+                         capture_output=True, text=True, timeout=10, check=False)
     assert out.stdout.startswith("micropython (1, "), out
 
 
@@ -74,5 +74,5 @@ def test_mpy_cross_compiles_every_firmware_file(tmp_path):
     assert {"firmware.py", "proto.py", "hal.py", "hal_machine.py", "hal_unix.py"} <= names
     for src in FIRMWARE:
         out = tmp_path / (os.path.basename(src)[:-3] + ".mpy")
-        r = subprocess.run([mpy, "-o", str(out), src], capture_output=True, text=True, timeout=60)
+        r = subprocess.run([mpy, "-o", str(out), src], capture_output=True, text=True, timeout=60, check=False)
         assert r.returncode == 0 and out.stat().st_size > 0, (src, r.stderr)

@@ -28,8 +28,8 @@ def window(**kw):
     return f
 
 
-QUIET = dict(snr=0.8, peak_snr=1.0, band_rms_mps=0.004, rhythmicity=0.15, n_rhythmic=0, bilateral=0,
-             motion_mps=0.004, n_moving=0, n_active=0)
+QUIET = {"snr": 0.8, "peak_snr": 1.0, "band_rms_mps": 0.004, "rhythmicity": 0.15, "n_rhythmic": 0, "bilateral": 0,
+             "motion_mps": 0.004, "n_moving": 0, "n_active": 0}
 
 
 # ------------------------------------------------------------------------------------------ conditions
@@ -46,11 +46,11 @@ def test_quiet_sleep_fires_nothing():
 
 
 @pytest.mark.parametrize("change,what", [
-    (dict(n_rhythmic=1), "one region (scratching)"),
-    (dict(bilateral=0), "one side only"),
-    (dict(snr=1.2), "rhythm at the noise floor"),
-    (dict(rhythmicity=0.2), "not rhythmic (a roll-over)"),
-    (dict(band_rms_mps=0.01, snr=float("nan")), "too weak"),
+    ({"n_rhythmic": 1}, "one region (scratching)"),
+    ({"bilateral": 0}, "one side only"),
+    ({"snr": 1.2}, "rhythm at the noise floor"),
+    ({"rhythmicity": 0.2}, "not rhythmic (a roll-over)"),
+    ({"band_rms_mps": 0.01, "snr": float("nan")}, "too weak"),
 ])
 def test_what_is_not_clonic(change, what):
     assert not conditions(window(**change), CFG)["clonic"], what
@@ -67,16 +67,16 @@ def test_slow_bilateral_rhythm_is_clonic_but_not_strong():
 
 
 def test_violent_whole_body_motion_is_hypermotor_and_a_small_one_is_not():
-    assert conditions(window(**QUIET) | dict(motion_mps=0.2, n_moving=5), CFG)["hyper"]
-    assert not conditions(window(**QUIET) | dict(motion_mps=0.2, n_moving=1), CFG)["hyper"]
+    assert conditions(window(**QUIET) | {"motion_mps": 0.2, "n_moving": 5}, CFG)["hyper"]
+    assert not conditions(window(**QUIET) | {"motion_mps": 0.2, "n_moving": 1}, CFG)["hyper"]
     # Thrashing is measured against the night's own motion floor.
-    assert not conditions(window(**QUIET) | dict(motion_mps=0.2, n_moving=5, motion_floor_mps=0.1), CFG)["hyper"]
+    assert not conditions(window(**QUIET) | {"motion_mps": 0.2, "n_moving": 5, "motion_floor_mps": 0.1}, CFG)["hyper"]
 
 
 def test_torso_held_risen_and_still_is_tonic():
-    c = conditions(window(**QUIET) | dict(torso_elevation_m=0.05, motion_mps=0.01), CFG)
+    c = conditions(window(**QUIET) | {"torso_elevation_m": 0.05, "motion_mps": 0.01}, CFG)
     assert c["tonic"] and not c["convulsive"]
-    assert not conditions(window(**QUIET) | dict(torso_elevation_m=0.5, motion_mps=0.01), CFG)["tonic"]  # sat up
+    assert not conditions(window(**QUIET) | {"torso_elevation_m": 0.5, "motion_mps": 0.01}, CFG)["tonic"]  # sat up
 
 
 # --------------------------------------------------------------------------------------- evidence_rate
@@ -115,8 +115,8 @@ def test_decide_names_tonic_clonic_after_a_recent_tonic_phase_only():
 
 
 def test_decide_names_hypermotor_when_thrashing_dominates():
-    f = window(**QUIET) | dict(motion_mps=0.2, n_moving=5, n_active=5)
-    level, kind, conf, fired = decide(f, {"convulsive": 9.0, "hyper": 9.0}, CFG, evidence=1.0)
+    f = window(**QUIET) | {"motion_mps": 0.2, "n_moving": 5, "n_active": 5}
+    level, kind, _conf, fired = decide(f, {"convulsive": 9.0, "hyper": 9.0}, CFG, evidence=1.0)
     assert (level, kind) == ("alarm", "hypermotor") and "path:hyper" in fired
 
 

@@ -187,6 +187,7 @@ def test_every_detector_setting_reaches_the_detector():
 
     from appliance.config import DetectorSettings
     from appliance.core.monitor import CoreParams
+    from appliance.errors import ConfigError
     from appliance.detect.classifier import ClassifierConfig
 
     base = DetectorSettings()
@@ -203,7 +204,7 @@ def test_every_detector_setting_reaches_the_detector():
         changed = replace(base, **{f.name: type(v)(v * 1.5 + 1)})
         try:
             cfg = DetectorConfig.from_settings(changed)
-        except Exception:   # noqa: BLE001 - a value that breaks an ordering rule: that rule is tested above
+        except ConfigError:   # a value that breaks an ordering rule (tested above)
             continue
         got = getattr(cfg, f.name) if f.name in front else getattr(cfg.rules, f.name)
         assert got == getattr(changed, f.name), f.name

@@ -223,7 +223,7 @@ def test_nothing_written_or_sent_resembles_the_camera_frames(honest):
 def test_the_check_finds_an_estimator_that_returns_a_scaled_copy_of_the_image(honest, tmp_path):
     _, (honest_scene, _, _) = honest
     _, threshold = _threshold(honest_scene)
-    scene, rec, alarm = _night(tmp_path, lambda scene: CopyingEstimator())
+    scene, rec, _alarm = _night(tmp_path, lambda scene: CopyingEstimator())
     arrays = collect_arrays(tmp_path / "state", rec.payloads)
     r, where = max_correlation(arrays, [g for g, _ in scene.frames])
     assert r > threshold and r > 0.95, (r, where)

@@ -16,7 +16,7 @@ def _run(tmp_path, body):
         "pytest_terminal_summary  # noqa\n")
     (tmp_path / "test_x.py").write_text("import pytest\n\n" + body)
     return subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", str(tmp_path)],
-                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
+                          capture_output=True, text=True, timeout=120, cwd=tmp_path, check=False)
 
 
 def test_a_skip_off_the_list_fails_the_run_and_is_named(tmp_path):

@@ -64,7 +64,7 @@ def test_a_corrupt_alarm_latch_is_a_named_error_and_the_daemon_runs(tmp_path, ca
     state.mkdir()
     (state / LATCH_FILE).write_bytes(b'{"kind": "tonic-cl')           # torn by a power cut mid-write
     _RestoringAnalyzer.restored = None
-    p, out = _start(tmp_path)
+    p, _out = _start(tmp_path)
     with caplog.at_level(logging.ERROR):
         p.start()
         try:
@@ -82,7 +82,7 @@ def test_a_valid_alarm_latch_is_handed_back_to_the_analyzer(tmp_path):
     state.mkdir()
     (state / LATCH_FILE).write_text(json.dumps({"kind": "clonic", "since": 12.0}))
     _RestoringAnalyzer.restored = None
-    p, out = _start(tmp_path)
+    p, _out = _start(tmp_path)
     p.start()
     try:
         assert _wait(lambda: _RestoringAnalyzer.restored is not None, 10)

@@ -208,10 +208,9 @@ def quantize_static_model(in_path, out_path, frames, height, width, work_dir, in
     a full view and as a bed crop. `work_dir` receives the pre-processed model
     (shape inference) and onnxruntime's augmented calibration graph.
     """
+    import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
-
-    import onnx
 
     prepped = os.path.join(work_dir, "prepped.onnx")
     dims = onnx.load(os.fspath(in_path), load_external_data=False).graph.input[0].type.tensor_type.shape.dim
