@@ -34,10 +34,10 @@ def test_a_module_level_skip_off_the_list_fails_too(tmp_path):
 
 def test_an_allowed_skip_passes(tmp_path):
     r = _run(tmp_path, "def test_ok():\n    pass\n\n"
-                       "@pytest.mark.skipif(True, reason='no `udevadm verify` here (udev < 254 or not installed)')\n"
-                       "def test_udev():\n    pass\n")
+                       "@pytest.mark.skipif(True, reason='cannot mount a tmpfs here: mount: permission denied')\n"
+                       "def test_disk_full():\n    pass\n")
     assert r.returncode == 0, r.stdout
-    assert "1 passed, 1 skipped" in r.stdout and "udev < 254" in r.stdout   # -rs prints the reason
+    assert "1 passed, 1 skipped" in r.stdout and "cannot mount a tmpfs" in r.stdout   # -rs prints the reason
 
 
 def test_root_only_skips_are_allowed_only_for_a_non_root_user(monkeypatch):
@@ -47,3 +47,12 @@ def test_root_only_skips_are_allowed_only_for_a_non_root_user(monkeypatch):
     monkeypatch.setattr(os, "geteuid", lambda: 0)
     assert skip_policy.allowed(reason) is None       # as root (CI) the test must run
     assert skip_policy.allowed("needs onnx (to build a graph), onnxruntime, cv2") is None
+
+
+def test_old_udev_is_allowed_only_when_udevadm_is_installed(monkeypatch):
+    reason = "no `udevadm verify` here (udev < 254 or not installed)"
+    monkeypatch.setattr(skip_policy.os.path, "exists", lambda p: False)
+    monkeypatch.setattr(skip_policy.shutil, "which", lambda name: None)
+    assert skip_policy.allowed(reason) is None        # tools/test.sh installs udev: a missing one is a defect
+    monkeypatch.setattr(skip_policy.shutil, "which", lambda name: "/usr/bin/udevadm")
+    assert skip_policy.allowed(reason)
