@@ -2,8 +2,9 @@
 
 A dtype check passes any float array, including a float copy of a camera frame. Here the daemon runs on a
 night of grey frames whose texture is independent of the depth (a fresh speckle pattern every frame, with a
-weak depth shading as an IR lamp gives), and every array in every file it wrote and every event it published
-(any dtype, any scale; resized to the frame's size) is correlated with every grey frame. The threshold is
+weak depth shading as an IR lamp gives), and every array in every file it wrote, every event it handed its
+outputs, its status snapshots (what HTTP /data serves) and every MQTT message a subscriber on `#` of a real
+broker received (any dtype, any scale; resized to the frame's size) is correlated with every grey frame. The threshold is
 measured, not guessed: the true depth frames' own correlation with the grey frames, plus a margin. The same
 check run with an estimator that returns a scaled copy of the image finds it.
 """
@@ -19,6 +20,7 @@ from scipy.ndimage import gaussian_filter
 from appliance.depth.session import DepthFrame
 from appliance.outputs.eventlog import EventLogOutput
 from appliance.pipeline import Pipeline
+from tests.mosquitto import Broker, Subscriber
 from tests.test_pipeline_support import INTR, BedScene, FaultySource, ListOutput, MotionAnalyzer, settings_for
 
 MARGIN = 0.15
@@ -173,13 +175,38 @@ def max_correlation(arrays, greys):
 
 
 def _night(tmp_path, make_estimator):
+    """The night through the daemon with its event log and a real MQTT output (a real broker, a subscriber on
+    every topic); returns the scene, the recorder (events, status snapshots and every MQTT message) and the alarm."""
+    from appliance.outputs.mqtt import MqttOutput
+
     scene = TexturedNight(seizure=(3.0, 12.0))
-    s = settings_for(tmp_path, depth={"keyframe_fps": 5.0})
+    broker = Broker(tmp_path / "broker").start()
+    sub = Subscriber(broker, ["#"])
+    s = settings_for(tmp_path, depth={"keyframe_fps": 5.0},
+                     mqtt={"enabled": True, "host": broker.host, "port": broker.port, "heartbeat_s": 1.0})
     src = FaultySource(scene, fps=10.0, speed=4.0)
     rec = Recorder()
     log = EventLogOutput(tmp_path / "state" / "events.jsonl")
-    p = Pipeline(s, source=src, analyzer_factory=MotionAnalyzer, outputs=[rec, log], speed=4.0,
+    mqtt = MqttOutput(s.mqtt, state_dir=tmp_path / "state")
+    p = Pipeline(s, source=src, analyzer_factory=MotionAnalyzer, outputs=[rec, log, mqtt], speed=4.0,
                  estimator=make_estimator(scene))
+    try:
+        alarm = _run_night(p, rec)
+        sub.wait_for(lambda msgs: any('"alarm"' in m[2] for m in msgs), 10)
+        rec.mqtt = sub.messages()
+    finally:
+        sub.close()
+        broker.stop()
+    for topic, _retained, payload in rec.mqtt:
+        try:
+            json.loads(payload)
+            rec.payloads.append(payload)
+        except ValueError:
+            rec.payloads.append(json.dumps({"topic": topic, "text": payload}))
+    return scene, rec, alarm
+
+
+def _run_night(p, rec):
     p.start()
     try:
         end = time.monotonic() + 20.0
@@ -191,7 +218,7 @@ def _night(tmp_path, make_estimator):
             rec.payloads.append(json.dumps(p.snapshot(), default=str))
     finally:
         p.stop()
-    return scene, rec, alarm
+    return alarm
 
 
 @pytest.fixture(scope="module")
@@ -216,6 +243,8 @@ def test_nothing_written_or_sent_resembles_the_camera_frames(honest):
     arrays = collect_arrays(tmp / "state", rec.payloads)
     assert any(where.endswith("depth.npy") for where, _ in arrays), [w for w, _ in arrays][:20]
     assert len(rec.payloads) > 5 and any('"alarm"' in x for x in rec.payloads)
+    topics = {t.rsplit("/", 1)[-1] for t, _, _ in rec.mqtt}
+    assert {"state", "event", "availability"} <= topics, topics
     r, where = max_correlation(arrays, [g for g, _ in scene.frames])
     assert r <= threshold, f"{where} correlates with a camera frame: |r| = {r:.3f} > {threshold:.3f}"
 
