@@ -32,13 +32,15 @@ class Scene:
     mattress normal toward the camera; the camera is `cam_h - bed_h` above the mattress.
     """
 
-    def __init__(self, cam=CAM, cam_h=2.0, pitch_deg=55.0, roll_deg=25.0, bed_h=0.5, bars=30):
+    def __init__(self, cam=CAM, cam_h=2.0, pitch_deg=55.0, roll_deg=25.0, bed_h=0.5, bars=30,
+                 bed=(BED_HALF_WIDTH, BED_NEAR, BED_FAR)):
         p, r = np.radians(pitch_deg), np.radians(roll_deg)
         zc, yc, xc = np.array([0, np.sin(p), np.cos(p)]), np.array([0, np.cos(p), -np.sin(p)]), np.array([1.0, 0, 0])
         xr, yr = np.cos(r) * xc + np.sin(r) * yc, -np.sin(r) * xc + np.cos(r) * yc
         self.R = np.stack([xr, yr, zc], axis=1)          # world = R @ camera
         self.up = self.R.T @ np.array([0.0, -1.0, 0.0])
         self.cam, self.cam_h, self.bed_h, self.bars = cam, cam_h, bed_h, bars
+        self.bed = bed
 
     @property
     def height_above_mattress_m(self):
@@ -58,8 +60,8 @@ class Scene:
         down = np.minimum(rays @ self.up, -1e-9)
         z_floor, z_bed = -self.cam_h / down, -(self.cam_h - self.bed_h) / down
         world = (rays * z_bed[..., None]) @ self.R.T
-        on_bed = ((np.abs(world[..., 0]) < BED_HALF_WIDTH) & (world[..., 2] > BED_NEAR)
-                  & (world[..., 2] < BED_FAR))
+        half_width, near, far = self.bed
+        on_bed = (np.abs(world[..., 0]) < half_width) & (world[..., 2] > near) & (world[..., 2] < far)
         label = on_bed.astype(int)
         u_cam, v_cam = self.cam.fx * xb + self.cam.cx, self.cam.fy * yb + self.cam.cy
         bar = (v_cam < self.bars - 0.5) | (v_cam > self.cam.height - self.bars - 0.5)
@@ -77,8 +79,9 @@ class Scene:
 
     def bed_points(self):
         """Mattress corners and the same raised 0.3 m, camera frame (what the daemon crops to)."""
-        pts = [(x, self.cam_h - self.bed_h - up, z) for x in (-BED_HALF_WIDTH, BED_HALF_WIDTH)
-               for z in (BED_NEAR, BED_FAR) for up in (0.0, 0.3)]
+        half_width, near, far = self.bed
+        pts = [(x, self.cam_h - self.bed_h - up, z) for x in (-half_width, half_width)
+               for z in (near, far) for up in (0.0, 0.3)]
         return np.asarray(pts) @ self.R      # camera = R.T @ world
 
 
@@ -316,3 +319,80 @@ def test_int8_oracle_depth_stays_within_the_bound_of_its_int8_steps(tmp_path, sc
     # The int8 steps really move the depth, and never beyond what they allow. Measured (max over the checked
     # pixels, bound): reduce-range 1.23 mm (7.1), u8s8 1.06 (4.1), u8u8 0.61 (3.0).
     assert 0.05 * bound < err <= bound, (scheme, 1e3 * err, 1e3 * bound)
+
+
+def test_the_daemon_calibrates_the_bed_on_the_oracle_through_its_own_path(tmp_path):
+    # The daemon's path end to end: camera frames -> its depth stage (a relative model, whose shift is 0 here,
+    # calibrated from [calibration] camera_to_mattress_m only, as the daemon does) -> the core's bed fit,
+    # which rescales the depth so the mattress meets the optical axis at that distance -> the bed crop and
+    # the per-frame re-fit inside it. The bed it reports must be the scene's.
+    import time
+
+    from appliance.capture import RenderSource
+    from appliance.pipeline import Pipeline
+    from tests.test_pipeline_support import ListOutput, settings_for
+
+    scene = Scene(bed=(0.45, 0.8, 2.3))   # a single bed: the crop to it saves half the view
+    path = str(tmp_path / "relative.onnx")
+    oracle.write_model(path, "relative", (266, 266), True, scale=2.5, shift=0.0)
+    frame = scene.frame()
+    z_axis = scene.height_above_mattress_m / -scene.up[2]
+    s = settings_for(tmp_path, calibration={"camera_to_mattress_m": round(float(z_axis), 4)},
+                     depth={"keyframe_fps": 4.0, "threads": 1}, camera={"fps": 4.0})
+    out = ListOutput()
+    rng = np.random.default_rng(0)
+
+    def camera(t):
+        # A live camera's frames are never identical (the daemon calls that a frozen camera): sensor noise in
+        # the black bar's top row, below the dark-border threshold, where no depth is compared.
+        f = frame.copy()
+        f[0] = rng.integers(0, 10, size=f[0].shape, dtype=np.uint8)
+        return None, f
+
+    p = Pipeline(s, source=RenderSource(camera, CAM, fps=4.0, speed=2.0),
+                 outputs=[out], speed=2.0, estimator=DepthStage(DepthEstimator(path, threads=1)))
+    p.start()
+    try:
+        cal = out.wait_for("calibrated", timeout=30.0)
+        assert cal is not None, p.snapshot()
+        end = time.monotonic() + 15.0
+        while time.monotonic() < end and p.estimator._roi is None:
+            time.sleep(0.1)
+        roi = p.estimator._roi
+        time.sleep(2.0)
+        signals = p.analyzer.last_signals
+    finally:
+        p.stop()
+    h = scene.height_above_mattress_m
+    angle = np.degrees(np.arccos(min(1.0, float(np.dot(cal["plane_normal"], scene.up)))))
+    assert angle <= 0.2 and abs(cal["camera_height_above_bed_m"] - h) <= 0.005 * h, (angle, cal)
+    # The daemon narrowed the model to the bed, and there the mattress still lies on the calibrated plane
+    # (the stage's scale re-fitted per frame against the core's plane, in the stage's own units).
+    assert roi is not None and roi.width * roi.height < 0.7 * CAM.width * CAM.height, roi
+    assert signals.valid and signals.plane_residual_m < 0.005, signals
+    assert not [e for e in out.events if e["event"] == "fault"], out.events
+
+
+def test_distance_only_calibration_on_the_mattress_reproduces_the_scene_on_a_pure_scale_model(tmp_path):
+    # [calibration] camera_to_mattress_m alone (the shift taken as 0). On a relative model whose disparity is
+    # a pure scale of the inverse depth that assumption holds, so with the plane fitted on the mattress the
+    # whole depth map must come out right, not only the entered distance at the principal point, and the bed
+    # crop's per-frame re-fit must keep it so. (Without the mattress mask the stage's fit spans floor and
+    # mattress: 17 % off here; the daemon's core rescales that away, see the test above.)
+    path = str(tmp_path / "relative.onnx")
+    oracle.write_model(path, "relative", (266, 266), True, scale=2.5, shift=0.0)
+    stage = DepthStage(DepthEstimator(path, threads=1))
+    frame = SCENE.frame()
+    z_axis = SCENE.height_above_mattress_m / -SCENE.up[2]
+    _, out = stage.calibrate(frame, CAM, distance_m=1.0)   # for the output intrinsics only
+    stage.scale = None
+    fit, _out = stage.calibrate(frame, CAM, distance_m=float(z_axis), bed_mask=_mattress_mask(out.intrinsics))
+    assert fit and fit.source.startswith("distance:") and abs(fit.scale * 2.5 - 1) < 1e-3, fit
+    err, n, wrong = depth_error(stage.process(frame, CAM))
+    assert err <= TOL_M and wrong == 0 and n > 0.3 * 266 * 266, (1e3 * err, n, wrong)
+    bed = CROPS["bed"]
+    # The daemon hands the crop the mattress pixels of the calibration (camera image resolution).
+    stage.set_roi(bed, bed_mask=_mattress_mask(CAM), input_hw=_input_hw(stage.estimator, bed))
+    res = stage.process(frame, CAM)
+    assert stage.last_scale.source == "tracked"
+    assert depth_error(res)[0] <= TOL_M
