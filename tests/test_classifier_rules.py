@@ -157,8 +157,6 @@ def test_a_caregiver_beside_the_bed_outside_the_mattress_vetoes():
     assert _first(_events(signals), "alarm") is None
 
 
-@pytest.mark.xfail(strict=True, reason="current rules veto any body top far above its lying height; the "
-                                      "veto rewrite must not veto the patient (remove this mark then)")
 def test_a_patient_rising_off_the_mattress_during_the_seizure_is_not_vetoed():
     # The body itself rises 0.35 m (thrashing up off the mattress, sitting up in a seizure) while the
     # rhythm goes on and nobody stands beside the bed.

@@ -140,6 +140,9 @@ def conditions(f, cfg, upright=False, caregiver=None):
     pr = f.get("power_ratio", float("nan"))
     power = (not math.isnan(pr) and pr >= cfg.power_ratio_min and f.get("n_power", 0) >= cfg.power_min_regions
              and not upright)
+    # ... while the motion goes on (a single movement's burst fills the 10 s window for 10 s after it ended)
+    # and above an absolute minimum (clean depth's floor is no noise at all).
+    power = power and moving and f["band_rms_mps"] >= cfg.min_active_mps
     # Tone without rhythm: a torso held risen while no rhythmic or thrashing condition holds (during the
     # clonic phase the torso bounces, which is not a tonic phase).
     tonic = tonic and not (single or clonic or hyper)

@@ -91,6 +91,9 @@ class Observation:
     input_fps: float = float("nan")
 
 
+POWER_FLOOR_MIN_STEPS = 60   # analysis steps (30 s at the 0.5 s hop) of full power windows before the floor
+
+
 class Detector:
     """Stateful windowed detector; feed it every frame's signals in time order."""
 
@@ -269,11 +272,11 @@ class Detector:
             h = self._hist[:k]
             q = np.percentile(h[:, :N_REGIONS + 1], self.cfg.floor_percentile, axis=0)
             q = np.clip(q, self.cfg.floor_min_mps, self.cfg.floor_max_mps)
-            # The band-power floor, once 8 full windows are in (its own scale: a sum over the band's bins; only
-            # kept off zero, for clean depth).
+            # The band-power floor, once 30 s of full windows are in (fewer overlap too much to say what quiet
+            # is); on its own scale (a sum over the band's bins), only kept off zero, for clean depth.
             pw = h[:, N_REGIONS + 1:]
             full = np.isfinite(pw[:, 0])
-            self._power_floor = None if np.count_nonzero(full) < 8 else np.maximum(
+            self._power_floor = None if np.count_nonzero(full) < POWER_FLOOR_MIN_STEPS else np.maximum(
                 np.percentile(pw[full], self.cfg.floor_percentile, axis=0), self.cfg.floor_min_mps ** 2)
             self._floor_cache, self._floor_at = (q[:N_REGIONS], float(q[N_REGIONS])), self._hist_n
         return self._floor_cache
