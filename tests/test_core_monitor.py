@@ -128,10 +128,14 @@ def test_bumped_camera_is_a_fault_then_recalibrated_never_motion():
     assert evs[1]["angle_deg"] == pytest.approx(math.hypot(3, 2), abs=1.0)
     assert evs[2]["reason"] == "camera-moved" and cal_t <= t_bump + 10.0
     for s in sigs:
-        # Withheld only from the knock (the whole image jumped) until the new view is calibrated.
-        assert s.valid == (s.t >= 0.35 and not t_bump <= s.t < cal_t - 1e-9), s.t
+        # Withheld only from the confirmed move until the new view is calibrated; the frames in between (the
+        # knock, until it stands twice against the calibrated view) are analysed.
+        assert s.valid == (s.t >= 0.35 and not fault_t <= s.t < cal_t - 1e-9), s.t
         if s.valid and math.isfinite(s.motion_mps):
-            assert s.motion_mps < 1e-3           # the bump never shows up as motion
+            # The knock shows as one short movement, far below any alarm path (thrashing: 8 s at 0.08 m/s).
+            assert s.motion_mps < (0.2 if t_bump <= s.t < fault_t else 1e-3), s.t
+    assert sum(s.valid and math.isfinite(s.motion_mps) and s.motion_mps > 0.02 for s in sigs) <= 3
+    assert not math.isfinite(next(s for s in sigs if s.t >= t_bump).motion_mps)   # no speed across the knock
     _, d_after = plane_truth(pos, after)
     last = [s for s in sigs if s.t > cal_t + 0.2]
     assert all(s.valid for s in last)
@@ -244,8 +248,10 @@ def test_simulated_camera_bump_with_network_noise():
     assert t_cal < bump["start"] + 10.0
     assert evs[2]["angle_deg"] > 2.0
     for s in sigs:
-        if bump["start"] + 0.1 <= s.t < t_cal:
+        if t_fault + 0.1 <= s.t < t_cal:
             assert not s.valid
+        if s.valid and bump["start"] - 0.1 <= s.t < t_fault + 0.1:
+            continue                               # the knock itself: a short movement (test above)
         if s.valid and math.isfinite(s.motion_mps):
             assert s.motion_mps < 0.06          # the still sleeper's noise floor is ~0.015 m/s
     assert sum(s.valid for s in sigs if s.t > t_cal) > 0.9 * sum(1 for s in sigs if s.t > t_cal)

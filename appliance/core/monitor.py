@@ -247,6 +247,10 @@ class CoreMonitor:
         self._ref_edges = None      # _edges of _ref_depth, computed when first needed
         self._edges_prev = None     # (t, _edges) of the latest frame in doubt
         self._jump_t = None         # t of a jump of the whole image, while it is being confirmed
+        self._jump_vec, self._jump_hits = None, 0
+        self._slow_vec = None       # the last slow-path shift from the calibrated view
+        self._next_refit = -math.inf
+        self._moved_t = -math.inf   # t of the last 'camera-moved'
         self.in_doubt = False       # the last frame was analysed while the plane was in doubt
 
     # ------------------------------------------------------------------ intrinsics change
@@ -379,7 +383,11 @@ class CoreMonitor:
         self._in_doubt = False
         self._watch.clear()
         if reason != "refined":
-            self._ref_depth = self._ref_edges = None   # the next frame not in doubt is the new view
+            # The new view: the median of the frames the calibration was made on (one noisy frame's edges
+            # wander by pixels under heavy depth noise), else the next frame not in doubt.
+            self._ref_edges = None
+            frames = [d for _, d in self._frames if d.shape == self.shape]
+            self._ref_depth = np.nanmedian(np.stack(frames), axis=0).astype(np.float32) if len(frames) >= 3 else None
         self._next_normal_check = t + self.params.recheck_s
         self.background = None
         self.body = None
@@ -405,9 +413,12 @@ class CoreMonitor:
         self._last_attempt = t
         cal = self._calibrate_recent()
         if self.fault == "camera-moved":
-            # The camera may still be swinging: accept only two consecutive fits that agree.
+            # The camera may still be swinging: accept two consecutive fits that agree, or, after
+            # `MOVED_ACCEPT_S` of trying, any fit (heavy depth noise can keep two fits from agreeing for
+            # ever, and waiting for them is blindness).
             prev, self._candidate = self._candidate, (cal or None)
-            if not cal or prev is None or not self._same_plane(cal, prev, loose=0.5)[0]:
+            agree = bool(cal) and prev is not None and self._same_plane(cal, prev)[0]
+            if not cal or not (agree or t - self._moved_t >= MOVED_ACCEPT_S):
                 return
         if not cal:
             if self.fault is None:
@@ -475,11 +486,9 @@ class CoreMonitor:
             exclude = cv2.dilate(self.body.view(np.uint8), _DILATE).view(bool)
         k, n_used = scale_correction(depth, g, exclude) if p.scale_correction else (1.0, -1)
         if n_used == 0:
-            # No scale from this frame (the mattress covered or garbage there): the recent scale stands in.
-            if self._k_slow is None:
-                self._prev = None
-                return FrameSignals.invalid(t, vf), events
-            k = self._k_slow
+            # No scale from this frame (the mattress covered or garbage there): the recent scale stands in,
+            # or the calibration's own.
+            k = self._k_slow if self._k_slow is not None else 1.0
         zk = depth * np.float32(k) if k != 1.0 else depth
         h = zk * g.nr
         h += np.float32(g.d)
@@ -504,7 +513,9 @@ class CoreMonitor:
             pts = g.ref_rays[np.searchsorted(g.ref_index, sel)] * zk.ravel()[sel][:, None]
             plane = self._ref_plane(pts, hr[okr])
             ang = angle_between_deg(plane[0], self.calibration.normal) if plane else math.nan
-            self._in_doubt = not (ang <= p.moved_angle_deg)
+            # Hysteresis: a plane in doubt must come back well within the threshold to leave it (noise
+            # flickering around the threshold would restart the watch every few frames).
+            self._in_doubt = not (ang <= (0.5 if self._in_doubt else 1.0) * p.moved_angle_deg)
             suspect = suspect or self._in_doubt
             if refining and not suspect:
                 # Accumulate this frame's plane in raw depth units (undo the per-frame scale, so the average
@@ -519,10 +530,8 @@ class CoreMonitor:
         self.in_doubt = suspect
         if suspect:
             self._watch_plane(t, plane, events, edges, body)
-            if self.geom is not g or self.fault is not None or self._jump_t is not None:
-                # Re-calibrated (this frame starts the new calibration's history), or the whole image just
-                # jumped (for the `JUMP_CONFIRM_S` until it is a move or swung back, its heights against the
-                # old calibration are not the body's).
+            if self.geom is not g or self.fault is not None:
+                # Re-calibrated (this frame starts the new calibration's history) or the camera moved.
                 self._prev = None
                 return FrameSignals.invalid(t, vf, residual, k * self.depth_unit), events
         else:
@@ -532,7 +541,7 @@ class CoreMonitor:
         if self._refine is not None and t >= self._refine_until:
             self._finish_refine(t, events)
             return FrameSignals.invalid(t, vf, residual, k * self.depth_unit), events
-        if p.scale_correction and not suspect:
+        if p.scale_correction and n_used != 0 and (not suspect or self._k_slow is None):
             a = min(1.0, 0.05 if self._k_slow is not None else 1.0)
             self._k_slow = k if self._k_slow is None else (1 - a) * self._k_slow + a * k
 
@@ -640,11 +649,22 @@ class CoreMonitor:
             body = body.view(bool)
         last, self._edges_prev = self._edges_prev, (t, cur)
         if last is not None and last[1].shape == cur.shape and t - last[0] <= self.params.max_dt_s:
-            jump = _shift_deg(last[1], cur, self.intrinsics, body)
-            if jump is not None and jump >= self.params.moved_shift_deg:
-                self._jump_t = t
-                self._prev = None          # the whole image jumped: no speed across the knock
+            jump = _shift_px(last[1], cur, body)
+            if self._significant(jump, cur.shape):
+                # Evidence, and no speed across it; the frame is still analysed (a patient thrashing up off
+                # the bed can fill enough of a small image to look like a jump).
+                self._jump_t, self._jump_vec, self._jump_hits = t, jump, 0
+                self._prev = None
         return cur, body
+
+    def _significant(self, v, shape):
+        """Whether a shift (dx, dy) px of an edge image of `shape` is a camera turning, not noise."""
+        if v is None or math.hypot(*v) < SHIFT_MIN_PX:
+            return False
+        f = shape[1] / self.intrinsics.width
+        ang = math.degrees(math.hypot(math.atan(v[0] / (f * self.intrinsics.fx)),
+                                      math.atan(v[1] / (f * self.intrinsics.fy))))
+        return ang >= self.params.moved_shift_deg
 
     def _watch_plane(self, t, plane, events, cur, body):
         """A frame analysed in doubt: look for evidence that the camera moved, and decide.
@@ -669,27 +689,58 @@ class CoreMonitor:
             return
         moved = False
         if self._jump_t is not None and t - self._jump_t >= JUMP_CONFIRM_S:
-            moved = self._shift_from_view(cur, body)
-            if not moved:
-                self._jump_t = None    # it swung back: no move
+            # The view after the jump stays where the jump took it (a knock), twice in a row.
+            v = self._shift_from_view(cur, body)
+            if v is not None and _close(v, self._jump_vec):
+                self._jump_hits += 1
+                moved = self._jump_hits >= 3
+            else:
+                self._jump_t = None    # it swung back, or it was one garbage frame: no move
         elif t - self._suspect_since >= p.moved_confirm_s and t >= self._next_evidence:
+            # A slow move (a bracket sagging): shifted from the calibrated view, the same way 1 s apart.
             self._next_evidence = t + 1.0
-            moved = self._shift_from_view(cur, body)
+            v = self._shift_from_view(cur, body)
+            if v is not None and self._slow_vec is not None and _close(v, self._slow_vec[0]):
+                self._slow_vec = (v, self._slow_vec[1] + 1)
+            else:
+                self._slow_vec = None if v is None else (v, 1)
+            moved = self._slow_vec is not None and self._slow_vec[1] >= 3
         if moved:
             self._confirm_moved(t, events, True)
-        elif t - self._suspect_since >= DOUBT_REFRESH_S:
+        elif t - self._suspect_since >= DOUBT_REFRESH_S or (t >= self._next_refit and self._plane_settled()):
+            # The mattress plane settled at a new pose without a shift of the image (a knock that mostly
+            # rolls the camera, a bed base sagging): re-fitted now and adopted when two re-fits agree.
+            self._next_refit = t + 1.0
             self._confirm_moved(t, events, False)
 
-    def _shift_from_view(self, cur_edges, exclude=None):
-        """Whether the latest frame is shifted by >= `moved_shift_deg` against the view at calibration."""
-        if self._ref_depth is None:
+    def _plane_settled(self):
+        """Whether the per-frame mattress normals of the doubt (>= `moved_confirm_s` of it) agree with each
+        other, first half against second half, and both differ from the calibration."""
+        p = self.params
+        if not self._watch or self._watch[-1][0] - self._watch[0][0] < p.moved_confirm_s:
             return False
+        normals = [n for _, n in self._watch if n is not None]
+        if len(normals) < 6:
+            return False
+        half = len(normals) // 2
+        a, b = np.mean(normals[:half], axis=0), np.mean(normals[half:], axis=0)
+        ref = self.calibration.normal
+        # Re-fitting is harmless (nothing is withheld, no fault), so a settled tilt of 3/4 of the threshold
+        # is enough to look.
+        off = 0.75 * p.moved_angle_deg
+        return (angle_between_deg(a, b) <= 0.5 * p.moved_angle_deg and angle_between_deg(a, ref) > off
+                and angle_between_deg(b, ref) > off)
+
+    def _shift_from_view(self, cur_edges, exclude=None):
+        """The latest frame's significant shift (dx, dy) px against the view at calibration, or None."""
+        if self._ref_depth is None:
+            return None
         if self._ref_edges is None:
             self._ref_edges = _edges(self._ref_depth)
         if self._ref_edges.shape != cur_edges.shape:
-            return False
-        shift = _shift_deg(self._ref_edges, cur_edges, self.intrinsics, exclude)
-        return shift is not None and shift >= self.params.moved_shift_deg
+            return None
+        v = _shift_px(self._ref_edges, cur_edges, exclude)
+        return v if self._significant(v, cur_edges.shape) else None
 
     def _confirm_moved(self, t, events, moved):
         """`moved`: 'camera-moved', and re-calibration on the frames after the knock. Otherwise re-fit the
@@ -710,6 +761,7 @@ class CoreMonitor:
         since = self._jump_t if self._jump_t is not None else self._suspect_since
         cal = self._calibrate_recent(since=since)
         self.fault = "camera-moved"
+        self._moved_t = t
         ev = {"t": float(t), "event": "fault", "kind": "camera-moved"}
         if cal:
             _, ang, off = self._same_plane(cal, self.calibration)
@@ -729,6 +781,7 @@ class CoreMonitor:
         self._prev = None
 
 
+MOVED_ACCEPT_S = 4.0      # s after 'camera-moved' from which any good fit is accepted
 JUMP_CONFIRM_S = 0.3      # s a jump of the whole image must stand before it is a move, not a swing
 FLICKER_SIGMA_FRACTION = 1.0 / 16   # fine scale of the static-change map, as a share of the image's larger side
 FLICKER_MAX_M = 0.05                 # a static pixel changing more than this in a frame is not flicker
@@ -794,8 +847,26 @@ def _edges(depth):
 _HANN = {}
 
 
+SHIFT_MIN_PX = 1.2       # a shift of the edge image smaller than this is phase-correlation noise
+SHIFT_CLOSE_PX = 1.5     # two shifts this close (or within 30 %) are the same move
+
+
+def _close(a, b):
+    d = math.hypot(a[0] - b[0], a[1] - b[1])
+    return d <= max(SHIFT_CLOSE_PX, 0.3 * math.hypot(*b))
+
+
 def _shift_deg(ref_edges, cur_edges, intrinsics, exclude=None):
-    """View angle (deg) by which the whole image shifted between two edge images (`_edges`), by phase
+    """View angle (deg) of `_shift_px`, or None."""
+    v = _shift_px(ref_edges, cur_edges, exclude)
+    if v is None:
+        return None
+    f = ref_edges.shape[1] / intrinsics.width    # the edge image may be reduced
+    return math.degrees(math.hypot(math.atan(v[0] / (f * intrinsics.fx)), math.atan(v[1] / (f * intrinsics.fy))))
+
+
+def _shift_px(ref_edges, cur_edges, exclude=None):
+    """Shift (dx, dy) in edge-image pixels of the whole image between two edge images (`_edges`), by phase
     correlation, or None when the correlation finds no clear peak. `exclude` (H, W) bool pixels (the body,
     dilated) take no part: a large thrashing body can otherwise be what the correlation follows."""
     a, b = ref_edges, cur_edges
@@ -807,8 +878,7 @@ def _shift_deg(ref_edges, cur_edges, intrinsics, exclude=None):
     (dx, dy), resp = cv2.phaseCorrelate(a - np.float32(a.mean()), b - np.float32(b.mean()), win)
     if not resp > 0.1:
         return None
-    f = a.shape[1] / intrinsics.width    # the edge image may be reduced
-    return math.degrees(math.hypot(math.atan(dx / (f * intrinsics.fx)), math.atan(dy / (f * intrinsics.fy))))
+    return float(dx), float(dy)
 
 
 def _hann(shape):
