@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import RecordingError
+from .vocab import Intrinsics  # also importable from here, as before
 
 FORMAT = "nocturne-depth/1"
 _HEADER_LEN = 256          # bytes, npy v1.0; room for a shape of any realistic length
@@ -34,34 +35,6 @@ MOTION_FORMAT = "nocturne-motion/1"
 FLOW_DTYPES = (np.dtype(np.float16), np.dtype(np.float32))
 STRINGS_FILE = "strings.json"   # in motion/: the vocabulary of each string field (a FlowField's `reason`)
 FIELD_KINDS = ("bool", "int", "float", "str", "array")
-
-
-@dataclasses.dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics in pixels for an image of `width` × `height`."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    @classmethod
-    def from_fov(cls, width, height, hfov_deg):
-        """Square pixels, principal point at the image centre, horizontal field of view in degrees."""
-        fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
-        return cls(fx, fx, (width - 1) / 2.0, (height - 1) / 2.0, int(width), int(height))
-
-    def scaled(self, sx, sy=None):
-        """Intrinsics after resizing the image by `sx` (and `sy`) — pixel centres stay consistent."""
-        sy = sx if sy is None else sy
-        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
-                          int(round(self.width * sx)), int(round(self.height * sy)))
-
-    def cropped(self, x0, y0, width, height):
-        """Intrinsics of the sub-image whose top-left pixel is (`x0`, `y0`)."""
-        return Intrinsics(self.fx, self.fy, self.cx - x0, self.cy - y0, int(width), int(height))
 
 
 # --------------------------------------------------------------------------------------------- npy files

@@ -17,7 +17,8 @@ import math
 
 import numpy as np
 
-N_REGIONS = 6
+from ..vocab import N_REGIONS
+
 _NAN6 = np.full(N_REGIONS, np.nan)
 
 

@@ -5,37 +5,12 @@ rectangle and the resize factors; they are computed here so that the depth map a
 disagree.
 """
 
-import dataclasses
 
 import numpy as np
 
-from ..recording import Intrinsics
+from ..vocab import Intrinsics, Rect  # Rect also importable from here, as before
 
 PATCH = 14
-
-
-@dataclasses.dataclass(frozen=True)
-class Rect:
-    """Axis-aligned rectangle in image pixels; `x1`, `y1` exclusive."""
-
-    x0: int
-    y0: int
-    x1: int
-    y1: int
-
-    @property
-    def width(self):
-        return self.x1 - self.x0
-
-    @property
-    def height(self):
-        return self.y1 - self.y0
-
-    def intersect(self, other):
-        r = Rect(max(self.x0, other.x0), max(self.y0, other.y0), min(self.x1, other.x1), min(self.y1, other.y1))
-        if r.width <= 0 or r.height <= 0:
-            raise ValueError(f"rectangles {self} and {other} do not overlap")
-        return r
 
 
 def crop_input_size(rect, intrinsics, far_z_m, pixel_m, max_pixels, min_side=2 * PATCH):

@@ -32,9 +32,8 @@ Displayed state precedence (decided here, documented in docs/detector.md):
 
 from dataclasses import dataclass, field, replace
 
-OK, WARNING, ALARM, FAULT, MUTED = "OK", "WARNING", "ALARM", "FAULT", "MUTED"
-STATES = (OK, WARNING, ALARM, FAULT, MUTED)
-COMMANDS = ("ack", "mute", "unmute", "test")
+from ..vocab import ALARM, COMMANDS, FAULT, MUTED, OK, STATES, WARNING, AlarmEvent  # noqa: F401
+
 LEVELS = ("none", "warning", "alarm")
 
 
@@ -112,9 +111,8 @@ def displayed(st):
 
 
 def _event(now, event, st, kind, confidence=None, features=None, source="detector"):
-    return {"t": float(now), "event": event, "state": st.state, "kind": kind,
-            "confidence": None if confidence is None else float(confidence),
-            "features": dict(features or {}), "source": source}
+    return AlarmEvent(float(now), event, st.state, kind, None if confidence is None else float(confidence),
+                      dict(features or {}), source).as_dict()
 
 
 def _settle(st):

@@ -20,8 +20,8 @@ from .classifier import ClassifierConfig, conditions, decide, evidence_rate
 from .features import N_REGIONS, resolvable_band, window_features
 
 # Grid channels: 6 region speeds, 6 region heights, motion, body height, area of someone beside the bed.
-_VZ = slice(0, 6)
-_H = slice(6, 12)
+_VZ = slice(0, N_REGIONS)
+_H = slice(N_REGIONS, 2 * N_REGIONS)
 _MOTION = 12
 _BODY_H = 13
 _BESIDE = 14

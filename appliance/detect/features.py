@@ -12,7 +12,8 @@ import math
 
 import numpy as np
 
-N_REGIONS = 6
+from ..vocab import N_REGIONS
+
 SIDE = np.arange(N_REGIONS) % 2
 ROW = np.arange(N_REGIONS) // 2
 

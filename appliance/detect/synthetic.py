@@ -15,6 +15,7 @@ quiet, breathing baseline:
 import numpy as np
 
 from ..core.signals import FrameSignals
+from ..vocab import N_REGIONS
 
 
 def _times(duration_s, fps, jitter, drop, rng):
@@ -45,8 +46,8 @@ def stream(duration_s, fps, events=(), seed=0, noise_mps=0.004, jitter=0.0, drop
     rng = np.random.default_rng(seed)
     t = _times(duration_s, fps, jitter, drop, rng)
     n = t.size
-    vz = noise_mps * rng.standard_normal((n, 6))
-    lift = np.zeros((n, 6))
+    vz = noise_mps * rng.standard_normal((n, N_REGIONS))
+    lift = np.zeros((n, N_REGIONS))
     # Breathing: the torso row rises and falls 5 mm at 0.25 Hz.
     vz[:, 2:4] += (2 * np.pi * 0.25 * 0.005) * np.cos(2 * np.pi * 0.25 * t)[:, None]
     occupied = np.ones(n, dtype=bool)
@@ -104,12 +105,12 @@ def stream(duration_s, fps, events=(), seed=0, noise_mps=0.004, jitter=0.0, drop
     out = []
     for i in range(n):
         occ = bool(occupied[i])
-        rv = vz[i] if occ else np.zeros(6)
+        rv = vz[i] if occ else np.zeros(N_REGIONS)
         out.append(FrameSignals(
             t=float(t[i]), valid=bool(valid[i]), occupied=occ,
             body_height_m=float(height[i].max() + 0.05) if occ else float("nan"),
             motion_mps=float(np.abs(rv).mean()), body_area_m2=0.6 if occ else 0.0,
-            region_vz=rv.copy(), region_height=height[i].copy() if occ else np.full(6, np.nan),
-            region_area=np.full(6, 0.1 if occ else 0.0), plane_residual_m=0.005, valid_fraction=0.98,
+            region_vz=rv.copy(), region_height=height[i].copy() if occ else np.full(N_REGIONS, np.nan),
+            region_area=np.full(N_REGIONS, 0.1 if occ else 0.0), plane_residual_m=0.005, valid_fraction=0.98,
             scale_correction=1.0))
     return out

@@ -11,13 +11,12 @@ import math
 
 import numpy as np
 
+from ..vocab import Intrinsics
 from .lift import N_REGIONS, fused_speeds, lift_plan, vertical_sensitivity
 
 
 def grid_intrinsics(intrinsics, width, height):
     """Intrinsics of an image covering the same field of view as `intrinsics`, resized to width x height."""
-    from ..recording import Intrinsics
-
     sx, sy = width / intrinsics.width, height / intrinsics.height
     return Intrinsics(intrinsics.fx * sx, intrinsics.fy * sy, (intrinsics.cx + 0.5) * sx - 0.5,
                       (intrinsics.cy + 0.5) * sy - 0.5, int(width), int(height))

@@ -24,7 +24,7 @@ import dataclasses
 
 import numpy as np
 
-N_REGIONS = 6
+from ..vocab import N_REGIONS
 
 
 def vertical_sensitivity(depth, fx, fy, cx, cy, normal):

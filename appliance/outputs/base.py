@@ -4,8 +4,7 @@ import dataclasses
 import datetime
 import time
 
-STATES = ("OK", "WARNING", "ALARM", "FAULT", "MUTED")
-EVENTS = ("calibrated", "warning", "alarm", "clear", "fault", "fault_clear", "ack", "mute", "unmute", "test")
+from ..vocab import EVENTS, STATES  # noqa: F401 (re-exported for the outputs)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -37,6 +37,7 @@ import paho.mqtt.client as mqtt
 from paho.mqtt.subscribeoptions import SubscribeOptions
 
 from ..errors import OutputError
+from ..vocab import COMMANDS
 from .base import Output, OutputHealth, wall_clock_iso
 from .discovery import discovery_messages
 from .outbox import Outbox
@@ -44,7 +45,6 @@ from .outbox import Outbox
 logger = logging.getLogger(__name__)
 
 MAX_COMMAND_BYTES = 512
-COMMANDS = ("ack", "mute", "unmute", "test")
 MUTE_MAX_S = 86400.0          # hard ceiling; the pipeline clamps further to alarm.mute_max_s
 WINDOW = 32                   # unacknowledged messages on the wire at once
 ACK_STALL_S = 10.0            # connected but no PUBACK this long: the broker is not taking our messages
