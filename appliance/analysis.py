@@ -84,6 +84,19 @@ class Analyzer:
         """(a, b, c): the bed as 1/z = a·x̄ + b·ȳ + c of the incoming depth, or None (see CoreMonitor)."""
         return self.core.bed_inverse_plane()
 
+    def motion_status(self):
+        """The camera-rate motion channel's quality figures for `nocturne status`.
+
+        A technician mounting the camera above the bed sees here that the flow measures little of the body
+        (the rays run along the vertical there) and how many regions fall back to the depth keyframes' speed.
+        """
+        ch = self.motion
+        cov = ch.coverage
+        return {"active": bool(self.motion_active), "samples": self.motion_samples,
+                "coverage": None if not math.isfinite(cov) else round(float(cov), 3),
+                "flow_regions": int(np.count_nonzero(ch.flow_regions)), "regions": int(np.size(ch.flow_regions)),
+                "last_reason": ch.last_reason}
+
     @property
     def state(self):
         """Displayed alarm state: OK, WARNING, ALARM, FAULT or MUTED."""
@@ -179,13 +192,9 @@ class Analyzer:
         """Re-raise an alarm that stood when the previous process stopped; returns the events to publish."""
         if not latch or not latch.get("kind"):
             return []
-        from dataclasses import replace
-
-        st = replace(self.monitor.alarm_state, alarm_kind=str(latch["kind"]),
-                     alarm_confidence=latch.get("confidence"), alarm_since=float(now), warning_kind=None)
-        self.monitor.alarm_state = alarm._settle(st)
-        return [alarm._event(float(now), "alarm", self.monitor.alarm_state, str(latch["kind"]),
-                             latch.get("confidence"), {"restored": True}) | {"restored": True}]
+        self.monitor.alarm_state, events = alarm.restore(self.monitor.alarm_state, latch["kind"],
+                                                         latch.get("confidence"), now)
+        return events
 
     def trace_row(self):
         """The trace CSV row of the last processed frame (DESIGN §5 columns first)."""

@@ -19,6 +19,7 @@ import numpy as np
 
 from .analysis import Analyzer
 from .config import Settings
+from .core.bedcrop import bed_crop, crop_changed, outline_mask
 from .motion import FlowTracker
 from .recording import open_recording
 
@@ -198,23 +199,21 @@ def _depth_steps(rec, idx, use_gray, analyzer=None):
         if field is not None and depth is not None and analyzer is not None:
             new = _bed_outline(analyzer, rec.intrinsics, roi)
             if new is not roi:
-                from .pipeline import _outline_mask
-
                 roi = new
                 tracker.set_roi(None if new[1] is None else
-                                _outline_mask(new[1], field.scale, field.flow.shape[:2]))
+                                outline_mask(new[1], field.scale, field.flow.shape[:2]))
 
 
 def _bed_outline(analyzer, camera, current):
     """(rect, outline) of the bed crop the daemon publishes after a depth frame, or `current` if unchanged.
 
-    `pipeline.bed_crop` makes the crop for both (a daemon with a depth model: `[depth] crop_to_bed`); no
-    switch for a change within `_roi_changed`'s tolerance, as the daemon's `_publish_roi`.
+    `core.bedcrop` makes the crop for both (a daemon with a depth model: `[depth] crop_to_bed`); no switch
+    for a change within `crop_changed`'s tolerance, as in the daemon's analysis stage.
     """
-    from .pipeline import _roi_changed, bed_crop
-
-    rect, outline, _, _ = bed_crop(analyzer, camera, analyzer.settings.depth)
-    return (rect, outline) if _roi_changed(current[0], rect, camera) else current
+    ds = analyzer.settings.depth
+    points = analyzer.bed_box_points(ds.crop_above_bed_m) if ds.crop_to_bed else None
+    rect, outline, _ = bed_crop(points, camera, ds.crop_margin)
+    return (rect, outline) if crop_changed(current[0], rect, camera) else current
 
 
 def _jsonable(v):

@@ -92,8 +92,8 @@ class AlarmEvent:
 
     t: float
     event: str
-    state: str
-    kind: str | None
+    state: str | None = None
+    kind: str | None = None
     confidence: float | None = None
     features: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     source: str = "detector"

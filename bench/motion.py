@@ -37,7 +37,6 @@ cv2.setNumThreads(1)
 from appliance.motion import FlowTracker, region_speeds, vertical_sensitivity  # noqa: E402
 from appliance.recording import Intrinsics  # noqa: E402
 
-
 # ------------------------------------------------------------------------------------------ (a) slab
 
 
@@ -454,14 +453,14 @@ def _bed_view(placement, res, n=41, fps=25.0):
     """Grey frames and keyframe geometry of a simulated camera, and the bed outline the daemon gives its tracker.
 
     A quiet sleeper under a blanket, `placement` camera at `res`; the Analyzer calibrates on the first depth
-    frames, then the bed box is projected exactly as the daemon does it (`Pipeline._publish_roi`: the box up
+    frames, then the bed box is projected exactly as the daemon does it (`the daemon's analysis stage`: the box up
     to `crop_above_bed_m`, grown by `crop_margin`) and rasterised on the flow grid. Returns a dict: gray (list
     of n (H, W) uint8), depth (H, W) m, intrinsics, normal (3,), body (H, W) bool, region (H, W) int,
     signals (a valid keyframe's FrameSignals), roi (H, W) bool on the flow grid of width res[0].
     """
     from appliance.analysis import Analyzer
     from appliance.config import Settings
-    from appliance.pipeline import _outline_mask, _project_outline
+    from appliance.core.bedcrop import outline_mask, project_outline
     from appliance.sim.generate import Simulation
     from appliance.sim.scene import BODY_LABELS
 
@@ -478,11 +477,11 @@ def _bed_view(placement, res, n=41, fps=25.0):
         if out is None:
             body = np.isin(f.label, BODY_LABELS)
             cols = np.clip((np.arange(res[0]) * 6) // res[0], 0, 5)
-            outline = _project_outline(pts, sim.intrinsics, st.depth.crop_margin)
+            outline = project_outline(pts, sim.intrinsics, st.depth.crop_margin)
             out = {"depth": f.depth.astype(np.float32), "intrinsics": sim.intrinsics, "body": body,
                    "normal": np.array(sim.camera_segments[0]["plane_normal"], float),
                    "region": np.broadcast_to(cols, body.shape).astype(np.int32), "signals": an.last_signals,
-                   "roi": _outline_mask(outline, 1.0, (res[1], res[0]))}
+                   "roi": outline_mask(outline, 1.0, (res[1], res[0]))}
         gray.append(f.gray)
         if len(gray) == n:
             break

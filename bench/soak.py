@@ -35,9 +35,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from appliance import config
 from appliance.capture import FrameSource, sim_source
+from appliance.daemon import Pipeline
 from appliance.errors import CaptureError
 from appliance.outputs.base import Output
-from appliance.pipeline import Pipeline
 
 
 class Injector(FrameSource):
@@ -233,7 +233,7 @@ def main(argv=None):
     pipe = Pipeline(settings, source=src, outputs=[rec], speed=args.speed, lossless=args.lossless,
                     estimator=estimator)
     load0 = os.getloadavg()
-    pipe.latency_log = log = LatencyLog(int(args.minutes * 60 * args.fps * 1.5) + 1000)
+    pipe.analysis.latency_log = log = LatencyLog(int(args.minutes * 60 * args.fps * 1.5) + 1000)
     wall_s = args.minutes * 60.0
     faults = [] if args.no_faults else [(0.45 * wall_s, "unplug", "camera-lost"),
                                         (0.75 * wall_s, "freeze", "camera-frozen")]

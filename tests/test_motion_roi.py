@@ -191,7 +191,7 @@ def _replayed_fields(rec_path, crop_to_bed):
 
 
 def test_replay_gives_the_tracker_the_bed_outline_the_daemon_gives_it(quiet_gray):
-    from appliance.pipeline import _outline_mask, _project_outline
+    from appliance.core.bedcrop import outline_mask, project_outline
 
     rec, out = _replayed_fields(quiet_gray, True)
     calibrated = [i for i, (_, pts) in enumerate(out) if pts is not None]
@@ -199,9 +199,9 @@ def test_replay_gives_the_tracker_the_bed_outline_the_daemon_gives_it(quiet_gray
     first_box = next(i for i, (f, _) in enumerate(out) if f.valid and np.isnan(f.flow).any())
     assert first_box > calibrated[0]                 # the box follows the calibration, never before it
     assert all(np.isfinite(f.flow).all() for f, _ in out[:calibrated[0] + 1] if f.valid)
-    # The box is the daemon's: the bed box projected as Pipeline._publish_roi does, on the tracker's grid.
+    # The box is the daemon's: the bed box projected as the daemon's analysis stage does, on the tracker's grid.
     f, pts = out[-1]
-    mask = _outline_mask(_project_outline(pts, rec.intrinsics, 0.1), f.scale, f.flow.shape[:2])
+    mask = outline_mask(project_outline(pts, rec.intrinsics, 0.1), f.scale, f.flow.shape[:2])
     y0, y1, x0, x1 = roi_box(mask, 10)
     finite = np.isfinite(f.flow[..., 0])
     assert f.valid and finite[y0:y1, x0:x1].all() and not finite.sum() - finite[y0:y1, x0:x1].sum()

@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
+from appliance.daemon import DepthItem, DropQueue, Pipeline, Sequencer
 from appliance.outputs.eventlog import EventLogOutput, read_events
-from appliance.pipeline import DepthItem, DropQueue, Pipeline, Sequencer
 from tests.test_pipeline_support import (
     INTR,
     BedScene,
@@ -181,7 +181,7 @@ def test_model_threads_follow_frames_in_flight_up_to_the_threads(tmp_path):
     def threads_of(**depth):
         p = Pipeline(settings_for(tmp_path, depth=depth), source=FaultySource(BedScene(seizure=None, gray=True)),
                      analyzer_factory=MotionAnalyzer, outputs=[ListOutput()], estimator=FailingEstimator())
-        return p.model_threads, p.model_q.maxsize
+        return p.models.threads, p.models.jobs.maxsize
     assert threads_of() == (2, 2)
     assert threads_of(threads=1) == (1, 1)
     assert threads_of(frames_in_flight=1) == (1, 1)

@@ -2,7 +2,7 @@
 
 import time
 
-from appliance.pipeline import Pipeline
+from appliance.daemon import Pipeline
 from appliance.supervisor import RestartPolicy, Stage, check_stage
 from tests.test_pipeline_support import (
     BedScene,
@@ -62,9 +62,9 @@ def test_camera_unplug_freeze_garbage_and_stall_raise_and_clear_in_time(tmp_path
         assert src.opens >= 2           # the camera was re-opened when it came back
         r, c = _raised_and_cleared(out, src, "freeze", "camera-frozen")
         assert r <= 3.0 and c <= 10.0, (r, c)
-        bad = p.bad_frames
+        bad = p.capture.bad_frames
         r, c = _raised_and_cleared(out, src, "garbage", "camera-lost")
-        assert r <= 3.0 and c <= 10.0 and p.bad_frames > bad, (r, c)
+        assert r <= 3.0 and c <= 10.0 and p.capture.bad_frames > bad, (r, c)
         stalls = p.stages["capture"].stalls
         r, c = _raised_and_cleared(out, src, "stall", "camera-lost",
                                    after=lambda: time.sleep(2.5))   # long enough for the heartbeat timeout
@@ -141,15 +141,15 @@ def test_two_frames_in_flight_keep_depth_coming_while_one_keyframe_hangs(tmp_pat
 
         def __getattr__(self, name):
             return getattr(self.real, name)
-    p.core_q = Tap(p.core_q)
+    p.keyframes.core_q = Tap(p.keyframes.core_q)
     try:
-        assert set(p.stages) >= {"model", "model2"} and p.model_q.maxsize == 2
+        assert set(p.stages) >= {"model", "model2"} and p.models.jobs.maxsize == 2
         deadline = time.monotonic() + 10.0
         while est.hang_once_s and time.monotonic() < deadline:
             time.sleep(0.05)
         assert not est.hang_once_s, "the hanging call never came"
         time.sleep(6.0)   # the 4 s hang, its give-up after the 2 s model heartbeat, and the burst after it
-        assert p.keyframes_abandoned >= 1
+        assert p.keyframes.abandoned >= 1
         # Frames captured while the keyframe hung, before anything was given up or restarted, carry depth:
         # the other thread took the keyframes due meanwhile (5 per s). One model thread skips them all.
         during = [x for x in seen if est.hung_at + 0.3 < x[0] < est.hung_at + 1.8 and x[2]]
@@ -185,11 +185,11 @@ def test_crash_looping_stage_is_rate_limited_then_a_fault_and_recovers(tmp_path)
 class _HangingAnalyzer(MotionAnalyzer):
     hang_s = 0.0
 
-    def process(self, t, depth):
+    def process(self, t, depth, motion=None):
         if _HangingAnalyzer.hang_s:
             time.sleep(_HangingAnalyzer.hang_s)
             _HangingAnalyzer.hang_s = 0.0
-        return super().process(t, depth)
+        return super().process(t, depth, motion)
 
 
 def test_hung_owner_thread_is_reported_directly_and_not_doubled(tmp_path):
@@ -199,12 +199,12 @@ def test_hung_owner_thread_is_reported_directly_and_not_doubled(tmp_path):
         _HangingAnalyzer.hang_s = 5.0
         ev = out.wait_for("fault", "analysis-stalled", timeout=4.0)
         assert ev is not None and ev["source"] == "supervisor"
-        pings = p.watchdog_pings
+        pings = p.health.watchdog_pings
         time.sleep(1.5)
-        assert not p.progress_ok and p.watchdog_pings == pings   # no WATCHDOG=1 while the owner is stuck
+        assert not p.health.progress_ok and p.health.watchdog_pings == pings   # no WATCHDOG=1 while the owner is stuck
         assert out.wait_for("fault_clear", "analysis-stalled", timeout=8.0)
         time.sleep(1.5)
-        assert p.progress_ok and p.watchdog_pings > pings
+        assert p.health.progress_ok and p.health.watchdog_pings > pings
         assert p.stages["analysis"].stalls == 1
         assert p.stages["analysis"].policy.total == 0   # never a second thread inside the analyzer
     finally:
@@ -212,15 +212,15 @@ def test_hung_owner_thread_is_reported_directly_and_not_doubled(tmp_path):
 
 
 class _SlowAnalyzer(MotionAnalyzer):
-    def process(self, t, depth):
+    def process(self, t, depth, motion=None):
         time.sleep(0.6)
-        return super().process(t, depth)
+        return super().process(t, depth, motion)
 
 
 def test_cpu_overload_from_queue_drops_and_disk_full(tmp_path):
     s = settings_for(tmp_path, general={"min_free_mb": 1e12}, depth={"keyframe_fps": 10.0})
     p, src, out = _start(tmp_path, analyzer=_SlowAnalyzer, settings=s)
-    p.overload_warmup_s = 1.0
+    p.health.overload_warmup_s = 1.0
     try:
         assert out.wait_for("fault", "disk-full", timeout=3.0)
         assert out.wait_for("fault", "cpu-overload", timeout=12.0), p.snapshot()["queues"]

@@ -17,7 +17,7 @@ import pytest
 
 from appliance import config
 from appliance.capture import SimulationSource
-from appliance.pipeline import Pipeline
+from appliance.daemon import Pipeline
 from tests.test_pipeline_support import (
     BedScene,
     FaultySource,
@@ -133,7 +133,7 @@ def test_free_space_below_min_free_mb_raises_disk_full_and_it_clears_when_space_
         ev = _wait_new(out, n, "fault", "disk-full", 3.0)   # the disk is checked every 2 s
         assert ev is not None and ev["state"] == "FAULT", (out.events, shutil.disk_usage(small_disk))
         assert time.monotonic() - t0 <= 3.0
-        assert "MB free" in p.shell_faults.active["disk-full"]
+        assert "MB free" in p.health.faults.active["disk-full"]
         ballast.free()
         t1 = time.monotonic()
         ev = _wait_new(out, n, "fault_clear", "disk-full", 3.0)
@@ -297,10 +297,10 @@ class _ThrottledAnalyzer(MotionAnalyzer):
         super().__init__(settings, intrinsics)
         type(self).instances.append(self)
 
-    def process(self, t, depth):
+    def process(self, t, depth, motion=None):
         if self.delay_s:
             time.sleep(self.delay_s)
-        return super().process(t, depth)
+        return super().process(t, depth, motion)
 
 
 def _overload_pipeline(tmp_path, delay_s, **general):
@@ -309,7 +309,7 @@ def _overload_pipeline(tmp_path, delay_s, **general):
     out = ListOutput()
     slow = type("Slow", (_ThrottledAnalyzer,), {"delay_s": delay_s, "instances": []})
     p = Pipeline(s, source=src, analyzer_factory=slow, outputs=[out])
-    p.overload_warmup_s = 1.0
+    p.health.overload_warmup_s = 1.0
     return p, slow, out
 
 
@@ -319,7 +319,7 @@ def test_cpu_overload_raised_from_queue_drops_and_cleared_when_analysis_keeps_up
     try:
         ev = _wait_new(out, 0, "fault", "cpu-overload", 6.0)
         assert ev is not None, p.snapshot()["queues"]
-        assert ev["state"] == "FAULT" and "dropped" in p.shell_faults.active["cpu-overload"]
+        assert ev["state"] == "FAULT" and "dropped" in p.health.faults.active["cpu-overload"]
         slow.instances[0].delay_s = 0.0
         t1 = time.monotonic()
         ev = _wait_new(out, 0, "fault_clear", "cpu-overload", 12.0)    # drops are counted over 10 s

@@ -18,10 +18,10 @@ import pytest
 from appliance import cli, config
 from appliance.analysis import Analyzer
 from appliance.capture import FrameSource, SimulationSource
+from appliance.daemon import Pipeline
 from appliance.depth import preprocess as pp
 from appliance.depth.session import DepthEstimator, DepthFrame, DepthStage
 from appliance.motion import resample
-from appliance.pipeline import Pipeline
 from appliance.sim import Simulation
 from appliance.sim.camera import Camera
 from appliance.sim.noise import DepthNoise
@@ -313,7 +313,7 @@ def _daemon(tmp_path, model, crop=True, bump_at=None, duration=60.0):
 
         def __getattr__(self, name):
             return getattr(self.real, name)
-    p.core_q = Tap(p.core_q)
+    p.keyframes.core_q = Tap(p.keyframes.core_q)
     return p, stage, out, seen
 
 
@@ -358,7 +358,7 @@ def test_daemon_crops_to_the_bed_keeps_the_alarm_through_a_camera_knock_and_crop
     assert not [e for e in ev if e[1] == "clear"], ev
     assert p.analyzer.latched() and p.analyzer.latched()["kind"] == alarm[2]
     # The flow tracker watches the bed for light changes (on its own grid).
-    mask = p._flow.roi
+    mask = p.keyframes.flow.roi
     assert mask is not None and 0.1 < mask.mean() < 0.95
     assert p.snapshot()["model"]["roi"] == [last.x0, last.y0, last.x1, last.y1]
 
@@ -411,7 +411,7 @@ def test_depth_source_with_grey_frames_gives_the_flow_the_bed_region_too(tmp_pat
     p = Pipeline(s, source=src, outputs=[out], speed=20.0, lossless=True)
     p.run_until_finished(timeout_s=120.0)
     assert ("calibrated", "bed-plane") in [(e["event"], e.get("kind")) for e in out.events]
-    mask = p._flow.roi
+    mask = p.keyframes.flow.roi
     assert mask is not None and 0.1 < mask.mean() < 0.95
     snap = p.snapshot()
     assert snap["model"]["roi"] is None      # no model: nothing is cropped for one

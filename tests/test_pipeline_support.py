@@ -162,13 +162,23 @@ class FaultySource(FrameSource):
 
 
 class FailingEstimator:
-    """A depth stage whose model fails while `failing` (as a NaN-producing model would) or hangs."""
+    """A depth stage (`appliance.daemon.interfaces.Estimator`) of a metric fixed-size model that fails while
+    `failing` (as a NaN-producing model would) or hangs; it ignores the bed crop."""
 
     def __init__(self):
         self.failing = False
         self.hang_s = 0.0
         self.calls = 0
         self.ready = True
+        self.bed_plane = None
+        self.dynamic = False
+        self.default_hw = self.input_hw = None
+
+    def calibrate(self, image, intrinsics, distance_m):
+        """A metric model needs no calibration."""
+
+    def set_roi(self, roi, bed_mask=None, input_hw=None):
+        """The whole frame is always used."""
 
     def process(self, image, intrinsics):
         from appliance.depth.session import DepthFrame
@@ -189,7 +199,7 @@ class _Obs:
 
 
 class MotionAnalyzer:
-    """Analyzer-shaped stand-in for the shell tests (faults, restarts, outputs, privacy) on BedScene's synthetic
+    """An `appliance.daemon.interfaces.Analyzer` stand-in for the shell tests (faults, restarts, outputs, privacy) on BedScene's synthetic
     depth: mean |Δdepth| rate on the real alarm state machine (appliance.detect.alarm.step). Sustained shaking
     -> warning, then alarm. The real analyzer runs end to end on the simulator in test_pipeline_sim.py and
     test_pipeline_roi.py; the shell tests keep this one for an alarm at a predictable moment from BedScene's
@@ -214,7 +224,9 @@ class MotionAnalyzer:
         self.st, actions = self.alarm.step(self.st, inp, now)
         return actions
 
-    def process(self, t, depth):
+    def process(self, t, depth, motion=None):
+        if depth is None:   # the camera-rate motion channel is the real analyzer's
+            return []
         if depth.shape != (self.intrinsics.height, self.intrinsics.width):
             raise ValueError(f"depth shape {depth.shape} does not match the intrinsics")
         self.frames += 1
@@ -250,6 +262,27 @@ class MotionAnalyzer:
 
     def tick(self, now):
         return self._step(None, now)
+
+    def set_intrinsics(self, intrinsics, camera_intrinsics=None):
+        """The stand-in keeps its first intrinsics (the shell tests never crop)."""
+
+    def bed_box_points(self, above_m):
+        return None   # no calibration: no bed crop
+
+    def bed_inverse_plane(self):
+        return None
+
+    def mattress_pixels(self):
+        return None
+
+    def latched(self):
+        return None   # keeps no standing alarm across restarts (see test_pipeline_faults2's latching one)
+
+    def restore_latch(self, latch, now):
+        return []
+
+    def motion_status(self):
+        return None
 
 
 def analyzer_factory():

@@ -128,7 +128,7 @@ def test_unit_that_never_answers_is_not_confirmed(tmp_path, capsys):
 def test_running_daemon_is_asked_over_mqtt(tmp_path, broker, unit, capsys):
     from appliance import config
     from appliance.capture import sim_source
-    from appliance.pipeline import Pipeline
+    from appliance.daemon import Pipeline
 
     relay, proc = unit
     state = tmp_path / "state"

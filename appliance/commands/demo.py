@@ -32,10 +32,10 @@ def run(args):
     from ..analysis import Analyzer
     from ..capture import sim_source
     from ..config import load_or_default
+    from ..daemon import Pipeline
     from ..errors import UsageError
     from ..logsetup import LogSetup
     from ..outputs.console import ConsoleOutput
-    from ..pipeline import Pipeline
     from ..replay import write_events, write_trace
     from ..sim import Simulation
     from ..timeline import render_timeline

@@ -33,9 +33,9 @@ def run(args):
     import time
 
     from ..capture import make_source
+    from ..daemon import Pipeline
     from ..errors import UsageError
     from ..logsetup import LogSetup
-    from ..pipeline import Pipeline
 
     if not args.speed > 0:
         raise UsageError(f"--speed must be > 0, got {args.speed}")

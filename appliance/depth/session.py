@@ -373,6 +373,21 @@ class DepthStage:
                                   frames_in_flight=getattr(depth_settings, "frames_in_flight", 1)))
 
     @property
+    def dynamic(self):
+        """True when the model runs at any input size (its bed crop may get a size of its own)."""
+        return self.estimator.dynamic
+
+    @property
+    def default_hw(self):
+        """(H, W) of the whole view's model input (the manifest's)."""
+        return self.estimator.default_hw
+
+    @property
+    def input_hw(self):
+        """(H, W) the model runs at now."""
+        return self.estimator.input_hw
+
+    @property
     def ready(self):
         """True when process() can produce metres (metric model, or relative model with a scale)."""
         return self.estimator.kind == "metric" or self.scale is not None

@@ -120,6 +120,16 @@ def _settle(st):
     return st if d == st.state else replace(st, state=d)
 
 
+def restore(st, kind, confidence, now):
+    """Raise again an alarm that stood, unacknowledged, before a restart: (state, [its `alarm` event]).
+
+    The event is marked ``restored`` (also among its features) so no one takes it for a new seizure.
+    """
+    st = _settle(replace(st, alarm_kind=str(kind), alarm_confidence=confidence, alarm_since=float(now),
+                         warning_kind=None))
+    return st, [_event(float(now), "alarm", st, str(kind), confidence, {"restored": True}) | {"restored": True}]
+
+
 def step(st, inp, now):
     """Advance the machine by one input at time ``now``.
 

@@ -1,0 +1,353 @@
+"""The analysis stage: the one owner of the analyzer, the alarm state, the latch and `seq` (thread 'analysis').
+
+Depth items come from `core_q`; caregiver commands and shell faults from `ctl_q`. Each event is stamped here
+with the next sequence number (persisted in `state_dir/seq.json`, so it keeps increasing across restarts)
+and the wall time, recorded for status, shown to the clip recorder and put on `bus_q`. The standing,
+unacknowledged alarm is persisted (`alarm-latch.json`) so a restarted daemon raises it again instead of
+showing OK. After each depth frame the bed crop the calibration implies is published for the model workers
+and the flow tracker.
+
+Clock: every event time is on the *source* clock (frame `t`); between frames it advances with the monotonic
+clock times `speed`, so mute expiry and auto-clear work while the camera is gone and when replaying fast.
+"""
+
+import collections
+import json
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..core.bedcrop import bed_crop, crop_changed
+from ..motion import FlowField
+from ..outputs.base import wall_clock_iso
+from ..recording import write_json_atomic
+from ..supervisor import FaultSet, LatencyWindow
+from ..vocab import FAULT, OK, AlarmEvent
+from .interfaces import Analyzer
+from .messages import BedCropBoard, CommandMessage, DepthItem, DropQueue, FaultMessage
+from .models import ModelWorkers
+
+logger = logging.getLogger("appliance.pipeline")   # the journal names the daemon "pipeline"
+
+SEQ_FILE = "seq.json"
+LATCH_FILE = "alarm-latch.json"
+
+
+class Sequencer:
+    """Monotonic event sequence numbers, persisted so they keep increasing across daemon restarts."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        self.value = 0
+        try:
+            self.value = int(json.loads(self.path.read_text(encoding="utf-8"))["seq"])
+        except FileNotFoundError:
+            pass
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            # A torn or corrupt file: jump well ahead rather than reuse numbers consumers have seen.
+            self.value = int(time.time())
+            logger.warning("%s unreadable (%s); continuing sequence numbers at %d", self.path, exc, self.value)
+        if self.path.with_name(self.path.name + ".tmp").exists():
+            # A write that failed (disk full) or was cut short (power) left its temporary file: numbers past
+            # the file's were handed out unpersisted. Jump well ahead, as for a corrupt file.
+            self.value = max(self.value + 100_000, int(time.time()))
+            logger.warning("%s was not updated by the last run; continuing sequence numbers at %d", self.path,
+                           self.value)
+
+    def next(self):
+        with self._lock:
+            self.value += 1
+            try:
+                write_json_atomic(self.path, {"seq": self.value})
+            except OSError as exc:
+                logger.error("cannot persist sequence number to %s: %s", self.path, exc)
+            return self.value
+
+
+class AlarmLatch:
+    """The standing alarm as last persisted in `path` (None: none stands)."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self.saved = None
+
+    def load(self):
+        """The latch a previous process left, or None."""
+        try:
+            latch = json.loads(self.path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as exc:
+            logger.error("cannot read %s (%s): a standing alarm may have been forgotten", self.path, exc)
+            return None
+        return latch if isinstance(latch, dict) else None
+
+    def save(self, latch):
+        """Persist `latch` if its kind changed; a failed write is retried at the next call."""
+        if (latch or {}).get("kind") == (self.saved or {}).get("kind"):
+            return
+        try:
+            if latch:
+                write_json_atomic(self.path, latch)
+            else:
+                self.path.unlink(missing_ok=True)
+        except OSError as exc:  # the alarm itself went out; only its survival of a restart is at risk
+            logger.error("cannot persist the standing alarm in %s: %s", self.path, exc)
+            return  # `saved` stays what is on disk: the next event or tick tries again
+        self.saved = latch
+
+
+class MediaClock:
+    """Source-clock time now: the newest frame's t plus wall time since, times `speed` (monotonic)."""
+
+    def __init__(self, speed):
+        self.speed = float(speed)
+        self.started_mono = None
+        self._media = None          # (source t, monotonic) of the newest analysed frame
+        self._last = 0.0
+
+    def frame(self, t):
+        self._media = (t, time.monotonic())
+        self._last = max(self._last, t)
+
+    def now(self):
+        mono = time.monotonic()
+        if self._media is None:
+            now = (mono - (self.started_mono or mono)) * self.speed
+        else:
+            now = self._media[0] + (mono - self._media[1]) * self.speed
+        self._last = now = max(now, self._last)
+        return now
+
+
+class AnalysisStage:
+    """State of the owner thread (written here only) and the events it published.
+
+    analyzer : built from the first depth item (`analyzer_factory(settings, intrinsics)`). state, last_alarm,
+    active_faults (kind -> event), history : what the outputs were told. decision_latency,
+    key_latency : capture -> decision, s. latency_log : optional list-like that gets every
+    (had depth, latency) pair (bench/soak.py).
+    """
+
+    name = "analysis"
+
+    def __init__(self, settings, analyzer_factory, core_q: DropQueue, bus_q: queue.Queue, board: BedCropBoard,
+                 models: ModelWorkers, capture, clock: MediaClock, shell_faults: FaultSet, state_dir):
+        self.settings = settings
+        self.analyzer_factory = analyzer_factory
+        self.core_q, self.bus_q, self.board, self.models, self.capture = core_q, bus_q, board, models, capture
+        self.clock = clock
+        self.shell_faults = shell_faults   # the health checks' faults (read here when the analyzer starts)
+        self.ctl_q = queue.Queue()
+        self.sequencer: Sequencer | None = None   # opened at start, once the state directory exists
+        self.latch = AlarmLatch(Path(state_dir) / LATCH_FILE)
+        self.clips = None             # the ClipRecorder (the pipeline sets it when clips are on)
+        self.analyzer: Analyzer | None = None
+        self.analyzer_ready = None
+        self.history = collections.deque(maxlen=2000)
+        self.state = OK
+        self.last_alarm = None
+        self.active_faults = {}
+        self.decision_latency = None
+        self.key_latency = LatencyWindow()
+        self.latency_log = None
+        self._announced = set()       # fault kinds published before the analyzer existed
+
+    # ------------------------------------------------------------------------------ the other threads' door
+
+    def command(self, cmd):
+        """Hand a caregiver command (`{"cmd": "ack"|"mute"|"unmute"|"test", ...}`) to this thread."""
+        self.ctl_q.put(CommandMessage(dict(cmd)))
+
+    def fault(self, kind, active):
+        """A shell-observed fault raised or cleared (from the health checks)."""
+        self.ctl_q.put(FaultMessage(kind, bool(active)))
+
+    # -------------------------------------------------------------------------------------------- thread
+
+    def body(self, stage, gen):
+        last_tick = -1e18
+        while stage.running(gen):
+            stage.beat()
+            self._drain_control()
+            try:
+                item = self.core_q.get(timeout=0.2)
+            except queue.Empty:
+                item = None
+            if item is not None:
+                self._analyse(item)
+                self._record_latency(item, stage)
+            now = self.clock.now()
+            if self.analyzer is not None and now - last_tick >= 0.5:
+                last_tick = now
+                self._emit_all(self.analyzer.tick(now))
+                self._persist_latch()   # retries a write that failed (disk full); a no-op otherwise
+        # SIGTERM: the item in hand is finished; what the supervisor raised last still goes out.
+        self._drain_control()
+        if self.clips is not None:
+            self.clips.flush()
+
+    def _record_latency(self, item, stage):
+        done = time.monotonic()
+        self.decision_latency = done - item.captured
+        stage.done(done - item.captured)
+        if item.depth is not None:
+            self.key_latency.add(done - item.captured)
+        if self.latency_log is not None:  # bench/soak.py keeps every figure
+            self.latency_log.append((item.depth is not None, done - item.captured))
+
+    def _start_analyzer(self, item):
+        self.analyzer = self.analyzer_factory(self.settings, item.intrinsics)
+        self.analyzer_ready = time.monotonic()
+        logger.info("analyzer ready: %dx%d depth", item.intrinsics.width, item.intrinsics.height)
+        now = self.clock.now()
+        for kind in list(self.shell_faults.active):  # faults seen before the analyzer existed
+            evs = self.analyzer.fault(kind, True, now)
+            self._emit_all([e for e in evs if not (e.get("event") == "fault" and e.get("kind") in self._announced)])
+        self._announced.clear()
+        latch = self.latch.load()
+        if latch is not None:
+            logger.warning("restoring the alarm that stood before the restart: %s", latch.get("kind"))
+            self.latch.saved = latch
+            self._emit_all(self.analyzer.restore_latch(latch, now))
+
+    def _analyse(self, item: DepthItem):
+        if self.analyzer is None:
+            if item.depth is None:
+                return
+            self._start_analyzer(item)
+        self.clock.frame(item.t)
+        self._clip(item)
+        if item.depth is not None:   # the bed crop switched on or off: new depth intrinsics
+            self.analyzer.set_intrinsics(item.intrinsics, item.camera)
+        if item.depth is not None or item.motion is not None:
+            self._emit_all(self.analyzer.process(item.t, item.depth, motion=item.motion))
+        if item.depth is not None:
+            self._publish_crop(item)
+
+    def _clip(self, item):
+        if self.clips is None:
+            return
+        if item.depth is not None:
+            if self.capture.info is not None:  # the clip's nominal rate: the model's, or the depth source's
+                self.clips.fps = self.settings.depth.keyframe_fps if self.models.enabled else self.capture.info.fps
+            # A motion array that comes with each depth frame (a recording's motion.npy) is kept beside it; a
+            # camera-rate FlowField goes to the clip's motion stream below (docs/recording-format.md).
+            self.clips.push(item.t, item.depth, item.intrinsics,
+                            item.motion if isinstance(item.motion, np.ndarray) else None, camera=item.camera)
+        if isinstance(item.motion, FlowField):
+            # Before the analyzer, so the field of the frame whose event opens a clip is in the clip.
+            self.clips.push_motion(item.t, item.motion)
+
+    def _publish_crop(self, item):
+        """After a depth frame, the bed crop the calibration implies (or the whole frame).
+
+        Without a depth model (a depth source: the simulator) only the flow tracker uses it: the depth and
+        the grey image share the camera's view, so the depth's intrinsics stand for the camera's.
+        """
+        ds = self.settings.depth
+        model = self.models.enabled
+        if not ds.crop_to_bed or (model and item.camera is None):
+            return
+        cam = item.camera if item.camera is not None else item.intrinsics
+        points = self.analyzer.bed_box_points(ds.crop_above_bed_m)
+        rect, outline, problem = bed_crop(points, cam, ds.crop_margin)
+        if problem:
+            logger.warning("bed crop not applied: %s", problem)
+        if not crop_changed(self.board.current().rect, rect, cam):
+            return
+        plane = mattress = input_hw = None
+        if rect is not None and model:
+            input_hw = self.models.crop_input_size(rect, cam, points)
+            plane = self.analyzer.bed_inverse_plane()
+            m = self.analyzer.mattress_pixels()
+            if m is not None:
+                from ..motion import resample
+                mattress = resample(m.astype(np.int32), item.intrinsics, cam, nearest=True) > 0
+        self.board.publish(rect, plane, outline if rect is not None else None, mattress, input_hw)
+
+    # ------------------------------------------------------------------------------------------ control
+
+    def _drain_control(self):
+        while True:
+            try:
+                msg = self.ctl_q.get_nowait()
+            except queue.Empty:
+                return
+            now = self.clock.now()
+            if isinstance(msg, CommandMessage):
+                self._apply_command(msg.cmd, now)
+            elif self.analyzer is not None:
+                self._emit_all(self.analyzer.fault(msg.kind, msg.active, now))
+            else:  # no analyzer yet (no frame ever arrived): publish the fault ourselves
+                self._announce(msg, now)
+
+    def _announce(self, msg: FaultMessage, now):
+        if msg.active and msg.kind not in self._announced:
+            self._announced.add(msg.kind)
+            self.emit(self._shell_event(now, "fault", msg.kind, FAULT))
+        elif not msg.active and msg.kind in self._announced:
+            self._announced.discard(msg.kind)
+            self.emit(self._shell_event(now, "fault_clear", msg.kind, FAULT if self._announced else OK))
+
+    def _apply_command(self, cmd, now):
+        if self.analyzer is not None:
+            self._emit_all(self.analyzer.command(cmd, now))
+        elif cmd.get("cmd") == "test":
+            self.emit(self._shell_event(now, "test", "test", self.state, source=cmd.get("source", "cli")))
+        else:
+            logger.warning("command %s ignored: monitoring has not started (no depth frame yet)", cmd)
+
+    @staticmethod
+    def _shell_event(now, event, kind, state, source="supervisor"):
+        return AlarmEvent(float(now), event, state, kind, source=source).as_dict()
+
+    def stalled_event(self, now, clear):
+        """The 'analysis-stalled' fault (or its clear), published by the health checks past this thread."""
+        if clear:
+            return self._shell_event(now, "fault_clear", "analysis-stalled", self.state)
+        return self._shell_event(now, "fault", "analysis-stalled", FAULT)
+
+    # ----------------------------------------------------------------------------------------- publish
+
+    def _emit_all(self, events):
+        for ev in events or ():
+            self.emit(ev)
+
+    def emit(self, ev, clip=True):
+        """Stamp seq and wall time (the one place that does), book-keep, clip, hand to the bus."""
+        ev = AlarmEvent.from_dict(ev).stamped(self.sequencer.next(), wall_clock_iso())
+        name = ev["event"]
+        if ev.get("state"):
+            self.state = ev["state"]
+        if name == "fault":
+            self.active_faults[ev.get("kind")] = ev
+        elif name == "fault_clear":
+            self.active_faults.pop(ev.get("kind"), None)
+        if name in ("alarm", "warning"):
+            self.last_alarm = ev
+        self.history.append(ev)
+        log = logger.warning if name in ("alarm", "warning", "fault") else logger.info
+        log("event %s %s state=%s seq=%d", name, ev.get("kind"), ev.get("state"), ev["seq"])
+        if clip and self.clips is not None:  # the clip recorder belongs to this thread
+            self.clips.on_event(ev, float(ev.get("t", self.clock.now())))
+        self.bus_q.put(ev)
+        self._persist_latch()
+
+    def _persist_latch(self):
+        if self.analyzer is not None:
+            self.latch.save(self.analyzer.latched())
+
+    def snapshot(self):
+        return {"state": self.state, "seq": self.sequencer.value if self.sequencer else 0, "last_alarm": self.last_alarm,
+                "last_event": self.history[-1] if self.history else None,
+                "motion": None if self.analyzer is None else self.analyzer.motion_status(),
+                "decision_latency_ms": None if self.decision_latency is None else
+                round(self.decision_latency * 1e3, 1),
+                "keyframe_decision_latency_ms": {k: None if v is None else round(v * 1e3, 1)
+                                                 for k, v in self.key_latency.percentiles().items()}}
