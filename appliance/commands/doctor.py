@@ -352,7 +352,6 @@ def check_outputs(report, settings):
 def check_broker(report, settings, timeout):
     import socket
     import threading
-    from pathlib import Path
 
     m = settings.mqtt
     if not m.enabled:
@@ -364,28 +363,13 @@ def check_broker(report, settings, timeout):
     except OSError as exc:
         report.add("broker", FAIL, f"TCP connect to {m.host}:{m.port} failed: {exc.strerror or exc}")
         return
-    import paho.mqtt.client as mqtt
+    from ..errors import OutputError
+    from ..outputs.mqtt_client import make_client
 
-    # Never the daemon's client id: the broker would drop the running daemon's session for ours.
-    client = mqtt.Client(
-        mqtt.CallbackAPIVersion.VERSION2,
-        client_id=f"nocturne-doctor-{os.getpid()}",
-        protocol=mqtt.MQTTv311,
-        clean_session=True,
-    )
     try:
-        if m.username:
-            password = (
-                Path(m.password_file).read_text(encoding="utf-8").strip("\r\n") if m.password_file else None
-            )
-            client.username_pw_set(m.username, password)
-        if m.tls_ca_file or m.tls_cert_file:
-            client.tls_set(
-                ca_certs=m.tls_ca_file or None,
-                certfile=m.tls_cert_file or None,
-                keyfile=m.tls_key_file or None,
-            )
-    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        # Never the daemon's client id: the broker would drop the running daemon's session for ours.
+        client = make_client(m, f"nocturne-doctor-{os.getpid()}")
+    except OutputError as exc:
         report.add("broker", FAIL, f"mqtt credentials/TLS files: {exc}")
         return
     done = threading.Event()

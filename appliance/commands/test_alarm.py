@@ -73,7 +73,7 @@ def next_seq(state_dir):
     Consumers de-duplicate by `seq`, so a TEST must not reuse a number; without a writable state dir the
     clock's seconds are used (far above any count the daemon reaches: it jumps ahead the same way).
     """
-    from ..pipeline import SEQ_FILE, Sequencer
+    from ..daemon import SEQ_FILE, Sequencer
 
     if os.path.isdir(state_dir) and os.access(state_dir, os.W_OK):
         return Sequencer(os.path.join(state_dir, SEQ_FILE)).next()
@@ -173,8 +173,8 @@ def bedside_test(bedside_settings, event, timeout, port=None):
 
 
 def eventlog_test(state_dir, event, timeout):
+    from ..daemon import EVENTLOG_FILE
     from ..outputs.eventlog import EventLogOutput
-    from ..pipeline import EVENTLOG_FILE
 
     path = os.path.join(state_dir, EVENTLOG_FILE)
     out = EventLogOutput(path)
@@ -219,25 +219,6 @@ def own_connections(settings, timeout, stream=None):
 
 
 # ---------------------------------------------------------------------------------- daemon running
-def _mqtt_client(m, client_id):
-    import paho.mqtt.client as mqtt
-
-    from ..errors import OutputError
-    from ..outputs.mqtt import _read_secret
-
-    client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=client_id, protocol=mqtt.MQTTv5)
-    if m.username:
-        client.username_pw_set(m.username, _read_secret(m.password_file, "mqtt.password_file")
-                               if m.password_file else None)
-    if m.tls_ca_file or m.tls_cert_file:
-        try:
-            client.tls_set(ca_certs=m.tls_ca_file or None, certfile=m.tls_cert_file or None,
-                           keyfile=m.tls_key_file or None)
-        except (OSError, ValueError) as exc:
-            raise OutputError(f"mqtt.tls_ca_file/tls_cert_file/tls_key_file: cannot load: {exc}") from None
-    return client
-
-
 def _output_health(status, name):
     for h in status.get("outputs") or ():
         if h.get("name") == name:
@@ -292,7 +273,9 @@ def ask_daemon(settings, status, timeout):
 
     t0 = time.monotonic()
     try:
-        client = _mqtt_client(m, f"nocturne-test-alarm-{os.getpid()}")
+        from ..outputs.mqtt_client import make_client
+
+        client = make_client(m, f"nocturne-test-alarm-{os.getpid()}")
         client.on_connect, client.on_subscribe, client.on_message = on_connect, on_subscribe, on_message
         client.connect_async(m.host, m.port, keepalive=30)
         client.loop_start()

@@ -178,9 +178,8 @@ def calibrate_recording(recording, params=None, start=0):
         if any(e["event"] == "calibrated" and e.get("reason") == "refined" for e in ev):
             refined = True
             break
-    if mon.calibration is not None and not refined and mon._refine is not None:
-        ev = []
-        mon._finish_refine(float(recording.t[min(len(recording) - 1, start + used - 1)]), ev)
+    if mon.calibration is not None and not refined:
+        ev = mon.finish_refinement(float(recording.t[min(len(recording) - 1, start + used - 1)]))
         events.extend(ev)
         refined = bool(ev)
     info = {"frames_used": used, "refined": refined, "events": events}
@@ -537,6 +536,13 @@ class CoreMonitor:
         if n @ self.calibration.normal < 0:
             n = -n
         return n, -float(n @ mu)
+
+    def finish_refinement(self, t):
+        """End a plane refinement that is under way now (a recording shorter than `refine_s`); its events."""
+        events = []
+        if self._refine is not None:
+            self._finish_refine(t, events)
+        return events
 
     def _finish_refine(self, t, events):
         """Replace the first-frames plane by the average of the per-frame planes over `refine_s`.

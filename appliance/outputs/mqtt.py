@@ -40,6 +40,7 @@ from ..errors import OutputError
 from ..vocab import COMMANDS
 from .base import Output, OutputHealth, wall_clock_iso
 from .discovery import discovery_messages
+from .mqtt_client import make_client
 from .outbox import Outbox
 
 logger = logging.getLogger(__name__)
@@ -131,15 +132,6 @@ def _finite(obj):
     return obj
 
 
-def _read_secret(path, key):
-    try:
-        return Path(path).read_text(encoding="utf-8").strip("\r\n")
-    except OSError as exc:
-        raise OutputError(f"{key}: cannot read {path}: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise OutputError(f"{key}: {path} is not UTF-8 text") from None
-
-
 class MqttOutput(Output):
     """The MQTT output. `settings` is `MqttSettings`; the outbox lives in `mqtt.outbox_dir` or
     `<state_dir>/mqtt-outbox`."""
@@ -208,25 +200,7 @@ class MqttOutput(Output):
 
     def _make_client(self):
         s = self.settings
-        # MQTT 5: a broker that refuses a publish (ACL) says so in the PUBACK; with 3.1.1 Mosquitto
-        # acknowledges and silently drops it, and an alarm would vanish while we report it delivered.
-        client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=self.client_id,
-                             protocol=mqtt.MQTTv5)
-        if s.username:
-            password = _read_secret(s.password_file, "mqtt.password_file") if s.password_file else None
-            client.username_pw_set(s.username, password)
-        elif s.password_file:
-            raise OutputError("mqtt.password_file: set but mqtt.username is empty; set both or neither")
-        if s.tls_ca_file or s.tls_cert_file:
-            for key in ("tls_ca_file", "tls_cert_file", "tls_key_file"):
-                path = getattr(s, key)
-                if path and not Path(path).is_file():
-                    raise OutputError(f"mqtt.{key}: {path} does not exist or is not a file")
-            try:
-                client.tls_set(ca_certs=s.tls_ca_file or None, certfile=s.tls_cert_file or None,
-                               keyfile=s.tls_key_file or None)
-            except (OSError, ValueError) as exc:
-                raise OutputError(f"mqtt.tls_ca_file/tls_cert_file/tls_key_file: cannot load: {exc}") from None
+        client = make_client(s, self.client_id)
         client.will_set(self.topics["availability"], "offline", qos=1, retain=True)
         client.reconnect_delay_set(min_delay=s.reconnect_min_s, max_delay=max(s.reconnect_max_s,
                                                                                s.reconnect_min_s))
