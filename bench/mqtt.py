@@ -32,7 +32,7 @@ import paho.mqtt.client as mqtt
 
 from appliance.config import MqttSettings
 from appliance.outputs.mqtt import MqttOutput
-from tests.mosquitto import Broker
+from tools.mosquitto import Broker
 
 
 def pct(values, q):

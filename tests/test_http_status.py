@@ -11,7 +11,7 @@ import pytest
 from appliance.config import HttpSettings
 from appliance.errors import OutputError
 from appliance.outputs.http_status import OSD_MAX_BYTES, HttpStatusOutput, osd_data
-from tests.mosquitto import free_port
+from tools.mosquitto import free_port
 
 # Types OSD's SdData.fromJSON reads each key with (getInt/getLong, getBoolean, getString, getDouble,
 # getJSONArray); a missing key or a wrong type makes the phone report a fault.

@@ -13,7 +13,7 @@ import pytest
 from appliance.cli import main
 from firmware_bridge.ptyrelay import PtyRelay
 from firmware_bridge.unitproc import UnitProcess
-from tests.mosquitto import Broker, free_port
+from tools.mosquitto import Broker, free_port
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -24,7 +24,7 @@ import pytest
 
 from firmware_bridge.ptyrelay import PtyRelay
 from firmware_bridge.unitproc import UnitProcess
-from tests.mosquitto import MOSQUITTO_SUB, Broker, free_port, mosquitto_pub
+from tools.mosquitto import MOSQUITTO_SUB, Broker, free_port, mosquitto_pub
 from tests.test_pipeline_support import write_config
 
 ROOT = Path(__file__).resolve().parents[1]

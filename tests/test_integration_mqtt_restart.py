@@ -13,7 +13,7 @@ import pytest
 
 from appliance.config import MqttSettings
 from appliance.outputs.mqtt import MqttOutput
-from tests.mosquitto import MOSQUITTO_SUB, Broker
+from tools.mosquitto import MOSQUITTO_SUB, Broker
 
 pytestmark = pytest.mark.timeout(60)
 PREFIX = "nocturne/itest-restart"

@@ -14,7 +14,7 @@ import pytest
 from appliance.config import MqttSettings
 from appliance.errors import OutputError
 from appliance.outputs.mqtt import MAX_COMMAND_BYTES, CommandRejected, MqttOutput, parse_command
-from tests.mosquitto import Broker, Subscriber, cleanup_env, make_certificates, mosquitto_pub
+from tools.mosquitto import Broker, Subscriber, cleanup_env, make_certificates, mosquitto_pub
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -177,7 +177,7 @@ def test_bad_credentials_are_not_authorised(tmp_path, output_factory, username, 
 
 
 def test_no_broker_is_unreachable_and_keeps_events(tmp_path, output_factory):
-    from tests.mosquitto import free_port
+    from tools.mosquitto import free_port
     out = output_factory(MqttSettings(host="127.0.0.1", port=free_port(), topic_prefix="x/y",
                                       reconnect_min_s=0.1, reconnect_max_s=0.3))
     out.publish(alarm_event(1))
@@ -332,7 +332,7 @@ def test_ack_from_any_receiver_is_applied_once_and_published_to_all(broker, outp
 
     from appliance.config import HttpSettings
     from appliance.outputs.http_status import HttpStatusOutput
-    from tests.mosquitto import free_port
+    from tools.mosquitto import free_port
 
     commands = queue.Queue()
     s = settings_for(broker)

@@ -10,7 +10,7 @@ from appliance.config import MqttSettings
 from appliance.outputs.base import EVENTS, STATES
 from appliance.outputs.discovery import discovery_messages, node_id
 from appliance.outputs.mqtt import MqttOutput, parse_command
-from tests.mosquitto import Broker, Subscriber, mosquitto_pub
+from tools.mosquitto import Broker, Subscriber, mosquitto_pub
 
 # Keys from the HA MQTT integration docs / schemas (MQTT_ENTITY_COMMON_SCHEMA, MQTT_AVAILABILITY_SCHEMA and
 # each platform's schema). Anything else in a discovery payload is silently removed by HA, which would hide

@@ -12,7 +12,7 @@ import pytest
 from appliance.config import MqttSettings
 from appliance.outputs.mqtt import MqttOutput
 from appliance.outputs.outbox import Outbox
-from tests.mosquitto import Broker, Subscriber, cleanup_env
+from tools.mosquitto import Broker, Subscriber, cleanup_env
 
 EVENTS_DURING_OUTAGE = [("ack", "OK", "tonic-clonic"), ("warning", "WARNING", "hypermotor"),
                         ("alarm", "ALARM", "hypermotor"), ("mute", "MUTED", "hypermotor"),
@@ -103,11 +103,11 @@ def test_broker_killed_during_alarm_and_restarted_30s_later(tmp_path):
 
 
 class Child:
-    """A publisher process (tests.mosquitto.publisher_main) we can SIGKILL."""
+    """A publisher process (tools.mosquitto.publisher_main) we can SIGKILL."""
 
     def __init__(self, broker, prefix, state_dir):
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "tests.mosquitto", "--host", broker.host, "--port", str(broker.port),
+            [sys.executable, "-m", "tools.mosquitto", "--host", broker.host, "--port", str(broker.port),
              "--prefix", prefix, "--state-dir", str(state_dir)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=cleanup_env(), text=True)
         assert self.proc.stdout.readline().strip() == "ready"

@@ -14,7 +14,7 @@ from appliance import cli, config
 from appliance.commands.setup import set_toml_values, toml_value
 from firmware_bridge.ptyrelay import PtyRelay
 from firmware_bridge.unitproc import UnitProcess
-from tests.mosquitto import Broker, cleanup_env, free_port
+from tools.mosquitto import Broker, cleanup_env, free_port
 
 pytestmark = pytest.mark.timeout(60)
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,7 +8,7 @@ import pytest
 from appliance import cli
 from firmware_bridge.ptyrelay import PtyRelay
 from firmware_bridge.unitproc import UnitProcess
-from tests.mosquitto import Broker, Subscriber, free_port
+from tools.mosquitto import Broker, Subscriber, free_port
 
 pytestmark = pytest.mark.timeout(60)
 
