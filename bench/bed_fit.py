@@ -18,18 +18,15 @@ Figures per placement and method: length and width (median and range, truth 2.00
 in the right one of the six body regions (3 along x 2 across, the simulator's motion truth uses the true
 bed), median and worst case.
 
-Run: PYTHONPATH=. python bench/bed_fit.py [--seeds 2] [--res 160x120] [--placements foot,side,...]
+Run: python -m bench.bed_fit [--seeds 2] [--res 160x120] [--placements foot,side,...]
 """
 
 import argparse
 import math
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from appliance.core import calibrate, median_depth, pixel_rays, region_index
 from appliance.core.bed import bed_rectangle

@@ -1,6 +1,6 @@
 """Bedside link benchmark: decision -> unit-sounding latency, delivery through line noise, decoder fuzz count.
 
-    python bench/serial.py [--quick] [--json]
+    python -m bench.bedside_link [--quick] [--json]
 
 Runs the real host output (BedsideOutput -> HostLink on pyserial) against the reference firmware in a child
 process over two ptys joined by a relay that paces bytes at 115200 baud and injects noise. Latency is the
@@ -10,19 +10,13 @@ bytes) and counts corrupted frames the decoder accepts as a message (must be 0);
 same corruptions through the same framing with CRC-16/CCITT-FALSE instead of CRC-32.
 """
 
-import os
-import sys
-
-# This file is named serial.py: keep its own directory off sys.path so `import serial` finds pyserial.
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.getcwd()) != _HERE]
-sys.path.insert(0, os.path.dirname(_HERE))
-
 import argparse
 import binascii
 import json
+import os
 import random
 import struct
+import sys
 import tempfile
 import time
 

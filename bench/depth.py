@@ -1,6 +1,6 @@
 """Depth-stage speed on this machine: input sizes x precisions of a random full-size DAV2-Small, and the bed crop.
 
-    PYTHONPATH=. python bench/depth.py [--sizes 518,308,266,210,bed] [--precisions fp32,dynamic,static]
+    python -m bench.depth [--sizes 518,308,266,210,bed] [--precisions fp32,dynamic,static]
                                        [--threads 2] [--frames 10] [--frames-in-flight 1,2]
                                        [--workdir DIR] [--json OUT.json]
                                        [--compare 266] [--compare-only]
@@ -25,8 +25,6 @@ import math
 import os
 import sys
 import time
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from appliance.depth import benchmark, export
 from appliance.depth.manifest import manifest_path

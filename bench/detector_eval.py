@@ -1,6 +1,6 @@
 """Detector evaluation on the fixed-seed simulated suite (bench/suite.py): sensitivity, false alarms, latency.
 
-    PYTHONPATH=. python bench/detector_eval.py [--cache /work/suite-cache] [--workers 2] [--split both]
+    python -m bench.detector_eval [--cache /work/suite-cache] [--workers 2] [--split both]
 
 Stage 1 (slow, cached under --cache, never in the repo): simulate each case's recording, run the geometry
 core over it and store the per-frame signals (`signals.npz`) and the faults the core raised
@@ -25,8 +25,6 @@ from multiprocessing import Pool
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench import suite
 

@@ -14,7 +14,7 @@
       against depth only at 3 fps and 10 fps; and a light-event suite (lights, headlights, IR toggles,
       exposure steps during quiet sleep) counting warnings and alarms, and a simulated 30-min night.
 
-Usage: python bench/motion.py [--quick] [--part a|b|c|all] [--cache DIR] [--modes flow25+depth3,...]
+Usage: python -m bench.motion [--quick] [--part a|b|c|all] [--cache DIR] [--modes flow25+depth3,...]
        [--nights N] [--cases all|nights]
 """
 
@@ -22,20 +22,18 @@ import argparse
 import json
 import math
 import os
-import sys
 import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
+import cv2
+import numpy as np
 
 cv2.setNumThreads(1)
 
-from appliance.motion import FlowTracker, region_speeds, vertical_sensitivity  # noqa: E402
-from appliance.recording import Intrinsics  # noqa: E402
+from appliance.motion import FlowTracker, region_speeds, vertical_sensitivity  # noqa: E402 (after cv2.setNumThreads)
+from appliance.vocab import Intrinsics  # noqa: E402
 
 # ------------------------------------------------------------------------------------------ (a) slab
 

@@ -1,6 +1,6 @@
 """The detector issue's full suite (bench/suite.py: 30 seizures, 10 nights) per motion input configuration.
 
-    PYTHONPATH=. python bench/motion_suite.py [--cache /tmp/nocturne-motion-suite] [--workers 2]
+    python -m bench.motion_suite [--cache /tmp/nocturne-motion-suite] [--workers 2]
                                              [--renders 25,10,15] [--split both] [--keep-renders]
                                              [--replay] [--order nights-first|seizures-first]
 
@@ -29,8 +29,6 @@ import sys
 import time
 from multiprocessing import Pool
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench import suite
 from bench.detector_eval import report, score_case

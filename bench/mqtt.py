@@ -1,6 +1,6 @@
 """Benchmark the MQTT alarm path on loopback: decision->PUBACK latency, broker-outage trials, 50 appliances, one broker.
 
-    python bench/mqtt.py [--trials 100] [--appliances 50] [--events 40] [--json]
+    python -m bench.mqtt [--trials 100] [--appliances 50] [--events 40] [--json]
 
 1. latency: one appliance publishes alarm events 20 ms apart; decision (entry into `publish()`) -> PUBACK
    of the event, and decision -> receipt by an independent subscriber, p50/p99/max; and how long the
@@ -19,14 +19,10 @@ import argparse
 import json
 import logging
 import random
-import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import paho.mqtt.client as mqtt
 

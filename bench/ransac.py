@@ -8,7 +8,7 @@ per fit over repeats and the normal-angle / offset error vs the true plane, mean
 
 Target (issue 2): at least Open3D's accuracy and >= 3x its speed at 100k points, same threads.
 
-Run: PYTHONPATH=. python bench/ransac.py [--threads 1,2] [--sizes 20000,100000,300000] [--clouds 5]
+Run: python -m bench.ransac [--threads 1,2] [--sizes 20000,100000,300000] [--clouds 5]
 Needs open3d (`pip install .[bench]`; its wheel also needs the system library libusb-1.0-0).
 """
 
@@ -50,7 +50,7 @@ def _angle(n1, n2):
 def worker(args):
     import numpy as np
     import open3d as o3d
-    sys.path.insert(0, str(ROOT))
+
     from appliance.core import fit_plane_ransac
 
     res = []
@@ -111,7 +111,7 @@ def main(argv=None):
     for th in [int(t) for t in args.threads.split(",")]:
         env = dict(os.environ, OMP_NUM_THREADS=str(th), OPENBLAS_NUM_THREADS=str(th), MKL_NUM_THREADS=str(th),
                    PYTHONPATH=str(ROOT))
-        cmd = [sys.executable, __file__, "--worker", "--sizes", ",".join(map(str, args.sizes)), "--clouds",
+        cmd = [sys.executable, "-m", "bench.ransac", "--worker", "--sizes", ",".join(map(str, args.sizes)), "--clouds",
                str(args.clouds), "--repeats", str(args.repeats), "--outliers", str(args.outliers)]
         out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800, check=False)
         if out.returncode != 0:

@@ -10,7 +10,7 @@ Threads are pinned to one before numpy loads (OMP/OpenBLAS/MKL) and OpenCV is se
 
 Target (issue 2): <= 2 ms per frame, >= 50x real time at 10 fps.
 
-Run: PYTHONPATH=. python bench/replay_speed.py [--seconds 120] [--scenario gtcs] [--rec DIR]
+Run: python -m bench.replay_speed [--seconds 120] [--scenario gtcs] [--rec DIR]
 """
 
 import os
@@ -27,8 +27,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from appliance.core import CoreMonitor, CoreParams
 from appliance.recording import open_recording

@@ -4,9 +4,9 @@ Prints (and with --json writes) RSS over time, threads, open files, queue drops,
 percentiles, frame-to-decision latency, CPU share, and the fault timings of an injected camera unplug and
 freeze (time to FAULT after the fault starts, time to fault_clear after the camera returns).
 
-    PYTHONPATH=. python bench/soak.py --model /tmp/dav2s-266.onnx --minutes 30
-    PYTHONPATH=. python bench/soak.py --minutes 10 --speed 4        # depth straight from the simulator
-    PYTHONPATH=. python bench/soak.py --model M.onnx --minutes 5 --no-faults --sim-depth-values --crop off
+    python -m bench.soak --model /tmp/dav2s-266.onnx --minutes 30
+    python -m bench.soak --minutes 10 --speed 4        # depth straight from the simulator
+    python -m bench.soak --model M.onnx --minutes 5 --no-faults --sim-depth-values --crop off
 
 --sim-depth-values keeps the model's full cost (it runs on every keyframe, on the crop the daemon asks for)
 but replaces its random values by the simulator's depth resampled to the stage's output intrinsics: a
@@ -30,8 +30,6 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from appliance import config
 from appliance.capture import FrameSource, sim_source

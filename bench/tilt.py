@@ -9,18 +9,15 @@ pixel percentile, the simulator truth's own definition).
 
 Targets (issue 2): CV <= 0.5 % over ±15°, <= 1 % over ±30°; normal error <= 0.5°; camera height error <= 1 %.
 
-Run: PYTHONPATH=. python bench/tilt.py [--placement foot] [--step 5] [--seconds 80] [--noise both]
+Run: python -m bench.tilt [--placement foot] [--step 5] [--seconds 80] [--noise both]
 """
 
 import argparse
 import math
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from appliance.core import CoreMonitor, CoreParams, angle_between_deg
 from appliance.sim import Simulation

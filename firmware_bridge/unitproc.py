@@ -1,6 +1,6 @@
 """Runs the reference firmware as a child process (`python -m firmware_bridge.unit`) and parses what it prints.
 
-Used by the tests and `bench/serial.py`: every stdout line ``<monotonic s> <DEVICE> key=value ...`` becomes
+Used by the tests and `bench/bedside_link.py`: every stdout line ``<monotonic s> <DEVICE> key=value ...`` becomes
 a `UnitLine`; `wait_for` blocks (with a timeout) until a matching line arrives.
 """
 

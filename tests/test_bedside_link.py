@@ -200,7 +200,7 @@ def test_every_alarm_delivered_through_line_noise(rig, rate):
     relay, unit, make_link = rig
     relay.set_rate(rate)
     link = make_link()
-    n = 2 if rate >= 0.1 else 4         # keep the suite fast; bench/serial.py sends 40 per rate
+    n = 2 if rate >= 0.1 else 4         # keep the suite fast; bench/bedside_link.py sends 40 per rate
     sent_at = {}
     for i in range(n):
         seq = 100 + 2 * i

@@ -236,7 +236,7 @@ def cleanup_env():
 def publisher_main(argv=None):
     """Child process for crash tests: an MqttOutput driven by JSON lines on stdin.
 
-    `python -m tests.mosquitto --host H --port P --prefix X --state-dir D` then lines:
+    `python -m tools.mosquitto --host H --port P --prefix X --state-dir D` then lines:
     {"op": "publish", "event": {...}} -> prints `accepted <seq>` once publish() returned (durable);
     {"op": "health"} -> prints the health as JSON; {"op": "drain", "timeout": s} -> `pending <n>`;
     {"op": "stop"} -> clean stop and exit.
@@ -246,7 +246,6 @@ def publisher_main(argv=None):
     import json
     import sys
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from appliance.config import MqttSettings
     from appliance.outputs.mqtt import MqttOutput
 
