@@ -26,8 +26,9 @@ import os
 import sys
 import time
 
-from appliance.depth import benchmark, export
+from appliance.depth import benchmark, export, flops
 from appliance.depth.manifest import manifest_path
+from bench import depth_compare
 
 # Bed-crop models: the bed + margin of the reference geometry is 502x246 camera pixels (aspect 2.04); both
 # sizes stay under 1.5 cm per model pixel on the mattress (210x98: ~1.1 cm, 168x84: ~1.3 cm).
@@ -145,9 +146,9 @@ def main(argv=None):
           f"{geo['camera_cm_per_pixel']:.3f} cm per camera pixel; bed+margin ROI {geo['bed_roi_size_px']} px; "
           f"1.5 cm/px needs a {geo['model_width_for_1.5cm']} px wide bed-crop model or a "
           f"{geo['full_frame_width_for_1.5cm']} px wide full-frame model")
-    peak = benchmark.matmul_peak_gflops(args.threads)
+    peak = flops.matmul_peak_gflops(args.threads)
     print(f"matmul peak before the matrix (onnxruntime MatMul 2048x1024x1024 fp32, {args.threads} threads, best of "
-          f"15): {peak:.1f} GFLOP/s; numpy {benchmark.numpy_peak_gflops():.1f}; load average "
+          f"15): {peak:.1f} GFLOP/s; numpy {flops.numpy_peak_gflops():.1f}; load average "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     comparisons = []
     for size_name in ([] if args.compare == "none" else args.compare.split(",")):
@@ -172,8 +173,9 @@ def main(argv=None):
                 profile = size_name in profile_sizes and prec.startswith("fp32") and args.provider == "cpu" \
                     and n == 1
                 r = benchmark.bench_model(path, threads=args.threads, frames=args.frames, roi=roi,
-                                          rss_runs=args.rss_runs, profile=profile, provider=args.provider,
-                                          in_flight=n)
+                                          rss_runs=args.rss_runs, provider=args.provider, in_flight=n)
+                if profile:
+                    depth_compare.add_profile(r, path, args.threads)
                 r["size_name"], r["load_avg_1min"] = size_name, os.getloadavg()[0]
                 if prec == "fp32opt":
                     r["precision"] = "fp32-opt"
@@ -209,9 +211,9 @@ def compare(workdir, size_name, threads, frames, repeat=5, peak_repeat=15):
              "fp32 dyn --optimize": ensure_model(workdir, size_name, "fp32opt", dynamic=True)}
     # The stage does not spin ([depth] spin_threads = false): inside the daemon a spinning session's keyframes
     # took 1.10-1.12x as long (bench/soak.py). Alone, spinning saves the workers' wake-ups between kernels.
-    paths["fp32 --optimize spin"] = paths["fp32 --optimize"] + benchmark.SPIN_SUFFIX
+    paths["fp32 --optimize spin"] = paths["fp32 --optimize"] + depth_compare.SPIN_SUFFIX
     load0 = os.getloadavg()
-    rows = benchmark.compare_models(list(paths.values()), h, w, threads=threads, frames=frames, repeat=repeat,
+    rows = depth_compare.compare_models(list(paths.values()), h, w, threads=threads, frames=frames, repeat=repeat,
                                     peak_repeat=peak_repeat)
     load1 = os.getloadavg()
     print(f"\nplain vs --optimize, {w}x{h} fp32, {threads} threads, {frames} rounds interleaved in one process "
@@ -241,7 +243,7 @@ def compare(workdir, size_name, threads, frames, repeat=5, peak_repeat=15):
           "CPU time < wall time)")
     profiles = {}
     for name in ("fp32", "fp32 --optimize"):
-        prof = benchmark.profile_ops(paths[name], threads)
+        prof = depth_compare.profile_ops(paths[name], threads)
         profiles[name] = prof
         total = prof["kernel_ms"]
         ops = sorted(prof["ms"].items(), key=lambda kv: -kv[1])

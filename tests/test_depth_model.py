@@ -241,6 +241,7 @@ def test_dynamic_export_matches_pytorch_at_sizes_it_was_not_traced_at(tmp_path):
     # One file for the whole view and the bed crop: the graph must compute what PyTorch computes at any size,
     # including the depth head's final resize (transformers' own head would have pinned it to the export size).
     import torch
+
     from appliance.depth import export
 
     def contrast(m):
@@ -591,7 +592,7 @@ def test_flop_count_of_a_known_graph(tmp_path):
     import onnx
     from onnx import TensorProto, helper
 
-    from appliance.depth.benchmark import count_flops
+    from appliance.depth.flops import count_flops
 
     w = helper.make_tensor("w", TensorProto.FLOAT, [8, 3, 3, 3], np.zeros(8 * 27, np.float32))
     b = helper.make_tensor("b", TensorProto.FLOAT, [4, 5], np.zeros(20, np.float32))
@@ -652,7 +653,8 @@ def test_bench_depth_runs_frames_in_flight_together(models, capsys):
     # A dynamic-size model runs the bed crop at the size the daemon gives it ([depth] crop_pixel_m), and its
     # FLOPs and bed resolution are counted at that size.
     from appliance.config import DepthSettings
-    from appliance.depth.benchmark import GEOMETRY, bed_roi, count_flops
+    from appliance.depth.benchmark import GEOMETRY, bed_roi
+    from appliance.depth.flops import count_flops
     from appliance.depth.preprocess import crop_input_size
 
     intr, rect, _ = bed_roi()
@@ -662,7 +664,7 @@ def test_bench_depth_runs_frames_in_flight_together(models, capsys):
 
 
 def test_compare_models_interleaves_models_and_peaks_in_one_process(models):
-    from appliance.depth.benchmark import SPIN_SUFFIX, compare_models
+    from bench.depth_compare import SPIN_SUFFIX, compare_models
 
     # the second entry is the same file with spinning workers: the FLOP count is the file's
     rows = compare_models([models["fp32"], os.fspath(models["fp32"]) + SPIN_SUFFIX], 84, 112, threads=1, frames=2,
@@ -677,7 +679,8 @@ def test_compare_models_interleaves_models_and_peaks_in_one_process(models):
 
 
 def test_profile_breaks_time_down_by_op_category(models):
-    from appliance.depth.benchmark import flops_by_kind, op_category, profile_ops
+    from appliance.depth.flops import flops_by_kind, op_category
+    from bench.depth_compare import profile_ops
 
     p = profile_ops(models["fp32"], threads=1, frames=2)
     assert abs(sum(p["category_share"].values()) - 1.0) < 1e-9

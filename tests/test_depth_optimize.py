@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from appliance import cli
-from appliance.depth import benchmark, export, graph_opt
+from appliance.depth import export, flops, graph_opt
 from appliance.depth.session import DepthEstimator
 from appliance.recording import Intrinsics
 
@@ -126,10 +126,10 @@ def test_fused_graph_counts_the_same_flops(graphs, tmp_path):
     m = _load(graphs["fixed"])
     graph_opt.fuse_attention(m, "MultiHeadAttention")
     mha = _save(m, tmp_path / "mha.onnx")
-    ref = benchmark.count_flops(graphs["fixed"])
+    ref = flops.count_flops(graphs["fixed"])
     assert ref[1] == 0 and ref[0] > 0
-    assert benchmark.count_flops(att) == ref
-    assert benchmark.count_flops(mha) == ref
+    assert flops.count_flops(att) == ref
+    assert flops.count_flops(mha) == ref
 
 
 def test_a_nonzero_mask_is_neither_dropped_nor_fused(graphs):
@@ -228,10 +228,10 @@ def test_optimize_then_quantize_exports_loads_and_runs(tmp_path, quant):
 
 def test_dynamic_graph_counts_the_flops_of_the_fixed_one(graphs, tmp_path):
     # bench/depth.py counts FLOPs of a dynamic-size graph at a given size (one onnxruntime run for shapes).
-    fixed = benchmark.count_flops(graphs["fixed"])
-    assert benchmark.count_flops(graphs["dynamic"], size=(H, W)) == fixed
+    fixed = flops.count_flops(graphs["fixed"])
+    assert flops.count_flops(graphs["dynamic"], size=(H, W)) == fixed
     m = _load(graphs["dynamic"])
     assert graph_opt.fuse_attention(m, "Attention") == BLOCKS
-    assert benchmark.count_flops(_save(m, tmp_path / "dyn-att.onnx"), size=(H, W)) == fixed
+    assert flops.count_flops(_save(m, tmp_path / "dyn-att.onnx"), size=(H, W)) == fixed
     # Another size gives another count: the shapes really come from that size.
-    assert benchmark.count_flops(graphs["dynamic"], size=(2 * H, W))[0] > fixed[0]
+    assert flops.count_flops(graphs["dynamic"], size=(2 * H, W))[0] > fixed[0]
