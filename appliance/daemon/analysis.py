@@ -23,8 +23,8 @@ import numpy as np
 
 from ..core.bedcrop import bed_crop, crop_changed
 from ..motion import FlowField
+from ..npyfile import write_json_atomic
 from ..outputs.base import wall_clock_iso
-from ..recording import write_json_atomic
 from ..supervisor import FaultSet, LatencyWindow
 from ..vocab import FAULT, OK, AlarmEvent
 from .interfaces import Analyzer
