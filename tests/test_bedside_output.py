@@ -10,17 +10,10 @@ from appliance.outputs.bedside import BedsideOutput, event_to_messages
 from firmware_bridge import messages as M
 from firmware_bridge.ptyrelay import PtyRelay
 from firmware_bridge.unitproc import UnitProcess
+from tests.helpers import wait_for
 
 pytestmark = pytest.mark.timeout(90)
 
-
-def wait_until(pred, timeout, step=0.01):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
 
 
 @pytest.mark.parametrize("event, expect", [
@@ -64,7 +57,7 @@ def test_alarm_to_unit_and_buttons_to_on_command_once(rig):
     assert isinstance(out, Output) and out.name == "bedside"
     assert not out.health().ok                                    # not started
     out.start()
-    assert wait_until(lambda: out.health().ok, 5), out.health()
+    assert wait_for(lambda: out.health().ok, 5), out.health()
     assert unit.wait_for("BUZZER", 2, pattern="off", volume="60")  # CONFIG arrived with the handshake
     mark = unit.mark()
     t0 = time.monotonic()
@@ -72,7 +65,7 @@ def test_alarm_to_unit_and_buttons_to_on_command_once(rig):
     sound = unit.wait_for("STATE", 2, since=mark, pattern="alarm", event_seq="31")
     assert sound is not None and sound.t - t0 < 0.2
     unit.command("press ack")
-    assert wait_until(lambda: len(commands) == 1, 3)
+    assert wait_for(lambda: len(commands) == 1, 3)
     time.sleep(1.0)
     assert len(commands) == 1
     cmd = commands[0]
@@ -85,7 +78,7 @@ def test_alarm_to_unit_and_buttons_to_on_command_once(rig):
     out.publish({"seq": 33, "event": "warning", "state": "WARNING", "kind": "hypermotor"})
     assert unit.wait_for("STATE", 2, since=mark, pattern="warning", event_seq="33")
     unit.command("press mute")
-    assert wait_until(lambda: len(commands) == 2, 3)
+    assert wait_for(lambda: len(commands) == 2, 3)
     assert commands[1]["cmd"] == "mute" and commands[1]["duration_s"] == 1800.0
     assert commands[1]["alarm_seq"] == 33
     assert out.health().pending == 0
@@ -94,7 +87,7 @@ def test_alarm_to_unit_and_buttons_to_on_command_once(rig):
 def test_alarm_from_another_output_ack_silences_unit(rig):
     relay, unit, out, commands = rig
     out.start()
-    assert wait_until(lambda: out.health().ok, 5)
+    assert wait_for(lambda: out.health().ok, 5)
     mark = unit.mark()
     out.publish({"seq": 40, "event": "alarm", "state": "ALARM", "kind": "tonic-clonic"})
     assert unit.wait_for("STATE", 2, since=mark, pattern="alarm")
@@ -106,17 +99,17 @@ def test_alarm_from_another_output_ack_silences_unit(rig):
 def test_health_follows_the_unit_and_a_rebooted_unit_gets_the_alarm_again(rig):
     relay, unit, out, commands = rig
     out.start()
-    assert wait_until(lambda: out.health().ok, 5)
+    assert wait_for(lambda: out.health().ok, 5)
     out.publish({"seq": 50, "event": "fault", "state": "FAULT", "kind": "camera-lost"})
     out.publish({"seq": 51, "event": "alarm", "state": "ALARM", "kind": "tonic-clonic"})
     assert unit.wait_for("STATE", 2, pattern="alarm", event_seq="51")
     unit.proc.kill()
     unit.proc.wait(5)
-    assert wait_until(lambda: not out.health().ok, 4), "link loss not reported"
+    assert wait_for(lambda: not out.health().ok, 4), "link loss not reported"
     assert "silent" in out.health().detail
     fresh = UnitProcess(relay.unit_path)
     try:
-        assert wait_until(lambda: out.health().ok, 6), out.health()
+        assert wait_for(lambda: out.health().ok, 6), out.health()
         # Resync: the new unit sounds the unacknowledged alarm, and knows about the fault.
         assert fresh.wait_for("STATE", 3, pattern="alarm", event_seq="51")
         assert fresh.wait_for("LED", 3, name="amber", state="on")
@@ -136,7 +129,7 @@ def test_unplugged_at_start_reports_not_ok_and_recovers(rig):
     out.publish({"seq": 60, "event": "alarm", "state": "ALARM", "kind": "tonic-clonic"})
     assert out.health().pending >= 1
     relay.replug()
-    assert wait_until(lambda: out.health().ok, 8), out.health()
+    assert wait_for(lambda: out.health().ok, 8), out.health()
     assert unit.wait_for("STATE", 3, pattern="alarm", event_seq="60")
 
 

@@ -9,7 +9,7 @@ import pytest
 from appliance import capture
 from appliance.capture import OpenCVSource, RecordingSource, RenderSource, SourceEnded, camera_intrinsics
 from appliance.errors import CaptureError
-from tests.test_pipeline_support import INTR, BedScene, settings_for, write_scene_recording
+from tests.helpers.pipeline import INTR, BedScene, settings_for, write_scene_recording
 
 
 def test_select_timeout_is_set_before_opencv_opens_a_camera():

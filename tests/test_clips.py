@@ -12,7 +12,7 @@ import pytest
 
 from appliance.clips import ClipRecorder, ClipWriter, list_clips
 from appliance.recording import open_recording
-from tests.test_pipeline_support import INTR, BedScene
+from tests.helpers.pipeline import INTR, BedScene
 
 ROOT = Path(__file__).resolve().parents[1]
 

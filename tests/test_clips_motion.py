@@ -19,7 +19,7 @@ from appliance.motion import FlowField, FlowTracker
 from appliance.recording import open_recording
 from appliance.replay import replay_recording
 from appliance.sim import Simulation
-from tests.test_pipeline_support import INTR, BedScene
+from tests.helpers.pipeline import INTR, BedScene
 
 from .conftest import ROOT
 

@@ -10,14 +10,12 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("appliance", "firmware_bridge", "bench")
 # Tooling or hardware modules whose top-level imports need what the daemon's venv may lack.
 NEEDS_EXTRA = {"firmware_bridge.unit.hal_machine": "machine"}
 
-pytestmark = pytest.mark.fast
 
 
 def _modules():

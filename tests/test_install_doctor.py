@@ -13,7 +13,7 @@ import pytest
 from appliance.cli import main
 from firmware_bridge.ptyrelay import PtyRelay
 from firmware_bridge.unitproc import UnitProcess
-from tools.mosquitto import Broker, free_port
+from tools.mosquitto import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -119,10 +119,8 @@ def test_unparsable_config_is_one_failed_check(tmp_path):
 
 
 @pytest.fixture
-def broker(tmp_path):
-    b = Broker(tmp_path / "broker", users={"nocturne": "s3cret"}).start()
-    yield b
-    b.stop()
+def broker(make_broker):
+    return make_broker(users={"nocturne": "s3cret"})
 
 
 @pytest.fixture

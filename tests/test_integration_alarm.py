@@ -24,8 +24,8 @@ import pytest
 
 from firmware_bridge.ptyrelay import PtyRelay
 from firmware_bridge.unitproc import UnitProcess
+from tests.helpers.pipeline import write_config
 from tools.mosquitto import MOSQUITTO_SUB, Broker, free_port, mosquitto_pub
-from tests.test_pipeline_support import write_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEED = 5.0
@@ -404,7 +404,7 @@ def test_serial_unplug_during_alarm_is_bedside_lost_and_a_new_unit_gets_the_stan
     assert clear["state"] == "ALARM" and clear["seq"] > fault["seq"]
     st = wait(lambda: (s := rig.retained_state()) and s["seq"] >= clear["seq"] and s, 10, "the state after it")
     assert st["state"] == "ALARM" and st["health"]["ok"], st
-    # The alarm still stands everywhere; the new unit's mute button acknowledges it and mutes (issue 7).
+    # The alarm still stands everywhere; the new unit's mute button acknowledges it and mutes.
     assert rig.alarm_state() == 2 and rig.retained_state()["state"] == "ALARM"
     m2 = rig.unit.mark()
     rig.unit.command("press mute")

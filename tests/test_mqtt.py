@@ -14,17 +14,11 @@ import pytest
 from appliance.config import MqttSettings
 from appliance.errors import OutputError
 from appliance.outputs.mqtt import MAX_COMMAND_BYTES, CommandRejected, MqttOutput, parse_command
+from tests.helpers import wait_until
 from tools.mosquitto import Broker, Subscriber, cleanup_env, make_certificates, mosquitto_pub
 
 ROOT = Path(__file__).resolve().parents[1]
 
-
-def wait_until(predicate, timeout=10.0, what="condition"):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
 
 
 def settings_for(broker, prefix=None, **kw):
@@ -43,13 +37,6 @@ def alarm_event(seq, event="alarm", state="ALARM", kind="tonic-clonic", confiden
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory):
     return make_certificates(tmp_path_factory.mktemp("certs"))
-
-
-@pytest.fixture
-def broker(tmp_path):
-    b = Broker(tmp_path / "broker").start()
-    yield b
-    b.stop()
 
 
 @pytest.fixture

@@ -12,19 +12,13 @@ import pytest
 from appliance.config import MqttSettings
 from appliance.outputs.mqtt import MqttOutput
 from appliance.outputs.outbox import Outbox
+from tests.helpers import wait_until
 from tools.mosquitto import Broker, Subscriber, cleanup_env
 
 EVENTS_DURING_OUTAGE = [("ack", "OK", "tonic-clonic"), ("warning", "WARNING", "hypermotor"),
                         ("alarm", "ALARM", "hypermotor"), ("mute", "MUTED", "hypermotor"),
                         ("unmute", "ALARM", "hypermotor"), ("clear", "OK", "")]
 
-
-def wait_until(predicate, timeout, what):
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
 
 
 def event(seq, name="alarm", state="ALARM", kind="tonic-clonic"):

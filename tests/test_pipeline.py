@@ -10,7 +10,7 @@ import pytest
 
 from appliance.daemon import DepthItem, DropQueue, Pipeline, Sequencer
 from appliance.outputs.eventlog import EventLogOutput, read_events
-from tests.test_pipeline_support import (
+from tests.helpers.pipeline import (
     INTR,
     BedScene,
     FailingEstimator,

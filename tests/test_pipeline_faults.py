@@ -4,7 +4,7 @@ import time
 
 from appliance.daemon import Pipeline
 from appliance.supervisor import RestartPolicy, Stage, check_stage
-from tests.test_pipeline_support import (
+from tests.helpers.pipeline import (
     BedScene,
     FailingEstimator,
     FaultySource,

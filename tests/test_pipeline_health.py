@@ -1,4 +1,4 @@
-"""Issue 6 faults no test covered: disk really full, frame-rate collapse, CPU overload clearing, camera moved and
+"""The health faults end to end: disk really full, frame-rate collapse, CPU overload clearing, camera moved and
 bed empty end to end, and `nocturne status` (file, HTTP fallback, daemon gone) against a real `nocturne run`."""
 
 import errno
@@ -18,7 +18,8 @@ import pytest
 from appliance import config
 from appliance.capture import SimulationSource
 from appliance.daemon import Pipeline
-from tests.test_pipeline_support import (
+from tests.helpers import wait_for
+from tests.helpers.pipeline import (
     BedScene,
     FaultySource,
     ListOutput,
@@ -31,15 +32,6 @@ ROOT = Path(__file__).resolve().parents[1]
 DISK_MB = 8
 
 
-def _wait(pred, timeout, step=0.05):
-    """pred()'s first truthy value within `timeout` s, else None."""
-    end = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v or time.monotonic() >= end:
-            return v or None
-        time.sleep(step)
-
 
 def _new(out, start, event, kind):
     """The first event after index `start` of `out` matching (event, kind), or None."""
@@ -48,7 +40,7 @@ def _new(out, start, event, kind):
 
 
 def _wait_new(out, start, event, kind, timeout):
-    return _wait(lambda: _new(out, start, event, kind), timeout)
+    return wait_for(lambda: _new(out, start, event, kind), timeout)
 
 
 # ------------------------------------------------------------------------------------------- disk full
@@ -180,7 +172,7 @@ def test_really_full_disk_keeps_alarms_going_out_and_everything_recovers_by_itse
             with out.lock:
                 want = {e["seq"] for e in out.events}
             return want <= got
-        if not _wait(logged_all, 5.0, step=0.2):
+        if not wait_for(logged_all, 5.0, step=0.2):
             problems.append("event log did not catch up with the events published while the disk was full")
         ev = _wait_new(out, n, "fault_clear", "disk-full", 4.0)
         if ev is None:
@@ -195,7 +187,7 @@ def test_really_full_disk_keeps_alarms_going_out_and_everything_recovers_by_itse
                 return json.loads((state / "alarm-latch.json").read_text()).get("kind")
             except (OSError, ValueError):
                 return None
-        if _wait(latched, 2.0) != "tonic-clonic":
+        if wait_for(latched, 2.0) != "tonic-clonic":
             problems.append("the standing alarm was not persisted to alarm-latch.json once space returned "
                             "(a restart now would forget an unacknowledged alarm)")
 
@@ -205,7 +197,7 @@ def test_really_full_disk_keeps_alarms_going_out_and_everything_recovers_by_itse
             except (OSError, ValueError):
                 return False
             return st["seq"] >= max(e["seq"] for e in out.events) and st["state"] == p.state
-        if not _wait(status_fresh, 3.0, step=0.2):
+        if not wait_for(status_fresh, 3.0, step=0.2):
             problems.append("status.json was not rewritten after space returned")
         if json.loads((state / "seq.json").read_text())["seq"] < max(e["seq"] for e in out.events):
             problems.append("seq.json is behind the published sequence numbers after space returned")
@@ -217,7 +209,7 @@ def test_really_full_disk_keeps_alarms_going_out_and_everything_recovers_by_itse
 
 def test_sequence_numbers_stay_monotonic_across_a_restart_while_the_disk_is_full(tmp_path, small_disk):
     """seq.json cannot be rewritten on a full disk; a daemon restarted then (watchdog, crash) must still not
-    reuse numbers consumers have already seen (DESIGN: monotonic across restarts)."""
+    reuse numbers consumers have already seen (the contract: monotonic across restarts)."""
     seen = []
     ballast = Ballast(small_disk)
     try:
@@ -446,7 +438,7 @@ def test_status_reads_the_file_falls_back_to_http_and_says_why_when_the_daemon_i
             except (OSError, ValueError):
                 return None
             return st if st.get("last_event") and st["last_event"]["event"] == "calibrated" else None
-        assert _wait(calibrated, 40.0, step=0.2), (proc.poll(), (tmp_path / "daemon.log").read_text()[-2000:])
+        assert wait_for(calibrated, 40.0, step=0.2), (proc.poll(), (tmp_path / "daemon.log").read_text()[-2000:])
 
         # 1. The status file (fresh): text and JSON.
         r = _cli("status", "--config", str(cfg))
@@ -525,11 +517,11 @@ def test_status_on_a_full_disk_comes_from_the_http_endpoint_and_says_the_file_is
         except (OSError, ValueError):
             return None
     try:
-        assert _wait(lambda: (file_status() or {}).get("seq", 0) >= 1, 40.0, step=0.2), \
+        assert wait_for(lambda: (file_status() or {}).get("seq", 0) >= 1, 40.0, step=0.2), \
             (proc.poll(), (tmp_path / "daemon.log").read_text()[-2000:])   # calibrated
         ballast.fill()
         from appliance.commands.status import STALE_S, _age_s
-        assert _wait(lambda: (_age_s((file_status() or {}).get("updated")) or 0) > STALE_S + 0.5, 12.0, step=0.2)
+        assert wait_for(lambda: (_age_s((file_status() or {}).get("updated")) or 0) > STALE_S + 0.5, 12.0, step=0.2)
         rc, js = _status_json("--config", str(cfg))
         assert rc == 0 and js["running"] and js["from"] == f"http://127.0.0.1:{port}/status", js["problems"]
         assert "disk-full" in js["status"]["faults"] and js["status"]["state"] == "FAULT"
@@ -541,7 +533,7 @@ def test_status_on_a_full_disk_comes_from_the_http_endpoint_and_says_the_file_is
         def fresh_and_clear():
             st = file_status() or {}
             return st.get("faults") == [] and st.get("state") == "OK" and (_age_s(st.get("updated")) or 99) < 2.0
-        assert _wait(fresh_and_clear, 8.0, step=0.2), file_status()
+        assert wait_for(fresh_and_clear, 8.0, step=0.2), file_status()
         rc, js = _status_json("--config", str(cfg_nohttp))
         assert rc == 0 and js["from"] == str(state / "status.json") and js["status"]["state"] == "OK", js
         proc.send_signal(signal.SIGTERM)

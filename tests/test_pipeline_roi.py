@@ -26,7 +26,7 @@ from appliance.sim import Simulation
 from appliance.sim.camera import Camera
 from appliance.sim.noise import DepthNoise
 from appliance.sim.scene import Renderer
-from tests.test_pipeline_support import ListOutput
+from tests.helpers.pipeline import ListOutput
 
 MW, MH = 112, 84          # the tiny model's input (4:3, as the simulated camera)
 CROP_UNIT = 1.08          # a network's depth scale on a zoomed view differs from the whole frame's

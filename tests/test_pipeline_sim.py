@@ -6,7 +6,7 @@ from appliance.clips import list_clips
 from appliance.daemon import Pipeline
 from appliance.recording import open_recording
 from appliance.replay import replay_recording
-from tests.test_pipeline_support import ListOutput
+from tests.helpers.pipeline import ListOutput
 
 
 def test_simulated_seizure_alarms_and_its_clip_replays_to_the_same_alarm(tmp_path):

@@ -10,7 +10,8 @@ import threading
 import time
 from pathlib import Path
 
-from tests.test_pipeline_support import write_config, write_scene_recording
+from tests.helpers import wait_for
+from tests.helpers.pipeline import write_config, write_scene_recording
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -23,15 +24,6 @@ def _cli(*args, timeout=30):
     return subprocess.run([sys.executable, "-m", "appliance", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT, env=_env())
 
-
-def _wait(pred, timeout):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.1)
-    return None
 
 
 def _events(state):
@@ -64,8 +56,8 @@ def test_daemon_on_the_simulated_bedroom_notifies_systemd_and_stops_cleanly_on_s
         def notified():
             text = "\n".join(got)
             return "READY=1" in text and "WATCHDOG=1" in text and "STATUS=" in text
-        assert _wait(notified, 30.0), (got, proc.poll())
-        assert _wait(lambda: any(e["event"] == "calibrated" for e in _events(state)), 30.0), _events(state)
+        assert wait_for(notified, 30.0), (got, proc.poll())
+        assert wait_for(lambda: any(e["event"] == "calibrated" for e in _events(state)), 30.0), _events(state)
         st = _cli("status", "--config", str(cfg), "--json")
         assert st.returncode == 0, st.stdout + st.stderr
         status = json.loads(st.stdout)["status"]

@@ -1,4 +1,4 @@
-"""`nocturne replay` / `calibrate` / `demo` against the DESIGN §5 contract, on short simulated recordings."""
+"""`nocturne replay` / `calibrate` / `demo` against the CLI contract (docs/contracts.md), on short simulated recordings."""
 
 import csv
 import json

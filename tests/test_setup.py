@@ -14,7 +14,7 @@ from appliance import cli, config
 from appliance.commands.setup import set_toml_values, toml_value
 from firmware_bridge.ptyrelay import PtyRelay
 from firmware_bridge.unitproc import UnitProcess
-from tools.mosquitto import Broker, cleanup_env, free_port
+from tools.mosquitto import cleanup_env, free_port
 
 pytestmark = pytest.mark.timeout(60)
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,13 +40,6 @@ def site(tmp_path):
     yield {"dev": dev, "cfg": cfg, "state": state, "unit": unit, "tmp": tmp_path}
     unit.stop()
     relay.stop()
-
-
-@pytest.fixture
-def broker(tmp_path):
-    b = Broker(tmp_path / "broker").start()
-    yield b
-    b.stop()
 
 
 def answers(tmp_path, **kw):

@@ -8,7 +8,8 @@ import pytest
 from appliance import cli
 from firmware_bridge.ptyrelay import PtyRelay
 from firmware_bridge.unitproc import UnitProcess
-from tools.mosquitto import Broker, Subscriber, free_port
+from tests.helpers import wait_for
+from tools.mosquitto import Subscriber, free_port
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -32,13 +33,6 @@ def unit(tmp_path):
     yield relay, proc
     proc.stop()
     relay.stop()
-
-
-@pytest.fixture
-def broker(tmp_path):
-    b = Broker(tmp_path / "broker").start()
-    yield b
-    b.stop()
 
 
 def run_json(capsys, *argv):
@@ -103,7 +97,7 @@ def test_port_held_by_another_process_points_at_the_daemon(tmp_path, unit, capsy
     holder = HostLink(relay.link_path)  # plays the running daemon: holds the port exclusively
     holder.start()
     try:
-        assert _wait(lambda: holder.status().up, 5)
+        assert wait_for(lambda: holder.status().up, 5)
         cfg = write_config(tmp_path / "c.toml", tmp_path / "state", None, relay.link_path)
         rc, res, _ = run_json(capsys, "--config", str(cfg), "--timeout", "1.5")
     finally:
@@ -137,7 +131,7 @@ def test_running_daemon_is_asked_over_mqtt(tmp_path, broker, unit, capsys):
     p = Pipeline(s, source=sim_source(s, scenario="quiet", seed=0), speed=1.0)
     p.start()
     try:
-        assert _wait(lambda: (state / "status.json").exists() and
+        assert wait_for(lambda: (state / "status.json").exists() and
                      all(h["ok"] for h in json.loads((state / "status.json").read_text())["outputs"]), 15)
         mark = proc.mark()
         rc, res, out = run_json(capsys, "--config", str(cfg), "--timeout", "8")
@@ -170,11 +164,3 @@ def test_bad_timeout_is_a_usage_error(tmp_path, capsys):
     assert cli.main(["test-alarm", "--config", str(cfg), "--timeout", "0"]) == 64
     assert "--timeout" in capsys.readouterr().err
 
-
-def _wait(pred, timeout):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()

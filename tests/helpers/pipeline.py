@@ -276,7 +276,7 @@ class MotionAnalyzer:
         return None
 
     def latched(self):
-        return None   # keeps no standing alarm across restarts (see test_pipeline_faults2's latching one)
+        return None   # keeps no standing alarm across restarts (see test_pipeline_health's latching one)
 
     def restore_latch(self, latch, now):
         return []
