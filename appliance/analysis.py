@@ -197,7 +197,7 @@ class Analyzer:
         return events
 
     def trace_row(self):
-        """The trace CSV row of the last processed frame (DESIGN §5 columns first)."""
+        """The trace CSV row of the last processed frame (the contract's columns first, docs/contracts.md)."""
         s = self.last_signals
         row = {"t": s.t, "state": self.monitor.state,
                "body_height_m": "" if not math.isfinite(s.body_height_m) else round(s.body_height_m, 4),

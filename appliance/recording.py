@@ -1,6 +1,6 @@
 """Depth recordings `nocturne-depth/1`: a memory-mapped streaming reader and a power-cut-safe writer.
 
-Layout (DESIGN §4, a contract): a directory with `meta.json`, `depth.npy` (T, H, W) float16/float32 metres
+Layout (a contract, docs/contracts.md): a directory with `meta.json`, `depth.npy` (T, H, W) float16/float32 metres
 along the optical axis (0 or NaN = invalid) and `t.npy` (T,) float64 seconds, strictly increasing. Optional
 top-level streams (a per-depth-frame `motion.npy` array, and `gray.npy` in synthetic recordings only) have T as
 their first axis too. The optional camera-rate motion stream (the FlowFields the detector saw, N frames on

@@ -229,7 +229,7 @@ def _jsonable(v):
 
 
 def event_line(ev):
-    """One JSON line for the events file: `t`, `event`, `kind` first (DESIGN §5), finite numbers only."""
+    """One JSON line for the events file: `t`, `event`, `kind` first (docs/contracts.md), finite numbers only."""
     import json
 
     head = {"t": round(float(ev["t"]), 3), "event": ev["event"], "kind": ev.get("kind", "")}

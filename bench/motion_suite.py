@@ -1,4 +1,4 @@
-"""The detector issue's full suite (bench/suite.py: 30 seizures, 10 nights) per motion input configuration.
+"""The detector's full suite (bench/suite.py: 30 seizures, 10 nights) per motion input configuration.
 
     python -m bench.motion_suite [--cache /tmp/nocturne-motion-suite] [--workers 2]
                                              [--renders 25,10,15] [--split both] [--keep-renders]
@@ -17,8 +17,8 @@ after a code change at a third of the cost):
 - 10 fps render (depth only) -> ``depth10``.
 
 Scoring is bench/detector_eval.py's own (`score_case`, `report`): a seizure is detected by an alarm in
-[start, end + 30 s]; every other alarm is a false one. Differences from the detector issue's run, on
-purpose: all cases render at 160x120 (that suite rendered nights at 80x60 and 6 fps, too coarse for flow)
+[start, end + 30 s]; every other alarm is a false one. Differences from the depth-only run of
+docs/detector.md, on purpose: all cases render at 160x120 (that suite rendered nights at 80x60 and 6 fps, too coarse for flow)
 and at the configuration's rate rather than the suite's 8-15 fps.
 """
 

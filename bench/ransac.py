@@ -6,7 +6,7 @@ same threads: each thread count runs in a fresh subprocess with OMP_NUM_THREADS,
 MKL_NUM_THREADS pinned (numpy's BLAS and Open3D's OpenMP both read them at start-up). Printed: median ms
 per fit over repeats and the normal-angle / offset error vs the true plane, mean and worst over clouds.
 
-Target (issue 2): at least Open3D's accuracy and >= 3x its speed at 100k points, same threads.
+Target: at least Open3D's accuracy and >= 3x its speed at 100k points, same threads.
 
 Run: python -m bench.ransac [--threads 1,2] [--sizes 20000,100000,300000] [--clouds 5]
 Needs open3d (`pip install .[bench]`; its wheel also needs the system library libusb-1.0-0).

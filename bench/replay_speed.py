@@ -8,7 +8,7 @@ Simulates a recording (default: a tonic-clonic seizure scenario, so the body mov
   wall time.
 Threads are pinned to one before numpy loads (OMP/OpenBLAS/MKL) and OpenCV is set to one thread.
 
-Target (issue 2): <= 2 ms per frame, >= 50x real time at 10 fps.
+Target: <= 2 ms per frame, >= 50x real time at 10 fps.
 
 Run: python -m bench.replay_speed [--seconds 120] [--scenario gtcs] [--rec DIR]
 """

@@ -23,9 +23,7 @@ def _clock(t):
 
 def run(args):
     import dataclasses
-    import json
     import math
-    import sys
     import tempfile
     from pathlib import Path
 
@@ -94,6 +92,15 @@ def run(args):
                           [num(r, "motion_mps") for r in rows], [r["state"] for r in rows], events,
                           out / "timeline.png", title=f"nocturne demo: simulated night, seed {args.seed}",
                           truth_events=truth)
+    _print_summary(summary, rows, truth, events, out, png)
+    return 0
+
+
+def _print_summary(summary, rows, truth, events, out, png):
+    """What the night gave: frames, drops, each true seizure alarmed or not, false alarms, the files."""
+    import json
+    import sys
+
     seizures = [e for e in truth if e.get("seizure")]
     alarms = [e for e in events if e["event"] == "alarm"]
     print("Summary:")
@@ -114,4 +121,3 @@ def run(args):
     print(f"  trace:    {out / 'trace.csv'}")
     print(f"  timeline: {png}")
     sys.stdout.flush()
-    return 0

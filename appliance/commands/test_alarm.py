@@ -228,11 +228,7 @@ def _output_health(status, name):
 
 def ask_daemon(settings, status, timeout):
     """Ask the running daemon for a TEST over MQTT; confirm MQTT end to end, the others from its status."""
-    import threading
-    import uuid
-
     from ..errors import NocturneError
-    from .status import read_status
 
     enabled = {"mqtt": settings.mqtt.enabled, "bedside": settings.bedside.enabled, "eventlog": True}
     if not settings.mqtt.enabled:
@@ -243,10 +239,41 @@ def ask_daemon(settings, status, timeout):
                 for n, on in enabled.items()]
     m = settings.mqtt
     prefix = m.topic_prefix.strip("/")
+    t0 = time.monotonic()
+    try:
+        got = _mqtt_test_roundtrip(m, prefix, int(status.get("seq") or 0), timeout)
+    except (NocturneError, OSError, ValueError) as exc:
+        return [result("mqtt", NOT_CONFIRMED, f"cannot reach the broker to ask the daemon: {exc}")] + \
+            [result(n, NOT_CONFIRMED, "not asked: no MQTT connection to the daemon") for n in ("bedside", "eventlog")
+             if enabled[n]]
+    if got["event"] is None:
+        return [result("mqtt", NOT_CONFIRMED, f"{_why_no_test_event(got, m, prefix)} within {timeout:g} s")] + \
+            [result(n, NOT_CONFIRMED, "the daemon published no test event to confirm against")
+             for n in ("bedside", "eventlog") if enabled[n]] + \
+            [result("bedside", SKIPPED, "bedside.enabled = false")] * (not enabled["bedside"])
+    ev, t_seen = got["event"]
+    results = [result("mqtt", CONFIRMED, f"the daemon's TEST (seq {ev['seq']}) came back from "
+                      f"{m.host}:{m.port} on {prefix}/event", t_seen - t0)]
+    results += _confirm_from_status(settings, ev, [n for n in ("bedside", "eventlog") if enabled[n]], t0, timeout)
+    if not enabled["bedside"]:
+        results.append(result("bedside", SKIPPED, "bedside.enabled = false"))
+    return results
+
+
+def _mqtt_test_roundtrip(m, prefix, seq_before, timeout):
+    """Publish a test command on `<prefix>/cmd/test` and wait for its verdict and its test event.
+
+    Returns {"connected": reason code or None, "accepted": the cmd_result or None, "event": (event, monotonic
+    time seen) or None}; raises what the client raises when it cannot even start.
+    """
+    import threading
+    import uuid
+
+    from ..outputs.mqtt_client import make_client
+
     cid = f"test-alarm-{uuid.uuid4().hex[:12]}"
     got = {"accepted": None, "event": None, "connected": None}
     cond = threading.Condition()
-    seq_before = int(status.get("seq") or 0)
 
     def on_connect(client, userdata, flags, rc, props):
         with cond:
@@ -271,48 +298,38 @@ def ask_daemon(settings, status, timeout):
                 got["event"] = (body, time.monotonic())
             cond.notify_all()
 
-    t0 = time.monotonic()
-    try:
-        from ..outputs.mqtt_client import make_client
-
-        client = make_client(m, f"nocturne-test-alarm-{os.getpid()}")
-        client.on_connect, client.on_subscribe, client.on_message = on_connect, on_subscribe, on_message
-        client.connect_async(m.host, m.port, keepalive=30)
-        client.loop_start()
-    except (NocturneError, OSError, ValueError) as exc:
-        return [result("mqtt", NOT_CONFIRMED, f"cannot reach the broker to ask the daemon: {exc}")] + \
-            [result(n, NOT_CONFIRMED, "not asked: no MQTT connection to the daemon") for n in ("bedside", "eventlog")
-             if enabled[n]]
+    client = make_client(m, f"nocturne-test-alarm-{os.getpid()}")
+    client.on_connect, client.on_subscribe, client.on_message = on_connect, on_subscribe, on_message
+    client.connect_async(m.host, m.port, keepalive=30)
+    client.loop_start()
     try:
         with cond:
             cond.wait_for(lambda: got["event"] is not None or (got["accepted"] or {}).get("event")
                           == "command_rejected", timeout)
-        event_seen = got["event"]
     finally:
         client.disconnect()
         client.loop_stop()
-    results = []
-    if event_seen is None:
-        if got["connected"] is None or got["connected"].is_failure:
-            why = f"no MQTT connection to {m.host}:{m.port} ({got['connected'] or 'no CONNACK'})"
-        elif got["accepted"] and got["accepted"].get("event") == "command_rejected":
-            why = f"the daemon rejected the test command: {got['accepted'].get('reason', got['accepted'])}"
-        elif got["accepted"] is None:
-            why = ("the daemon did not answer on cmd_result (not subscribed? the broker's ACL must let this "
-                   f"user publish {prefix}/cmd/test)")
-        else:
-            why = "the daemon accepted the command but its test event did not come back"
-        return [result("mqtt", NOT_CONFIRMED, f"{why} within {timeout:g} s")] + \
-            [result(n, NOT_CONFIRMED, "the daemon published no test event to confirm against")
-             for n in ("bedside", "eventlog") if enabled[n]] + \
-            [result("bedside", SKIPPED, "bedside.enabled = false")] * (not enabled["bedside"])
-    ev, t_seen = event_seen
-    results.append(result("mqtt", CONFIRMED, f"the daemon's TEST (seq {ev['seq']}) came back from "
-                          f"{m.host}:{m.port} on {prefix}/event", t_seen - t0))
+    return got
+
+
+def _why_no_test_event(got, m, prefix):
+    if got["connected"] is None or got["connected"].is_failure:
+        return f"no MQTT connection to {m.host}:{m.port} ({got['connected'] or 'no CONNACK'})"
+    if got["accepted"] and got["accepted"].get("event") == "command_rejected":
+        return f"the daemon rejected the test command: {got['accepted'].get('reason', got['accepted'])}"
+    if got["accepted"] is None:
+        return ("the daemon did not answer on cmd_result (not subscribed? the broker's ACL must let this "
+                f"user publish {prefix}/cmd/test)")
+    return "the daemon accepted the command but its test event did not come back"
+
+
+def _confirm_from_status(settings, ev, names, t0, timeout):
+    """A result per output in `names`: confirmed when the daemon's status shows it delivered the TEST."""
+    from .status import read_status
+
     # A status file rewritten after the one that first shows the test seq reflects the bus having handed it
     # to every output (the bus delivers within milliseconds; the file is rewritten every second).
     seen_at, confirmed = None, {}
-    names = [n for n in ("bedside", "eventlog") if enabled[n]]
     deadline = t0 + timeout
     while time.monotonic() < deadline and len(confirmed) < len(names):
         st, _, _ = read_status(settings)
@@ -328,6 +345,7 @@ def ask_daemon(settings, status, timeout):
                             (n != "bedside" or "sounding" in str(h.get("detail", ""))):
                         confirmed.setdefault(n, (h, time.monotonic() - t0))
         time.sleep(0.2)
+    results = []
     for n in names:
         if n in confirmed:
             h, lat = confirmed[n]
@@ -338,8 +356,6 @@ def ask_daemon(settings, status, timeout):
             h = _output_health(st or {}, n)
             results.append(result(n, NOT_CONFIRMED, f"the daemon does not report {n} delivered within "
                                   f"{timeout:g} s: {h if h else 'no such output in its status'}"))
-    if not enabled["bedside"]:
-        results.append(result("bedside", SKIPPED, "bedside.enabled = false"))
     return results
 
 

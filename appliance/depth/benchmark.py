@@ -26,7 +26,7 @@ from .flops import (
     peak_session,
 )
 
-# The geometry the issue fixes for the bed-crop target: camera 2 m above a 2 m × 0.9 m bed, 70° HFOV, 640×480.
+# The reference geometry of the bed-crop target: camera 2 m above a 2 m × 0.9 m bed, 70° HFOV, 640×480.
 GEOMETRY = {"distance_m": 2.0, "hfov_deg": 70.0, "width": 640, "height": 480, "bed_length_m": 2.0, "bed_width_m": 0.9,
                 "margin": 0.10}
 
@@ -34,9 +34,8 @@ GEOMETRY = {"distance_m": 2.0, "hfov_deg": 70.0, "width": 640, "height": 480, "b
 # ------------------------------------------------------------------------------------------- interleaving
 
 # Pause after each timed configuration. numpy's OpenBLAS threads and a session with onnxruntime's spinning
-# defaults keep their cores busy for a few tens of ms after a call returns; whatever runs next then loses
-# ~20 % (266² fp32, one process, measured: 200 vs 159-169 ms right after a numpy MatMul, 165-171 ms with a
-# 0.05-0.2 s pause). The pause lets them go quiet so no configuration pays for its predecessor.
+# defaults keep their cores busy for a few tens of ms after a call returns, and whatever runs next would pay
+# for it (docs/depth-model.md, "Evidence"). The pause lets them go quiet.
 SETTLE_S = 0.2
 
 
@@ -65,7 +64,7 @@ def interleaved_orders(names):
 
 
 def bed_roi(geometry=GEOMETRY):
-    """Camera intrinsics and the bed rectangle (+margin) in camera pixels for the issue's reference geometry.
+    """Camera intrinsics and the bed rectangle (+margin) in camera pixels for the reference geometry.
 
     The camera looks straight down at the bed from `distance_m`, the bed's length along the image x axis.
     Returns (Intrinsics, Rect, metres per camera pixel on the mattress).

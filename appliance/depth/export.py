@@ -460,8 +460,8 @@ def fuse_gelu(in_path, out_path, num_heads, hidden_size):
     """onnxruntime.transformers' Gelu fusion only: Div-Erf-Add-Mul-Mul -> one com.microsoft Gelu kernel.
 
     Its other fusions are left off on purpose: BiasGelu and SkipLayerNormalization take the bias Add that
-    onnxruntime otherwise folds into a Gemm with the MatMul, and the graph ran slower with them (measured,
-    see docs/depth-model.md §4). Attention fusion does not match DINOv2's graph in onnxruntime 1.32.
+    onnxruntime otherwise folds into a Gemm with the MatMul, and the graph ran slower with them
+    (docs/depth-model.md, "Evidence"). Attention fusion does not match DINOv2's graph in onnxruntime 1.32.
     """
     from onnxruntime.transformers import optimizer
     from onnxruntime.transformers.fusion_options import FusionOptions
@@ -587,8 +587,8 @@ def export_model(out_path, height, width, *, checkpoint=None, random_arch=None, 
             fused = os.path.join(tmp, "fused.onnx")
             a = ARCHITECTURES.get(arch_name, {"num_attention_heads": 0, "hidden_size": 0})  # 0: detect
             # Dynamic int8 quantises MatMul weights only: a fused Attention node would keep its QKV projection
-            # in fp32, and that graph was no faster than dynamic int8 without the fusion (CPU 141 vs 132 ms a
-            # frame at 266², load 9, docs/depth-model.md §4). Static int8 gained from it (110 vs 133 ms).
+            # in fp32, and that graph was no faster; static int8 gains from the fusion (docs/depth-model.md,
+            # "Evidence").
             stats = optimize_graph(current, fused, a["num_attention_heads"], a["hidden_size"], tmp,
                                    attention=None if quantize == "dynamic" else "Attention")
             logger.info("--optimize: %s", stats)

@@ -27,7 +27,7 @@ def crop_input_size(rect, intrinsics, far_z_m, pixel_m, max_pixels, min_side=2 *
     rect : Rect in camera pixels (the bed crop)
     intrinsics : Intrinsics of the camera image
     far_z_m : float > 0, metres: optical-axis depth of the farthest mattress corner
-    pixel_m : float > 0, metres: the coarsest bed pixel wanted (the issue's "effective bed resolution")
+    pixel_m : float > 0, metres: the coarsest bed pixel wanted (the "effective bed resolution")
     max_pixels : int, the pixel budget (e.g. the manifest's input_height * input_width)
 
     Returns
@@ -238,8 +238,8 @@ def model_rect(frame_shape, roi, out_height, out_width):
 def _resize(crop, out_height, out_width):
     """Area-average shrink without aliasing, fast: exact k× block average, then bilinear for the rest (< 2×).
 
-    OpenCV's INTER_AREA is ~10× faster for an integer ratio than for a fractional one (2 ms vs 0.2 ms for
-    640² -> 266² here, against a 5 % overhead budget). Both steps keep pixel centres aligned, so the result
+    OpenCV's INTER_AREA is much faster for an integer ratio than for a fractional one (docs/depth-model.md,
+    "Evidence"). Both steps keep pixel centres aligned, so the result
     is the same geometric map as a single resize and `crop_intrinsics` holds exactly.
     """
     import cv2

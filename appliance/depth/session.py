@@ -20,7 +20,7 @@ from . import metric, preprocess
 from .preprocess import Rect
 
 # Pixels a relative model's per-frame scale re-fit uses (evenly subsampled): a plane's two unknowns need few,
-# measured at 266² (load ~2): 9.3 ms/frame with 20000 pixels, 2.2-2.7 ms with 3000.
+# and the fit's cost grows with them (docs/depth-model.md, "Evidence").
 REFIT_MAX_PIXELS = 3000
 
 logger = logging.getLogger(__name__)
@@ -88,9 +88,8 @@ def session_options(threads, spin=False):
     so.enable_cpu_mem_arena = True
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
     if spin:
-        # Spin only inside a run: without this the workers busy-wait ~45 ms after each frame (measured:
-        # 46 ms of CPU in the 300 ms after a run at 266², 0.1 ms with it), on the cores the camera-rate
-        # threads need between keyframes.
+        # Spin only inside a run: without this the workers busy-wait for tens of ms after each frame, on the
+        # cores the camera-rate threads need between keyframes (docs/depth-model.md, "Evidence").
         so.add_session_config_entry("session.force_spinning_stop", "1")
     so.log_severity_level = 3
     return so
@@ -229,8 +228,8 @@ class DepthEstimator:
         """(Re)create the session for input size `hw` = (H, W) and check its input and output shapes.
 
         A dynamic-size graph gets its symbolic sides fixed (onnxruntime free-dimension overrides): onnxruntime
-        then folds the shape arithmetic and plans memory once, as for a fixed-size export (measured within a
-        few % of it; a session left dynamic was 17-37 % slower, docs/depth-model.md).
+        then folds the shape arithmetic and plans memory once, as for a fixed-size export; a session left
+        dynamic is much slower (docs/depth-model.md, "Evidence").
         """
         m = self.manifest
         so = session_options(self.session_threads, self._spin)

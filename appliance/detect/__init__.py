@@ -9,7 +9,7 @@ Monitor(detector_config=None, alarm_config=None) / Monitor.from_settings(setting
 Detector(config).update(signals) -> Observation | None
     The windowed front end alone (resampling, features, rules).
 step(state, input, now) -> (state, actions), initial_state(config), Fault, Command, AlarmConfig
-    The pure alarm state machine (DESIGN §6).
+    The pure alarm state machine (states: docs/contracts.md).
 window_features(...), resolvable_band(fps)
     The features of one window; the clonic band a frame rate can resolve.
 """

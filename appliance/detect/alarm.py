@@ -1,4 +1,4 @@
-"""Alarm state machine (DESIGN §6) as a pure transition ``step(state, input, now) -> (state, actions)``.
+"""Alarm state machine (docs/contracts.md, "Alarm states") as a pure transition ``step(state, input, now) -> (state, actions)``.
 
 The machine owns no clock and performs no I/O: the caller passes ``now`` (seconds on the pipeline clock)
 and performs the returned actions (event dicts, per docs/ARCHITECTURE.md "Alarm events"; the shell adds
