@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from appliance.depth.benchmark import SETTLE_S, _run_json_worker, interleaved_orders
-from appliance.depth.flops import numpy_peak_run, peak_session, count_flops, flops_by_kind, op_category
+from appliance.depth.flops import count_flops, flops_by_kind, numpy_peak_run, op_category, peak_session
 
 
 def profile_ops(model, threads=2, frames=5):

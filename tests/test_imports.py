@@ -10,7 +10,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("appliance", "firmware_bridge", "bench")
 # Tooling or hardware modules whose top-level imports need what the daemon's venv may lack.
