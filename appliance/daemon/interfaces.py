@@ -4,13 +4,14 @@
 double (a double that lacks a method fails loudly instead of silently turning a feature off).
 """
 
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from ..vocab import Intrinsics, Rect
 
 
+@runtime_checkable
 class Analyzer(Protocol):
     """Core + detector + alarm machine. Every event-returning method returns a list of event dicts."""
 
@@ -50,6 +51,7 @@ class Analyzer(Protocol):
         """The camera-rate motion channel's figures for `nocturne status`, or None without one."""
 
 
+@runtime_checkable
 class Estimator(Protocol):
     """The depth model on camera images (inside the capture -> keyframes privacy zone)."""
 
