@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import RecordingError
-from .npyfile import NpyAppender, frame_counts, read_npy_header, write_json_atomic
+from .npyfile import NpyAppender, check_times, frame_counts, read_npy_header, write_json_atomic
 from .vocab import Intrinsics
 
 MOTION_DIR = "motion"
@@ -244,14 +244,7 @@ class MotionStream:
         self.flow = self._maps["flow"]
         self.fields = {k: v for k, v in self._maps.items() if k not in ("t", "flow")}
         tpath = self.path / "t.npy"
-        if not np.all(np.isfinite(self.t)):
-            i = int(np.flatnonzero(~np.isfinite(self.t))[0])
-            raise RecordingError(f"{tpath}: t[{i}] = {self.t[i]} is not finite")
-        bad = np.flatnonzero(np.diff(self.t) <= 0)
-        if bad.size:
-            i = int(bad[0]) + 1
-            raise RecordingError(f"{tpath}: t is not strictly increasing: t[{i}] = {float(self.t[i])} after "
-                                 f"t[{i - 1}] = {float(self.t[i - 1])}")
+        check_times(self.t, tpath)
         for name, kind in self.kinds.items():
             if kind == "str" and len(self):
                 codes = np.asarray(self.fields[name], dtype=np.float64)

@@ -126,3 +126,15 @@ def frame_counts(directory, heads, complete):
                                  "(truncated file)")
         counts[name] = shape[0] if complete else whole
     return counts
+
+
+def check_times(t, path):
+    """`RecordingError` naming `path` and the index unless the times `t` are finite and strictly increasing."""
+    if not np.all(np.isfinite(t)):
+        i = int(np.flatnonzero(~np.isfinite(t))[0])
+        raise RecordingError(f"{path}: t[{i}] = {t[i]} is not finite")
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise RecordingError(f"{path}: t is not strictly increasing: t[{i}] = {float(t[i])} after "
+                             f"t[{i - 1}] = {float(t[i - 1])}")

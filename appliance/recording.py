@@ -23,11 +23,12 @@ import numpy as np
 
 from .errors import RecordingError
 from .motion_stream import FLOW_DTYPES, MOTION_DIR, MOTION_FORMAT, MotionStream, MotionWriter, field_storage
-from .npyfile import (  # (write_json_atomic: as before)
+from .npyfile import (
     NpyAppender,
+    check_times,
     frame_counts,
     read_npy_header,
-    write_json_atomic,
+    write_json_atomic,  # also importable from here, as before
 )
 from .vocab import Intrinsics  # also importable from here, as before
 
@@ -323,14 +324,7 @@ class Recording:
         tpath = self.path / "t.npy"
         if len(self.t) == 0:
             raise RecordingError(f"{self.path}: holds no frames")
-        if not np.all(np.isfinite(self.t)):
-            i = int(np.flatnonzero(~np.isfinite(self.t))[0])
-            raise RecordingError(f"{tpath}: t[{i}] = {self.t[i]} is not finite")
-        bad = np.flatnonzero(np.diff(self.t) <= 0)
-        if bad.size:
-            i = int(bad[0]) + 1
-            raise RecordingError(f"{tpath}: t is not strictly increasing: t[{i}] = {self.t[i]!r} after "
-                                 f"t[{i - 1}] = {self.t[i - 1]!r}")
+        check_times(self.t, tpath)
         # A recording where no frame has a single valid pixel is useless and usually a unit mix-up.
         idx = np.unique(np.linspace(0, len(self) - 1, min(len(self), 32)).astype(int))
         if not any(self._has_valid(i) for i in idx) and not any(self._has_valid(i) for i in range(len(self))):
