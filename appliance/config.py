@@ -56,15 +56,14 @@ class DepthSettings:
     threads: int = opt(2, ge=1, le=64, doc="onnxruntime intra-op threads.")
     provider: str = opt("cpu", doc="Execution provider.", choices=("cpu", "openvino", "auto"))
     spin_threads: bool = opt(False, doc="Let onnxruntime's threads busy-wait between the kernels of a frame (not "
-                                        "between frames): faster alone, slower inside the daemon (measured: "
-                                        "keyframes 1.1x as long), as it takes the camera and motion threads' cores.")
+                                        "between frames): faster alone, slower inside the daemon, as it takes the "
+                                        "camera and motion threads' cores (docs/depth-model.md, Evidence).")
     frames_in_flight: int = opt(2, ge=1, le=4,
                                 doc="Keyframes the model works on at once (at most `threads`), each with threads / "
                                     "frames_in_flight intra-op threads: one core per frame wastes no wake-up between "
-                                    "kernels. Measured on 2 cores, 2 against 1: 1.06-1.5x the frames per second at "
-                                    "266x266 (each frame 1.3-1.8x as long); in the daemon at the bed crop fewer "
-                                    "keyframes skipped, the same CPU, a keyframe decided 9-14 ms later, and a stuck "
-                                    "keyframe no longer stops depth. 1: the shortest keyframe latency.")
+                                    "kernels, more frames per second for a somewhat longer keyframe, and a stuck "
+                                    "keyframe no longer stops depth (docs/depth-model.md, Evidence). 1: the "
+                                    "shortest keyframe latency.")
     keyframe_fps: float = opt(3.0, unit="frames/s", gt=0.0, le=60.0,
                               doc="Most depth frames per second; the camera-rate motion channel fills in.")
     crop_to_bed: bool = opt(True, doc="Once calibrated, run the model on the bed region only (fewer tokens). "
