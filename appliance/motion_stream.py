@@ -188,6 +188,28 @@ class MotionStream:
         self.scale = None if scale is None else float(scale)
         self.intrinsics = self._intrinsics(mpath, "intrinsics", (self.width, self.height))
         self.camera_intrinsics = self._intrinsics(mpath, "camera", None)
+        want = self._field_specs(mpath, desc)
+        self.complete = complete
+        self.strings = {}
+        heads, n = self._open_heads(want, complete)
+        self._maps = {}
+        for name, spec in want.items():
+            if name in heads:
+                dtype, shape, offset = heads[name]
+                self._maps[name] = np.memmap(self.path / f"{name}.npy", dtype=dtype, mode="r", offset=offset,
+                                             shape=(n, *shape[1:])) if n else np.zeros((0, *shape[1:]), dtype)
+            else:
+                dtype, shape = (np.dtype(np.float16), (self.height, self.width, 2)) if name == "flow" else spec
+                self._maps[name] = np.zeros((0, *shape), dtype)
+        self.t = np.asarray(self._maps["t"], dtype=np.float64)
+        self.flow = self._maps["flow"]
+        self.fields = {k: v for k, v in self._maps.items() if k not in ("t", "flow")}
+        tpath = self.path / "t.npy"
+        check_times(self.t, tpath)
+        self._check_string_codes()
+
+    def _field_specs(self, mpath, desc):
+        """{name: (dtype, frame shape)} of the stream's files (flow's from the grid), kinds in `self.kinds`."""
         fields = desc.get("fields", {})
         if not isinstance(fields, dict):
             raise RecordingError(f"{mpath}: field 'motion.fields' is {fields!r}, expected an object")
@@ -207,9 +229,10 @@ class MotionStream:
                 raise RecordingError(f"{mpath}: field 'motion.fields.{name}' is {spec!r}: motion fields are "
                                      f"floating point, of kind {', '.join(FIELD_KINDS)} (scalars but 'array')")
             self.kinds[name] = kind
-        self.complete = complete
-        self.strings = {}
-        self._maps = {}
+        return want
+
+    def _open_heads(self, want, complete):
+        """({name: npy header} of the files that hold whole frames, their frame count N)."""
         if not self.path.is_dir():
             if complete:
                 raise RecordingError(f"{self.path}: missing (meta.json describes a motion stream)")
@@ -232,19 +255,10 @@ class MotionStream:
                 if self.strings is None:
                     heads, self.strings = {}, {}
             n = self._frame_count(heads, want) if heads else 0
-        for name, spec in want.items():
-            if name in heads:
-                dtype, shape, offset = heads[name]
-                self._maps[name] = np.memmap(self.path / f"{name}.npy", dtype=dtype, mode="r", offset=offset,
-                                             shape=(n, *shape[1:])) if n else np.zeros((0, *shape[1:]), dtype)
-            else:
-                dtype, shape = (np.dtype(np.float16), (self.height, self.width, 2)) if name == "flow" else spec
-                self._maps[name] = np.zeros((0, *shape), dtype)
-        self.t = np.asarray(self._maps["t"], dtype=np.float64)
-        self.flow = self._maps["flow"]
-        self.fields = {k: v for k, v in self._maps.items() if k not in ("t", "flow")}
-        tpath = self.path / "t.npy"
-        check_times(self.t, tpath)
+        return heads, n
+
+    def _check_string_codes(self):
+        """Every string field holds indices into its vocabulary (`strings.json`)."""
         for name, kind in self.kinds.items():
             if kind == "str" and len(self):
                 codes = np.asarray(self.fields[name], dtype=np.float64)
