@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from ..vocab import Intrinsics, Rect
 from .flops import (
     count_flops,
     flops_by_kind,
@@ -69,9 +70,6 @@ def bed_roi(geometry=GEOMETRY):
     The camera looks straight down at the bed from `distance_m`, the bed's length along the image x axis.
     Returns (Intrinsics, Rect, metres per camera pixel on the mattress).
     """
-    from ..recording import Intrinsics
-    from .preprocess import Rect
-
     g = geometry
     intr = Intrinsics.from_fov(g["width"], g["height"], g["hfov_deg"])
     m_per_px = g["distance_m"] / intr.fx
@@ -102,30 +100,6 @@ def _rss_mb():
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-class _TimedSession:
-    """Wraps the stage's onnxruntime session to time session.run alone (bench only), so that the stage's own
-    pre- and post-processing is measured directly: stage time minus the run inside it (per calling thread,
-    for frames in flight)."""
-
-    def __init__(self, sess):
-        self._sess = sess
-        self._last = threading.local()
-
-    @property
-    def last(self):
-        return getattr(self._last, "s", 0.0)
-
-    def run(self, *args, **kwargs):
-        t = time.perf_counter()
-        try:
-            return self._sess.run(*args, **kwargs)
-        finally:
-            self._last.s = time.perf_counter() - t
-
-    def __getattr__(self, name):
-        return getattr(self._sess, name)
 
 
 def _concurrently(fn, n):
@@ -172,17 +146,7 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
     threads each); a configuration's time per frame is the wall time of the whole batch over its frames
     (throughput), and each frame's own time is kept as its latency.
     """
-    from ..recording import Intrinsics
-    from .metric import DisparityScale
-    from .preprocess import Rect
-    from .session import (
-        DepthEstimator,
-        DepthStage,
-        fix_malloc_threshold,
-        frames_at_once,
-        pin_input_size,
-        session_options,
-    )
+    from .session import frames_at_once
 
     g = GEOMETRY
     intr = Intrinsics.from_fov(g["width"], g["height"], g["hfov_deg"])
@@ -190,24 +154,11 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
     rss0 = _rss_mb()
     n = frames_at_once(in_flight, threads)   # as DepthEstimator
     result = {"mode": mode, "threads": threads, "frames": frames, "rss_before_model_mb": rss0, "in_flight": n}
-    stage = DepthStage(DepthEstimator(model, threads=threads, provider=provider, frames_in_flight=n),
-                       scale=DisparityScale(1.0, 0.0, "bench"))
-    session_threads = stage.estimator.session_threads
-    providers = result["providers"] = stage.estimator._session.get_providers()
-    if roi:
-        hw = None
-        if stage.estimator.dynamic:   # the size the daemon gives the crop ([depth] crop_pixel_m at the bed's depth)
-            from ..config import DepthSettings
-            from .preprocess import crop_input_size
-
-            dh, dw = stage.estimator.default_hw
-            hw, _ = crop_input_size(Rect(*roi), intr, g["distance_m"], DepthSettings().crop_pixel_m, dh * dw)
-        stage.set_roi(Rect(*roi), input_hw=hw)
+    stage = _bench_stage(model, threads, provider, n, roi, intr)
+    result["providers"] = stage.estimator.session_providers
     result["input_hw"] = [int(v) for v in stage.estimator.input_hw]
-    rect = stage.estimator.input_rect((g["height"], g["width"]), stage._crop(imgs[0]))
+    rect = stage.estimator.input_rect((g["height"], g["width"]), stage.crop_rect(imgs[0]))
     result["input_rect"] = [rect.x0, rect.y0, rect.x1, rect.y1]
-    timed = _TimedSession(stage.estimator._session)
-    stage.estimator._session = timed
     inside, inside_lock = [0, 0], threading.Lock()   # frames inside the stage now, the most at once
 
     def stage_frame(i):   # (this frame's own time, the stage's work in it besides session.run)
@@ -221,43 +172,79 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
             dt = time.perf_counter() - t
             with inside_lock:
                 inside[0] -= 1
-        return dt, dt - timed.last
+        return dt, dt - stage.estimator.last_run_s
 
-    def batch(one):
-        return lambda i: _concurrently(lambda k: one(i + k), n)
-
-    def frame(f):
-        def one(_):
-            t = time.perf_counter()
-            f()
-            return time.perf_counter() - t, 0.0
-        return one
-    runs = {"stage": batch(stage_frame)}
+    runs = {"stage": _batch(stage_frame, n)}
     if mode == "overhead":
-        import onnxruntime as ort
+        result.update(_add_bare_runs(runs, model, stage, threads, n, stage.estimator.input_tensor(imgs[0], rect)))
+    result.update(_timed_rounds(runs, frames, n))
+    result["stage_max_in_flight"] = inside[1]
+    result["peak_rss_mb"] = _rss_mb()
+    return result
 
-        from .manifest import read_manifest
 
-        m = read_manifest(model)
-        fix_malloc_threshold()
-        # The bare session is the stage's session without the stage: the same options, and for a dynamic-size
-        # graph the same free-dimension overrides (left symbolic it ran 1.12-1.15x as long as the stage did,
-        # which read as a negative overhead and charged the model's GFLOP/s for it).
-        so = session_options(session_threads)
-        if m.dynamic_size:
-            pin_input_size(so, stage.estimator.input_hw)
-        bare = ort.InferenceSession(model, sess_options=so, providers=providers)
-        result["bare_input_shape"] = list(bare.get_inputs()[0].shape)
-        default = _defaults_session(model, session_threads, providers)
-        feed = {m.input_name: stage.estimator._tensor(imgs[0], rect)}
-        peak_run, peak_flops = peak_session(threads)
-        np_run, _ = numpy_peak_run()
-        # The peaks time themselves: best of 10 back to back after a warm run. A single MatMul right after a
-        # 100 MB model is cold and measures ~40 % below the steady peak, which would flatter the model.
-        runs.update({"bare": batch(frame(lambda: bare.run(None, feed))),
-                     "defaults": batch(frame(lambda: default.run(None, feed))),
-                     "peak_ort": lambda i: _steady(peak_run), "peak_numpy": lambda i: _steady(np_run)})
-        result["peak_flops"] = peak_flops
+def _bench_stage(model, threads, provider, n, roi, intr):
+    """The depth stage as the daemon builds it (a fixed disparity scale), on the bed crop `roi` if given."""
+    from .metric import DisparityScale
+    from .session import DepthEstimator, DepthStage
+
+    stage = DepthStage(DepthEstimator(model, threads=threads, provider=provider, frames_in_flight=n),
+                       scale=DisparityScale(1.0, 0.0, "bench"))
+    if roi:
+        hw = None
+        if stage.estimator.dynamic:   # the size the daemon gives the crop ([depth] crop_pixel_m at the bed's depth)
+            from ..config import DepthSettings
+            from .preprocess import crop_input_size
+
+            dh, dw = stage.estimator.default_hw
+            hw, _ = crop_input_size(Rect(*roi), intr, GEOMETRY["distance_m"], DepthSettings().crop_pixel_m, dh * dw)
+        stage.set_roi(Rect(*roi), input_hw=hw)
+    return stage
+
+
+def _batch(one, n):
+    """A configuration's round: `n` frames at once, each timed by `one(frame index)`."""
+    return lambda i: _concurrently(lambda k: one(i + k), n)
+
+
+def _frame(f):
+    def one(_):
+        t = time.perf_counter()
+        f()
+        return time.perf_counter() - t, 0.0
+    return one
+
+
+def _add_bare_runs(runs, model, stage, threads, n, tensor):
+    """Add the bare session, onnxruntime's defaults and the two matmul peaks to `runs`; their facts."""
+    import onnxruntime as ort
+
+    from .manifest import read_manifest
+    from .session import fix_malloc_threshold, pin_input_size, session_options
+
+    m = read_manifest(model)
+    fix_malloc_threshold()
+    session_threads, providers = stage.estimator.session_threads, stage.estimator.session_providers
+    # The bare session is the stage's session without the stage: the same options, and for a dynamic-size
+    # graph the same free-dimension overrides (docs/depth-model.md, Evidence).
+    so = session_options(session_threads)
+    if m.dynamic_size:
+        pin_input_size(so, stage.estimator.input_hw)
+    bare = ort.InferenceSession(model, sess_options=so, providers=providers)
+    default = _defaults_session(model, session_threads, providers)
+    feed = {m.input_name: tensor}
+    peak_run, peak_flops = peak_session(threads)
+    np_run, _ = numpy_peak_run()
+    # The peaks time themselves: best of 10 back to back after a warm run (a single cold MatMul right after a
+    # large model measures well below the steady peak, which would flatter the model).
+    runs.update({"bare": _batch(_frame(lambda: bare.run(None, feed)), n),
+                 "defaults": _batch(_frame(lambda: default.run(None, feed)), n),
+                 "peak_ort": lambda i: _steady(peak_run), "peak_numpy": lambda i: _steady(np_run)})
+    return {"bare_input_shape": list(bare.get_inputs()[0].shape), "peak_flops": peak_flops}
+
+
+def _timed_rounds(runs, frames, n):
+    """Time every configuration of `runs` in interleaved rounds (two warm-up rounds first); per-run lists."""
     times = {k: [] for k in runs}
     cpu = {k: [] for k in runs}
     latency = {k: [] for k in runs}
@@ -283,6 +270,7 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
                     latency[name] += [x[0] for x in got]
                 if name == "stage":
                     pre_post += [x[1] for x in got]
+    result = {}
     for name, ts in times.items():
         result[f"{name}_ms"] = [1e3 * x for x in ts]
         # CPU time of all this process's threads: with workers that sleep instead of spinning, the work the
@@ -293,8 +281,6 @@ def worker(mode, model, threads, frames, roi, provider="cpu", in_flight=1):
     for name, ts in peak_median.items():
         result[f"{name}_median_ms"] = [1e3 * x for x in ts]
     result["pre_post_ms"] = [1e3 * x for x in pre_post]
-    result["stage_max_in_flight"] = inside[1]
-    result["peak_rss_mb"] = _rss_mb()
     return result
 
 
@@ -420,8 +406,6 @@ def bench_model(model, threads=2, frames=10, roi=None, peak=None, rss_runs=3, pr
         "file_mb": os.path.getsize(model) / 1e6,
     }
     if ov.get("input_rect"):
-        from ..recording import Intrinsics
-
         g = GEOMETRY
         intr = Intrinsics.from_fov(g["width"], g["height"], g["hfov_deg"])
         x0, _y0, x1, _y1 = ov["input_rect"]

@@ -11,6 +11,7 @@ import dataclasses
 import logging
 import os
 import threading
+import time
 
 import numpy as np
 
@@ -210,6 +211,7 @@ class DepthEstimator:
         self.session_threads = max(1, int(threads) // self.frames_in_flight)
         self._spin = spin
         self._gate = _RunGate()
+        self._timing = threading.local()   # the calling thread's last session.run, s (the benchmark's hook)
         fix_malloc_threshold()
         m = self.manifest
         self.default_hw = (m.input_height, m.input_width)
@@ -289,16 +291,33 @@ class DepthEstimator:
         m = self.manifest
         return preprocess.make_input(frame, rect, *self.input_hw, m.mean, m.std)
 
+    def input_tensor(self, frame, rect):
+        """The (1, 3, H, W) float32 model input of `rect` of `frame`, as `infer` feeds the session."""
+        return self._tensor(frame, rect)
+
+    @property
+    def session_providers(self):
+        """The execution providers the open session really uses (after any fallback)."""
+        return self._session.get_providers()
+
+    @property
+    def last_run_s(self):
+        """Seconds the calling thread's last inference spent in the session itself (0.0 before one)."""
+        return getattr(self._timing, "s", 0.0)
+
     def run_tensor(self, tensor):
         """Run the model on a prepared (1, 3, H, W) float32 input; (H, W) float32 output, or ModelError if not finite."""
         with self._gate.run():
             return self._run(tensor)
 
     def _run(self, tensor):
+        t0 = time.perf_counter()
         try:
             out = self._session.run([self._output_name], {self._input_name: tensor})[0]
         except Exception as exc:  # noqa: BLE001 (third-party loaders raise many types)
             raise ModelError(f"{self.path}: inference failed: {exc}") from None
+        finally:
+            self._timing.s = time.perf_counter() - t0
         out = out.reshape(self.input_hw)
         if not np.isfinite(out).all():
             bad = int(np.count_nonzero(~np.isfinite(out)))
@@ -427,6 +446,10 @@ class DepthStage:
 
     def reset_border(self):
         self._border = None
+
+    def crop_rect(self, frame):
+        """The part of `frame` the model is given: the bed crop (or the whole frame) within the dark border."""
+        return self._crop(frame)
 
     def _crop(self, frame):
         if self._border is None:
