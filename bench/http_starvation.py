@@ -1,6 +1,6 @@
 """The HTTP endpoint under a slowloris: the real daemon, a real broker, the reference firmware on a real pty.
 
-    python bench/http_starvation.py [--slow 200] [--hold 60] [--nofile 128] [--json OUT]
+    python -m bench.http_starvation [--slow 200] [--hold 60] [--nofile 128] [--json OUT]
 
 Two runs of `python -m appliance run` (speed 1) on the simulated night with a tonic-clonic seizure (the
 alarm comes ~30 s in), bound to 127.0.0.1, `osd_clients = ["127.0.0.2"]`, `osd_accept = true`, a token:
@@ -34,15 +34,14 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import numpy as np
 import paho.mqtt.client as mqtt
 
 from firmware_bridge.ptyrelay import PtyRelay
 from firmware_bridge.unitproc import UnitProcess
-from tests.mosquitto import Broker, free_port
-from tests.test_pipeline_support import write_config
+from tools.mosquitto import Broker, free_port
+from tests.helpers.pipeline import write_config
 
 PREFIX = "nocturne/bench"
 PHONE = "127.0.0.2"

@@ -1,6 +1,6 @@
 """int8 error and speed of each int8 scheme (appliance.depth.quantize.SCHEMES) on this machine.
 
-    PYTHONPATH=. python bench/int8_schemes.py [--size 266] [--config small] [--rounds 5] [--threads 2]
+    python -m bench.int8_schemes [--size 266] [--config small] [--rounds 5] [--threads 2]
                                               [--workdir DIR] [--json OUT.json]
 
 One random-weights DAV2 export (speed does not depend on the weights; the error inside the network is the
@@ -19,7 +19,6 @@ import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np
 

@@ -330,7 +330,7 @@ def test_the_daemon_calibrates_the_bed_on_the_oracle_through_its_own_path(tmp_pa
 
     from appliance.capture import RenderSource
     from appliance.pipeline import Pipeline
-    from tests.test_pipeline_support import ListOutput, settings_for
+    from tests.helpers.pipeline import ListOutput, settings_for
 
     scene = Scene(bed=(0.45, 0.8, 2.3))   # a single bed: the crop to it saves half the view
     path = str(tmp_path / "relative.onnx")

@@ -16,7 +16,7 @@ import pytest
 from appliance.config import ConfigError, HttpSettings, from_dict
 from appliance.outputs import http_status
 from appliance.outputs.http_status import HttpStatusOutput, host_allowed
-from tests.mosquitto import free_port
+from tools.mosquitto import free_port
 
 PHONE, OTHER = "127.0.0.2", "127.0.0.3"
 OSD_HEADERS = {"User-Agent": "Dalvik/2.1.0 (Linux; U; Android 14; Pixel 7)", "Connection": "Keep-Alive",
@@ -215,10 +215,10 @@ def test_a_repeated_acknowledgement_is_a_verdict_not_a_second_ack_event(tmp_path
     phone accepts the alarm, then the carer presses the HA button. One `ack` event everywhere; the button's
     message gets a `cmd_result` verdict saying it changed nothing."""
     from appliance.outputs.mqtt import MqttOutput
-    from tests.mosquitto import Broker, Subscriber, mosquitto_pub
+    from tools.mosquitto import Broker, Subscriber, mosquitto_pub
     from tests.test_mqtt import settings_for as mqtt_settings
     from tests.test_pipeline import _pipeline
-    from tests.test_pipeline_support import ListOutput
+    from tests.helpers.pipeline import ListOutput
 
     broker = Broker(tmp_path / "broker").start()
     listed = ListOutput()

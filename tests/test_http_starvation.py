@@ -18,7 +18,7 @@ import pytest
 
 from appliance.config import HttpSettings
 from appliance.outputs.http_status import BACKLOG, HttpStatusOutput
-from tests.mosquitto import free_port
+from tools.mosquitto import free_port
 from tests.test_http_accept import OSD_HEADERS, PHONE, request
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,8 +20,8 @@ from scipy.ndimage import gaussian_filter
 from appliance.depth.session import DepthFrame
 from appliance.outputs.eventlog import EventLogOutput
 from appliance.pipeline import Pipeline
-from tests.mosquitto import Broker, Subscriber
-from tests.test_pipeline_support import INTR, BedScene, FaultySource, ListOutput, MotionAnalyzer, settings_for
+from tools.mosquitto import Broker, Subscriber
+from tests.helpers.pipeline import INTR, BedScene, FaultySource, ListOutput, MotionAnalyzer, settings_for
 
 MARGIN = 0.15
 

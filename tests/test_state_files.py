@@ -6,7 +6,7 @@ import time
 
 from appliance.outputs.eventlog import EventLogOutput, read_events
 from appliance.pipeline import LATCH_FILE, Pipeline
-from tests.test_pipeline_support import BedScene, FaultySource, ListOutput, MotionAnalyzer, settings_for
+from tests.helpers.pipeline import BedScene, FaultySource, ListOutput, MotionAnalyzer, settings_for
 
 
 def _wait(pred, timeout):

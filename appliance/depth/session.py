@@ -11,6 +11,7 @@ import dataclasses
 import logging
 import os
 import threading
+import time
 
 import numpy as np
 
@@ -20,7 +21,7 @@ from . import metric, preprocess
 from .preprocess import Rect
 
 # Pixels a relative model's per-frame scale re-fit uses (evenly subsampled): a plane's two unknowns need few,
-# measured at 266² (load ~2): 9.3 ms/frame with 20000 pixels, 2.2-2.7 ms with 3000.
+# and the fit's cost grows with them (docs/depth-model.md, "Evidence").
 REFIT_MAX_PIXELS = 3000
 
 logger = logging.getLogger(__name__)
@@ -88,9 +89,8 @@ def session_options(threads, spin=False):
     so.enable_cpu_mem_arena = True
     so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
     if spin:
-        # Spin only inside a run: without this the workers busy-wait ~45 ms after each frame (measured:
-        # 46 ms of CPU in the 300 ms after a run at 266², 0.1 ms with it), on the cores the camera-rate
-        # threads need between keyframes.
+        # Spin only inside a run: without this the workers busy-wait for tens of ms after each frame, on the
+        # cores the camera-rate threads need between keyframes (docs/depth-model.md, "Evidence").
         so.add_session_config_entry("session.force_spinning_stop", "1")
     so.log_severity_level = 3
     return so
@@ -211,6 +211,7 @@ class DepthEstimator:
         self.session_threads = max(1, int(threads) // self.frames_in_flight)
         self._spin = spin
         self._gate = _RunGate()
+        self._timing = threading.local()   # the calling thread's last session.run, s (the benchmark's hook)
         fix_malloc_threshold()
         m = self.manifest
         self.default_hw = (m.input_height, m.input_width)
@@ -234,8 +235,8 @@ class DepthEstimator:
         """(Re)create the session for input size `hw` = (H, W) and check its input and output shapes.
 
         A dynamic-size graph gets its symbolic sides fixed (onnxruntime free-dimension overrides): onnxruntime
-        then folds the shape arithmetic and plans memory once, as for a fixed-size export (measured within a
-        few % of it; a session left dynamic was 17-37 % slower, docs/depth-model.md).
+        then folds the shape arithmetic and plans memory once, as for a fixed-size export; a session left
+        dynamic is much slower (docs/depth-model.md, "Evidence").
         """
         m = self.manifest
         so = session_options(self.session_threads, self._spin)
@@ -295,16 +296,33 @@ class DepthEstimator:
         m = self.manifest
         return preprocess.make_input(frame, rect, *self.input_hw, m.mean, m.std)
 
+    def input_tensor(self, frame, rect):
+        """The (1, 3, H, W) float32 model input of `rect` of `frame`, as `infer` feeds the session."""
+        return self._tensor(frame, rect)
+
+    @property
+    def session_providers(self):
+        """The execution providers the open session really uses (after any fallback)."""
+        return self._session.get_providers()
+
+    @property
+    def last_run_s(self):
+        """Seconds the calling thread's last inference spent in the session itself (0.0 before one)."""
+        return getattr(self._timing, "s", 0.0)
+
     def run_tensor(self, tensor):
         """Run the model on a prepared (1, 3, H, W) float32 input; (H, W) float32 output, or ModelError if not finite."""
         with self._gate.run():
             return self._run(tensor)
 
     def _run(self, tensor):
+        t0 = time.perf_counter()
         try:
             out = self._session.run([self._output_name], {self._input_name: tensor})[0]
         except Exception as exc:  # noqa: BLE001 (third-party loaders raise many types)
             raise ModelError(f"{self.path}: inference failed: {exc}") from None
+        finally:
+            self._timing.s = time.perf_counter() - t0
         out = out.reshape(self.input_hw)
         if not np.isfinite(out).all():
             bad = int(np.count_nonzero(~np.isfinite(out)))
@@ -378,6 +396,21 @@ class DepthStage:
                                   frames_in_flight=getattr(depth_settings, "frames_in_flight", 1)))
 
     @property
+    def dynamic(self):
+        """True when the model runs at any input size (its bed crop may get a size of its own)."""
+        return self.estimator.dynamic
+
+    @property
+    def default_hw(self):
+        """(H, W) of the whole view's model input (the manifest's)."""
+        return self.estimator.default_hw
+
+    @property
+    def input_hw(self):
+        """(H, W) the model runs at now."""
+        return self.estimator.input_hw
+
+    @property
     def ready(self):
         """True when process() can produce metres (metric model, or relative model with a scale)."""
         return self.estimator.kind == "metric" or self.scale is not None
@@ -418,6 +451,10 @@ class DepthStage:
 
     def reset_border(self):
         self._border = None
+
+    def crop_rect(self, frame):
+        """The part of `frame` the model is given: the bed crop (or the whole frame) within the dark border."""
+        return self._crop(frame)
 
     def _crop(self, frame):
         if self._border is None:

@@ -1,4 +1,4 @@
-"""Alarm state machine (DESIGN §6) as a pure transition ``step(state, input, now) -> (state, actions)``.
+"""Alarm state machine (docs/contracts.md, "Alarm states") as a pure transition ``step(state, input, now) -> (state, actions)``.
 
 The machine owns no clock and performs no I/O: the caller passes ``now`` (seconds on the pipeline clock)
 and performs the returned actions (event dicts, per docs/ARCHITECTURE.md "Alarm events"; the shell adds
@@ -32,9 +32,8 @@ Displayed state precedence (decided here, documented in docs/detector.md):
 
 from dataclasses import dataclass, field, replace
 
-OK, WARNING, ALARM, FAULT, MUTED = "OK", "WARNING", "ALARM", "FAULT", "MUTED"
-STATES = (OK, WARNING, ALARM, FAULT, MUTED)
-COMMANDS = ("ack", "mute", "unmute", "test")
+from ..vocab import ALARM, COMMANDS, FAULT, MUTED, OK, STATES, WARNING, AlarmEvent  # noqa: F401
+
 LEVELS = ("none", "warning", "alarm")
 
 
@@ -112,14 +111,23 @@ def displayed(st):
 
 
 def _event(now, event, st, kind, confidence=None, features=None, source="detector"):
-    return {"t": float(now), "event": event, "state": st.state, "kind": kind,
-            "confidence": None if confidence is None else float(confidence),
-            "features": dict(features or {}), "source": source}
+    return AlarmEvent(float(now), event, st.state, kind, None if confidence is None else float(confidence),
+                      dict(features or {}), source).as_dict()
 
 
 def _settle(st):
     d = displayed(st)
     return st if d == st.state else replace(st, state=d)
+
+
+def restore(st, kind, confidence, now):
+    """Raise again an alarm that stood, unacknowledged, before a restart: (state, [its `alarm` event]).
+
+    The event is marked ``restored`` (also among its features) so no one takes it for a new seizure.
+    """
+    st = _settle(replace(st, alarm_kind=str(kind), alarm_confidence=confidence, alarm_since=float(now),
+                         warning_kind=None))
+    return st, [_event(float(now), "alarm", st, str(kind), confidence, {"restored": True}) | {"restored": True}]
 
 
 def step(st, inp, now):
