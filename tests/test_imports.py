@@ -13,7 +13,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("appliance", "firmware_bridge", "bench")
 # Tooling or hardware modules whose top-level imports need what the daemon's venv may lack.
-NEEDS_EXTRA = {"firmware_bridge.unit.hal_machine": "machine"}
+NEEDS_EXTRA = {"firmware_bridge.unit.hal_machine": "machine",
+               "firmware_bridge.unit.hal_unix": "MicroPython's time.ticks_ms (it runs on the MicroPython port)"}
 
 
 

@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .camera import rot_x, rot_y, rot_z
+from .rotations import rot_x, rot_y, rot_z
 
 # Every degree of freedom and its neutral value (a person asleep on the back, arms along the body).
 DOFS = {

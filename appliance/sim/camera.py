@@ -13,6 +13,7 @@ import numpy as np
 
 from ..errors import SimulationError
 from ..recording import Intrinsics
+from .rotations import rot_x, rot_y, rot_z  # noqa: F401 (also imported from here)
 
 # Nominal mounts (position, aim point) for a bed whose mattress top is at `top` m. Why these: a bedside
 # camera is usually on a shelf or wall at the foot or side, ~1.3–1.5 m above the mattress, or on the ceiling.
@@ -23,21 +24,6 @@ PLACEMENTS = {
     "ceiling": ((0.0, 0.05, 2.5), (0.0, 0.05, 0.5)),
 }
 DEFAULT_HFOV_DEG = 70.0
-
-
-def rot_x(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], float)
-
-
-def rot_y(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], float)
-
-
-def rot_z(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], float)
 
 
 def look_at(position, target):
