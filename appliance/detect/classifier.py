@@ -61,6 +61,8 @@ class ClassifierConfig:
     alarm_active_s: float = 25.0        # ... for this long: ALARM (longer than any normal sleep movement)
     power_ratio_min: float = 6.0        # band power over 10 s this far above its quiet floor (pooled) ...
     power_min_regions: int = 2          # ... and in this many regions each ...
+    power_snr_min: float = 1.3          # ... while the last 4 s are this far above the floor ...
+    power_balance_min: float = 0.3      # ... and the motion fills both halves of the 10 s (not one burst) ...
     alarm_power_s: float = 12.0         # ... for this long: ALARM
     move_mps: float = 0.02              # "moving" for the alarm's auto-clear (and 2x the motion floor)
 
@@ -140,9 +142,10 @@ def conditions(f, cfg, upright=False, caregiver=None):
     pr = f.get("power_ratio", float("nan"))
     power = (not math.isnan(pr) and pr >= cfg.power_ratio_min and f.get("n_power", 0) >= cfg.power_min_regions
              and not upright)
-    # ... while the motion goes on (a single movement's burst fills the 10 s window for 10 s after it ended)
-    # and above an absolute minimum (clean depth's floor is no noise at all).
-    power = power and moving and f["band_rms_mps"] >= cfg.min_active_mps
+    # ... while this 4 s window still holds band motion above the floor (a single movement's burst fills the
+    # 10 s window for 10 s after it ended; a rhythm goes on).
+    power = power and not math.isnan(snr) and snr >= cfg.power_snr_min \
+        and f.get("power_balance", 1.0) >= cfg.power_balance_min
     # Tone without rhythm: a torso held risen while no rhythmic or thrashing condition holds (during the
     # clonic phase the torso bounces, which is not a tonic phase).
     tonic = tonic and not (single or clonic or hyper)

@@ -118,6 +118,7 @@ class Detector:
         self._hist_n = 0                 # analysis steps recorded in _hist (band RMS per region, motion)
         self._floor_cache, self._floor_at = None, 0
         self._power_floor = None
+        self._power_balance = 0.0
         self._acc = {}                   # condition -> leaky sustained duration, s
         self._lapse = {}                 # condition -> time it last held
         self._last_step = None
@@ -243,12 +244,20 @@ class Detector:
         before a full window."""
         if self._long_count < self._n_long:
             return None
-        x = self._long[self._long_pos:self._long_pos + self._n_long]
-        x = (x - x.mean(axis=0)) * self._long_win[:, None]
+        raw = self._long[self._long_pos:self._long_pos + self._n_long]
+        x = (raw - raw.mean(axis=0)) * self._long_win[:, None]
         spec = np.abs(np.fft.rfft(x, axis=0)) ** 2 / self._n_long
         f = np.fft.rfftfreq(self._n_long, 1.0 / self.fs)
         sel = (f >= max(band[0], self.cfg.power_lo_hz)) & (f <= band[1])
-        return spec[sel].sum(axis=0) if sel.any() else None
+        if not sel.any():
+            return None
+        # How evenly the window's band energy is spread over its two halves (pooled over the regions): a
+        # rhythm goes on through both, one movement's burst sits in one (1: even, 0: all in one half).
+        h = self._n_long // 2
+        d = np.diff(raw, axis=0)
+        e1, e2 = float(np.sum(d[:h] ** 2)), float(np.sum(d[h:] ** 2))
+        self._power_balance = min(e1, e2) / max(e1, e2, 1e-12)
+        return spec[sel].sum(axis=0)
 
     def _window(self):
         # Double-written ring: the last n samples, oldest first, are one contiguous slice.
@@ -314,6 +323,7 @@ class Detector:
         if power is not None and pfloor is not None:
             ratio = power / pfloor
             f["power_ratio"] = float(power.sum() / pfloor.sum())
+            f["power_balance"] = self._power_balance
             f["n_power"] = int(np.count_nonzero(ratio >= r.power_ratio_min))
         else:
             f["power_ratio"], f["n_power"] = math.nan, 0
