@@ -74,6 +74,7 @@ def signals_to_arrays(rows):
 class _Row:
     __slots__ = (
         "beside_area_m2",
+        "region_flow",
         "body_area_m2",
         "body_height_m",
         "motion_mps",

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from bench import envelope_suite as suite
-from bench.detector_eval import ATTRIBUTE_S, MATCH_AFTER_S, score_case, signals_to_arrays
+from bench.detector_eval import MATCH_AFTER_S, arrays_to_rows, score_case, signals_to_arrays
 
 BUMP_GRACE_S = 10.0
 BAND_HZ = (2.0, 6.0)
@@ -179,22 +179,11 @@ def prepare(args):
 
 # ----- stage 2 ---------------------------------------------------------------------------------------
 
-class _Row:
-    __slots__ = ("beside_area_m2", "body_area_m2", "body_height_m", "motion_mps", "occupied", "region_area",
-                 "region_flow", "region_height", "region_vz", "t", "valid")
-
-
 def rows_from_cache(a):
-    rows = []
-    for i in range(a["t"].size):
-        r = _Row()
-        r.t, r.valid, r.occupied = float(a["t"][i]), bool(a["valid"][i]), bool(a["occupied"][i])
-        r.body_height_m, r.motion_mps = float(a["body_height_m"][i]), float(a["motion_mps"][i])
-        r.body_area_m2, r.beside_area_m2 = float(a["body_area_m2"][i]), float(a["beside_area_m2"][i])
-        r.region_vz, r.region_height, r.region_area = a["region_vz"][i], a["region_height"][i], a["region_area"][i]
-        f = a["region_flow"][i]
+    """The cached samples as row objects (`detector_eval.arrays_to_rows`) with their region_flow."""
+    rows = arrays_to_rows(a)
+    for r, f in zip(rows, a["region_flow"]):
         r.region_flow = None if f[0] < 0 else f.astype(bool)
-        rows.append(r)
     return rows
 
 
