@@ -189,3 +189,34 @@ def test_an_alarm_clears_itself_after_observed_stillness_and_not_while_moving():
     long = synthetic.stream(20 + auto + 30, 10, [("clonic", 20, auto + 30, 3.5, 2.0, ALL, 0.08)])
     ev = _events(long)
     assert _first(ev, "alarm") is not None and _first(ev, "clear") is None
+
+
+# ------------------------------------------------------------------------------ sustained and band-power paths
+
+
+def test_sustained_vigorous_motion_alarms_only_after_it_outlasts_sleep_movements():
+    # Several regions moving hard but without a rhythm the 4 s window can name: 'active' holds, the path
+    # alone needs alarm_active_s, longer than any roll-over or scratching fit.
+    f = window(rhythmicity=0.1, n_rhythmic=0, bilateral=0, snr=1.5, peak_snr=1.8, motion_mps=0.05, n_moving=3)
+    c = conditions(f, CFG)
+    assert c["active"] and not (c["clonic"] or c["single"] or c["hyper"])
+    assert evidence_rate(c, CFG) == pytest.approx(1.0 / CFG.alarm_active_s)
+    assert CFG.alarm_active_s > 20.0
+    # One region only, or a caregiver beside the bed: not the sustained path.
+    assert not conditions(dict(f, n_moving=1, n_active=1), CFG)["active"]
+    assert not conditions(f, CFG, caregiver=True)["active"]
+
+
+def test_band_power_counts_a_rhythm_that_goes_on_not_a_burst_that_ended():
+    base = window(rhythmicity=0.2, n_rhythmic=0, bilateral=0, snr=1.6, peak_snr=2.0, motion_mps=0.01, n_moving=0,
+                  power_ratio=20.0, n_power=4, power_balance=0.8)
+    assert conditions(base, CFG)["power"]
+    assert evidence_rate(conditions(base, CFG), CFG) == pytest.approx(1.0 / CFG.alarm_power_s)
+    # The same power from one movement's burst in one half of the 10 s window, or with the last 4 s back at
+    # the noise floor: the movement is over.
+    assert not conditions(dict(base, power_balance=0.05), CFG)["power"]
+    assert not conditions(dict(base, snr=0.9), CFG)["power"]
+    # In one region only (a scratching arm), or below the ratio: no.
+    assert not conditions(dict(base, n_power=1), CFG)["power"]
+    assert not conditions(dict(base, power_ratio=2.0), CFG)["power"]
+
