@@ -8,7 +8,8 @@ import pytest
 
 from firmware_bridge import messages as M
 from firmware_bridge.link import RETRANSMIT_TRIES
-from tests.test_bedside_link import rig, wait_until  # noqa: F401 (the fixture)
+from tests.helpers import wait_until
+from tests.test_bedside_link import rig  # noqa: F401 (the fixture)
 
 pytestmark = pytest.mark.timeout(60)
 
