@@ -20,7 +20,8 @@ scored against truth.json exactly as bench/detector_eval.py scores (a seizure is
   core, so it tests our rules, vetoes and thresholds against a single band-power threshold);
   ``base-image``: the whole image's mean signed depth change per second (depth) or mean absolute grey change
   per second (two-rate), independent of our core. Each threshold is tuned on the TUNE split only: the lowest
-  that gives no false alarm there (x 1.05), one per configuration for every level.
+  that gives no false alarm there (x 1.05), one per configuration for every level; the ``@level`` rows
+  use a threshold tuned per level instead (a floor that knows the noise it will meet).
 - time blind: the share of time, after the first calibration and outside 10 s from the start of each real
   camera bump, in which the detector was given no sample (depth frames withheld by the core) or a
   ``camera-moved`` / ``no-plane`` fault stood.
@@ -373,20 +374,27 @@ def main(argv=None):
                                                                          a.cache, lv)]
         thr = {b: tune_baseline([(c, {"baseline": baseline_signal(x, b)}, tr) for c, x, tr in tune])
                for b in BASELINES}
+        # The same baselines with a threshold tuned per level (on that level's TUNE cases only): a floor that
+        # knows the noise it will meet, the stronger one to beat.
+        by_level = {lv: {b: tune_baseline([(c, {"baseline": baseline_signal(x, b)}, tr) for c, x, tr, _ in
+                                           load([c for c in cc if c["split"] == "tune"], a.cache, lv)])
+                         for b in BASELINES} for lv in suite.LEVELS}
         print(f"\n##### configuration {config}: baseline thresholds (tuned on TUNE) {thr}")
         for split in splits:
             for lv in suite.LEVELS:
                 data = load([c for c in cc if c["split"] == split], a.cache, lv)
                 if not data:
                     continue
-                ours, base, blinds, moved = [], {b: [] for b in BASELINES}, [], 0
+                ours, blinds, moved = [], [], 0
+                base = {b: [] for b in BASELINES} | {f"{b}@level": [] for b in BASELINES}
                 for case, arr, truth, faults in data:
                     case = {"tilt_deg": 0.0, **case}
                     ours.append(score_case(case, truth, run_detector(arr, faults)))
                     for b in BASELINES:
-                        if thr[b] is not None:
-                            ts, ps = band_power(baseline_signal(arr, b))
-                            base[b].append(score_case(case, truth, band_power_alarms(ts, ps, thr[b])))
+                        ts, ps = band_power(baseline_signal(arr, b))
+                        for name, th in ((b, thr[b]), (f"{b}@level", by_level[lv][b])):
+                            if th is not None:
+                                base[name].append(score_case(case, truth, band_power_alarms(ts, ps, th)))
                     blinds.append(blind_share(arr, faults, truth))
                     if case["group"] == "seizure":
                         moved += sum(1 for f in faults if f["active"] and f["kind"] == "camera-moved")
