@@ -42,19 +42,23 @@ def test_unacknowledged_press_is_reported_exhausted_once_and_still_retried_until
 
 def test_pending_presses_beyond_the_queue_drop_the_oldest_and_the_rest_arrive_in_order():
     b = Bench()
-    for _ in range(FW.MAX_PENDING + 3):   # no host yet: every press waits
-        _press(b)
+    # No host yet: every press waits. The three oldest are MUTE presses, the rest ACK: which ones arrive
+    # tells which were dropped (a SEQ is given at first transmission, PROTOCOL.md, so SEQs cannot).
+    for i in range(FW.MAX_PENDING + 3):
+        _press(b, "mute" if i < 3 else "ack")
     assert b.sent("BUTTON") == [] and len(b.unit.pending) == FW.MAX_PENDING
     b.hello()
-    delivered = []
+    delivered, seqs = [], []
     for _ in range(FW.MAX_PENDING + 2):
         b.run(20)
-        fresh = [m for m in b.sent("BUTTON") if m.seq not in delivered]
+        fresh = [m for m in b.sent("BUTTON") if m.seq not in seqs]
         if not fresh:
             break
-        delivered.append(fresh[0].seq)
+        seqs.append(fresh[0].seq)
+        delivered.append(fresh[0].fields["button"] if hasattr(fresh[0], "fields") else fresh[0].button)
         b.host(M.H_ACK, seq=fresh[0].seq)
         b.run(5)
-    # Unit sequence numbers 1..11 were used; 1..3 (the oldest) were dropped.
-    assert delivered == list(range(4, FW.MAX_PENDING + 4)), delivered
+    # The newest MAX_PENDING presses (all ACK) arrived, in order, under consecutive SEQs; the MUTEs were dropped.
+    assert delivered == [M.BUTTON_ACK] * FW.MAX_PENDING, delivered
+    assert seqs == list(range(seqs[0], seqs[0] + FW.MAX_PENDING)), seqs
     assert b.unit.pending == []

@@ -8,7 +8,7 @@ import pytest
 
 from firmware_bridge import messages as M
 from firmware_bridge.link import RETRANSMIT_TRIES
-from tests.helpers import wait_until
+from tests.helpers import wait_for as wait_until  # returns the value (truthy) or the last falsy one
 from tests.test_bedside_link import rig  # noqa: F401 (the fixture)
 
 pytestmark = pytest.mark.timeout(60)

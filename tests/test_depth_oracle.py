@@ -356,9 +356,9 @@ def test_the_daemon_calibrates_the_bed_on_the_oracle_through_its_own_path(tmp_pa
         cal = out.wait_for("calibrated", timeout=30.0)
         assert cal is not None, p.snapshot()
         end = time.monotonic() + 15.0
-        while time.monotonic() < end and p.estimator._roi is None:
+        while time.monotonic() < end and p.models.estimator._roi is None:
             time.sleep(0.1)
-        roi = p.estimator._roi
+        roi = p.models.estimator._roi
         time.sleep(2.0)
         signals = p.analyzer.last_signals
     finally:

@@ -51,10 +51,23 @@ class TexturedNight(BedScene):
             return self.by_key[np.ascontiguousarray(image).tobytes()]
 
 
-class TrueDepthEstimator:
-    """A depth stage that knows the scene: returns the true depth of the frame it is given (depth-derived only)."""
+class _MetricWholeFrame:
+    """What a metric, fixed-size model on the whole frame answers to the daemon (`daemon.interfaces.Estimator`)."""
 
     ready = True
+    bed_plane = None
+    dynamic = False
+    default_hw = input_hw = None
+
+    def calibrate(self, image, intrinsics, distance_m):
+        """A metric model needs no calibration."""
+
+    def set_roi(self, roi, bed_mask=None, input_hw=None):
+        """The whole frame is always used."""
+
+
+class TrueDepthEstimator(_MetricWholeFrame):
+    """A depth stage that knows the scene: returns the true depth of the frame it is given (depth-derived only)."""
 
     def __init__(self, scene):
         self.scene = scene
@@ -63,10 +76,8 @@ class TrueDepthEstimator:
         return DepthFrame(np.asarray(self.scene.true_depth(image), np.float32).copy(), intrinsics)
 
 
-class CopyingEstimator:
+class CopyingEstimator(_MetricWholeFrame):
     """A leaking stand-in: 'depth' that is a scaled copy of the grey image (as the tests' old stand-in was)."""
-
-    ready = True
 
     def process(self, image, intrinsics):
         return DepthFrame((1.8 + (image.astype(np.float32) - 100.0) / 400.0).astype(np.float32), intrinsics)

@@ -393,7 +393,8 @@ class Detector:
         f["upright"] = int(upright)
         f["caregiver"] = int(caregiver)
         obs = Observation(t=t, level=level, kind=kind, confidence=conf,
-                          features={k: (round(v, 4) if isinstance(v, float) and not math.isnan(v) else v)
+                          # Not-a-number (a figure not yet measurable) is None: events are JSON, and NaN is not.
+                          features={k: ((round(v, 4) if math.isfinite(v) else None) if isinstance(v, float) else v)
                                     for k, v in f.items()},
                           fired=fired, moving=cond["moving"], resolvable_band_hz=band,
                           input_fps=self.input_fps())
@@ -459,6 +460,10 @@ class Monitor:
         empty = self.detector.bed_empty
         if empty != self._bed_empty:
             self._bed_empty = empty
+            if empty and self.alarm_state.warning_kind is not None and self.alarm_state.alarm_kind is None:
+                # Nobody in the bed: no seizure goes on there, so a standing suspicion ends (an ALARM
+                # stays latched). Without observations nothing else would ever clear it.
+                events += self._step(Observation(t=t, level="none"), t)
             events += self._step(self._alarm.Fault("bed-empty", empty, source="detector"), t)
         return events
 
