@@ -57,6 +57,9 @@ class ClipRecorder:
         self.writer, self.pre_s, self.post_s, self.fps = writer, float(pre_s), float(post_s), float(fps)
         self.ring = collections.deque()         # (t, depth float16, per-frame motion array or None, intrinsics)
         self.motion_ring = collections.deque()  # (t, FlowField with float16 flow, grid intrinsics or None)
+        # Bytes held by both rings, kept by the owner thread as it changes them: the status (another
+        # thread) reads this one int and never iterates the rings while they change.
+        self._ring_bytes = 0
         self.active = None      # {"id", "end_t", "events"} while a clip is being recorded
         self._next_id = 0
         self.intrinsics = None
@@ -84,8 +87,10 @@ class ClipRecorder:
         if self.motion_shape is not None and m is None:
             m = np.zeros(self.motion_shape, np.float16)  # keep the stream aligned with depth
         self.ring.append((t, d16, m, intrinsics))
+        self._ring_bytes += _frame_bytes(d16, m)
         while self.ring and self.ring[0][0] < t - self.pre_s:
-            self.ring.popleft()
+            _, od, om, _ = self.ring.popleft()
+            self._ring_bytes -= _frame_bytes(od, om)
         if self._in_window(t):
             self.writer.submit(("frame", self.active["id"], t, d16, m, intrinsics))
 
@@ -102,8 +107,9 @@ class ClipRecorder:
         # so a replay maps the grid onto (cropped) depth as the daemon's Analyzer did.
         geo = (grid_intrinsics, self.camera)
         self.motion_ring.append((t, compact, geo))
+        self._ring_bytes += _field_bytes(compact)
         while self.motion_ring and self.motion_ring[0][0] < t - self.pre_s:
-            self.motion_ring.popleft()
+            self._ring_bytes -= _field_bytes(self.motion_ring.popleft()[1])
         if self._in_window(t):
             self.writer.submit(("motion", self.active["id"], t, compact, geo))
 
@@ -146,8 +152,17 @@ class ClipRecorder:
 
     @property
     def buffered_bytes(self):
-        return sum(d.nbytes + (0 if m is None else m.nbytes) for _, d, m, _ in self.ring) + \
-            sum(f.flow.nbytes for _, f, _ in self.motion_ring)
+        """Bytes of depth and motion held for the next clip's pre-roll (safe to read from any thread)."""
+        return self._ring_bytes
+
+
+def _frame_bytes(d, m):
+    return d.nbytes + (0 if m is None else m.nbytes)
+
+
+def _field_bytes(f):
+    flow = getattr(f, "flow", None)
+    return flow.nbytes if flow is not None else 0
 
 
 def _compact(field):

@@ -79,16 +79,13 @@ from .errors import CaptureError, ConfigError, NocturneError
 from .motion import FlowField
 from .outputs.base import wall_clock_iso
 from .outputs.eventlog import EventLogOutput
-from .recording import write_json_atomic
 from .sdnotify import Notifier
+from .state import LATCH_FILE, SEQ_FILE, Sequencer, open_state  # noqa: F401 (Sequencer: re-exported)
 from .supervisor import FaultSet, LatencyWindow, RateMeter, RestartPolicy, Stage, check_stage
 
 logger = logging.getLogger(__name__)
 
 STATUS_FILE = "status.json"
-SEQ_FILE = "seq.json"
-# The standing, unacknowledged alarm: a restarted daemon raises it again instead of showing OK.
-LATCH_FILE = "alarm-latch.json"
 EVENTLOG_FILE = "events.jsonl"
 CLIP_ROOM_BYTES = 1_000_000   # space regained after a clip's ENOSPC that clears 'disk-full'
 OUTPUT_FAULT_KIND = {"mqtt": "broker-unreachable", "bedside": "bedside-lost"}
@@ -189,38 +186,6 @@ class DropQueue:
     def snapshot(self):
         return {"size": self.qsize(), "maxsize": self.maxsize, "drops": self.drops.total,
                 "puts": self.puts.total, "drops_10s": self.drops.count()}
-
-
-class Sequencer:
-    """Monotonic event sequence numbers, persisted so they keep increasing across daemon restarts."""
-
-    def __init__(self, path):
-        self.path = Path(path)
-        self._lock = threading.Lock()
-        self.value = 0
-        try:
-            self.value = int(json.loads(self.path.read_text(encoding="utf-8"))["seq"])
-        except FileNotFoundError:
-            pass
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            # A torn or corrupt file: jump well ahead rather than reuse numbers consumers have seen.
-            self.value = int(time.time())
-            logger.warning("%s unreadable (%s); continuing sequence numbers at %d", self.path, exc, self.value)
-        if self.path.with_name(self.path.name + ".tmp").exists():
-            # A write that failed (disk full) or was cut short (power) left its temporary file: numbers past
-            # the file's were handed out unpersisted. Jump well ahead, as for a corrupt file.
-            self.value = max(self.value + 100_000, int(time.time()))
-            logger.warning("%s was not updated by the last run; continuing sequence numbers at %d", self.path,
-                           self.value)
-
-    def next(self):
-        with self._lock:
-            self.value += 1
-            try:
-                write_json_atomic(self.path, {"seq": self.value})
-            except OSError as exc:
-                logger.error("cannot persist sequence number to %s: %s", self.path, exc)
-            return self.value
 
 
 def build_outputs(settings, on_command, status_provider=None, console=None):
@@ -346,6 +311,8 @@ class Pipeline:
         self.state = "OK"
         self.last_alarm = None
         self.active_faults = {}               # kind -> event, as published
+        self._faults_view = ()                # sorted kinds of active_faults, republished by _emit
+        self.durable = None                   # DurableState (appliance/state.py), from _start_state_dir
         self.shell_faults = FaultSet()        # causes the supervisor sees
         self._announced = set()               # fault kinds published before the analyzer existed
         self._media = None                    # (source t, monotonic) of the newest analysed frame
@@ -434,8 +401,17 @@ class Pipeline:
                               f"{exc.strerror}") from None
         if not os.access(self.state_dir, os.W_OK):
             raise ConfigError(f"{self.settings.source}: general.state_dir: {self.state_dir} is not writable")
-        self.sequencer = Sequencer(self.state_dir / SEQ_FILE)
         self.started_mono = time.monotonic()
+        # Durable state (appliance/state.py): recovered before anything is published, written off-thread.
+        self.durable = open_state(self.settings)
+        self.sequencer = self.durable.sequencer
+        self._undo.append(("state", lambda budget: self.durable.close(min(budget, 2.0))))
+        latch = self.durable.latch
+        if latch:   # a standing alarm is announced first: no FAULT (camera missing) may hide it
+            self._latch = latch
+            self._emit(self._shell_event(0.0, "alarm", latch["kind"], "ALARM", source="restored")
+                       | {"confidence": latch.get("confidence"), "restored": True,
+                          "assumed": bool(latch.get("assumed"))})
 
     def _start_outputs(self):
         self.outputs = list(self._outputs_arg) if self._outputs_arg is not None else \
@@ -987,12 +963,15 @@ class Pipeline:
         ev.setdefault("confidence", None)
         ev.setdefault("features", {})
         name = ev.get("event")
+        if self.analyzer is None and self._latch and ev.get("state") in ("OK", "FAULT"):
+            ev["state"] = "ALARM"    # a latched ALARM is never hidden by a FAULT (restored, no analyzer yet)
         if ev.get("state"):
             self.state = ev["state"]
         if name == "fault":
             self.active_faults[ev.get("kind")] = ev
         elif name == "fault_clear":
             self.active_faults.pop(ev.get("kind"), None)
+        self._faults_view = tuple(sorted(self.active_faults))   # what snapshot() reads from other threads
         if name in ("alarm", "warning"):
             self.last_alarm = ev
         self.history.append(ev)
@@ -1004,20 +983,14 @@ class Pipeline:
         self._persist_latch()
 
     def _restore_latch(self, now):
-        """Raise again the alarm that stood, unacknowledged, when the previous process stopped."""
-        path = self.state_dir / LATCH_FILE
-        try:
-            latch = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            return
-        except (OSError, ValueError) as exc:
-            logger.error("cannot read %s (%s): a standing alarm may have been forgotten", path, exc)
-            return
+        """Raise again in the analyzer the alarm that stood, unacknowledged, when the previous process stopped
+        (start-up read it and already announced it: its restored alarm event is not published twice)."""
+        latch = self.durable.latch if self.durable is not None else None
         restore = getattr(self.analyzer, "restore_latch", None)
-        if restore is not None and isinstance(latch, dict):
+        if restore is not None and latch:
             logger.warning("restoring the alarm that stood before the restart: %s", latch.get("kind"))
             self._latch = latch
-            self._emit_all(restore(latch, now))
+            self._emit_all([e for e in restore(latch, now) if not (e.get("event") == "alarm" and e.get("restored"))])
 
     def _persist_latch(self):
         latched = getattr(self.analyzer, "latched", None)
@@ -1026,15 +999,7 @@ class Pipeline:
         latch = latched()
         if (latch or {}).get("kind") == (self._latch or {}).get("kind"):
             return
-        path = self.state_dir / LATCH_FILE
-        try:
-            if latch:
-                write_json_atomic(path, latch)
-            else:
-                path.unlink(missing_ok=True)
-        except OSError as exc:  # the alarm itself went out; only its survival of a restart is at risk
-            logger.error("cannot persist the standing alarm in %s: %s", path, exc)
-            return  # self._latch stays what is on disk: the next event or tick tries again
+        self.durable.put_latch(latch)   # the state writer's thread writes it (and retries a full disk)
         self._latch = latch
 
     # ---------------------------------------------------------------------------------------------- bus
@@ -1093,6 +1058,8 @@ class Pipeline:
         for name, st in self.stages.items():
             if name != "analysis":
                 self._fault(f"{name}-stage-failing", st.policy.failing(now), st.last_error)
+        slow = self.durable.writer.slow_detail(now) if self.durable is not None else ""
+        self._fault("disk-slow", bool(slow), slow)
 
     def _check_disk(self):
         try:
@@ -1178,7 +1145,7 @@ class Pipeline:
             "format": "nocturne-status/1", "pid": os.getpid(), "updated": wall_clock_iso(),
             "uptime_s": round(now - (self.started_mono or now), 1), "state": self.state,
             "seq": self.sequencer.value if self.sequencer else 0,
-            "faults": sorted(self.active_faults),
+            "faults": list(self._faults_view),
             "fault_causes": {k: v for k, v in self.shell_faults.active.items()},
             "last_alarm": self.last_alarm,
             "last_event": self.history[-1] if self.history else None,

@@ -36,8 +36,12 @@ class RateMeter:
         self._trim(now)
 
     def _trim(self, now):
-        while self._times and self._times[0][0] < now - self.window_s:
-            self._times.popleft()
+        # Also called from the status reader's thread: the deque may empty under us.
+        try:
+            while self._times and self._times[0][0] < now - self.window_s:
+                self._times.popleft()
+        except IndexError:
+            pass
 
     def count(self, now=None, window_s=None):
         now = time.monotonic() if now is None else now
@@ -263,12 +267,13 @@ class FaultSet:
         self.active = {}   # kind -> detail
 
     def update(self, kind, present, detail=""):
+        # A new dict each change (never mutated in place): the status thread iterates the one it read.
         if present and kind not in self.active:
-            self.active[kind] = detail
+            self.active = {**self.active, kind: detail}
             return True
         if not present and kind in self.active:
-            del self.active[kind]
+            self.active = {k: v for k, v in self.active.items() if k != kind}
             return True
-        if present:
-            self.active[kind] = detail
+        if present and self.active.get(kind) != detail:
+            self.active = {**self.active, kind: detail}
         return False

@@ -49,6 +49,7 @@ MUTE_MAX_S = 86400.0          # hard ceiling; the pipeline clamps further to ala
 WINDOW = 32                   # unacknowledged messages on the wire at once
 ACK_STALL_S = 10.0            # connected but no PUBACK this long: the broker is not taking our messages
 REMOVAL_SYNC_S = 0.2          # at most this often a directory fsync for delivered (removed) entries
+SET_ASIDE_FAULT_S = 600.0     # health not OK this long after an outbox entry had to be set aside
 REFUSED_RETRY_S = 5.0         # after a refusing PUBACK (ACL), wait this long before sending again
 _ID_RE = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 _BY_RE = re.compile(r"^[\w .@:-]{1,64}$")
@@ -189,6 +190,7 @@ class MqttOutput(Output):
         self._client = None
         self._thread = None
         self._started = time.monotonic()
+        self._progress = time.monotonic()  # last PUBACK, (re)connect or empty outbox: the queue drains
         self.latencies = collections.deque(maxlen=100000)   # publish() -> event PUBACK, seconds (bench)
         self.delivered = 0
         self.commands_accepted = 0
@@ -301,14 +303,25 @@ class MqttOutput(Output):
             connected = self._connected
             oldest = min(self._sent_at.values(), default=None)
         ok, detail = connected, self._detail
-        if connected and oldest is not None and time.monotonic() - oldest > ACK_STALL_S:
+        now = time.monotonic()
+        if not pending:
+            self._progress = now
+        if connected and oldest is not None and now - oldest > ACK_STALL_S:
             ok, detail = False, f"broker unreachable: no PUBACK for {ACK_STALL_S:g} s"
+        elif connected and pending and now - self._progress > ACK_STALL_S:
+            ok, detail = False, (f"outbox not draining: {pending} message(s) waiting, none delivered for "
+                                 f"{now - self._progress:.0f} s while connected")
         if self._refusing and pending:
             ok = False
             if not detail.startswith("not authorised"):
                 detail = "not authorised: the broker refuses some of our messages (ACL)"
         if self.outbox.error:
             ok, detail = False, self.outbox.error
+        if self.outbox.set_aside:
+            # A message that could not be sent is a delivery failure: a fault for a while, then a note.
+            if now - self.outbox.set_aside_mono < SET_ASIDE_FAULT_S:
+                ok = False
+            detail = f"{detail}; {self.outbox.set_aside} outbox entry(ies) set aside: {self.outbox.problems[-1]}"
         return OutputHealth(self.name, ok, detail, pending, self.last_delivery_wall)
 
     def stop(self, timeout=5.0):
@@ -388,6 +401,7 @@ class MqttOutput(Output):
                 self.latencies.append(now - t0)
         if not len(self.outbox):
             self._refusing = False
+        self._progress = now
         self.delivered += len(done)
         self.last_delivery_wall = wall_clock_iso()
 
@@ -422,7 +436,14 @@ class MqttOutput(Output):
                     break
                 if e.n in busy:
                     continue
-                info = self._client.publish(e.topic, e.payload, qos=e.qos, retain=e.retain)
+                try:
+                    info = self._client.publish(e.topic, e.payload, qos=e.qos, retain=e.retain)
+                except (ValueError, TypeError) as exc:
+                    # paho refuses it (checked on load, so only a bug gets here): retried it would block
+                    # every later message forever. Set it aside, go on with the next.
+                    self.outbox.set_aside_entry(e.n, f"paho refused it: {exc}")
+                    self._accepted_at.pop(e.n, None)
+                    continue
                 if info.rc != mqtt.MQTT_ERR_SUCCESS:
                     break   # not connected after all; on_connect drops paho's copy and we resend
                 self._inflight[(self._gen, info.mid)] = e.n
@@ -460,6 +481,7 @@ class MqttOutput(Output):
             self._inflight.clear()
             self._sent_at.clear()
             self._connected = True
+            self._progress = time.monotonic()
             client.publish(self.topics["availability"], "online", qos=1, retain=True)
             # A broker restarted without persistence forgot our retained state: say it again, unless a newer
             # one is queued in the outbox (that one goes out next, in order).

@@ -11,9 +11,13 @@ import dataclasses
 import json
 import logging
 import os
+import stat
 import threading
+import time
 import zlib
 from pathlib import Path
+
+from ..fsio import REAL
 
 logger = logging.getLogger(__name__)
 
@@ -33,18 +37,67 @@ class Entry:
     durable: bool = True
 
 
+_HEADER = ("n", "topic", "qos", "retain", "key", "payload")
+MAX_TOPIC_BYTES = 65535
+MAX_ENTRY_BYTES = 1 << 20     # an entry is one event or state message: a few kB
+SET_ASIDE = "corrupt"
+
+
+def _sum(body):
+    """CRC-32 over every field of the entry (header and payload), in a canonical form."""
+    canon = json.dumps([body.get(k) for k in _HEADER], separators=(",", ":"), ensure_ascii=True)
+    return zlib.crc32(canon.encode("utf-8"))
+
+
 def _encode(entry):
     body = {"n": entry.n, "topic": entry.topic, "qos": entry.qos, "retain": entry.retain, "key": entry.key,
-            "payload": entry.payload, "crc32": zlib.crc32(entry.payload.encode("utf-8"))}
+            "payload": entry.payload}
+    body["sum"] = _sum(body)
     return (json.dumps(body, separators=(",", ":")) + "\n").encode("utf-8")
 
 
+def check_entry(n, topic, payload, qos, retain, key):
+    """'' if a message can be published as it stands, else why not (MQTT's own rules, and ours)."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        return f"entry number {n!r} is not a positive integer"
+    if not isinstance(topic, str) or not topic:
+        return f"topic {topic!r} is empty or not a string"
+    if any(c in topic for c in "#+\0"):
+        return f"topic {topic[:80]!r} contains a wildcard (+, #) or NUL"
+    if len(topic.encode("utf-8", "surrogatepass")) > MAX_TOPIC_BYTES:
+        return "topic is longer than MQTT allows"
+    if isinstance(qos, bool) or qos not in (0, 1, 2):
+        return f"qos {qos!r} is not 0, 1 or 2"
+    if not isinstance(retain, bool):
+        return f"retain {retain!r} is not true/false"
+    if not isinstance(key, str):
+        return f"key {key!r} is not a string"
+    if not isinstance(payload, str):
+        return f"payload is a {type(payload).__name__}, not a string"
+    return ""
+
+
 def _decode(raw):
+    if len(raw) > MAX_ENTRY_BYTES:
+        raise ValueError(f"{len(raw)} bytes; an entry is at most {MAX_ENTRY_BYTES}")
     body = json.loads(raw.decode("utf-8"))
-    if zlib.crc32(body["payload"].encode("utf-8")) != body["crc32"]:
-        raise ValueError("payload checksum mismatch")
-    return Entry(int(body["n"]), str(body["topic"]), body["payload"], int(body["qos"]), bool(body["retain"]),
-                 str(body.get("key", "")))
+    if not isinstance(body, dict):
+        raise ValueError(f"entry is a JSON {type(body).__name__}, not an object")
+    missing = [k for k in _HEADER if k not in body]
+    if missing:
+        raise ValueError(f"missing field(s) {', '.join(missing)}")
+    if "sum" in body:
+        if body["sum"] != _sum(body):
+            raise ValueError("checksum mismatch (header or payload damaged)")
+    elif "crc32" in body:   # written by an older version: its checksum covers the payload only
+        if not isinstance(body["payload"], str) or zlib.crc32(body["payload"].encode("utf-8")) != body["crc32"]:
+            raise ValueError("payload checksum mismatch")
+    else:
+        raise ValueError("no checksum")
+    why = check_entry(body["n"], body["topic"], body["payload"], body["qos"], body["retain"], body["key"])
+    if why:
+        raise ValueError(why)
+    return Entry(body["n"], body["topic"], body["payload"], body["qos"], body["retain"], body["key"])
 
 
 class Outbox:
@@ -55,10 +108,14 @@ class Outbox:
     (`durable=False`) and `error` says why: an alarm is never dropped because a disk is full.
     """
 
-    def __init__(self, directory, *, fsync=True):
+    def __init__(self, directory, *, fsync=True, fs=REAL):
         self.dir = Path(directory)
         self.fsync = fsync
+        self.fs = fs
         self.error = ""
+        self.problems = []       # what was set aside and why (newest last), for health and status
+        self.set_aside = 0
+        self.set_aside_mono = 0.0  # monotonic time of the last one
         self._lock = threading.Lock()
         self._entries = {}       # n -> Entry, insertion (= n) order
         self._dir_dirty = False
@@ -71,26 +128,38 @@ class Outbox:
         self._next = max(self._entries, default=0) + 1
 
     def _load(self):
-        if not self.dir.is_dir():
+        """Read the queued entries; anything that cannot be published faithfully is set aside, never fatal."""
+        try:
+            if not self.dir.is_dir():
+                return
+            paths = sorted(self.dir.iterdir())
+        except OSError as exc:
+            self._report(f"outbox directory {self.dir} unreadable: {exc.strerror or exc}")
             return
-        for path in sorted(self.dir.iterdir()):
+        for path in paths:
             name = path.name
             if name.startswith(".") and name.endswith(".tmp"):
                 # A write that never reached its rename: the caller was never told it was accepted.
-                path.unlink(missing_ok=True)
+                try:
+                    path.unlink(missing_ok=True)
+                except OSError:
+                    pass
                 continue
             if not name.endswith(_SUFFIX):
                 continue
             try:
-                entry = _decode(path.read_bytes())
+                st = path.lstat()
+                if not stat.S_ISREG(st.st_mode):
+                    raise ValueError("not a regular file")
+                if st.st_size > MAX_ENTRY_BYTES:
+                    raise ValueError(f"{st.st_size} bytes; an entry is at most {MAX_ENTRY_BYTES}")
+                with open(path, "rb") as fh:
+                    raw = fh.read(MAX_ENTRY_BYTES + 1)
+                entry = _decode(raw)
                 if f"{entry.n:012d}{_SUFFIX}" != name:
                     raise ValueError("entry number does not match the file name")
-            except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
-                # Keep the evidence but out of the queue; a torn file cannot be delivered faithfully.
-                bad = self.dir / "corrupt"
-                bad.mkdir(exist_ok=True)
-                path.rename(bad / name)
-                logger.error("outbox entry %s is unreadable (%s); moved to %s", path, exc, bad)
+            except (OSError, ValueError, KeyError, TypeError, UnicodeDecodeError, RecursionError) as exc:
+                self._set_aside_file(path, str(exc))
                 continue
             self._entries[entry.n] = entry
         self._entries = dict(sorted(self._entries.items()))
@@ -98,26 +167,82 @@ class Outbox:
             logger.info("outbox %s: %d undelivered message(s) from before the restart", self.dir,
                         len(self._entries))
 
+    def _report(self, problem):
+        logger.error("%s", problem)
+        self.problems.append(problem)
+        del self.problems[:-20]
+
+    def _set_aside_file(self, path, why):
+        """Move a file out of the queue into `corrupt/` (kept as evidence), or out of the way if that fails."""
+        bad = self.dir / SET_ASIDE
+        where = "left in place, ignored"
+        try:
+            if bad.exists() and not bad.is_dir():   # something else sits where the directory belongs
+                bad = self.dir / f"{SET_ASIDE}.{os.getpid()}.d"
+            bad.mkdir(exist_ok=True)
+            os.replace(path, bad / path.name)
+            where = f"moved to {bad}"
+        except OSError as exc:
+            try:
+                path.unlink()
+                where = f"deleted ({bad} unusable: {exc.strerror or exc})"
+            except OSError:
+                pass
+        self.set_aside += 1
+        self.set_aside_mono = time.monotonic()
+        self._report(f"outbox entry {path} set aside ({why}); {where}")
+
+    def set_aside_entry(self, n, why):
+        """Take entry `n` out of the queue because it cannot be published (it would block every later one)."""
+        with self._lock:
+            entry = self._entries.pop(n, None)
+        if entry is None:
+            return False
+        if entry.durable:
+            self._set_aside_file(self._path(n), why)
+        else:
+            self.set_aside += 1
+            self.set_aside_mono = time.monotonic()
+            self._report(f"outbox entry {n} (memory only) set aside: {why}")
+        return True
+
     def _path(self, n):
         return self.dir / f"{n:012d}{_SUFFIX}"
 
     def _fsync_dir(self):
-        fd = os.open(self.dir, os.O_RDONLY | os.O_DIRECTORY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        self.fs.fsync_dir(self.dir)
 
     def _write_tmp(self, entry):
         tmp = self.dir / f".{entry.n:012d}.tmp"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        fd = self.fs.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         try:
-            os.write(fd, _encode(entry))
+            self.fs.write(fd, _encode(entry))
             if self.fsync:
-                os.fsync(fd)
+                self.fs.fsync(fd)
         finally:
-            os.close(fd)
+            self.fs.close(fd)
         return tmp
+
+    @staticmethod
+    def peek_max_seq(directory):
+        """The highest event `seq` in the payloads queued in `directory` (0 if none; unreadable ones skipped)."""
+        best = 0
+        try:
+            paths = [p for p in Path(directory).iterdir() if p.name.endswith(_SUFFIX)]
+        except OSError:
+            return 0
+        for p in paths:
+            try:
+                if not stat.S_ISREG(p.lstat().st_mode):
+                    continue
+                with open(p, "rb") as fh:
+                    body = json.loads(fh.read(MAX_ENTRY_BYTES).decode("utf-8"))
+                seq = json.loads(body["payload"]).get("seq")
+            except (OSError, ValueError, KeyError, TypeError, AttributeError, RecursionError):
+                continue
+            if isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq < 2 ** 53:
+                best = max(best, seq)
+        return best
 
     def append(self, topic, payload, *, qos=1, retain=False, key=""):
         """Queue one message durably; returns its `Entry` (never raises for a disk problem)."""
@@ -134,6 +259,9 @@ class Outbox:
         for m in messages:
             if not isinstance(m[1], str):
                 raise TypeError(f"`payload` must be str, got {type(m[1]).__name__}")
+            why = check_entry(1, m[0], m[1], m[2], m[3], m[4])
+            if why:
+                raise ValueError(f"outbox: message refused: {why}")
         with self._lock:
             entries = []
             for topic, payload, qos, retain, key in messages:
@@ -150,9 +278,9 @@ class Outbox:
             with self._lock:
                 for entry, tmp in zip(entries, tmps):
                     if entry.n in self._entries:
-                        os.replace(tmp, self._path(entry.n))
+                        self.fs.replace(tmp, self._path(entry.n))
                     else:
-                        tmp.unlink(missing_ok=True)     # already delivered while we were writing it
+                        self.fs.unlink(tmp)     # already delivered while we were writing it
             if self.fsync:
                 self._fsync_dir()
             with self._lock:
@@ -197,7 +325,7 @@ class Outbox:
                 return False
             if entry.durable:
                 try:
-                    self._path(n).unlink(missing_ok=True)
+                    self.fs.unlink(self._path(n))
                     self._dir_dirty = True
                 except OSError as exc:
                     logger.warning("outbox: cannot remove %s: %s (it may be sent again)", self._path(n), exc)
