@@ -64,3 +64,27 @@ class SlowFsync(FileLayer):
         import time
         time.sleep(self.delay_s)
         super().fsync_dir(path)
+
+
+_current = REAL
+
+
+def current():
+    """The layer durable state uses (the real disk, unless a test or bench chose another with `use`)."""
+    return _current
+
+
+class use:
+    """`with fsio.use(SlowFsync(0.5)):` everything built inside writes through that layer."""
+
+    def __init__(self, layer):
+        self.layer = layer
+
+    def __enter__(self):
+        global _current
+        self._old, _current = _current, self.layer
+        return self.layer
+
+    def __exit__(self, *exc):
+        global _current
+        _current = self._old

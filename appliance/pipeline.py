@@ -75,10 +75,12 @@ from . import __version__
 from .capture import SourceEnded, make_source
 from .clips import ClipRecorder, ClipWriter
 from .config import resolve_path
+from .control import CommandGate, CommandRefused
 from .errors import CaptureError, ConfigError, NocturneError
 from .motion import FlowField
 from .outputs.base import wall_clock_iso
 from .outputs.eventlog import EventLogOutput
+from .outputs.isolated import isolate, journal_first
 from .sdnotify import Notifier
 from .state import LATCH_FILE, SEQ_FILE, Sequencer, open_state  # noqa: F401 (Sequencer: re-exported)
 from .supervisor import FaultSet, LatencyWindow, RateMeter, RestartPolicy, Stage, check_stage
@@ -295,6 +297,7 @@ class Pipeline:
         self.frame_q = DropQueue(2)
         self.core_q = DropQueue(2, expendable=lambda item: item.depth is None)
         self.ctl_q = queue.Queue()
+        self.commands = CommandGate()         # rate limit, repeats, bound on ctl_q's commands (appliance/control.py)
         self.bus_q = queue.Queue()
         self.finished = threading.Event()     # the source ended (a recording or a simulated night)
         self.stopped = threading.Event()
@@ -414,8 +417,8 @@ class Pipeline:
                           "assumed": bool(latch.get("assumed"))})
 
     def _start_outputs(self):
-        self.outputs = list(self._outputs_arg) if self._outputs_arg is not None else \
-            build_outputs(self.settings, self.command, self.snapshot, self._console)
+        self.outputs = isolate(list(self._outputs_arg) if self._outputs_arg is not None else
+                               build_outputs(self.settings, self.command, self.snapshot, self._console))
         started = []
 
         def undo(budget):
@@ -834,8 +837,16 @@ class Pipeline:
         return now
 
     def command(self, cmd):
-        """Hand a caregiver command (`{"cmd": "ack"|"mute"|"unmute"|"test", ...}`) to the owner thread."""
+        """Hand a caregiver command (`{"cmd": "ack"|"mute"|"unmute"|"test", ...}`) to the owner thread.
+
+        False if it was not admitted (a flood: rate limit, repeat, too many waiting; appliance/control.py).
+        """
+        try:
+            self.commands.admit(cmd)
+        except CommandRefused:
+            return False
         self.ctl_q.put(("cmd", dict(cmd)))
+        return True
 
     def _analysis_body(self, stage, gen):
         last_tick = -1e18
@@ -923,6 +934,7 @@ class Pipeline:
                 return
             now = self.media_now()
             if msg[0] == "cmd":
+                self.commands.done(msg[1])
                 self._apply_command(msg[1], now)
             elif msg[0] == "fault":
                 _, kind, active = msg
@@ -999,7 +1011,9 @@ class Pipeline:
         latch = latched()
         if (latch or {}).get("kind") == (self._latch or {}).get("kind"):
             return
-        self.durable.put_latch(latch)   # the state writer's thread writes it (and retries a full disk)
+        # The state writer's thread writes it (and retries a full disk); its alarm's seq lets start-up tell
+        # it from the event log's newer verdict.
+        self.durable.put_latch(latch and {**latch, "seq": (self.last_alarm or {}).get("seq")})
         self._latch = latch
 
     # ---------------------------------------------------------------------------------------------- bus
@@ -1013,6 +1027,7 @@ class Pipeline:
             except queue.Empty:
                 continue
             t0 = time.monotonic()
+            journal_first(self.outputs, ev)   # durable before published (appliance/outputs/isolated.py)
             for out in self.outputs:
                 try:
                     out.publish(ev)
@@ -1060,6 +1075,8 @@ class Pipeline:
                 self._fault(f"{name}-stage-failing", st.policy.failing(now), st.last_error)
         slow = self.durable.writer.slow_detail(now) if self.durable is not None else ""
         self._fault("disk-slow", bool(slow), slow)
+        flood = self.commands.flood_detail(now)
+        self._fault("command-flood", bool(flood), flood)
 
     def _check_disk(self):
         try:

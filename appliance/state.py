@@ -1,9 +1,11 @@
 """The daemon's durable state in `state_dir`: event sequence numbers, the standing-alarm latch, and their writer.
 
-`seq.json`     {"seq": N, "clean": bool}: the last sequence number handed out. `clean` is true only when the
-               number was on disk before any later one could be handed out (a synchronous writer, or a clean
-               stop); otherwise numbers past N may have reached a consumer, and the next start jumps
-               `UNCLEAN_JUMP` ahead.
+`seq.json`     {"seq": N, "clean": bool, "boot": id}: the last sequence number handed out. `clean` is true
+               only when the number was on disk before any later one could be handed out (a synchronous
+               writer, or a clean stop). Otherwise numbers past N may have reached a consumer: after a
+               process crash (same `boot`: the page cache survived) the event log, written before any output
+               hears of an event, still holds them; after a power cut (another boot) it may not, and the next
+               start jumps `UNCLEAN_JUMP` ahead.
 `alarm-latch.json`  the standing, unacknowledged alarm ({"kind", "confidence", "since"}), absent when none.
 
 Start-up (`open_state`) never fails because of these files: the starting sequence number is the highest of
@@ -26,7 +28,8 @@ import threading
 import time
 from pathlib import Path
 
-from .fsio import REAL, FileLayer
+from . import fsio
+from .fsio import FileLayer
 
 logger = logging.getLogger(__name__)
 
@@ -63,12 +66,23 @@ def _set_aside(path, why, problems):
     problems.append(msg)
 
 
+def boot_id():
+    """This boot's id (changes with every reboot, so also after a power cut); '' if unknown."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return ""
+
+
 def _valid_seq(v):
     return isinstance(v, int) and not isinstance(v, bool) and 0 <= v < SEQ_MAX
 
 
-def read_seq_file(path, problems):
-    """(last seq, clean) from seq.json; (None, False) when it is missing or unusable (set aside)."""
+def read_seq_file(path, problems, boot=None):
+    """(last seq, clean) from seq.json; (None, False) when it is missing or unusable (set aside).
+
+    An unclean number written in this same boot counts as clean: the page cache (the event log) survived.
+    """
     path = Path(path)
     try:
         body = json.loads(read_small(path).decode("utf-8"), parse_constant=lambda c: None)
@@ -81,7 +95,10 @@ def read_seq_file(path, problems):
     if not _valid_seq(seq):
         _set_aside(path, f"holds no valid sequence number ({str(body)[:80]!r})", problems)
         return None, False
-    return seq, body.get("clean", True) is True
+    clean = body.get("clean", True) is True
+    if not clean and boot and body.get("boot") == boot:
+        clean = True
+    return seq, clean
 
 
 def _seq_of(text):
@@ -136,6 +153,8 @@ def sanitize_latch(obj):
     if isinstance(since, bool) or not isinstance(since, (int, float)) or not math.isfinite(since):
         since = None
     out = {"kind": kind, "confidence": conf, "since": None if since is None else float(since)}
+    if _valid_seq(obj.get("seq")):
+        out["seq"] = obj["seq"]
     if obj.get("assumed") is True:
         out["assumed"] = True
     return out
@@ -163,6 +182,58 @@ def read_latch(path, problems):
         return {"kind": ASSUMED_KIND, "confidence": None, "since": None, "assumed": True}
 
 
+def latch_from_log(eventlog, tail_bytes=1 << 20):
+    """(seq, latch or None) after the last alarm / ack / alarm clear in the event log; (None, None) if none.
+
+    The bus writes each event to the log before any output hears of it, so the log is at least as new as
+    the latch file (whose writer runs later); a power cut that lost the log's last lines leaves an older
+    verdict, never a forgotten alarm that the file still holds (`reconcile_latch`).
+    """
+    standing, seq = None, None
+    for p in (Path(str(eventlog) + ".1"), Path(eventlog)):
+        try:
+            st = os.stat(p)
+            if not stat.S_ISREG(st.st_mode):
+                continue
+            with open(p, "rb") as fh:
+                fh.seek(max(0, st.st_size - tail_bytes))
+                lines = fh.read(tail_bytes).decode("utf-8", "replace").splitlines()
+        except OSError:
+            continue
+        for line in lines:
+            try:
+                ev = json.loads(line, parse_constant=lambda c: None)
+            except (ValueError, RecursionError):
+                continue
+            if not isinstance(ev, dict) or not _valid_seq(ev.get("seq")) or ev.get("test"):
+                continue
+            name = ev.get("event")
+            if name == "alarm":
+                standing = sanitize_latch({"kind": ev.get("kind"), "confidence": ev.get("confidence"),
+                                           "since": ev.get("t"), "seq": ev["seq"]}) or \
+                    {"kind": ASSUMED_KIND, "confidence": None, "since": None, "seq": ev["seq"]}
+                seq = ev["seq"]
+            elif name == "ack" or (name == "clear" and standing is not None and ev.get("state") != "ALARM"
+                                   and ev.get("kind") == standing["kind"]):
+                standing, seq = None, ev["seq"]
+    return seq, standing
+
+
+def reconcile_latch(file_latch, log_seq, log_latch):
+    """The standing alarm from the latch file and the event log's verdict (the newer one decides).
+
+    An unreadable (assumed) latch file is never overruled by a log that says no alarm stands: the power cut
+    that tore the file may have taken the log's last line with it (fail safe).
+    """
+    if log_seq is None:
+        return file_latch
+    if file_latch is not None and file_latch.get("assumed"):
+        return log_latch or file_latch
+    if file_latch is not None and (file_latch.get("seq") or 0) > log_seq:
+        return file_latch
+    return log_latch
+
+
 class Sequencer:
     """Monotonic event sequence numbers, kept increasing across restarts (`seq.json`).
 
@@ -171,15 +242,23 @@ class Sequencer:
     `floor` is the highest number seen in any other durable record (event log, outbox).
     """
 
-    def __init__(self, path, floor=0, writer=None, fs=REAL):
+    def __init__(self, path, floor=0, writer=None, fs=None, boot=None):
         self.path = Path(path)
-        self.fs = fs
+        self.fs = fs or fsio.current()
         self.problems = []
         self._lock = threading.Lock()
         self.writer = writer
-        seq, clean = read_seq_file(self.path, self.problems)
-        if self.path.with_name(self.path.name + ".tmp").exists():
-            clean = False    # a write that failed (disk full) or was cut short (power) left its temp file
+        self.boot = boot_id() if boot is None else boot
+        seq, clean = read_seq_file(self.path, self.problems, self.boot)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        if tmp.exists():
+            # A write that failed (disk full) or was cut short left its temporary file. If that holds a
+            # whole number of this boot, the write was only cut short; otherwise numbers may have gone out
+            # that no record holds (the disk refused them all).
+            tseq, tclean = read_seq_file(tmp, [], self.boot)
+            if tseq is None or not tclean:
+                clean = False
+            seq = max(seq or 0, tseq or 0) or seq
         start = max(seq or 0, int(floor))
         if not clean or (seq is None and floor):
             # Numbers past every durable record may have reached a consumer: jump well ahead rather than
@@ -199,17 +278,18 @@ class Sequencer:
                 except OSError as exc:
                     logger.error("cannot persist sequence number to %s: %s", self.path, exc)
         if self.writer is not None:
-            self.writer.put("seq", {"seq": v, "clean": False})
+            self.writer.put("seq", {"seq": v, "clean": False, "boot": self.boot})
         return v
 
     def close(self):
         """A clean stop: the last number is on disk, the next start need not jump."""
         if self.writer is not None:
-            self.writer.put("seq", {"seq": self.value, "clean": True})
+            self.writer.put("seq", {"seq": self.value, "clean": True, "boot": self.boot})
 
 
-def write_json_atomic(path, obj, fs=REAL):
+def write_json_atomic(path, obj, fs=None):
     """Write JSON so a crash or power cut leaves the old or the new file: tmp, fsync, rename, fsync dir."""
+    fs = fs or fsio.current()
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     data = (json.dumps(obj, indent=1, sort_keys=True, allow_nan=False) + "\n").encode("utf-8")
@@ -223,7 +303,8 @@ def write_json_atomic(path, obj, fs=REAL):
     fs.fsync_dir(path.parent)
 
 
-def remove_durably(path, fs=REAL):
+def remove_durably(path, fs=None):
+    fs = fs or fsio.current()
     path = Path(path)
     if fs.unlink(path):
         fs.fsync_dir(path.parent)
@@ -236,9 +317,9 @@ class StateWriter:
     put so far is written (or failed). A write that fails is retried with the next put or after 1 s.
     """
 
-    def __init__(self, state_dir, fs: FileLayer = REAL):
+    def __init__(self, state_dir, fs: FileLayer = None):
         self.dir = Path(state_dir)
-        self.fs = fs
+        self.fs = fs or fsio.current()
         self._cond = threading.Condition()
         self._pending = {}          # name -> value (dict, or None: remove)
         self._order = []
@@ -326,16 +407,25 @@ class StateWriter:
 class DurableState:
     """What start-up recovered from `state_dir`, and the writer that keeps it from then on."""
 
-    def __init__(self, state_dir, *, eventlog=None, outbox_dirs=(), fs=REAL, writer=True):
+    def __init__(self, state_dir, *, eventlog=None, outbox_dirs=(), fs=None, writer=True, boot=None):
         self.dir = Path(state_dir)
+        fs = fs or fsio.current()
+        self.fs = fs
         self.problems = []
         self.writer = StateWriter(self.dir, fs) if writer else None
         floor = max([max_logged_seq(eventlog)] if eventlog else [0])
         for d in outbox_dirs:
             floor = max(floor, max_outbox_seq(d))
-        self.sequencer = Sequencer(self.dir / SEQ_FILE, floor=floor, writer=self.writer, fs=fs)
+        self.sequencer = Sequencer(self.dir / SEQ_FILE, floor=floor, writer=self.writer, fs=fs, boot=boot)
         self.problems += self.sequencer.problems
-        self.latch = read_latch(self.dir / LATCH_FILE, self.problems)
+        file_latch = read_latch(self.dir / LATCH_FILE, self.problems)
+        log_seq, log_latch = latch_from_log(eventlog) if eventlog else (None, None)
+        self.latch = reconcile_latch(file_latch, log_seq, log_latch)
+        if (self.latch or {}).get("kind") != (file_latch or {}).get("kind"):
+            msg = (f"{self.dir / LATCH_FILE} said {file_latch and file_latch['kind']}, the event log (seq "
+                   f"{log_seq}) {self.latch and self.latch['kind']}: the event log is newer and decides")
+            logger.warning("%s", msg)
+            self.problems.append(msg)
         if self.latch is not None:
             # Rewrite a set-aside (assumed) latch at once: a second crash must not forget it either.
             self.put_latch(self.latch)
@@ -344,9 +434,9 @@ class DurableState:
         if self.writer is not None:
             self.writer.put("latch", latch)
         elif latch:
-            write_json_atomic(self.dir / LATCH_FILE, latch)
+            write_json_atomic(self.dir / LATCH_FILE, latch, self.fs)
         else:
-            remove_durably(self.dir / LATCH_FILE)
+            remove_durably(self.dir / LATCH_FILE, self.fs)
 
     def close(self, timeout=2.0):
         if self.writer is not None:
@@ -354,7 +444,7 @@ class DurableState:
             self.writer.stop(timeout)
 
 
-def open_state(settings, fs=REAL):
+def open_state(settings, fs=None):
     """`DurableState` for the daemon's settings (event log in the state dir, the MQTT outbox if enabled)."""
     state_dir = Path(settings.general.state_dir)
     outboxes = []

@@ -112,7 +112,10 @@ def test_sequence_numbers_continue_exactly_after_a_clean_stop_and_jump_after_a_c
     assert d.sequencer.next() == 4
     d.writer.flush(2.0)      # no clean stop: numbers beyond what is on disk may have been handed out
     d.writer.stop(2.0)
-    assert Sequencer(state / "seq.json").next() > 1000
+    # The same boot (a process crash): the page cache and with it the event log survived, so the records
+    # hold every number handed out. Another boot (a power cut): they may not.
+    assert Sequencer(state / "seq.json").value + 1 == 5             # (value: the next number - 1; nothing written)
+    assert Sequencer(state / "seq.json", boot="another-boot").value + 1 > 1000
 
 
 def test_the_clip_ring_size_is_read_safely_while_the_owner_changes_it(tmp_path):

@@ -195,10 +195,42 @@ class MqttOutput(Output):
         self.delivered = 0
         self.commands_accepted = 0
         self.commands_rejected = 0
+        self.commands_refused = 0
         self.last_delivery_wall = ""
+        self.requeued = 0
         self._restore_last_state()
+        if state_dir is not None:
+            self._reconcile(Path(state_dir) / "events.jsonl")
 
     # ----------------------------------------------------------------- set-up
+    def _reconcile(self, eventlog):
+        """Re-queue the events the event log holds beyond the last one this outbox accepted.
+
+        The alarm bus writes an event to the log before any output hears of it; a crash between that and
+        the outbox's write would otherwise lose the event for MQTT (at-least-once: consumers de-duplicate).
+        """
+        mark = self.outbox.accepted_seq
+        if mark is None:     # no record yet (a new outbox): nothing to compare with
+            return
+        from .eventlog import read_events
+
+        queued = set()
+        for e in self.outbox.entries():
+            try:
+                queued.add(json.loads(e.payload).get("seq"))
+            except (ValueError, AttributeError):
+                pass
+        missing = sorted((ev for ev in read_events(eventlog) if isinstance(ev, dict)
+                          and isinstance(ev.get("seq"), int) and not isinstance(ev.get("seq"), bool)
+                          and ev["seq"] > mark and ev["seq"] not in queued and isinstance(ev.get("event"), str)),
+                         key=lambda ev: ev["seq"])
+        for ev in missing:
+            self.publish(ev)
+        if missing:
+            self.requeued = len(missing)
+            logger.warning("mqtt: %d event(s) from the event log (seq %d..%d) never reached the outbox before "
+                           "the last stop; queued again", len(missing), missing[0]["seq"], missing[-1]["seq"])
+
     def _restore_last_state(self):
         for entry in reversed(self.outbox.entries()):
             if entry.key == "state":
@@ -273,7 +305,8 @@ class MqttOutput(Output):
             self._wake.set()                        # on the wire while the fsync runs
 
         self.outbox.append_many([(self.topics["event"], _json(ev), 1, False, ""),
-                                 (self.topics["state"], _json(state), 1, True, "state")], on_queued=queued)
+                                 (self.topics["state"], _json(state), 1, True, "state")], on_queued=queued,
+                                seq=ev["seq"])
 
     def _state_payload(self, ev):
         prev = self._last_state
@@ -569,12 +602,17 @@ class MqttOutput(Output):
             while len(self._seen_ids) > _SEEN_IDS:
                 self._seen_ids.popitem(last=False)
         try:
-            self.on_command(cmd)
+            applied = self.on_command(cmd)
         except Exception as exc:  # report to the sender, keep running
             logger.exception("mqtt: on_command failed for %s", cmd)
             client.publish(self.topics["cmd_result"], _json({
                 "event": "command_rejected", "topic": msg.topic, "error": f"not applied: {exc}",
                 "wall": wall_clock_iso()}), qos=1)
+            return
+        if applied is False:
+            # Turned away by the daemon's command gate (a flood): counted, not answered one by one, so a
+            # flood is not doubled on the broker.
+            self.commands_refused += 1
             return
         self.commands_accepted += 1
         client.publish(self.topics["cmd_result"], _json({

@@ -17,11 +17,12 @@ import time
 import zlib
 from pathlib import Path
 
-from ..fsio import REAL
+from .. import fsio
 
 logger = logging.getLogger(__name__)
 
 _SUFFIX = ".msg"
+_ACCEPTED = "accepted-"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,10 +109,10 @@ class Outbox:
     (`durable=False`) and `error` says why: an alarm is never dropped because a disk is full.
     """
 
-    def __init__(self, directory, *, fsync=True, fs=REAL):
+    def __init__(self, directory, *, fsync=True, fs=None):
         self.dir = Path(directory)
         self.fsync = fsync
-        self.fs = fs
+        self.fs = fs or fsio.current()
         self.error = ""
         self.problems = []       # what was set aside and why (newest last), for health and status
         self.set_aside = 0
@@ -119,6 +120,7 @@ class Outbox:
         self._lock = threading.Lock()
         self._entries = {}       # n -> Entry, insertion (= n) order
         self._dir_dirty = False
+        self.accepted_seq = None   # highest event seq ever accepted here (None: never recorded)
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -143,6 +145,13 @@ class Outbox:
                 try:
                     path.unlink(missing_ok=True)
                 except OSError:
+                    pass
+                continue
+            if name.startswith(_ACCEPTED):
+                try:
+                    v = int(name[len(_ACCEPTED):])
+                    self.accepted_seq = max(self.accepted_seq or 0, v)
+                except ValueError:
                     pass
                 continue
             if not name.endswith(_SUFFIX):
@@ -209,6 +218,14 @@ class Outbox:
     def _path(self, n):
         return self.dir / f"{n:012d}{_SUFFIX}"
 
+    def _mark_accepted(self, seq):
+        old = self.accepted_seq
+        fd = self.fs.open(self.dir / f"{_ACCEPTED}{seq:016d}", os.O_WRONLY | os.O_CREAT, 0o600)
+        self.fs.close(fd)
+        self.accepted_seq = seq
+        if old is not None and old != seq:
+            self.fs.unlink(self.dir / f"{_ACCEPTED}{old:016d}")
+
     def _fsync_dir(self):
         self.fs.fsync_dir(self.dir)
 
@@ -248,13 +265,16 @@ class Outbox:
         """Queue one message durably; returns its `Entry` (never raises for a disk problem)."""
         return self.append_many([(topic, payload, qos, retain, key)])[0]
 
-    def append_many(self, messages, on_queued=None):
+    def append_many(self, messages, on_queued=None, seq=None):
         """Queue (topic, payload, qos, retain, key) messages in order; return their entries once durable.
 
         The entries are numbered and visible to `entries()` first, then `on_queued(entries)` is called, then they
         are written: a sender may put them on the wire while the fsync runs, so the disk never delays an
         alarm. One that is delivered (removed) before its write finished is simply not kept on disk.
         Files are written and fsync'd, then renamed, then the directory is fsync'd once for the batch.
+        `seq` (optional): the event these messages carry; the highest accepted is kept as the name of an empty
+        file (`accepted-<seq>`), made durable by the same directory fsync: start-up compares it with the
+        event log to re-queue what a crash kept from the outbox (`MqttOutput`).
         """
         for m in messages:
             if not isinstance(m[1], str):
@@ -281,6 +301,8 @@ class Outbox:
                         self.fs.replace(tmp, self._path(entry.n))
                     else:
                         self.fs.unlink(tmp)     # already delivered while we were writing it
+            if seq is not None and seq > (self.accepted_seq or 0):
+                self._mark_accepted(seq)
             if self.fsync:
                 self._fsync_dir()
             with self._lock:
