@@ -304,24 +304,142 @@ def _check_cross(s):
         pass  # the simulated source can still be pushed through a model (grey frames) — allowed
     if s.mqtt.tls_cert_file and not s.mqtt.tls_key_file:
         raise ConfigError(f"{src}: mqtt.tls_key_file: must be set when mqtt.tls_cert_file is set")
+    # MQTT names the broker or paho would refuse only later, in the network thread, with the alarm path down.
+    for key in ("topic_prefix", "discovery_prefix"):
+        v = getattr(s.mqtt, key)
+        bad = "empty" if not v.strip("/") else "contains the wildcard '#'" if "#" in v else \
+            "contains the wildcard '+'" if "+" in v else "contains NUL" if "\0" in v else \
+            "longer than MQTT allows" if len(v.encode("utf-8")) > 32000 else ""
+        if bad:
+            raise ConfigError(f"{src}: mqtt.{key}: {v!r} {bad}; a topic path like 'nocturne/bedroom'")
+    if s.mqtt.enabled and (not s.mqtt.host.strip() or any(c.isspace() or c in "/\0" for c in s.mqtt.host)):
+        raise ConfigError(f"{src}: mqtt.host: {s.mqtt.host!r} is not a host name or address")
+    if s.mqtt.enabled and s.mqtt.password_file and not s.mqtt.username:
+        raise ConfigError(f"{src}: mqtt.password_file: set but mqtt.username is empty; set both or neither")
+
+
+MAX_CONFIG_BYTES = 1_000_000    # a configuration is a few kB
+
+
+def _read_bounded(path, key, limit):
+    """Bytes of a regular file of at most `limit` bytes; ConfigError (naming `key`) for anything else."""
+    import os
+    import stat
+
+    where = f"{key}: {path}" if key else f"{path}"
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)   # a FIFO must not hang the check
+    except FileNotFoundError:
+        raise ConfigError(f"{where}: no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot read: {exc.strerror}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(f"{where}: not a regular file")
+        if limit is not None and st.st_size > limit:
+            raise ConfigError(f"{where}: {st.st_size} bytes; at most {limit} expected")
+        if limit is None:
+            return b""      # only whether it can be opened and is a regular file
+        with os.fdopen(os.dup(fd), "rb") as fh:
+            return fh.read(limit + 1)
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot read: {exc.strerror}") from None
+    finally:
+        os.close(fd)
 
 
 def load(path):
     """Load and validate a TOML file; `ConfigError` on any problem, naming the file (and line for syntax)."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    raw = _read_bounded(path, "", MAX_CONFIG_BYTES)
     try:
         data = tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
-    return from_dict(data, source=str(path))
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply (arrays or tables within each other)") from None
+    try:
+        return from_dict(data, source=str(path))
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply (arrays or tables within each other)") from None
+
+
+def check_environment(settings):
+    """What `run` would refuse about this machine, checked now (`nocturne config check`, the unit's pre-start).
+
+    The files the settings name (exist, regular, readable, secrets not world-readable), the state directory
+    (writable), the HTTP bind (an address this machine has, a port free to bind). Raises one `ConfigError`
+    that names the file and each key with a problem.
+    """
+    import os
+    import socket
+
+    src, problems = settings.source, []
+
+    def secret(key, path, text=False, world_ok=False):
+        if not path:
+            return
+        try:
+            raw = _read_bounded(path, key, 1_000_000)
+        except ConfigError as exc:
+            problems.append(str(exc))
+            return
+        if not world_ok and os.stat(path).st_mode & 0o004:
+            problems.append(f"{key}: {path} is readable by every user; chmod o-r it (a secret)")
+        if text:
+            try:
+                if not raw.decode("utf-8").strip():
+                    problems.append(f"{key}: {path} is empty")
+            except UnicodeDecodeError as exc:
+                problems.append(f"{key}: {path} is not UTF-8 text (byte {exc.start})")
+
+    m = settings.mqtt
+    if m.enabled:
+        secret("mqtt.password_file", m.password_file, text=True)
+        secret("mqtt.tls_ca_file", m.tls_ca_file, world_ok=True)
+        secret("mqtt.tls_cert_file", m.tls_cert_file, world_ok=True)
+        secret("mqtt.tls_key_file", m.tls_key_file)
+        for key in ("tls_ca_file", "tls_cert_file"):
+            path = getattr(m, key)
+            if path and not any(f"mqtt.{key}" in p for p in problems):
+                import ssl
+                try:
+                    ssl.create_default_context(cafile=path) if key == "tls_ca_file" else None
+                except (ssl.SSLError, ValueError, OSError) as exc:
+                    problems.append(f"mqtt.{key}: {path} is not a PEM certificate ({exc})")
+    h = settings.http
+    if h.enabled:
+        secret("http.token_file", h.token_file, text=True)
+        try:
+            infos = socket.getaddrinfo(h.bind, h.port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+        except (socket.gaierror, UnicodeError) as exc:
+            problems.append(f"http.bind: {h.bind!r} is not an address of this machine ({exc})")
+            infos = []
+        for family, stype, proto, _, addr in infos[:1]:
+            with socket.socket(family, stype, proto) as sk:
+                sk.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                try:
+                    sk.bind(addr)
+                except OSError as exc:
+                    problems.append(f"http.port: cannot bind {h.bind}:{h.port}: {exc.strerror} (another "
+                                    "program, or a running daemon, has it)")
+    state = Path(settings.general.state_dir)
+    probe = state
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
+        problems.append(f"general.state_dir: {state} is not a writable directory"
+                        + ("" if probe == state else f" (nor can it be created in {probe})"))
+    if settings.depth.model:
+        try:
+            _read_bounded(settings.depth.model, "depth.model", None)
+        except ConfigError as exc:
+            problems.append(str(exc))
+    if problems:
+        raise ConfigError(f"{src}: " + f"\n{src}: ".join(problems))
 
 
 def load_or_default(path=None):

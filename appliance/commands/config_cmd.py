@@ -14,9 +14,10 @@ def register(sub):
 
 
 def run_check(args):
-    from ..config import load
+    from ..config import check_environment, load
 
     settings = load(args.file)
+    check_environment(settings)   # what `run` would refuse on this machine (files, state dir, bind)
     print(f"{settings.source}: OK (camera.source = {settings.camera.source!r}, mqtt.enabled = "
           f"{settings.mqtt.enabled}, bedside.enabled = {settings.bedside.enabled})")
     return 0
