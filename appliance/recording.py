@@ -19,6 +19,7 @@ import dataclasses
 import json
 import math
 import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -77,10 +78,26 @@ def _npy_header(dtype, shape):
     return _MAGIC + len(body).to_bytes(2, "little") + body
 
 
+MAX_FRAME_BYTES = 64 << 20     # one frame of any stream (a 4096 x 4096 float32 depth frame)
+MAX_META_BYTES = 1 << 20
+
+
+def _open_regular(path):
+    """A binary file object of `path` if it is a regular file (a FIFO or device would hang or never end)."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise RecordingError(f"{path}: not a regular file")
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
 def _read_npy_header(path):
     """(dtype, shape, data offset) of an .npy file, or RecordingError naming the file and the problem."""
     try:
-        with open(path, "rb") as fh:
+        with _open_regular(path) as fh:
             magic = fh.read(6)
             if magic != b"\x93NUMPY":
                 raise RecordingError(f"{path}: not an .npy file (bad magic bytes at offset 0)")
@@ -102,6 +119,14 @@ def _read_npy_header(path):
         raise RecordingError(f"{path}: fortran_order arrays are not supported")
     if not shape:
         raise RecordingError(f"{path}: shape {shape} has no frame axis")
+    if not all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x < 2 ** 40 for x in shape):
+        raise RecordingError(f"{path}: shape {shape!r} must be non-negative integers")
+    if dtype.hasobject or dtype.itemsize == 0:
+        raise RecordingError(f"{path}: dtype {dtype} is not a plain numeric type")
+    frame = int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize
+    if frame > MAX_FRAME_BYTES:
+        raise RecordingError(f"{path}: frames of {shape[1:]} {dtype} are {frame / 2**20:.0f} MiB each; at most "
+                             f"{MAX_FRAME_BYTES >> 20} MiB")
     return dtype, shape, offset
 
 
@@ -455,7 +480,11 @@ _META_NUMBERS = ("fps", "width", "height", "fx", "fy", "cx", "cy")
 def _load_meta(path):
     mpath = path / "meta.json"
     try:
-        meta = json.loads(mpath.read_text(encoding="utf-8"))
+        with _open_regular(mpath) as fh:
+            raw = fh.read(MAX_META_BYTES + 1)
+        if len(raw) > MAX_META_BYTES:
+            raise RecordingError(f"{mpath}: larger than {MAX_META_BYTES} bytes")
+        meta = json.loads(raw.decode("utf-8"))
     except FileNotFoundError:
         raise RecordingError(f"{mpath}: missing (is {path} a nocturne-depth/1 recording?)") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -463,6 +492,8 @@ def _load_meta(path):
     except json.JSONDecodeError as exc:
         raise RecordingError(f"{mpath}: not valid JSON (line {exc.lineno}, column {exc.colno}): {exc.msg}") \
             from None
+    except RecursionError:
+        raise RecordingError(f"{mpath}: nested too deeply") from None
     if not isinstance(meta, dict):
         raise RecordingError(f"{mpath}: must hold a JSON object")
     if meta.get("format") != FORMAT:
