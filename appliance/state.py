@@ -267,6 +267,14 @@ class Sequencer:
             logger.warning("%s: the last run did not persist its last sequence number; continuing at %d",
                            self.path, start + 1)
         self.value = start
+        if writer is not None:
+            # Before any number goes out: "a run began here, this boot". After a power cut that kept none of
+            # its numbers, this file (another boot, not clean) makes the next start jump; without it a fresh
+            # state dir would hand out 1 again.
+            try:
+                write_json_atomic(self.path, {"seq": start, "clean": False, "boot": self.boot}, self.fs)
+            except OSError as exc:
+                logger.error("cannot persist sequence number to %s: %s", self.path, exc)
 
     def next(self):
         with self._lock:
