@@ -3,7 +3,8 @@ and the status endpoint polled hard during a seizure.
 
     PYTHONPATH=. python bench/delivery.py slow-disk [--fsync-delay 0.5] [--seconds 60]
     PYTHONPATH=. python bench/delivery.py flood [--rate 1000] [--flood-s 30]
-    PYTHONPATH=. python bench/delivery.py status [--requests 20000]
+    PYTHONPATH=. python bench/delivery.py status [--requests 20000] [--seconds 200]
+    PYTHONPATH=. python bench/delivery.py sigkill [--kills 30]
 
 Each run is the real daemon pipeline in real time on the synthetic bed scene of the tests (a body that shakes
 at 3 Hz during two seizures; the real alarm state machine), with the daemon's own outputs: the event log in
@@ -18,6 +19,12 @@ reference unit firmware over a pty (firmware_bridge), HTTP on loopback. Each mod
   takes `--fsync-delay` s longer (an injected file layer, appliance.fsio.SlowFsync); the clip writer is not
   slowed (it has its own thread and queue).
 - flood: a paho client publishes `cmd/test` at `--rate` messages/s for `--flood-s` s from the first seizure on.
+- status: `/status` and `/data` polled back to back (one client) through the seizures; errors counted (an
+  exception, or a `/data` that says `status-unavailable`).
+- sigkill: a daemon-shaped child (the pipeline with the daemon's outputs, MQTT to a broker that is down) is
+  killed with SIGKILL 0-0.3 s after each run's first alarm reaches the event log, `--kills` times in a row;
+  then the broker starts, a last run delivers the backlog, and every alarm in the event log must have reached
+  a subscriber.
 """
 
 import argparse
@@ -202,7 +209,9 @@ def _poll(port, args, stop, extra):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("mode", choices=("slow-disk", "flood", "status"))
+    ap.add_argument("mode", choices=("slow-disk", "flood", "status", "sigkill"))
+    ap.add_argument("--kills", type=int, default=30)
+    ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--fsync-delay", type=float, default=0.5)
     ap.add_argument("--rate", type=float, default=1000.0)
     ap.add_argument("--flood-s", type=float, default=30.0)
@@ -211,11 +220,106 @@ def main(argv=None):
     ap.add_argument("--no-reference", action="store_true", help="only the run with the fault")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
+    if args.mode == "sigkill":
+        print(json.dumps(sigkill(args)), flush=True)
+        return 0
     runs = [True] if args.no_reference or args.mode == "status" else [False, True]
     for faulty in runs:
         with tempfile.TemporaryDirectory() as d:
             print(json.dumps(run(args.mode, args, faulty, d)), flush=True)
     return 0
+
+
+
+_CHILD = """
+import logging, sys
+from dataclasses import replace
+from appliance import config
+from appliance.pipeline import Pipeline
+from tests.test_pipeline_support import BedScene, FaultySource, MotionAnalyzer
+
+class Latching(MotionAnalyzer):
+    # The stand-in with the real Analyzer's latch interface (latched / restore_latch).
+    def latched(self):
+        st = self.st
+        return None if st.alarm_kind is None else {"kind": st.alarm_kind, "confidence": st.alarm_confidence,
+                                                   "since": st.alarm_since}
+    def restore_latch(self, latch, now):
+        self.st = self.alarm._settle(replace(self.st, alarm_kind=latch["kind"], alarm_since=now,
+                                             alarm_confidence=latch.get("confidence")))
+        return [self.alarm._event(now, "alarm", self.st, latch["kind"], latch.get("confidence"), {})
+                | {"restored": True}]
+
+logging.basicConfig(level=logging.ERROR)
+s = config.from_dict({"general": {"state_dir": sys.argv[1], "min_free_mb": 0.0}, "http": {"enabled": False},
+                      "camera": {"fps": 10.0}, "depth": {"keyframe_fps": 5.0}, "clips": {"enabled": False},
+                      "mqtt": {"enabled": True, "host": "127.0.0.1", "port": int(sys.argv[2]),
+                               "topic_prefix": "bench/kill", "discovery": False,
+                               "reconnect_min_s": 0.1, "reconnect_max_s": 0.5}}, source="<bench>")
+p = Pipeline(s, source=FaultySource(BedScene(seizure=(1.0, 30.0)), fps=10.0, speed=4.0),
+             analyzer_factory=Latching, speed=4.0)
+p.start()
+p.wait(float(sys.argv[3]))
+p.stop()
+"""
+
+
+def sigkill(args):
+    """`args.kills` SIGKILLs at random moments around alarms with the broker down; then every alarm the event
+    log holds must reach a subscriber once the broker is back."""
+    import os
+    import random
+    import signal
+    import subprocess
+
+    from tests.mosquitto import Broker, Subscriber, free_port
+
+    rng = random.Random(args.seed)
+    with tempfile.TemporaryDirectory() as d:
+        state = Path(d) / "state"
+        port = free_port()
+        kills, t0 = 0, time.monotonic()
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        while kills < args.kills:
+            child = subprocess.Popen([sys.executable, "-c", _CHILD, str(state), str(port), "60"], cwd=ROOT,
+                                     env=env, stderr=subprocess.DEVNULL)
+            # Kill somewhere from just before to well after the run's first alarm reaches the event log.
+            log = state / "events.jsonl"
+            base = _alarm_count(log)
+            end = time.monotonic() + 30
+            while _alarm_count(log) <= base and time.monotonic() < end and child.poll() is None:
+                time.sleep(0.005)
+            time.sleep(rng.uniform(0.0, 0.3))
+            child.send_signal(signal.SIGKILL)
+            child.wait(10)
+            kills += 1
+        # The broker comes back; a last run delivers the backlog.
+        broker = Broker(Path(d) / "broker", port=port).start()
+        sub = Subscriber(broker, ["bench/kill/event"], client_id="kill-check")
+        time.sleep(0.5)
+        child = subprocess.Popen([sys.executable, "-c", _CHILD, str(state), str(port), "8"], cwd=ROOT, env=env,
+                                 stderr=subprocess.DEVNULL)
+        child.wait(60)
+        time.sleep(1.0)
+        logged = [e for e in _events(state / "events.jsonl") if e.get("event") == "alarm"]
+        got = {json.loads(p).get("seq") for _, _, p in sub.messages()}
+        missing = [e["seq"] for e in logged if e["seq"] not in got]
+        sub.close()
+        broker.stop()
+    return {"mode": "sigkill", "kills": kills, "alarms_logged": len(logged), "alarms_delivered": len(logged) -
+            len(missing), "missing": missing[:20], "seconds": round(time.monotonic() - t0, 1)}
+
+
+def _events(path):
+    from appliance.outputs.eventlog import read_events
+    return read_events(path)
+
+
+def _alarm_count(path):
+    try:
+        return path.read_text(errors="replace").count('"event": "alarm"')
+    except OSError:
+        return 0
 
 
 if __name__ == "__main__":
