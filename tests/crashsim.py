@@ -176,6 +176,7 @@ def run_workload(root, n_events, drop=None, deliver_lag=3):
     the latch through the state writer, then the event log's fsync; entries `deliver_lag` events old are
     delivered (removed, directory synced in a batch, as on PUBACK). Returns the `RecordingFS`."""
     from appliance import fsio
+    from appliance.outputs.base import wall_clock_iso
     from appliance.outputs.eventlog import EventLogOutput
     from appliance.outputs.mqtt import MqttOutput
     from appliance.state import DurableState
@@ -198,7 +199,7 @@ def run_workload(root, n_events, drop=None, deliver_lag=3):
                 state_name = "ALARM" if name != "mute" else "MUTED"
             ev = {"t": float(i), "event": name, "state": state_name, "kind": "tonic-clonic" if name in
                   ("warning", "alarm", "clear", "ack") else name, "confidence": 0.9, "features": {},
-                  "source": "crashsim", "wall": "2026-12-24T03:00:00.000Z"}
+                  "source": "crashsim", "wall": wall_clock_iso()}
             seq = durable.sequencer.next()
             ev["seq"] = seq
             fs.mark("handed", seq=seq, event=name)

@@ -64,7 +64,10 @@ import os, signal, sys, time
 from appliance.config import MqttSettings
 from appliance.outputs.eventlog import EventLogOutput
 from appliance.outputs.mqtt import MqttOutput
-from tests.test_mqtt import alarm_event
+from tests.test_mqtt import alarm_event as _event
+from appliance.outputs.base import wall_clock_iso
+def alarm_event(seq, **kw):
+    return _event(seq, **kw) | {"wall": wall_clock_iso()}
 s = MqttSettings(host=sys.argv[1], port=int(sys.argv[2]), topic_prefix=sys.argv[3], discovery_prefix="ha")
 out = MqttOutput(s, state_dir=sys.argv[4])
 out.start()
@@ -75,8 +78,10 @@ for seq in (1, 2, 3):
 end = time.monotonic() + 10
 while len(out.outbox) and time.monotonic() < end:
     time.sleep(0.02)
-# seq 4 reached the event log (the bus's first step); the process dies before the outbox has it.
-log.append_now(alarm_event(4, kind="hypermotor"))
+# Seq 6 reached the event log (the bus's first step); the process dies before the outbox has it. (Seq 5 stands
+# for an event logged two hours ago while MQTT was off: never re-sent as new.)
+log.append_now(_event(4, kind="stale") | {"seq": 5, "wall": wall_clock_iso(time.time() - 7200)})
+log.append_now(alarm_event(6, kind="hypermotor"))
 os.kill(os.getpid(), signal.SIGKILL)
 """
 
@@ -94,9 +99,10 @@ def test_an_event_logged_but_killed_before_the_outbox_took_it_is_delivered_after
     out = MqttOutput(s, state_dir=state)
     out.start()
     try:
-        msgs = sub.wait_for(lambda m: any(json.loads(p)["seq"] == 4 for _, _, p in m), timeout=10)
-        four = [json.loads(p) for _, _, p in msgs if json.loads(p)["seq"] == 4]
-        assert four[0]["kind"] == "hypermotor" and out.requeued == 1
+        msgs = sub.wait_for(lambda m: any(json.loads(p)["seq"] == 6 for _, _, p in m), timeout=10)
+        six = [json.loads(p) for _, _, p in msgs if json.loads(p)["seq"] == 6]
+        assert six[0]["kind"] == "hypermotor" and out.requeued == 1
+        assert not any(json.loads(p)["seq"] == 5 for _, _, p in msgs)
     finally:
         out.stop(timeout=2)
         sub.close()

@@ -29,9 +29,10 @@ def wall_clock_iso(ts=None):
 class Output:
     """Base class of an alarm output (MQTT, bedside unit, event log, HTTP status).
 
-    `publish` is called from the pipeline's alarm-bus thread with a plain event dict (see
-    docs/ARCHITECTURE.md, "Alarm events"); it must return at once and must not lose the event: queue it in
-    memory or in a persistent outbox and deliver it from the output's own thread. Commands that arrive
+    `publish` is called with a plain event dict (see docs/ARCHITECTURE.md, "Alarm events") from the
+    output's own delivery thread (the pipeline puts each output behind its own queue, outputs/isolated.py),
+    so one that is slow delays only itself; it must still not lose the event: queue it in memory or in a
+    persistent outbox and deliver it from the output's own thread. Commands that arrive
     through the output (ack, mute with duration, test) are handed to `on_command(dict)`; the pipeline
     applies each once and publishes the resulting state change to every output, including this one.
     Command dicts: {"cmd": "ack"|"mute"|"unmute"|"test", "source": name, "duration_s": float (mute only)}.

@@ -49,6 +49,7 @@ MUTE_MAX_S = 86400.0          # hard ceiling; the pipeline clamps further to ala
 WINDOW = 32                   # unacknowledged messages on the wire at once
 ACK_STALL_S = 10.0            # connected but no PUBACK this long: the broker is not taking our messages
 REMOVAL_SYNC_S = 0.2          # at most this often a directory fsync for delivered (removed) entries
+RECONCILE_MAX_AGE_S = 3600.0  # start-up re-queues logged events the outbox never took, if this recent
 SET_ASIDE_FAULT_S = 600.0     # health not OK this long after an outbox entry had to be set aside
 REFUSED_RETRY_S = 5.0         # after a refusing PUBACK (ACL), wait this long before sending again
 _ID_RE = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
@@ -130,6 +131,15 @@ def _finite(obj):
     if isinstance(obj, (list, tuple)):
         return [_finite(v) for v in obj]
     return obj
+
+
+def _wall_ts(wall):
+    """Seconds since the epoch of an event's `wall` stamp; 0 if it has none or an unreadable one."""
+    import datetime
+    try:
+        return datetime.datetime.fromisoformat(str(wall).replace("Z", "+00:00")).timestamp()
+    except ValueError:
+        return 0.0
 
 
 def _read_secret(path, key):
@@ -220,10 +230,14 @@ class MqttOutput(Output):
                 queued.add(json.loads(e.payload).get("seq"))
             except (ValueError, AttributeError):
                 pass
-        missing = sorted((ev for ev in read_events(eventlog) if isinstance(ev, dict)
-                          and isinstance(ev.get("seq"), int) and not isinstance(ev.get("seq"), bool)
-                          and ev["seq"] > mark and ev["seq"] not in queued and isinstance(ev.get("event"), str)),
-                         key=lambda ev: ev["seq"])
+        # Only events of the last hour: a crash is followed by a restart within seconds, while older events
+        # beyond the mark were logged with MQTT switched off and must not reach Home Assistant now as new.
+        oldest = time.time() - RECONCILE_MAX_AGE_S
+        missing = {ev["seq"]: ev for ev in read_events(eventlog) if isinstance(ev, dict)
+                   and isinstance(ev.get("seq"), int) and not isinstance(ev.get("seq"), bool)
+                   and ev["seq"] > mark and ev["seq"] not in queued and isinstance(ev.get("event"), str)
+                   and _wall_ts(ev.get("wall")) >= oldest}
+        missing = [missing[k] for k in sorted(missing)]
         for ev in missing:
             self.publish(ev)
         if missing:
