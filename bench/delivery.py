@@ -51,7 +51,7 @@ def _percentile(values, q):
 
 def _wall(iso):
     import datetime
-    return datetime.datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
+    return datetime.datetime.fromisoformat(iso).timestamp()
 
 
 class _Recorder:
@@ -77,7 +77,7 @@ def run(mode, args, faulty, workdir):
     from firmware_bridge.ptyrelay import PtyRelay
     from firmware_bridge.unitproc import UnitProcess
     from tests.mosquitto import Broker, free_port
-    from tests.test_pipeline_support import BedScene, FaultySource, MotionAnalyzer  # noqa: F401
+    from tests.test_pipeline_support import BedScene, FaultySource, MotionAnalyzer
 
     workdir = Path(workdir)
     broker = Broker(workdir / "broker").start()

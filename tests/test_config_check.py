@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _check(path, timeout=20):
     return subprocess.run([sys.executable, "-m", "appliance", "config", "check", str(path)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout, check=False)
 
 
 def _conf(tmp_path, body, name="n.toml"):

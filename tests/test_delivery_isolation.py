@@ -4,10 +4,8 @@ detection (the real pipeline, real files, an injected file layer that makes ever
 import threading
 import time
 
-import pytest
-
 from appliance import fsio
-from appliance.outputs.base import Output, OutputHealth
+from appliance.outputs.base import Output
 from appliance.outputs.eventlog import EventLogOutput, read_events
 from appliance.pipeline import Pipeline
 from tests.test_pipeline_support import BedScene, FaultySource, ListOutput, MotionAnalyzer, settings_for
@@ -73,7 +71,7 @@ def test_a_blocking_and_a_raising_output_delay_no_other_output_and_are_faults(tm
 
 def _wall(iso):
     import datetime
-    return datetime.datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
+    return datetime.datetime.fromisoformat(iso).timestamp()
 
 
 def _alarm_t(out):

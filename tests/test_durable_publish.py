@@ -93,7 +93,7 @@ def test_an_event_logged_but_killed_before_the_outbox_took_it_is_delivered_after
     sub = Subscriber(broker, [f"{s.topic_prefix}/event"], client_id="check")
     time.sleep(0.3)
     run = subprocess.run([sys.executable, "-c", _FIRST_RUN, broker.host, str(broker.port), s.topic_prefix,
-                          str(state)], cwd=ROOT, timeout=30, capture_output=True, text=True)
+                          str(state)], cwd=ROOT, timeout=30, capture_output=True, text=True, check=False)
     assert run.returncode == -signal.SIGKILL, run.stderr[-2000:]
     sub.wait_for(lambda m: len(m) >= 3, timeout=10)
     out = MqttOutput(s, state_dir=state)
@@ -111,8 +111,7 @@ def test_an_event_logged_but_killed_before_the_outbox_took_it_is_delivered_after
 def _log(state, *events):
     state.mkdir(parents=True, exist_ok=True)
     with open(state / "events.jsonl", "a") as fh:
-        for e in events:
-            fh.write(json.dumps(e) + "\n")
+        fh.writelines(json.dumps(e) + "\n" for e in events)
 
 
 def _ev(seq, event, kind="tonic-clonic", state="ALARM"):

@@ -126,7 +126,7 @@ def test_the_clip_ring_size_is_read_safely_while_the_owner_changes_it(tmp_path):
     def reader():
         while not stop.is_set():
             try:
-                rec.buffered_bytes
+                _ = rec.buffered_bytes
             except RuntimeError as exc:   # deque mutated during iteration
                 errors.append(exc)
 

@@ -137,7 +137,7 @@ def _wall_ts(wall):
     """Seconds since the epoch of an event's `wall` stamp; 0 if it has none or an unreadable one."""
     import datetime
     try:
-        return datetime.datetime.fromisoformat(str(wall).replace("Z", "+00:00")).timestamp()
+        return datetime.datetime.fromisoformat(str(wall)).timestamp()
     except ValueError:
         return 0.0
 

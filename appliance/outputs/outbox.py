@@ -83,7 +83,7 @@ def _decode(raw):
         raise ValueError(f"{len(raw)} bytes; an entry is at most {MAX_ENTRY_BYTES}")
     body = json.loads(raw.decode("utf-8"))
     if not isinstance(body, dict):
-        raise ValueError(f"entry is a JSON {type(body).__name__}, not an object")
+        raise ValueError(f"entry is a JSON {type(body).__name__}, not an object")  # noqa: TRY004 (bad data)
     missing = [k for k in _HEADER if k not in body]
     if missing:
         raise ValueError(f"missing field(s) {', '.join(missing)}")
