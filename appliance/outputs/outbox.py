@@ -242,12 +242,16 @@ class Outbox:
 
     @staticmethod
     def peek_max_seq(directory):
-        """The highest event `seq` in the payloads queued in `directory` (0 if none; unreadable ones skipped)."""
+        """The highest event `seq` queued in `directory` or recorded as accepted (0 if none; unreadable skipped)."""
         best = 0
         try:
-            paths = [p for p in Path(directory).iterdir() if p.name.endswith(_SUFFIX)]
+            names = list(Path(directory).iterdir())
         except OSError:
             return 0
+        paths = [p for p in names if p.name.endswith(_SUFFIX)]
+        for p in names:      # the highest seq it ever accepted, delivered or not
+            if p.name.startswith(_ACCEPTED) and p.name[len(_ACCEPTED):].isdigit():
+                best = max(best, int(p.name[len(_ACCEPTED):]))
         for p in paths:
             try:
                 if not stat.S_ISREG(p.lstat().st_mode):
