@@ -134,3 +134,30 @@ def test_the_event_log_decides_when_it_is_newer_than_the_latch_file(tmp_path):
     _log(c, _ev(2, "alarm"), _ev(3, "ack", state="OK"))
     (c / "alarm-latch.json").write_text('{"kind": "hyper')
     assert DurableState(c, eventlog=c / "events.jsonl", writer=False).latch["assumed"]
+
+
+def test_a_line_cut_short_by_a_full_disk_does_not_swallow_the_next_event(tmp_path):
+    import errno
+    import os
+
+    from appliance import fsio
+
+    class HalfThenFull(fsio.FileLayer):
+        """The disk fills in the middle of one write (half the bytes land, then ENOSPC), once."""
+
+        def __init__(self):
+            self.cut = False
+
+        def write(self, fd, data):
+            if not self.cut:
+                self.cut = True
+                os.write(fd, bytes(data[: len(data) // 2]))
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return super().write(fd, data)
+
+    with fsio.use(HalfThenFull()):
+        log = EventLogOutput(tmp_path / "events.jsonl")
+    assert log.append_now({"seq": 1, "event": "alarm"}) is False      # the disk refused it (half written)
+    assert log.append_now({"seq": 2, "event": "ack"}) is True
+    log._write({"seq": 1, "event": "alarm"})                           # the publish retries the first
+    assert sorted(e["seq"] for e in read_events(tmp_path / "events.jsonl")) == [1, 2]

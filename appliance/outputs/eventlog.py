@@ -40,6 +40,7 @@ class EventLogOutput(Output):
         self._written = 0
         self._last_wall = ""
         self._wlock = threading.Lock()
+        self._torn = False          # the last write failed: it may have left a partial line
         self._journaled = set()     # seqs written by append_now, not yet fsync'd
         self._durable = set()       # seqs written by append_now and fsync'd, their publish still to come
         self.synced_seq = 0
@@ -70,13 +71,19 @@ class EventLogOutput(Output):
 
     def _append(self, line, sync):
         fs = self.fs
+        if self._torn:   # a write cut short (disk full) may have left half a line: never glue onto it
+            line = "\n" + line
         if self.path.exists() and self.path.stat().st_size + len(line) > self.max_bytes:
             fs.replace(self.path, self.path.with_name(self.path.name + ".1"))
         fd = fs.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         try:
             fs.write(fd, line.encode("utf-8"))
+            self._torn = False
             if sync:
                 fs.fsync(fd)
+        except OSError:
+            self._torn = True
+            raise
         finally:
             fs.close(fd)
 
