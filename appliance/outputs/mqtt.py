@@ -22,6 +22,7 @@ one). Each payload is then validated here: size, encoding, keys, value ranges, n
 """
 
 import collections
+import dataclasses
 import hashlib
 import json
 import logging
@@ -142,6 +143,11 @@ def _wall_ts(wall):
         return 0.0
 
 
+def _packet_bytes(entry):
+    """Bytes of the PUBLISH packet for an outbox entry (fixed header at most 5, topic, packet id, properties)."""
+    return 5 + 2 + len(entry.topic.encode("utf-8")) + 2 + 1 + len(entry.payload.encode("utf-8"))
+
+
 def _read_secret(path, key):
     try:
         return Path(path).read_text(encoding="utf-8").strip("\r\n")
@@ -190,6 +196,8 @@ class MqttOutput(Output):
         self._refused_until = 0.0
         self._refusing = False
         self._connected = False
+        self._max_packet = None           # the broker's Maximum Packet Size (CONNACK), if it says one
+        self._too_large = []              # entries found larger than that (delivery thread only)
         self._stopping = False
         self._detail = f"connecting to {settings.host}:{settings.port}"
         self._logged_detail = ""
@@ -410,6 +418,7 @@ class MqttOutput(Output):
                     next_sync = time.monotonic() + REMOVAL_SYNC_S
                     self.outbox.sync()
                 self._send_pending()
+                self._set_aside_too_large()   # outside _plock: it writes the outbox
                 if time.monotonic() >= next_heartbeat:
                     next_heartbeat = time.monotonic() + self.settings.heartbeat_s
                     self._heartbeat()
@@ -483,6 +492,11 @@ class MqttOutput(Output):
                     break
                 if e.n in busy:
                     continue
+                if self._max_packet and _packet_bytes(e) > self._max_packet:
+                    # The broker would drop the connection for it, on every reconnect, and nothing behind it
+                    # would ever go out: set it aside, and send an event again without its features.
+                    self._too_large.append(e)
+                    continue
                 try:
                     info = self._client.publish(e.topic, e.payload, qos=e.qos, retain=e.retain)
                 except (ValueError, TypeError) as exc:
@@ -495,6 +509,26 @@ class MqttOutput(Output):
                     break   # not connected after all; on_connect drops paho's copy and we resend
                 self._inflight[(self._gen, info.mid)] = e.n
                 self._sent_at[e.n] = now
+
+    def _set_aside_too_large(self):
+        while self._too_large:
+            e = self._too_large.pop(0)
+            self.outbox.set_aside_entry(e.n, f"{_packet_bytes(e)} bytes; the broker takes packets of at most "
+                                             f"{self._max_packet}")
+            self._accepted_at.pop(e.n, None)
+            if e.topic != self.topics["event"]:
+                continue
+            try:
+                ev = json.loads(e.payload)
+                ev = {k: ev[k] for k in ("seq", "t", "wall", "event", "state", "kind", "confidence", "source")
+                      if k in ev} | {"features": {}, "truncated": True}
+                small = _json(ev)
+            except (ValueError, TypeError):
+                continue
+            if _packet_bytes(dataclasses.replace(e, payload=small)) <= (self._max_packet or 0):
+                self.outbox.append(e.topic, small, qos=e.qos, retain=e.retain, key=e.key)
+                logger.error("mqtt: event seq %s re-queued without its features (too large for the broker)",
+                             ev.get("seq"))
 
     def _heartbeat(self):
         last = self._last_state or {}
@@ -529,6 +563,8 @@ class MqttOutput(Output):
             self._sent_at.clear()
             self._connected = True
             self._progress = time.monotonic()
+            mp = getattr(properties, "MaximumPacketSize", None) if properties is not None else None
+            self._max_packet = int(mp) if isinstance(mp, int) and mp > 0 else None
             client.publish(self.topics["availability"], "online", qos=1, retain=True)
             # A broker restarted without persistence forgot our retained state: say it again, unless a newer
             # one is queued in the outbox (that one goes out next, in order).
