@@ -1184,6 +1184,8 @@ class Pipeline:
              "errors": self.clip_writer.errors,
              "backlog": self.clip_writer.backlog, "buffered_mb": round(self.clips.buffered_bytes / 1e6, 2)},
             "outputs": healths,
+            # what start-up found wrong in state_dir and set aside (seq.json, alarm-latch.json)
+            "state_problems": list(self.durable.problems) if self.durable is not None else [],
             "watchdog": {"systemd": self.notifier.enabled, "pings": self.watchdog_pings,
                          "progress_ok": self.progress_ok},
             "decision_latency_ms": None if self.decision_latency is None else round(self.decision_latency * 1e3, 1),

@@ -72,7 +72,7 @@ def test_a_standing_alarm_is_shown_before_any_fault_and_no_latch_file_forgets_it
         elif content is not None:
             assert evs[0]["kind"] == "unknown" and evs[0]["assumed"]
             assert (state / "alarm-latch.json.corrupt").exists()
-            assert p.durable.problems
+            assert "alarm-latch.json" in " ".join(snap["state_problems"])
         p.durable.writer.flush(2.0)
         # Re-written at once, readable: a second crash does not forget it either.
         assert json.loads(latch.read_text())["kind"] == evs[0]["kind"]
