@@ -24,9 +24,11 @@ import numpy as np
 from .errors import RecordingError
 from .motion_stream import FLOW_DTYPES, MOTION_DIR, MOTION_FORMAT, MotionStream, MotionWriter, field_storage
 from .npyfile import (
+    MAX_FRAME_BYTES,  # noqa: F401 (also importable from here)
     NpyAppender,
     check_times,
     frame_counts,
+    open_regular,
     read_npy_header,
     write_json_atomic,  # also importable from here, as before
 )
@@ -34,6 +36,7 @@ from .vocab import Intrinsics  # also importable from here, as before
 
 FORMAT = "nocturne-depth/1"
 IMAGE_STREAMS = frozenset({"gray"})
+MAX_META_BYTES = 1 << 20
 
 
 # ------------------------------------------------------------------------------------------------ writer
@@ -223,7 +226,11 @@ _META_NUMBERS = ("fps", "width", "height", "fx", "fy", "cx", "cy")
 def _load_meta(path):
     mpath = path / "meta.json"
     try:
-        meta = json.loads(mpath.read_text(encoding="utf-8"))
+        with open_regular(mpath) as fh:
+            raw = fh.read(MAX_META_BYTES + 1)
+        if len(raw) > MAX_META_BYTES:
+            raise RecordingError(f"{mpath}: larger than {MAX_META_BYTES} bytes")
+        meta = json.loads(raw.decode("utf-8"))
     except FileNotFoundError:
         raise RecordingError(f"{mpath}: missing (is {path} a nocturne-depth/1 recording?)") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -231,6 +238,8 @@ def _load_meta(path):
     except json.JSONDecodeError as exc:
         raise RecordingError(f"{mpath}: not valid JSON (line {exc.lineno}, column {exc.colno}): {exc.msg}") \
             from None
+    except RecursionError:
+        raise RecordingError(f"{mpath}: nested too deeply") from None
     if not isinstance(meta, dict):
         raise RecordingError(f"{mpath}: must hold a JSON object")
     if meta.get("format") != FORMAT:

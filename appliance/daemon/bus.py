@@ -1,7 +1,8 @@
 """The alarm bus: every stamped event to every output (thread 'bus'), and the outputs the configuration asks for.
 
-`bus_q` is unbounded and `Output.publish` must queue rather than drop, so an alarm is never lost here; one
-broken output cannot keep it from the others.
+`bus_q` is unbounded. For each event the bus first has the event log write it (durable before published:
+`journal_first`), then hands it to every output's delivery queue: each output sits behind its own queue and
+thread (`outputs/isolated.py`), so one that blocks, raises or dies delays no other and never the bus.
 """
 
 import dataclasses
@@ -12,6 +13,7 @@ from pathlib import Path
 
 from ..outputs.base import OutputHealth
 from ..outputs.eventlog import EventLogOutput
+from ..outputs.isolated import journal_first
 
 logger = logging.getLogger("appliance.pipeline")   # the journal names the daemon "pipeline"
 
@@ -67,6 +69,7 @@ class BusStage:
             except queue.Empty:
                 continue
             t0 = time.monotonic()
+            journal_first(self.outputs, ev)   # durable before published (appliance/outputs/isolated.py)
             for out in self.outputs:
                 try:
                     out.publish(ev)
