@@ -378,11 +378,15 @@ class StateWriter:
                 if took > SLOW_WRITE_S:
                     self._slow_at, self._slow_s = time.monotonic(), took
                 self.writes += 1
-                if not ok and name not in self._pending:   # keep it for a retry (disk full)
+                if not ok and self._stop:
+                    # Stopping: each value gets one last try. A writer left retrying would outlive its
+                    # daemon and could write an old number over the next run's.
+                    logger.error("%s: not persisted at shutdown", self._path(name))
+                elif not ok and name not in self._pending:   # keep it for a retry (disk full)
                     self._pending[name] = value
                     self._order.append(name)
                 self._cond.notify_all()
-            if not ok:
+            if not ok and not self._stop:
                 with self._cond:
                     self._cond.wait(timeout=1.0)
 
@@ -405,7 +409,7 @@ class StateWriter:
                                        max(0.0, end - time.monotonic()))
 
     def stop(self, timeout=5.0):
-        self.flush(timeout)
+        """Write what is pending (each value tried once more if the disk refuses it), then end the thread."""
         with self._cond:
             self._stop = True
             self._cond.notify_all()

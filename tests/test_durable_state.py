@@ -13,6 +13,7 @@ from appliance.clips import ClipRecorder, ClipWriter
 from appliance.outputs.eventlog import EventLogOutput
 from appliance.pipeline import Pipeline
 from appliance.state import DurableState, Sequencer
+from tests.helpers import wait_for
 from tests.helpers.pipeline import BedScene, FaultySource, ListOutput, MotionAnalyzer, settings_for
 
 
@@ -168,3 +169,16 @@ def test_status_polled_during_a_seizure_never_fails(tmp_path):
         p.stop()
     assert out.wait_for("alarm", timeout=0.1) is not None
     assert n > 200 and errors == []
+
+
+def test_a_stopped_state_writer_ends_even_when_the_disk_refuses_every_write(tmp_path):
+    """A writer left retrying after its daemon stopped would outlive it and could write an old seq over the
+    next run's (two daemons in turn on one state dir: a restart with the disk full)."""
+    from appliance.state import StateWriter
+
+    w = StateWriter(tmp_path / "gone")          # no such directory: every write fails (ENOENT)
+    w.put("seq", {"seq": 7, "clean": False})
+    assert wait_for(lambda: w.error, 3.0), "the write did not fail"
+    w.stop(timeout=1.0)
+    assert not w._thread.is_alive(), "the state writer still retries after stop()"
+    assert not (tmp_path / "gone").exists()
