@@ -5,7 +5,7 @@ Topics under `<prefix>` (`mqtt.topic_prefix`):
   state         retained  JSON: state, kind, confidence, since, seq, event, t, wall, health {ok, detail}
   event         QoS 1     JSON: the alarm-bus event dict (event, kind, seq, t, wall, state, confidence, ...)
   heartbeat     QoS 0     JSON: wall, seq, state, pending, uptime_s (every `mqtt.heartbeat_s`)
-  cmd/ack, cmd/mute, cmd/unmute, cmd/test   commands in (see `parse_command`)
+  cmd/ack, cmd/mute, cmd/unmute, cmd/test   commands in (see `mqtt_commands.parse_command`)
   cmd_result    QoS 1     JSON: the verdict on each command message (`command_rejected` / `command_accepted`)
 
 Delivery: `publish()` writes the event and the resulting state to the on-disk outbox (fsync) before it
@@ -27,7 +27,6 @@ import hashlib
 import json
 import logging
 import math
-import re
 import socket
 import sys
 import threading
@@ -42,82 +41,18 @@ from ..vocab import COMMANDS
 from .base import Output, OutputHealth, wall_clock_iso
 from .discovery import discovery_messages
 from .mqtt_client import make_client
+from .mqtt_commands import MAX_COMMAND_BYTES, MUTE_MAX_S, CommandRejected, parse_command  # noqa: F401 (as before)
 from .outbox import Outbox
 
 logger = logging.getLogger(__name__)
 
-MAX_COMMAND_BYTES = 512
-MUTE_MAX_S = 86400.0          # hard ceiling; the pipeline clamps further to alarm.mute_max_s
 WINDOW = 32                   # unacknowledged messages on the wire at once
 ACK_STALL_S = 10.0            # connected but no PUBACK this long: the broker is not taking our messages
 REMOVAL_SYNC_S = 0.2          # at most this often a directory fsync for delivered (removed) entries
 RECONCILE_MAX_AGE_S = 3600.0  # start-up re-queues logged events the outbox never took, if this recent
 SET_ASIDE_FAULT_S = 600.0     # health not OK this long after an outbox entry had to be set aside
 REFUSED_RETRY_S = 5.0         # after a refusing PUBACK (ACL), wait this long before sending again
-_ID_RE = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
-_BY_RE = re.compile(r"^[\w .@:-]{1,64}$")
 _SEEN_IDS = 1024
-
-
-class CommandRejected(ValueError):
-    """A command message that is not applied; the message says why."""
-
-
-def parse_command(name, payload, retained=False):
-    """Validate one command message; return the command dict for `on_command` or raise `CommandRejected`.
-
-    name: last topic level (`ack`, `mute`, `unmute`, `test`). payload: bytes, 1..MAX_COMMAND_BYTES (an
-    empty message only deletes a retained one, it is never a command): `PRESS` (HA's default button
-    payload), a bare number (mute: seconds), or a JSON object with only
-    `id` (str, [A-Za-z0-9._:-]{1,64}: de-duplication key), `by` (who, shown in logs) and, for mute,
-    `duration_s` (number, 0 < d <= 86400, required).
-    """
-    if name not in COMMANDS:
-        raise CommandRejected(f"unknown command '{name[:32]}'; known: {', '.join(COMMANDS)}")
-    if retained:
-        # A retained command would be replayed on every reconnect: an old "mute" must never come back.
-        raise CommandRejected("retained command refused (publish commands without the retain flag)")
-    if not payload:
-        raise CommandRejected("empty payload (an empty message only deletes a retained one); send {} or PRESS")
-    if len(payload) > MAX_COMMAND_BYTES:
-        raise CommandRejected(f"payload is {len(payload)} bytes; at most {MAX_COMMAND_BYTES} allowed")
-    try:
-        text = payload.decode("utf-8").strip()
-    except UnicodeDecodeError as exc:
-        raise CommandRejected(f"payload is not UTF-8 (byte {exc.start})") from None
-    body = {}
-    if text != "PRESS":
-        try:
-            body = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise CommandRejected(f"payload is not JSON: {exc.msg} at char {exc.pos}") from None
-        if isinstance(body, (int, float)) and not isinstance(body, bool) and name == "mute":
-            body = {"duration_s": body}
-        if not isinstance(body, dict):
-            raise CommandRejected(f"payload must be a JSON object, got {type(body).__name__}")
-    allowed = {"id", "by"} | ({"duration_s"} if name == "mute" else set())
-    unknown = sorted(set(body) - allowed)
-    if unknown:
-        raise CommandRejected(f"unknown key(s) {', '.join(k[:32] for k in unknown)}; "
-                              f"allowed for {name}: {', '.join(sorted(allowed))}")
-    cmd = {"cmd": name, "source": "mqtt"}
-    if "id" in body:
-        if not isinstance(body["id"], str) or not _ID_RE.match(body["id"]):
-            raise CommandRejected("`id` must be 1-64 characters of A-Z a-z 0-9 . _ : -")
-        cmd["id"] = body["id"]
-    if "by" in body:
-        if not isinstance(body["by"], str) or not _BY_RE.match(body["by"]):
-            raise CommandRejected("`by` must be 1-64 letters, digits, spaces or . @ : - _")
-        cmd["by"] = body["by"]
-    if name == "mute":
-        d = body.get("duration_s")
-        if d is None:
-            raise CommandRejected("mute needs `duration_s` (seconds)")
-        if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) \
-                or not 0 < d <= MUTE_MAX_S:
-            raise CommandRejected(f"`duration_s` must be a number > 0 and <= {MUTE_MAX_S:g}, got {d!r}")
-        cmd["duration_s"] = float(d)
-    return cmd
 
 
 def _json(obj):
