@@ -252,3 +252,18 @@ def test_a_repeated_acknowledgement_is_a_verdict_not_a_second_ack_event(tmp_path
         p.stop()
         sub.close()
         broker.stop()
+
+
+def test_an_ack_the_daemon_turns_away_is_not_reported_applied(tmp_path):
+    """The daemon's command gate (a flood) may refuse a command: on_command returns False. The phone or the
+    token holder must then get an error, not an `ok` for an acknowledgement that was never applied."""
+    (tmp_path / "token").write_text("tok-123456")
+    out = HttpStatusOutput(HttpSettings(port=free_port(), token_file=str(tmp_path / "token")),
+                           lambda cmd: False)
+    out.start()
+    try:
+        out.publish(alarm(5))
+        code, _, body = request(out.port, "/acceptalarm?token=tok-123456")
+        assert code == 429 and json.loads(body)["ok"] is False and "not applied" in json.loads(body)["error"]
+    finally:
+        out.stop()

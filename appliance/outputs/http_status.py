@@ -597,7 +597,9 @@ class _Handler(BaseHTTPRequestHandler):
                     self._json(200, {"ok": True, "cmd": "ack", "duplicate": True})
                     return
             logger.warning("http: acknowledgement from %s with the token (User-Agent %r)", client, agent)
-            out.on_command(cmd)
+            if out.on_command(cmd) is False:
+                self._refused_by_daemon()
+                return
             self._json(200, {"ok": True, "cmd": "ack"})
             return
         browser = [h for h in _BROWSER_HEADERS if self.headers.get(h)]
@@ -618,5 +620,12 @@ class _Handler(BaseHTTPRequestHandler):
             return
         logger.warning("http: OpenSeizureDetector phone %s acknowledges the alarm seq %s (User-Agent %r)",
                        client, seq, agent)
-        out.on_command({"cmd": "ack", "source": "http", "client": client, "alarm_seq": seq})
+        if out.on_command({"cmd": "ack", "source": "http", "client": client, "alarm_seq": seq}) is False:
+            self._refused_by_daemon()
+            return
         self._json(200, {"ok": True, "cmd": "ack", "alarm_seq": seq})
+
+    def _refused_by_daemon(self):
+        # The daemon's command gate turned it away (a flood of commands): say so, never a false "ok".
+        self._json(429, {"ok": False, "error": "not applied: the daemon is turning commands away (too many); "
+                                               "try again"})
