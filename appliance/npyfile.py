@@ -9,6 +9,7 @@ sizes instead (`frame_counts`).
 import ast
 import json
 import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -29,10 +30,25 @@ def npy_header(dtype, shape):
     return _MAGIC + len(body).to_bytes(2, "little") + body
 
 
+MAX_FRAME_BYTES = 64 << 20     # one frame of any stream (a 4096 x 4096 float32 depth frame)
+
+
+def open_regular(path):
+    """A binary file object of `path` if it is a regular file (a FIFO or device would hang or never end)."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise RecordingError(f"{path}: not a regular file")
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
 def read_npy_header(path):
     """(dtype, shape, data offset) of an .npy file, or RecordingError naming the file and the problem."""
     try:
-        with open(path, "rb") as fh:
+        with open_regular(path) as fh:
             magic = fh.read(6)
             if magic != b"\x93NUMPY":
                 raise RecordingError(f"{path}: not an .npy file (bad magic bytes at offset 0)")
@@ -54,6 +70,14 @@ def read_npy_header(path):
         raise RecordingError(f"{path}: fortran_order arrays are not supported")
     if not shape:
         raise RecordingError(f"{path}: shape {shape} has no frame axis")
+    if not all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x < 2 ** 40 for x in shape):
+        raise RecordingError(f"{path}: shape {shape!r} must be non-negative integers")
+    if dtype.hasobject or dtype.itemsize == 0:
+        raise RecordingError(f"{path}: dtype {dtype} is not a plain numeric type")
+    frame = int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize
+    if frame > MAX_FRAME_BYTES:
+        raise RecordingError(f"{path}: frames of {shape[1:]} {dtype} are {frame / 2**20:.0f} MiB each; at most "
+                             f"{MAX_FRAME_BYTES >> 20} MiB")
     return dtype, shape, offset
 
 

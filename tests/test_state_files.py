@@ -64,17 +64,25 @@ def test_a_corrupt_alarm_latch_is_a_named_error_and_the_daemon_runs(tmp_path, ca
     state.mkdir()
     (state / LATCH_FILE).write_bytes(b'{"kind": "tonic-cl')           # torn by a power cut mid-write
     _RestoringAnalyzer.restored = None
-    p, _out = _start(tmp_path)
+    p, out = _start(tmp_path)
     with caplog.at_level(logging.ERROR):
         p.start()
         try:
-            assert _wait(lambda: p.snapshot().get("state") == "OK", 10), p.snapshot()
+            # Fail safe: an alarm may have stood, so one is assumed (a caregiver checks on a false alarm,
+            # nobody checks on a forgotten one), announced first and handed to the analyzer.
+            assert _wait(lambda: _RestoringAnalyzer.restored is not None, 10), p.snapshot()
+            snap = p.snapshot()
             time.sleep(0.5)
         finally:
             p.stop()
     errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
     assert any(str(state / LATCH_FILE) in m and "standing alarm" in m for m in errors), errors
-    assert _RestoringAnalyzer.restored is None
+    assert _RestoringAnalyzer.restored["kind"] == "unknown" and _RestoringAnalyzer.restored["assumed"] is True
+    assert snap["state"] == "ALARM", snap
+    assert any(str(state / LATCH_FILE) in m for m in snap["state_problems"]), snap["state_problems"]
+    assert (state / (LATCH_FILE + ".corrupt")).read_bytes() == b'{"kind": "tonic-cl'   # kept as evidence
+    first = out.events[0]
+    assert first["event"] == "alarm" and first.get("restored") and first.get("assumed"), first
 
 
 def test_a_valid_alarm_latch_is_handed_back_to_the_analyzer(tmp_path):
@@ -88,4 +96,5 @@ def test_a_valid_alarm_latch_is_handed_back_to_the_analyzer(tmp_path):
         assert _wait(lambda: _RestoringAnalyzer.restored is not None, 10)
     finally:
         p.stop()
-    assert _RestoringAnalyzer.restored == {"kind": "clonic", "since": 12.0}
+    # (start-up reads the file through the latch check: a confidence it lacks is None)
+    assert _RestoringAnalyzer.restored == {"kind": "clonic", "confidence": None, "since": 12.0}

@@ -3,7 +3,7 @@
 Where a frame goes: docs/ARCHITECTURE.md, "Where a frame goes".
 """
 
-from .analysis import LATCH_FILE, SEQ_FILE, Sequencer
+from ..state import LATCH_FILE, SEQ_FILE, Sequencer
 from .app import STATUS_FILE, Pipeline
 from .bus import EVENTLOG_FILE, build_outputs
 from .messages import DepthItem, DropQueue

@@ -1,10 +1,12 @@
 """The analysis stage: the one owner of the analyzer, the alarm state, the latch and `seq` (thread 'analysis').
 
-Depth items come from `core_q`; caregiver commands and shell faults from `ctl_q`. Each event is stamped here
-with the next sequence number (persisted in `state_dir/seq.json`, so it keeps increasing across restarts)
-and the wall time, recorded for status, shown to the clip recorder and put on `bus_q`. The standing,
-unacknowledged alarm is persisted (`alarm-latch.json`) so a restarted daemon raises it again instead of
-showing OK. After each depth frame the bed crop the calibration implies is published for the model workers
+Depth items come from `core_q`; caregiver commands (admitted by the `CommandGate`, so a flood cannot starve
+detection) and shell faults from `ctl_q`. Each event is stamped here with the next sequence number and the
+wall time, recorded for status, shown to the clip recorder and put on `bus_q`. The sequence number
+(`state_dir/seq.json`) and the standing, unacknowledged alarm (`alarm-latch.json`, so a restarted daemon
+raises it again instead of showing OK) are handed to the state writer thread (`appliance.state`): this
+thread never waits on a disk. Start-up recovered both from every durable record and announced a standing
+alarm first. After each depth frame the bed crop the calibration implies is published for the model workers
 and the flow tracker.
 
 Clock: every event time is on the *source* clock (frame `t`); between frames it advances with the monotonic
@@ -12,95 +14,24 @@ clock times `speed`, so mute expiry and auto-clear work while the camera is gone
 """
 
 import collections
-import json
 import logging
 import queue
-import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
+from ..control import CommandGate, CommandRefused
 from ..core.bedcrop import bed_crop, crop_changed
 from ..motion import FlowField
-from ..npyfile import write_json_atomic
 from ..outputs.base import wall_clock_iso
+from ..state import DurableState, Sequencer
 from ..supervisor import FaultSet, LatencyWindow
-from ..vocab import FAULT, OK, AlarmEvent
+from ..vocab import ALARM, FAULT, OK, AlarmEvent
 from .interfaces import Analyzer
 from .messages import BedCropBoard, CommandMessage, DepthItem, DropQueue, FaultMessage
 from .models import ModelWorkers
 
 logger = logging.getLogger("appliance.pipeline")   # the journal names the daemon "pipeline"
-
-SEQ_FILE = "seq.json"
-LATCH_FILE = "alarm-latch.json"
-
-
-class Sequencer:
-    """Monotonic event sequence numbers, persisted so they keep increasing across daemon restarts."""
-
-    def __init__(self, path):
-        self.path = Path(path)
-        self._lock = threading.Lock()
-        self.value = 0
-        try:
-            self.value = int(json.loads(self.path.read_text(encoding="utf-8"))["seq"])
-        except FileNotFoundError:
-            pass
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            # A torn or corrupt file: jump well ahead rather than reuse numbers consumers have seen.
-            self.value = int(time.time())
-            logger.warning("%s unreadable (%s); continuing sequence numbers at %d", self.path, exc, self.value)
-        if self.path.with_name(self.path.name + ".tmp").exists():
-            # A write that failed (disk full) or was cut short (power) left its temporary file: numbers past
-            # the file's were handed out unpersisted. Jump well ahead, as for a corrupt file.
-            self.value = max(self.value + 100_000, int(time.time()))
-            logger.warning("%s was not updated by the last run; continuing sequence numbers at %d", self.path,
-                           self.value)
-
-    def next(self):
-        with self._lock:
-            self.value += 1
-            try:
-                write_json_atomic(self.path, {"seq": self.value})
-            except OSError as exc:
-                logger.error("cannot persist sequence number to %s: %s", self.path, exc)
-            return self.value
-
-
-class AlarmLatch:
-    """The standing alarm as last persisted in `path` (None: none stands)."""
-
-    def __init__(self, path):
-        self.path = Path(path)
-        self.saved = None
-
-    def load(self):
-        """The latch a previous process left, or None."""
-        try:
-            latch = json.loads(self.path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            return None
-        except (OSError, ValueError) as exc:
-            logger.error("cannot read %s (%s): a standing alarm may have been forgotten", self.path, exc)
-            return None
-        return latch if isinstance(latch, dict) else None
-
-    def save(self, latch):
-        """Persist `latch` if its kind changed; a failed write is retried at the next call."""
-        if (latch or {}).get("kind") == (self.saved or {}).get("kind"):
-            return
-        try:
-            if latch:
-                write_json_atomic(self.path, latch)
-            else:
-                self.path.unlink(missing_ok=True)
-        except OSError as exc:  # the alarm itself went out; only its survival of a restart is at risk
-            logger.error("cannot persist the standing alarm in %s: %s", self.path, exc)
-            return  # `saved` stays what is on disk: the next event or tick tries again
-        self.saved = latch
-
 
 class MediaClock:
     """Source-clock time now: the newest frame's t plus wall time since, times `speed` (monotonic)."""
@@ -137,15 +68,17 @@ class AnalysisStage:
     name = "analysis"
 
     def __init__(self, settings, analyzer_factory, core_q: DropQueue, bus_q: queue.Queue, board: BedCropBoard,
-                 models: ModelWorkers, capture, clock: MediaClock, shell_faults: FaultSet, state_dir):
+                 models: ModelWorkers, capture, clock: MediaClock, shell_faults: FaultSet):
         self.settings = settings
         self.analyzer_factory = analyzer_factory
         self.core_q, self.bus_q, self.board, self.models, self.capture = core_q, bus_q, board, models, capture
         self.clock = clock
         self.shell_faults = shell_faults   # the health checks' faults (read here when the analyzer starts)
         self.ctl_q = queue.Queue()
-        self.sequencer: Sequencer | None = None   # opened at start, once the state directory exists
-        self.latch = AlarmLatch(Path(state_dir) / LATCH_FILE)
+        self.commands = CommandGate()   # rate limit, repeats, bound on ctl_q's commands (appliance/control.py)
+        self.durable: DurableState | None = None   # seq and latch, opened at start (`open`)
+        self.sequencer: Sequencer | None = None
+        self._latch = None            # the standing alarm as last handed to the state writer
         self.clips = None             # the ClipRecorder (the pipeline sets it when clips are on)
         self.analyzer: Analyzer | None = None
         self.analyzer_ready = None
@@ -153,6 +86,7 @@ class AnalysisStage:
         self.state = OK
         self.last_alarm = None
         self.active_faults = {}
+        self.faults_view = ()         # sorted kinds of active_faults, republished by emit (other threads read it)
         self.decision_latency = None
         self.key_latency = LatencyWindow()
         self.latency_log = None
@@ -161,8 +95,27 @@ class AnalysisStage:
     # ------------------------------------------------------------------------------ the other threads' door
 
     def command(self, cmd):
-        """Hand a caregiver command (`{"cmd": "ack"|"mute"|"unmute"|"test", ...}`) to this thread."""
+        """Hand a caregiver command (`{"cmd": "ack"|"mute"|"unmute"|"test", ...}`) to this thread.
+
+        False if it was not admitted (a flood: rate limit, repeat, too many waiting; appliance/control.py).
+        """
+        try:
+            self.commands.admit(cmd)
+        except CommandRefused:
+            return False
         self.ctl_q.put(CommandMessage(dict(cmd)))
+        return True
+
+    def open(self, durable: DurableState):
+        """Take the durable state start-up recovered (before any thread runs): its sequence numbers, and the
+        standing alarm, announced first so that no FAULT (the camera not yet there) can hide it."""
+        self.durable, self.sequencer = durable, durable.sequencer
+        latch = durable.latch
+        if latch:
+            self._latch = latch
+            self.emit(self._shell_event(0.0, "alarm", latch["kind"], ALARM, source="restored")
+                      | {"confidence": latch.get("confidence"), "restored": True,
+                         "assumed": bool(latch.get("assumed"))})
 
     def fault(self, kind, active):
         """A shell-observed fault raised or cleared (from the health checks)."""
@@ -210,11 +163,14 @@ class AnalysisStage:
             evs = self.analyzer.fault(kind, True, now)
             self._emit_all([e for e in evs if not (e.get("event") == "fault" and e.get("kind") in self._announced)])
         self._announced.clear()
-        latch = self.latch.load()
-        if latch is not None:
+        # The alarm that stood, unacknowledged, when the previous process stopped: `open` read it and already
+        # announced it, so its restored alarm event is not published twice.
+        latch = self.durable.latch if self.durable is not None else None
+        if latch:
             logger.warning("restoring the alarm that stood before the restart: %s", latch.get("kind"))
-            self.latch.saved = latch
-            self._emit_all(self.analyzer.restore_latch(latch, now))
+            self._latch = latch
+            self._emit_all([e for e in self.analyzer.restore_latch(latch, now)
+                            if not (e.get("event") == "alarm" and e.get("restored"))])
 
     def _analyse(self, item: DepthItem):
         if self.analyzer is None:
@@ -281,6 +237,7 @@ class AnalysisStage:
                 return
             now = self.clock.now()
             if isinstance(msg, CommandMessage):
+                self.commands.done(msg.cmd)
                 self._apply_command(msg.cmd, now)
             elif self.analyzer is not None:
                 self._emit_all(self.analyzer.fault(msg.kind, msg.active, now))
@@ -323,12 +280,15 @@ class AnalysisStage:
         """Stamp seq and wall time (the one place that does), book-keep, clip, hand to the bus."""
         ev = AlarmEvent.from_dict(ev).stamped(self.sequencer.next(), wall_clock_iso())
         name = ev["event"]
+        if self.analyzer is None and self._latch and ev.get("state") in (OK, FAULT):
+            ev["state"] = ALARM    # a latched ALARM is never hidden by a FAULT (restored, no analyzer yet)
         if ev.get("state"):
             self.state = ev["state"]
         if name == "fault":
             self.active_faults[ev.get("kind")] = ev
         elif name == "fault_clear":
             self.active_faults.pop(ev.get("kind"), None)
+        self.faults_view = tuple(sorted(self.active_faults))
         if name in ("alarm", "warning"):
             self.last_alarm = ev
         self.history.append(ev)
@@ -340,8 +300,15 @@ class AnalysisStage:
         self._persist_latch()
 
     def _persist_latch(self):
-        if self.analyzer is not None:
-            self.latch.save(self.analyzer.latched())
+        if self.analyzer is None:
+            return
+        latch = self.analyzer.latched()
+        if (latch or {}).get("kind") == (self._latch or {}).get("kind"):
+            return
+        # The state writer's thread writes it (and retries a full disk); its alarm's seq lets start-up tell
+        # it from the event log's newer verdict.
+        self.durable.put_latch(latch and {**latch, "seq": (self.last_alarm or {}).get("seq")})
+        self._latch = latch
 
     def snapshot(self):
         return {"state": self.state, "seq": self.sequencer.value if self.sequencer else 0, "last_alarm": self.last_alarm,

@@ -14,14 +14,28 @@ model         model_q: 1 keyframe image per model    every get / 15 s           
               model; model2.. with frames_in_flight)
 analysis      core_q: 2 depth items, drop oldest;    every get / 5 s             core_q.get (0.2 s)
               ctl_q: commands + faults (unbounded)
-bus           bus_q: events (unbounded: never drops) every get / 5 s             bus_q.get (0.5 s)
+              (commands admitted by the `CommandGate`,
+              `control.py`: rate, repeats, at most 16)
+bus           bus_q: events (unbounded: never drops) every get / 5 s             bus_q.get (0.5 s); the
+              writes each to the event log, then                                 event log's page-cache
+              hands it to every output's queue                                   write (no fsync)
+out-NAME      one per output (`outputs/isolated.py`) health: a publish over 2 s  wait (0.5 s), the output's
+              10000 events, drop oldest + fault      or a dead thread is the     own publish
+                                                     output's fault
+state         newest seq / latch (`state.py`)        a write over 1 s is         wait (1 s), one atomic
+                                                     'disk-slow'                 write (tmp, fsync, rename)
 supervisor    (stage heartbeats, counters)           pings systemd WATCHDOG=1    sleep (0.25 s)
               (`health.py`)
 clips         clip jobs (4096, drop + count)         (not a stage: never blocks  get (0.5 s)
                                                      anything upstream)
-eventlog      its own unbounded queue                (an output)                 get (0.5 s)
+eventlog      its own unbounded queue (fsync of the  (an output)                 get (0.5 s)
+              lines the bus wrote)
 log writer    logging QueueHandler queue             (logsetup)                  -
 ============  =====================================  ==========================  =========================
+
+Delivery (docs/delivery.md): an event is in the event log before any output hears of it; start-up recovers
+`seq` and the standing alarm from every durable record (seq.json, alarm-latch.json, the event log, the MQTT
+outbox) and announces a standing alarm before anything else.
 
 Privacy: the camera image (`Frame.image`) exists only in the capture, depth and model threads (and in
 `frame_q` / `model_q` between them). The keyframe stage builds a `DepthItem` (depth float32 metres,
@@ -37,7 +51,8 @@ frame on.
 
 Start-up is `Pipeline.start()`, a flat list of steps in dependency order; `stop()` runs their undo in
 reverse (SIGTERM: capture stops, depth and analysis finish the item in hand, the open clip is closed, the
-bus flushes to every output, outputs stop) within `stop_timeout_s` (5 s) in total.
+bus flushes to every output, each output's delivery thread hands over its queue, outputs stop, the state
+writer writes the last `seq` as clean) within `stop_timeout_s` (5 s) in total.
 """
 
 import collections
@@ -55,9 +70,11 @@ from ..clips import ClipRecorder, ClipWriter
 from ..config import resolve_path
 from ..errors import ConfigError
 from ..outputs.base import wall_clock_iso
+from ..outputs.isolated import isolate
 from ..sdnotify import Notifier
+from ..state import open_state
 from ..supervisor import FaultSet, RestartPolicy, Stage
-from .analysis import SEQ_FILE, AnalysisStage, MediaClock, Sequencer
+from .analysis import AnalysisStage, MediaClock
 from .bus import BusStage, build_outputs
 from .capture import CaptureStage
 from .health import Health
@@ -137,8 +154,7 @@ class Pipeline:
         self.keyframes = KeyframeStage(settings, self.frame_q, self.core_q, self.models, self.board, self.capture,
                                        self.heartbeat_timeouts.get("model", 15.0), wait_s)
         self.analysis = AnalysisStage(settings, analyzer_factory or _default_analyzer_factory, self.core_q,
-                                      self.bus_q, self.board, self.models, self.capture, self.clock, faults,
-                                      self.state_dir)
+                                      self.bus_q, self.board, self.models, self.capture, self.clock, faults)
         self.bus = BusStage(self.bus_q)
         self.health = Health(self, faults)
 
@@ -164,9 +180,24 @@ class Pipeline:
     def outputs(self):
         return self.bus.outputs
 
+    @property
+    def commands(self):
+        return self.analysis.commands
+
+    @property
+    def durable(self):
+        return self.analysis.durable
+
+    @property
+    def sequencer(self):
+        return self.analysis.sequencer
+
     def command(self, cmd):
-        """Hand a caregiver command (`{"cmd": "ack"|"mute"|"unmute"|"test", ...}`) to the analysis stage."""
-        self.analysis.command(cmd)
+        """Hand a caregiver command (`{"cmd": "ack"|"mute"|"unmute"|"test", ...}`) to the analysis stage.
+
+        False if the command gate did not admit it (a flood; appliance/control.py).
+        """
+        return self.analysis.command(cmd)
 
     def media_now(self):
         """Source-clock time now (see `analysis.MediaClock`)."""
@@ -206,12 +237,16 @@ class Pipeline:
                               f"{exc.strerror}") from None
         if not os.access(self.state_dir, os.W_OK):
             raise ConfigError(f"{self.settings.source}: general.state_dir: {self.state_dir} is not writable")
-        self.analysis.sequencer = Sequencer(self.state_dir / SEQ_FILE)
         self.started_mono = self.clock.started_mono = time.monotonic()
+        # Durable state (appliance/state.py): recovered before anything is published, written off-thread.
+        durable = open_state(self.settings)
+        self._undo.append(("state", lambda budget: durable.close(min(budget, 2.0))))
+        self.analysis.open(durable)
 
     def _start_outputs(self):
-        self.bus.outputs = list(self._outputs_arg) if self._outputs_arg is not None else \
-            build_outputs(self.settings, self.command, self.snapshot, self._console)
+        # Each output behind its own queue and delivery thread (appliance/outputs/isolated.py).
+        self.bus.outputs = isolate(list(self._outputs_arg) if self._outputs_arg is not None else
+                                   build_outputs(self.settings, self.command, self.snapshot, self._console))
         started = []
 
         def undo(budget):
@@ -283,7 +318,7 @@ class Pipeline:
     # ------------------------------------------------------------------------------------------- status
 
     def status_line(self):
-        faults = ",".join(sorted(self.active_faults)) or "none"
+        faults = ",".join(self.analysis.faults_view) or "none"
         rate = self.stages["analysis"].rate.rate() if "analysis" in self.stages else 0.0
         return f"{self.state}; faults {faults}; analysis {rate:.1f}/s"
 
@@ -312,6 +347,8 @@ class Pipeline:
              "errors": cw.errors, "backlog": cw.backlog,
              "buffered_mb": round(self.analysis.clips.buffered_bytes / 1e6, 2)},
             "outputs": outs,
+            # what start-up found wrong in state_dir and set aside (seq.json, alarm-latch.json)
+            "state_problems": list(self.durable.problems) if self.durable is not None else [],
             "watchdog": self.health.snapshot(now)["watchdog"],
             "decision_latency_ms": an["decision_latency_ms"],
             "keyframe_decision_latency_ms": an["keyframe_decision_latency_ms"],

@@ -1,7 +1,8 @@
 """The health checks: shell-observed causes -> faults, stage restarts, the systemd watchdog (thread 'supervisor').
 
 Four times a second the supervisor checks every stage's heartbeat (restarting a stalled or crashed one), the
-camera (lost, frozen, frame rate), the model, dropped frames, the disk and the outputs. A cause raises its
+camera (lost, frozen, frame rate), the model, dropped frames, the disk (full; slow: the state writer's
+writes), a command flood and the outputs. A cause raises its
 fault while present and clears it when gone; faults go to the analysis stage, which publishes them. The one
 exception is the analysis stage itself stalling: that fault is published directly. WATCHDOG=1 goes to
 systemd only while every stage turns its loop.
@@ -85,6 +86,11 @@ class Health:
         for name, st in p.stages.items():
             if name != "analysis":
                 self._fault(f"{name}-stage-failing", st.policy.failing(now), st.last_error)
+        durable = p.analysis.durable
+        slow = durable.writer.slow_detail(now) if durable is not None and durable.writer is not None else ""
+        self._fault("disk-slow", bool(slow), slow)
+        flood = p.analysis.commands.flood_detail(now)
+        self._fault("command-flood", bool(flood), flood)
 
     def check_disk(self):
         state_dir = self.p.state_dir
@@ -157,7 +163,7 @@ class Health:
             n += 1
 
     def snapshot(self, now):
-        return {"faults": sorted(self.p.analysis.active_faults),
+        return {"faults": list(self.p.analysis.faults_view),   # published by the analysis thread
                 "fault_causes": dict(self.faults.active),
                 "watchdog": {"systemd": self.p.notifier.enabled, "pings": self.watchdog_pings,
                              "progress_ok": self.progress_ok}}

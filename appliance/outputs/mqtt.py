@@ -5,7 +5,7 @@ Topics under `<prefix>` (`mqtt.topic_prefix`):
   state         retained  JSON: state, kind, confidence, since, seq, event, t, wall, health {ok, detail}
   event         QoS 1     JSON: the alarm-bus event dict (event, kind, seq, t, wall, state, confidence, ...)
   heartbeat     QoS 0     JSON: wall, seq, state, pending, uptime_s (every `mqtt.heartbeat_s`)
-  cmd/ack, cmd/mute, cmd/unmute, cmd/test   commands in (see `parse_command`)
+  cmd/ack, cmd/mute, cmd/unmute, cmd/test   commands in (see `mqtt_commands.parse_command`)
   cmd_result    QoS 1     JSON: the verdict on each command message (`command_rejected` / `command_accepted`)
 
 Delivery: `publish()` writes the event and the resulting state to the on-disk outbox (fsync) before it
@@ -22,11 +22,11 @@ one). Each payload is then validated here: size, encoding, keys, value ranges, n
 """
 
 import collections
+import dataclasses
 import hashlib
 import json
 import logging
 import math
-import re
 import socket
 import sys
 import threading
@@ -41,80 +41,18 @@ from ..vocab import COMMANDS
 from .base import Output, OutputHealth, wall_clock_iso
 from .discovery import discovery_messages
 from .mqtt_client import make_client
+from .mqtt_commands import MAX_COMMAND_BYTES, MUTE_MAX_S, CommandRejected, parse_command  # noqa: F401 (as before)
 from .outbox import Outbox
 
 logger = logging.getLogger(__name__)
 
-MAX_COMMAND_BYTES = 512
-MUTE_MAX_S = 86400.0          # hard ceiling; the pipeline clamps further to alarm.mute_max_s
 WINDOW = 32                   # unacknowledged messages on the wire at once
 ACK_STALL_S = 10.0            # connected but no PUBACK this long: the broker is not taking our messages
 REMOVAL_SYNC_S = 0.2          # at most this often a directory fsync for delivered (removed) entries
+RECONCILE_MAX_AGE_S = 3600.0  # start-up re-queues logged events the outbox never took, if this recent
+SET_ASIDE_FAULT_S = 600.0     # health not OK this long after an outbox entry had to be set aside
 REFUSED_RETRY_S = 5.0         # after a refusing PUBACK (ACL), wait this long before sending again
-_ID_RE = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
-_BY_RE = re.compile(r"^[\w .@:-]{1,64}$")
 _SEEN_IDS = 1024
-
-
-class CommandRejected(ValueError):
-    """A command message that is not applied; the message says why."""
-
-
-def parse_command(name, payload, retained=False):
-    """Validate one command message; return the command dict for `on_command` or raise `CommandRejected`.
-
-    name: last topic level (`ack`, `mute`, `unmute`, `test`). payload: bytes, 1..MAX_COMMAND_BYTES (an
-    empty message only deletes a retained one, it is never a command): `PRESS` (HA's default button
-    payload), a bare number (mute: seconds), or a JSON object with only
-    `id` (str, [A-Za-z0-9._:-]{1,64}: de-duplication key), `by` (who, shown in logs) and, for mute,
-    `duration_s` (number, 0 < d <= 86400, required).
-    """
-    if name not in COMMANDS:
-        raise CommandRejected(f"unknown command '{name[:32]}'; known: {', '.join(COMMANDS)}")
-    if retained:
-        # A retained command would be replayed on every reconnect: an old "mute" must never come back.
-        raise CommandRejected("retained command refused (publish commands without the retain flag)")
-    if not payload:
-        raise CommandRejected("empty payload (an empty message only deletes a retained one); send {} or PRESS")
-    if len(payload) > MAX_COMMAND_BYTES:
-        raise CommandRejected(f"payload is {len(payload)} bytes; at most {MAX_COMMAND_BYTES} allowed")
-    try:
-        text = payload.decode("utf-8").strip()
-    except UnicodeDecodeError as exc:
-        raise CommandRejected(f"payload is not UTF-8 (byte {exc.start})") from None
-    body = {}
-    if text != "PRESS":
-        try:
-            body = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise CommandRejected(f"payload is not JSON: {exc.msg} at char {exc.pos}") from None
-        if isinstance(body, (int, float)) and not isinstance(body, bool) and name == "mute":
-            body = {"duration_s": body}
-        if not isinstance(body, dict):
-            raise CommandRejected(f"payload must be a JSON object, got {type(body).__name__}")
-    allowed = {"id", "by"} | ({"duration_s"} if name == "mute" else set())
-    unknown = sorted(set(body) - allowed)
-    if unknown:
-        raise CommandRejected(f"unknown key(s) {', '.join(k[:32] for k in unknown)}; "
-                              f"allowed for {name}: {', '.join(sorted(allowed))}")
-    cmd = {"cmd": name, "source": "mqtt"}
-    if "id" in body:
-        if not isinstance(body["id"], str) or not _ID_RE.match(body["id"]):
-            raise CommandRejected("`id` must be 1-64 characters of A-Z a-z 0-9 . _ : -")
-        cmd["id"] = body["id"]
-    if "by" in body:
-        if not isinstance(body["by"], str) or not _BY_RE.match(body["by"]):
-            raise CommandRejected("`by` must be 1-64 letters, digits, spaces or . @ : - _")
-        cmd["by"] = body["by"]
-    if name == "mute":
-        d = body.get("duration_s")
-        if d is None:
-            raise CommandRejected("mute needs `duration_s` (seconds)")
-        if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) \
-                or not 0 < d <= MUTE_MAX_S:
-            raise CommandRejected(f"`duration_s` must be a number > 0 and <= {MUTE_MAX_S:g}, got {d!r}")
-        cmd["duration_s"] = float(d)
-    return cmd
 
 
 def _json(obj):
@@ -130,6 +68,20 @@ def _finite(obj):
     if isinstance(obj, (list, tuple)):
         return [_finite(v) for v in obj]
     return obj
+
+
+def _wall_ts(wall):
+    """Seconds since the epoch of an event's `wall` stamp; 0 if it has none or an unreadable one."""
+    import datetime
+    try:
+        return datetime.datetime.fromisoformat(str(wall)).timestamp()
+    except ValueError:
+        return 0.0
+
+
+def _packet_bytes(entry):
+    """Bytes of the PUBLISH packet for an outbox entry (fixed header at most 5, topic, packet id, properties)."""
+    return 5 + 2 + len(entry.topic.encode("utf-8")) + 2 + 1 + len(entry.payload.encode("utf-8"))
 
 
 class MqttOutput(Output):
@@ -171,6 +123,8 @@ class MqttOutput(Output):
         self._refused_until = 0.0
         self._refusing = False
         self._connected = False
+        self._max_packet = None           # the broker's Maximum Packet Size (CONNACK), if it says one
+        self._too_large = []              # entries found larger than that (delivery thread only)
         self._stopping = False
         self._detail = f"connecting to {settings.host}:{settings.port}"
         self._logged_detail = ""
@@ -181,14 +135,51 @@ class MqttOutput(Output):
         self._client = None
         self._thread = None
         self._started = time.monotonic()
+        self._progress = time.monotonic()  # last PUBACK, (re)connect or empty outbox: the queue drains
         self.latencies = collections.deque(maxlen=100000)   # publish() -> event PUBACK, seconds (bench)
         self.delivered = 0
         self.commands_accepted = 0
         self.commands_rejected = 0
+        self.commands_refused = 0
         self.last_delivery_wall = ""
+        self.requeued = 0
         self._restore_last_state()
+        if state_dir is not None:
+            self._reconcile(Path(state_dir) / "events.jsonl")
 
     # ----------------------------------------------------------------- set-up
+    def _reconcile(self, eventlog):
+        """Re-queue the events the event log holds beyond the last one this outbox accepted.
+
+        The alarm bus writes an event to the log before any output hears of it; a crash between that and
+        the outbox's write would otherwise lose the event for MQTT (at-least-once: consumers de-duplicate).
+        """
+        mark = self.outbox.accepted_seq
+        if mark is None:     # no record yet (a new outbox): nothing to compare with
+            return
+        from .eventlog import read_events
+
+        queued = set()
+        for e in self.outbox.entries():
+            try:
+                queued.add(json.loads(e.payload).get("seq"))
+            except (ValueError, AttributeError):
+                pass
+        # Only events of the last hour: a crash is followed by a restart within seconds, while older events
+        # beyond the mark were logged with MQTT switched off and must not reach Home Assistant now as new.
+        oldest = time.time() - RECONCILE_MAX_AGE_S
+        missing = {ev["seq"]: ev for ev in read_events(eventlog) if isinstance(ev, dict)
+                   and isinstance(ev.get("seq"), int) and not isinstance(ev.get("seq"), bool)
+                   and ev["seq"] > mark and ev["seq"] not in queued and isinstance(ev.get("event"), str)
+                   and _wall_ts(ev.get("wall")) >= oldest}
+        missing = [missing[k] for k in sorted(missing)]
+        for ev in missing:
+            self.publish(ev)
+        if missing:
+            self.requeued = len(missing)
+            logger.warning("mqtt: %d event(s) from the event log (seq %d..%d) never reached the outbox before "
+                           "the last stop; queued again", len(missing), missing[0]["seq"], missing[-1]["seq"])
+
     def _restore_last_state(self):
         for entry in reversed(self.outbox.entries()):
             if entry.key == "state":
@@ -245,7 +236,8 @@ class MqttOutput(Output):
             self._wake.set()                        # on the wire while the fsync runs
 
         self.outbox.append_many([(self.topics["event"], _json(ev), 1, False, ""),
-                                 (self.topics["state"], _json(state), 1, True, "state")], on_queued=queued)
+                                 (self.topics["state"], _json(state), 1, True, "state")], on_queued=queued,
+                                seq=ev["seq"])
 
     def _state_payload(self, ev):
         prev = self._last_state
@@ -275,14 +267,25 @@ class MqttOutput(Output):
             connected = self._connected
             oldest = min(self._sent_at.values(), default=None)
         ok, detail = connected, self._detail
-        if connected and oldest is not None and time.monotonic() - oldest > ACK_STALL_S:
+        now = time.monotonic()
+        if not pending:
+            self._progress = now
+        if connected and oldest is not None and now - oldest > ACK_STALL_S:
             ok, detail = False, f"broker unreachable: no PUBACK for {ACK_STALL_S:g} s"
+        elif connected and pending and now - self._progress > ACK_STALL_S:
+            ok, detail = False, (f"outbox not draining: {pending} message(s) waiting, none delivered for "
+                                 f"{now - self._progress:.0f} s while connected")
         if self._refusing and pending:
             ok = False
             if not detail.startswith("not authorised"):
                 detail = "not authorised: the broker refuses some of our messages (ACL)"
         if self.outbox.error:
             ok, detail = False, self.outbox.error
+        if self.outbox.set_aside:
+            # A message that could not be sent is a delivery failure: a fault for a while, then a note.
+            if now - self.outbox.set_aside_mono < SET_ASIDE_FAULT_S:
+                ok = False
+            detail = f"{detail}; {self.outbox.set_aside} outbox entry(ies) set aside: {self.outbox.problems[-1]}"
         return OutputHealth(self.name, ok, detail, pending, self.last_delivery_wall)
 
     def stop(self, timeout=5.0):
@@ -324,6 +327,7 @@ class MqttOutput(Output):
                     next_sync = time.monotonic() + REMOVAL_SYNC_S
                     self.outbox.sync()
                 self._send_pending()
+                self._set_aside_too_large()   # outside _plock: it writes the outbox
                 if time.monotonic() >= next_heartbeat:
                     next_heartbeat = time.monotonic() + self.settings.heartbeat_s
                     self._heartbeat()
@@ -362,6 +366,7 @@ class MqttOutput(Output):
                 self.latencies.append(now - t0)
         if not len(self.outbox):
             self._refusing = False
+        self._progress = now
         self.delivered += len(done)
         self.last_delivery_wall = wall_clock_iso()
 
@@ -396,11 +401,43 @@ class MqttOutput(Output):
                     break
                 if e.n in busy:
                     continue
-                info = self._client.publish(e.topic, e.payload, qos=e.qos, retain=e.retain)
+                if self._max_packet and _packet_bytes(e) > self._max_packet:
+                    # The broker would drop the connection for it, on every reconnect, and nothing behind it
+                    # would ever go out: set it aside, and send an event again without its features.
+                    self._too_large.append(e)
+                    continue
+                try:
+                    info = self._client.publish(e.topic, e.payload, qos=e.qos, retain=e.retain)
+                except (ValueError, TypeError) as exc:
+                    # paho refuses it (checked on load, so only a bug gets here): retried it would block
+                    # every later message forever. Set it aside, go on with the next.
+                    self.outbox.set_aside_entry(e.n, f"paho refused it: {exc}")
+                    self._accepted_at.pop(e.n, None)
+                    continue
                 if info.rc != mqtt.MQTT_ERR_SUCCESS:
                     break   # not connected after all; on_connect drops paho's copy and we resend
                 self._inflight[(self._gen, info.mid)] = e.n
                 self._sent_at[e.n] = now
+
+    def _set_aside_too_large(self):
+        while self._too_large:
+            e = self._too_large.pop(0)
+            self.outbox.set_aside_entry(e.n, f"{_packet_bytes(e)} bytes; the broker takes packets of at most "
+                                             f"{self._max_packet}")
+            self._accepted_at.pop(e.n, None)
+            if e.topic != self.topics["event"]:
+                continue
+            try:
+                ev = json.loads(e.payload)
+                ev = {k: ev[k] for k in ("seq", "t", "wall", "event", "state", "kind", "confidence", "source")
+                      if k in ev} | {"features": {}, "truncated": True}
+                small = _json(ev)
+            except (ValueError, TypeError):
+                continue
+            if _packet_bytes(dataclasses.replace(e, payload=small)) <= (self._max_packet or 0):
+                self.outbox.append(e.topic, small, qos=e.qos, retain=e.retain, key=e.key)
+                logger.error("mqtt: event seq %s re-queued without its features (too large for the broker)",
+                             ev.get("seq"))
 
     def _heartbeat(self):
         last = self._last_state or {}
@@ -434,6 +471,9 @@ class MqttOutput(Output):
             self._inflight.clear()
             self._sent_at.clear()
             self._connected = True
+            self._progress = time.monotonic()
+            mp = getattr(properties, "MaximumPacketSize", None) if properties is not None else None
+            self._max_packet = int(mp) if isinstance(mp, int) and mp > 0 else None
             client.publish(self.topics["availability"], "online", qos=1, retain=True)
             # A broker restarted without persistence forgot our retained state: say it again, unless a newer
             # one is queued in the outbox (that one goes out next, in order).
@@ -521,12 +561,17 @@ class MqttOutput(Output):
             while len(self._seen_ids) > _SEEN_IDS:
                 self._seen_ids.popitem(last=False)
         try:
-            self.on_command(cmd)
+            applied = self.on_command(cmd)
         except Exception as exc:  # report to the sender, keep running
             logger.exception("mqtt: on_command failed for %s", cmd)
             client.publish(self.topics["cmd_result"], _json({
                 "event": "command_rejected", "topic": msg.topic, "error": f"not applied: {exc}",
                 "wall": wall_clock_iso()}), qos=1)
+            return
+        if applied is False:
+            # Turned away by the daemon's command gate (a flood): counted, not answered one by one, so a
+            # flood is not doubled on the broker.
+            self.commands_refused += 1
             return
         self.commands_accepted += 1
         verdict = {"event": "command_accepted", "cmd": cmd["cmd"], "id": cid, "wall": wall_clock_iso()}
