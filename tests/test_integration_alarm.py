@@ -338,7 +338,7 @@ def test_broker_outage_during_alarm_is_a_fault_elsewhere_and_every_event_arrives
     alarm = rig.wait_alarm()
     wait(lambda: rig.mqtt_event("alarm", seq=alarm["seq"]), 10, "the alarm event on MQTT")
     assert rig.unit_sounds("alarm")
-    time.sleep(1.2)       # the broker's autosave keeps the subscriber's session across its crash
+    _persist_sessions(rig.broker)   # the subscriber's session must survive the broker's crash
     mark = rig.unit.mark()
     rig.broker.kill()
     t_kill = time.monotonic()
@@ -423,6 +423,17 @@ def test_serial_unplug_during_alarm_is_bedside_lost_and_a_new_unit_gets_the_stan
     assert_seq_ok(rig.log_events())
 
 
+def _persist_sessions(broker):
+    """Have the broker write its session database now, and wait until it has: the subscriber's session (and
+    the messages queued for it while it is away) then survives a SIGKILL of the broker. Sleeping past the
+    autosave interval was not enough on a loaded host: the daemon delivered its backlog to a broker that had
+    forgotten the subscriber."""
+    db = broker.dir / "broker.db"
+    before = db.stat().st_mtime_ns if db.exists() else 0
+    broker.save()
+    wait(lambda: db.exists() and db.stat().st_mtime_ns > before, 5, "the broker's session database")
+
+
 def _outbox_has(state, seq):
     for p in (state / "mqtt-outbox").glob("*.msg"):
         try:
@@ -437,7 +448,7 @@ def _outbox_has(state, seq):
 def test_alarm_survives_daemon_sigkill_during_broker_outage_and_seq_continues(rig):
     rig.start_daemon()
     cal = wait(lambda: rig.mqtt_event("calibrated"), 30, f"calibrated on MQTT\n{rig.daemon_log()}")
-    time.sleep(1.2)       # the broker's autosave keeps the subscriber's session across its crash
+    _persist_sessions(rig.broker)   # the subscriber's session must survive the broker's crash
     rig.broker.kill()
     alarm = rig.wait_alarm()
     # "Right after the alarm": as soon as the MQTT output has accepted it (it is in the on-disk outbox).
