@@ -246,7 +246,7 @@ class CoreMonitor(PlaneWatch):
         self._ref_depth = None      # (H, W) float32 m, the view at calibration, for the image-shift test
         self._next_evidence = -math.inf
         self._ref_edges = None      # _edges of _ref_depth, computed when first needed
-        self._edges_prev = None     # (t, _edges) of the latest frame in doubt
+        self._edges_prev = None     # (t, edge image) of the latest frame (the jump test's reference)
         self._jump_t = None         # t of a jump of the whole image, while it is being confirmed
         self._jump_vec, self._jump_hits = None, 0
         self._slow_vec = None       # the last slow-path shift from the calibrated view

@@ -118,7 +118,6 @@ class Detector:
         self._hist_n = 0                 # analysis steps recorded in _hist (band RMS per region, motion)
         self._floor_cache, self._floor_at = None, 0
         self._power_floor = None
-        self._power_balance = 0.0
         self._acc = {}                   # condition -> leaky sustained duration, s
         self._lapse = {}                 # condition -> time it last held
         self._last_step = None
@@ -240,24 +239,24 @@ class Detector:
         self._long_count += 1
 
     def _band_power(self, band):
-        """Per-region power (6,) of the signed speed in `band` over the last `power_window_s` (m²/s²), or None
-        before a full window."""
+        """(power, balance): per-region power (6,) of the signed speed in `band` over the last `power_window_s`
+        (m²/s²), and how evenly the window's motion fills its two halves (0..1); (None, 0.0) before a full
+        window."""
         if self._long_count < self._n_long:
-            return None
+            return None, 0.0
         raw = self._long[self._long_pos:self._long_pos + self._n_long]
         x = (raw - raw.mean(axis=0)) * self._long_win[:, None]
         spec = np.abs(np.fft.rfft(x, axis=0)) ** 2 / self._n_long
         f = np.fft.rfftfreq(self._n_long, 1.0 / self.fs)
         sel = (f >= max(band[0], self.cfg.power_lo_hz)) & (f <= band[1])
         if not sel.any():
-            return None
+            return None, 0.0
         # How evenly the window's band energy is spread over its two halves (pooled over the regions): a
         # rhythm goes on through both, one movement's burst sits in one (1: even, 0: all in one half).
         h = self._n_long // 2
         d = np.diff(raw, axis=0)
         e1, e2 = float(np.sum(d[:h] ** 2)), float(np.sum(d[h:] ** 2))
-        self._power_balance = min(e1, e2) / max(e1, e2, 1e-12)
-        return spec[sel].sum(axis=0)
+        return spec[sel].sum(axis=0), min(e1, e2) / max(e1, e2, 1e-12)
 
     def _window(self):
         # Double-written ring: the last n samples, oldest first, are one contiguous slice.
@@ -314,7 +313,7 @@ class Detector:
                             height_baseline=self._baseline, min_active_mps=r.min_active_mps, floor=floor,
                             floor_ratio=r.floor_ratio, rhythm_regions=self._rhythm_regions)
         brms = f.pop("_band_rms")
-        power = self._band_power(band)
+        power, balance = self._band_power(band)
         pw = np.full(N_REGIONS, np.nan) if power is None else power
         self._hist[self._hist_n % self._hist.shape[0]] = np.r_[brms, f["motion_mps"], pw]
         self._hist_n += 1
@@ -323,7 +322,7 @@ class Detector:
         if power is not None and pfloor is not None:
             ratio = power / pfloor
             f["power_ratio"] = float(power.sum() / pfloor.sum())
-            f["power_balance"] = self._power_balance
+            f["power_balance"] = balance
             f["n_power"] = int(np.count_nonzero(ratio >= r.power_ratio_min))
         else:
             f["power_ratio"], f["n_power"] = math.nan, 0
