@@ -204,10 +204,27 @@ def test_replay_gives_the_tracker_the_bed_outline_the_daemon_gives_it(quiet_gray
     mask = outline_mask(project_outline(pts, rec.intrinsics, 0.1), f.scale, f.flow.shape[:2])
     y0, y1, x0, x1 = roi_box(mask, 10)
     finite = np.isfinite(f.flow[..., 0])
-    assert f.valid and finite[y0:y1, x0:x1].all() and not finite.sum() - finite[y0:y1, x0:x1].sum()
+    # Inside the box, flow everywhere but in the blocks without structure above the noise (FlowTracker's
+    # `snr_min`: blocks of 8 px); outside it, none.
+    inside = finite[y0:y1, x0:x1]
+    assert f.valid and inside.any() and not finite.sum() - inside.sum()
     assert finite.mean() < 0.95
 
 
+def _block_aligned(nan):
+    """Whether a (h, w) NaN mask is a union of whole 8x8 blocks from the grid's origin (no crop box edge)."""
+    h, w = nan.shape
+    for y in range(0, h, 8):
+        for x in range(0, w, 8):
+            b = nan[y:y + 8, x:x + 8]
+            if b.any() and not b.all():
+                return False
+    return True
+
+
 def test_replay_without_the_bed_crop_keeps_the_whole_grid(quiet_gray):
+    # Flow on the whole grid: NaN only in whole blocks without structure above the noise, never a box.
     _, out = _replayed_fields(quiet_gray, False)
-    assert all(np.isfinite(f.flow).all() for f, _ in out if f.valid)
+    valid = [f for f, _ in out if f.valid]
+    assert valid and all(np.isfinite(f.flow).any() for f in valid)
+    assert all(_block_aligned(np.isnan(f.flow[..., 0])) for f in valid)

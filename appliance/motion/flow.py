@@ -20,6 +20,7 @@ the scene (headlights on the ceiling) changes only part of the image; outside th
 and on the bed its warped-residual signature gates it in the same way.
 """
 
+import collections
 import dataclasses
 import math
 
@@ -74,6 +75,14 @@ class FlowTracker:
     roi_margin : int, grid pixels added around the region of interest's bounding box (`set_roi`); the flow
         is computed on that box only. 10 px is more than one DIS patch (8 px), so the patches that touch the
         box's edge, which see a replicated border, lie outside the region itself.
+    snr_min : float, a block of `BLOCK` x `BLOCK` grid pixels (one DIS patch) carries flow only where its
+        image gradient energy is at least this many times what the frame's sensor noise alone gives; the
+        flow of the other blocks is NaN (unmeasurable), 0: every block carries flow. DIS matches patches:
+        where the image has no structure above its noise (a plain wall, a dark corner far from the IR lamp)
+        it still returns a flow, coherent over many patches and changing every frame, and the lifting read
+        it as a body moving 0.1-0.15 m/s in quiet sleep (docs/motion.md, "Flow where the image has no
+        structure"). Blocks, not pixels, so what the flow's NaN pattern keeps of the image is a 20 x 15
+        grid of "measurable or not", never an outline.
     """
 
     PRESETS = ("fine", "ultrafast", "fast", "medium")
@@ -81,7 +90,7 @@ class FlowTracker:
     _FINE = (0, 8, 6, 12, 0)
 
     def __init__(self, width=160, jump_log_ratio=0.15, changed_fraction=0.5, changed_level=0.12, max_dt_s=0.5,
-                 texture_grad=2.0, preset="fine", roi_margin=10):
+                 texture_grad=2.0, preset="fine", roi_margin=10, snr_min=4.0):
         import cv2
 
         if not width >= 32:
@@ -95,6 +104,9 @@ class FlowTracker:
         self.max_dt_s = float(max_dt_s)
         self.texture_grad = float(texture_grad)
         self.roi_margin = int(roi_margin)
+        if not snr_min >= 0:
+            raise ValueError(f"`snr_min` must be >= 0, got {snr_min}")
+        self.snr_min = float(snr_min)
         self._cv2 = cv2
         if preset not in self.PRESETS:
             raise ValueError(f"`preset` must be one of {self.PRESETS}, got {preset!r}")
@@ -116,6 +128,7 @@ class FlowTracker:
         self.roi = None
         self._roi_box = None
         self.box = None    # (y0, y1, x0, x1) grid pixels where the last frame's flow was computed
+        self._noise_hist = collections.deque()   # (t, per-frame noise variance) of the last NOISE_MEMORY_S
 
     def set_roi(self, mask):
         """Compute flow only around `mask` (flow-grid shape bool, e.g. the bed outline); None: the whole grid.
@@ -135,6 +148,18 @@ class FlowTracker:
     def reset(self):
         self._prev = None
         self._prev_t = None
+
+    def _noise(self, t, var):
+        """The sensor noise variance to judge blocks by: the lowest estimate of the last `NOISE_MEMORY_S`,
+        None until `NOISE_WARMUP_S` of estimates exist (a frame pair that moves most of the box overestimates
+        it, and an overestimate would hide measurable blocks)."""
+        h = self._noise_hist
+        h.append((t, var))
+        while h and h[0][0] < t - NOISE_MEMORY_S:
+            h.popleft()
+        if t - h[0][0] < NOISE_WARMUP_S:
+            return None
+        return min(v for _, v in h)
 
     def _small(self, gray):
         cv2 = self._cv2
@@ -216,6 +241,11 @@ class FlowTracker:
         if float(np.mean(changed[r] if r is not None else changed)) > self.changed_fraction:
             return invalid("photometric change", gain, texture)
         flow *= np.float32(1.0 / dt)
+        if self.snr_min > 0:
+            noise_var = self._noise(float(t), frame_noise_variance(b - a_n))
+            low = None if noise_var is None else unmeasurable_blocks(g2, noise_var, self.snr_min)
+            if low is not None:   # NaN there (a multiply: 6x faster than a boolean assignment on (h, w, 2))
+                flow *= np.where(low, np.float32(np.nan), np.float32(1.0))[..., None]
         if roi is None:
             return FlowField(float(t), dt, flow, self.scale, True, "", gain, texture)
         full = np.full(shape, np.nan, np.float32)
@@ -225,6 +255,49 @@ class FlowTracker:
 
 # DIS needs a few patches in each direction at its coarsest pyramid level; below this the box is grown.
 MIN_BOX = 24
+BLOCK = 8             # grid pixels: one DIS patch, the unit the flow's measurability is judged on
+# Sobel (3x3, unnormalised) of white noise of variance s2: E[gx^2 + gy^2] = 2 x 12 x s2.
+_SOBEL_NOISE_GAIN = 24.0
+# The median of a chi-square variable of one degree of freedom, over its mean.
+_CHI2_MEDIAN = 0.455
+NOISE_MEMORY_S = 30.0    # the noise is the lowest per-frame estimate over this long ...
+NOISE_WARMUP_S = 2.0     # ... and no block is judged before this much of it
+
+
+def frame_noise_variance(diff):
+    """One frame pair's estimate of the sensor noise variance (grey levels²) from `diff`, the newer frame
+    minus the gain-normalised older one: twice the noise variance where nothing moves. The median over the
+    box is the noise when less than half of it moves; more motion inflates it, hence `FlowTracker` keeps the
+    lowest estimate of the last `NOISE_MEMORY_S` (an underestimate only keeps blocks, as before the rule)."""
+    d = diff.ravel()[::4]   # every 4th pixel is plenty for a median, and a quarter of the cost
+    return float(np.median(d * d)) / (2.0 * _CHI2_MEDIAN)
+
+
+def unmeasurable_blocks(grad2, noise_var, snr_min):
+    """(h, w) bool: the pixels of the `BLOCK`-sized blocks where no flow can be measured; None when there is
+    no such block.
+
+    grad2 : (h, w) float32, squared Sobel gradient magnitude of the frame (unnormalised 3x3 Sobel).
+    noise_var : float, the sensor noise variance, grey levels² (`frame_noise_variance`).
+    A block's mean gradient energy below `snr_min` times the noise's own (`_SOBEL_NOISE_GAIN` x variance) is
+    structure the noise could have made: DIS has nothing to lock onto there.
+    """
+    h, w = grad2.shape
+    if not noise_var > 0:
+        return None     # a noiseless (synthetic) image: every block is measurable
+    hb, wb = -(-h // BLOCK), -(-w // BLOCK)
+    if (h, w) == (hb * BLOCK, wb * BLOCK):
+        energy = grad2.reshape(hb, BLOCK, wb, BLOCK).mean(axis=(1, 3))
+    else:   # partial blocks at the right and bottom edges: the mean of the pixels they hold
+        pad = np.zeros((hb * BLOCK, wb * BLOCK), np.float32)
+        cnt = np.zeros_like(pad)
+        pad[:h, :w] = grad2
+        cnt[:h, :w] = 1.0
+        energy = pad.reshape(hb, BLOCK, wb, BLOCK).sum(axis=(1, 3)) / cnt.reshape(hb, BLOCK, wb, BLOCK).sum(axis=(1, 3))
+    low = energy < snr_min * _SOBEL_NOISE_GAIN * noise_var
+    if not low.any():
+        return None
+    return np.repeat(np.repeat(low, BLOCK, axis=0), BLOCK, axis=1)[:h, :w]
 
 
 def roi_box(mask, margin):
