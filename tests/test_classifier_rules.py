@@ -166,6 +166,15 @@ def test_a_patient_rising_off_the_mattress_during_the_seizure_is_not_vetoed():
     assert alarm is not None and alarm["t"] < 40
 
 
+def test_a_seizure_the_core_reads_as_an_empty_bed_still_alarms():
+    # A child under a duvet, or a bed rectangle fitted too narrow, leaves less body than the core's occupancy
+    # area (0.2 m2): `occupied` is False while the body's regions jerk. The signals are valid; the detector
+    # analyses them (before, it dropped every unoccupied frame and the seizure went unseen).
+    small = [dataclasses.replace(s, occupied=False, body_area_m2=0.15) for s in SEIZURE]
+    alarm = _first(_events(small), "alarm")
+    assert alarm is not None and 20 < alarm["t"] < 30
+
+
 def test_a_noisy_night_is_capped_so_a_seizure_still_alarms():
     # 150 s of heavy depth noise (0.12 m/s per region) teach a noise floor far above a seizure's band
     # power; the cap on the floor (floor_max_mps) keeps the seizure detectable. Without the cap it is not.

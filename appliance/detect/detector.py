@@ -140,11 +140,14 @@ class Detector:
         if occupied and bool(getattr(s, "valid", True)):
             self._last_occupied = t
         self._t_latest = t
-        if not bool(getattr(s, "valid", True)) or not occupied:
-            # No body or no trustworthy signals: nothing to analyse, and not evidence of stillness either,
-            # so no Observation (the alarm machine must not auto-clear on it). A short run of such frames
-            # (a glitch frame, a flicker of the body mask) is bridged like a dropped frame; a longer one
-            # restarts the window when the next good frame arrives (see max_gap_s).
+        if not bool(getattr(s, "valid", True)):
+            # No trustworthy signals: nothing to analyse, and not evidence of stillness either, so no
+            # Observation (the alarm machine must not auto-clear on it). A short run of such frames (a glitch
+            # frame) is bridged like a dropped frame; a longer one restarts the window when the next good
+            # frame arrives (see max_gap_s). A valid frame is analysed whether or not the core counts the bed
+            # as occupied: its occupancy area misreads a child, a body under a duvet or a narrowed bed
+            # rectangle as an empty bed, and a seizure there moved the body's regions unseen (TUNE
+            # tr01 at level 0). Occupancy drives only the bed-empty fault.
             return None
         # Camera-rate samples say which regions the flow measured; the others carry keyframe-rate depth
         # speeds, which count as motion but hold no rhythm (features.window_features `rhythm_regions`).
