@@ -53,6 +53,9 @@ class DetectorConfig:
     floor_max_mps: float = 0.06     # and never above this: a recording that starts mid-seizure still alarms
     floor_min_mps: float = 0.004    # and never below this: clean depth has no noise, yet SNRs stay finite
     bed_empty_after_s: float = 120.0
+    # A valid frame is analysed once this much body lies on the bed, below the core's occupancy area (0.2 m2):
+    # a child's torso under a duvet reads 0.04 m2; below 0.03 m2 there is no body to watch, only flicker.
+    min_body_area_m2: float = 0.03
     power_window_s: float = 10.0    # the band-power path's window (a Kalitzin-style detector's)
     power_lo_hz: float = 1.5        # its band's low end (breathing and slow movements stay below)
     rules: ClassifierConfig = field(default_factory=ClassifierConfig)
@@ -140,14 +143,15 @@ class Detector:
         if occupied and bool(getattr(s, "valid", True)):
             self._last_occupied = t
         self._t_latest = t
-        if not bool(getattr(s, "valid", True)):
-            # No trustworthy signals: nothing to analyse, and not evidence of stillness either, so no
-            # Observation (the alarm machine must not auto-clear on it). A short run of such frames (a glitch
-            # frame) is bridged like a dropped frame; a longer one restarts the window when the next good
-            # frame arrives (see max_gap_s). A valid frame is analysed whether or not the core counts the bed
-            # as occupied: its occupancy area misreads a child, a body under a duvet or a narrowed bed
-            # rectangle as an empty bed, and a seizure there moved the body's regions unseen (TUNE
-            # tr01 at level 0). Occupancy drives only the bed-empty fault.
+        area = _num(getattr(s, "body_area_m2", math.nan), math.nan)
+        watched = occupied or (math.isfinite(area) and area >= self.cfg.min_body_area_m2)
+        if not bool(getattr(s, "valid", True)) or not watched:
+            # No trustworthy signals, or no body: nothing to analyse, and not evidence of stillness either,
+            # so no Observation (the alarm machine must not auto-clear on it). A short run of such frames (a
+            # glitch frame) is bridged like a dropped frame; a longer one restarts the window when the next
+            # good frame arrives (see max_gap_s). A body below the core's occupancy area is still watched: that
+            # area misreads a child, a body under a duvet or a narrowed bed rectangle as an empty bed, and a
+            # seizure there went unseen. Occupancy drives only the bed-empty fault.
             return None
         # Camera-rate samples say which regions the flow measured; the others carry keyframe-rate depth
         # speeds, which count as motion but hold no rhythm (features.window_features `rhythm_regions`).
