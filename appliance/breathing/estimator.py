@@ -74,7 +74,7 @@ class BreathConfig:
     min_body_m2: float = 0.06       # body area from which someone is in bed for breathing (see `update`)
     breath_gap_s: float = 10.0      # no breath for this long: `breathing` False
     breath_share: float = 0.2       # a breath rises at least this share of the established breath size ...
-    breath_floor_mm: float = 0.05   # ... and at least this much (the noise gates do the rest)
+    breath_floor_mm: float = 0.05   # a window teaches the breath size only when its breaths are this large
     ref_share: float = 0.5          # a good window teaches the breath size when its breaths are this share of it
     ref_memory_s: float = 600.0     # how long the torso map and breath size are kept without good windows
     conc_lo: float = 0.35           # band-power concentration at the peak mapped to quality 0 ...
@@ -359,7 +359,7 @@ class BreathingEstimator:
             z = y @ weights / max(float(weights @ weights), 1e-12)
             noise = self._noise(rms, weights, regions)
             # A breath rises well above the noise's own excursions, and by a share of the established size.
-            thr = max(c.breath_floor_mm * 1e-3, c.breath_share * self._ref_rise, c.noise_rise * noise)
+            thr = max(c.breath_share * self._ref_rise, c.noise_rise * noise)
             rises = _rises(z)
             t0 = t - (n - 1) / c.fs
             big = rises[rises[:, 0] >= thr] if len(rises) else rises
