@@ -209,3 +209,47 @@ def test_the_written_out_filter_is_scipys_and_scipy_is_not_imported():
             "print(sorted(m for m in sys.modules if m.startswith('scipy')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]", out
+
+
+
+def _sigh_then(rate_bpm, p2p_m, t_sigh, factor, pause_s, after):
+    """Heights (t, h) of raised-cosine breaths of `p2p_m`; the first breath from `t_sigh` is a sigh (`factor`
+    x deeper, 1.4 x longer, then a pause of `pause_s`), the breaths after it `after` x the depth before."""
+    period = 60.0 / rate_bpm
+    tt = np.arange(0.0, 200.0, 0.01)
+    h = np.zeros_like(tt)
+    s, sighed = 0.0, False
+    while s < tt[-1]:
+        if not sighed and s >= t_sigh:
+            dur, depth, gap, sighed = 1.4 * period, factor * p2p_m, pause_s, True
+        else:
+            dur, depth, gap = period, p2p_m * (after if sighed else 1.0), 0.0
+        m = (tt >= s) & (tt < s + dur)
+        h[m] = depth * (0.5 - 0.5 * np.cos(2 * np.pi * (tt[m] - s) / dur))
+        s += dur + gap
+    return tt, h
+
+
+@FAST
+def test_a_sigh_does_not_raise_the_breath_size_that_later_breaths_are_judged_by():
+    # The sleeper shifts (60-61.5 s: movement restarts the still stretch) and sighs as she settles: 3 x
+    # deeper, longer, then an 8 s pause, so the first short windows after the movement hold little but the
+    # sigh. A hypopnoea follows (breaths at 30 % of the depth before, the simulator's 25-35 %): breathing
+    # goes on, so no apnoea, and breathing is seen once the windows hold the shallow breaths.
+    tt, hh = _sigh_then(12.0, 0.004, 63.5, 3.0, 8.0, 0.3)
+    rng = np.random.default_rng(2)
+    est, out, t_prev, h_prev = BreathingEstimator(), [], None, None
+    for k in range(180 * 8):
+        t = k / 8 + rng.uniform(-0.15, 0.15) / 8
+        h = float(np.interp(t, tt, hh))
+        vz = np.zeros(6) if t_prev is None else GAIN * (h - h_prev) / (t - t_prev) + rng.normal(0, 0.0005, 6)
+        t_prev, h_prev = t, h
+        e = est.update(sample(t, vz, motion=0.05 if 60.0 <= t < 61.5 else 0.002))
+        if e is not None:
+            out.append(e)
+    assert all(e.breathing for e in out if 40.0 <= e.t < 60.0)
+    apnoea = [(round(e.t), round(e.last_breath_t, 1)) for e in out if e.breathing is False
+              and e.t - e.last_breath_t >= 20.0]
+    assert not apnoea
+    late = [e for e in out if e.t >= 110.0]
+    assert late and all(e.breathing for e in late), [(round(e.t), e.breathing) for e in late if not e.breathing]

@@ -76,6 +76,8 @@ class BreathConfig:
     breath_share: float = 0.2       # a breath rises at least this share of the established breath size ...
     breath_floor_mm: float = 0.05   # a window teaches the breath size only when its breaths are this large
     ref_share: float = 0.5          # a good window teaches the breath size when its breaths are this share of it
+    ref_breaths: int = 15           # the breath size is the median of this many last breaths of good windows
+    ref_min_breaths: int = 5        # ... established (the share rule applies) from this many
     ref_memory_s: float = 600.0     # how long the torso map and breath size are kept without good windows
     conc_lo: float = 0.35           # band-power concentration at the peak mapped to quality 0 ...
     conc_hi: float = 0.65           # ... and to quality 1
@@ -181,7 +183,8 @@ class BreathingEstimator:
         self._recent = []                    # the last second's grid body speeds
         self._bad = None                     # why the stretch is broken now (reason), None when usable
         self._weights = None                 # (6,) torso map of the last good window
-        self._ref_rise = None                # established breath size, m
+        self._ref_rise = None                # established breath size, m: median of `_taught`
+        self._taught = []                    # (peak time, rise m) of the last breaths of good windows
         self._ref_t = -math.inf
         self._ref_rate = None                # breaths/min of the last good window
         self._last_breath = None
@@ -345,14 +348,14 @@ class BreathingEstimator:
                     amp = rise / max(self._gain(f0), 0.2)
                     # Only breaths of about the established size teach the torso map and the size: a run of
                     # small rhythmic noise after breathing stopped must not shrink the size it is judged by.
+                    established = fresh and len(self._taught) >= c.ref_min_breaths
                     if quality >= QUALITY_OK and amp >= c.breath_floor_mm * 1e-3 and (
-                            self._ref_rise is None or not fresh or rise >= c.ref_share * self._ref_rise):
+                            not established or rise >= c.ref_share * self._ref_rise):
                         weights = w
                         self._weights = w
                         self._ref_t = t
                         self._ref_rate = rate
-                        self._ref_rise = rise if self._ref_rise is None or not fresh else \
-                            0.8 * self._ref_rise + 0.2 * rise
+                        self._teach(rises, t - (n - 1) / c.fs, fresh)
         # Breaths, with the torso map of the last good window (this one's when it is good).
         breathing = last = None
         if weights is not None and self._ref_rise is not None:
@@ -383,6 +386,21 @@ class BreathingEstimator:
         return BreathEstimate(t, None if rate is None else round(rate, 2),
                               None if amp is None else round(amp * 1e3, 2), round(quality, 3), reason, breathing,
                               last)
+
+    def _teach(self, rises, t0, fresh):
+        """Learn the breath size from a good window's breaths (rises, peak indices from t0).
+
+        The size is the median of the last `ref_breaths` single breaths, each counted once (the window
+        re-measures the breaths in its span, which replace what earlier windows said of them): one sigh,
+        two to three times deeper, is one breath among them and cannot raise it, where a running mean of the
+        window's median rise, fed every second from windows a sigh dominated (a short stretch after the sigh
+        itself read as movement), learned the sigh.
+        """
+        c = self.cfg
+        taught = [b for b in self._taught if b[0] < t0 - 0.5 / c.fs] if fresh else []
+        taught += [(t0 + float(i) / c.fs, float(r)) for r, i in rises]
+        self._taught = taught[-c.ref_breaths:]
+        self._ref_rise = float(np.median([r for _, r in self._taught]))
 
     def _noise(self, rms, w, regions):
         """Noise of the torso signal: the band RMS of the regions without the rhythm, through the weights."""
