@@ -143,8 +143,7 @@ class Detector:
         if occupied and bool(getattr(s, "valid", True)):
             self._last_occupied = t
         self._t_latest = t
-        area = _num(getattr(s, "body_area_m2", math.nan), math.nan)
-        watched = occupied or (math.isfinite(area) and area >= self.cfg.min_body_area_m2)
+        watched = occupied or _num(getattr(s, "body_area_m2", 0.0)) >= self.cfg.min_body_area_m2
         if not bool(getattr(s, "valid", True)) or not watched:
             # No trustworthy signals, or no body: nothing to analyse, and not evidence of stillness either,
             # so no Observation (the alarm machine must not auto-clear on it). A short run of such frames (a

@@ -286,14 +286,12 @@ def unmeasurable_blocks(grad2, noise_var, snr_min):
     if not noise_var > 0:
         return None     # a noiseless (synthetic) image: every block is measurable
     hb, wb = -(-h // BLOCK), -(-w // BLOCK)
-    if (h, w) == (hb * BLOCK, wb * BLOCK):
-        energy = grad2.reshape(hb, BLOCK, wb, BLOCK).mean(axis=(1, 3))
-    else:   # partial blocks at the right and bottom edges: the mean of the pixels they hold
-        pad = np.zeros((hb * BLOCK, wb * BLOCK), np.float32)
-        cnt = np.zeros_like(pad)
-        pad[:h, :w] = grad2
-        cnt[:h, :w] = 1.0
-        energy = pad.reshape(hb, BLOCK, wb, BLOCK).sum(axis=(1, 3)) / cnt.reshape(hb, BLOCK, wb, BLOCK).sum(axis=(1, 3))
+    # Partial blocks at the right and bottom edges: the mean of the pixels they hold.
+    pad = np.zeros((hb * BLOCK, wb * BLOCK), np.float32)
+    cnt = np.zeros_like(pad)
+    pad[:h, :w] = grad2
+    cnt[:h, :w] = 1.0
+    energy = pad.reshape(hb, BLOCK, wb, BLOCK).sum(axis=(1, 3)) / cnt.reshape(hb, BLOCK, wb, BLOCK).sum(axis=(1, 3))
     low = energy < snr_min * _SOBEL_NOISE_GAIN * noise_var
     if not low.any():
         return None
