@@ -205,3 +205,22 @@ def test_calibration_on_noisy_simulated_depth_with_blanket(placement, hfov, pitc
     assert angle_between_deg(cal.normal, n) < 1.0
     assert abs(cal.d - d) / d < 0.05          # the first frames' scale jitter and the blanket's thickness
     assert cal.normal_source == "floor"
+
+
+def test_a_plane_slicing_above_the_mattress_is_not_taken_for_the_bed(tmp_path):
+    # A drawn bedroom (side camera, duvet) at envelope level 0.5: the depth noise makes a plane 10 deg off
+    # the mattress, 0.38 m above it, through body, duvet and wall; it paired with the mattress as its "floor"
+    # and was taken for the bed (flat region 0.03 m²), so the body was never seen in the whole recording.
+    # The same frames at level 0 calibrate right; with the rule, level 0.5 does too.
+    import json
+
+    from appliance import sim
+    from appliance.core.monitor import calibrate_recording
+    from appliance.recording import open_recording
+    out = sim.simulate_levels("gtcs", {0.5: tmp_path / "L0.5"}, room="random", seed=2004, seconds=4.0, fps=7.5,
+                              res=(160, 120), placement="side", blanket=True)
+    truth = json.loads((out[0.5] / "truth.json").read_text())["camera_height_above_bed_m"]
+    cal, _info = calibrate_recording(open_recording(out[0.5]))
+    assert cal, cal
+    assert abs(cal.d - truth) < 0.05, (cal.d, truth)
+    assert cal.inlier_ratio > 0.1

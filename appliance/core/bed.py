@@ -48,6 +48,7 @@ from .structure import structure_mask
 MAX_ROLL_DEG = 60.0          # image roll allowed: ±45° mount tolerance plus pitch/roll coupling and noise
 STRAIGHT_DOWN_DEG = 8.0      # below this tilt the image roll of gravity is undefined and not tested
 STEEP_DEG = 40.0             # a camera this close to looking straight down may be rotated any way (ceiling)
+MIN_REGION_SHARE = 0.25     # a calibration's flat mattress region holds at least this share of min_bed_area_m2
 PARALLEL_DEG = 12.0          # planes within this angle belong to one orientation family
 DISTANCE_PRIOR_TOL = 0.25    # relative tolerance on the technician distance
 
@@ -351,10 +352,34 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003,
     pts, flat = valid_points(z, intrinsics, step=step)
     # Up to 8 planes: a wide lens sees floor, ceiling and three walls before the (smaller) mattress.
     planes = extract_planes(pts, thr, max_planes=8, min_inliers=max(50, len(pts) // 100), rng=rng)
+    first_area = None
+    for _ in range(3):
+        cal, bed_i = _fit_bed(planes, pts, flat, z, valid, n_valid, step, thr, intrinsics, min_inlier_ratio,
+                              camera_to_mattress_m, min_bed_area_m2, size)
+        if not cal:
+            return cal
+        zs = np.where(cal.mattress_mask, z, np.float32(0)) * np.float32(cal.depth_scale)
+        area = float(np.sum((zs ** 2) * footprint_coef(cal.normal, intrinsics)))
+        if area >= MIN_REGION_SHARE * min_bed_area_m2:
+            return cal
+        # The chosen plane's flat region is smaller than any visible mattress: it was not the bed (under
+        # depth noise, a plane slicing obliquely through body, blanket and wall above the mattress can pair
+        # with the mattress as its "floor"). Choose again without it.
+        first_area = area if first_area is None else first_area
+        planes = planes[:bed_i] + planes[bed_i + 1:]
+        if not planes:
+            break
+    return FailedFit(f"the bed plane's flat region is only {first_area:.2f} m², below "
+                     f"{MIN_REGION_SHARE * min_bed_area_m2:.2f} m² (no plane found holds a mattress)")
+
+
+def _fit_bed(planes, pts, flat, z, valid, n_valid, step, thr, intrinsics, min_inlier_ratio, camera_to_mattress_m,
+             min_bed_area_m2, size):
+    """`calibrate` on one set of extracted planes: (BedCalibration or FailedFit, index of the chosen plane)."""
     choice = choose_bed_plane(planes, pts, intrinsics, flat, camera_to_mattress_m, min_bed_area_m2,
                               pixel_step=step)
     if not choice:
-        return choice
+        return choice, None
     bed_i, _why = choice
     n, d = planes[bed_i].normal, planes[bed_i].d
     rays = pixel_rays(intrinsics)
@@ -379,7 +404,7 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003,
         if fit:
             n, d, region = fit
             return _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_mattress_m,
-                           "floor", size)
+                           "floor", size), bed_i
 
     # Refit on every full-resolution pixel of the plane's spatially coherent region, so the floor/wall
     # pixels that happen to cross the plane (thin bands) do not tilt it.
@@ -392,7 +417,7 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003,
         inl = valid & (np.abs(h) < thr)
         region = _mattress_components(inl, pts_full)
         if np.count_nonzero(region) < 3:
-            return FailedFit("bed plane has no coherent mattress region")
+            return FailedFit("bed plane has no coherent mattress region"), bed_i
         core = cv2.erode(region.astype(np.uint8), k3).astype(bool)
         if np.count_nonzero(core) < 50:
             core = region
@@ -403,11 +428,12 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003,
             tight = core
         fit = lstsq_plane(rays[tight] * zz[tight][:, None])
         if not fit:
-            return FailedFit(f"mattress refit failed: {fit.reason}")
+            return FailedFit(f"mattress refit failed: {fit.reason}"), bed_i
         n, d = fit
     h = zz * (rays @ n.astype(np.float32)) + np.float32(d)
     region = _mattress_components(valid & (np.abs(h) < thr), pts_full)
-    return _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_mattress_m, "mattress", size)
+    return _finish(z, zz, rays, n, d, region, n_valid, min_inlier_ratio, camera_to_mattress_m, "mattress",
+                   size), bed_i
 
 
 def _floor_partner(planes, bed_i, n_points):
