@@ -1,6 +1,7 @@
 """The breathing estimator and apnoea watch against truth and a naive baseline, per depth-error level.
 
     python -m bench.breathing_eval [--cache /work/breathing-cache] [--workers 2] [--split tune|held-out|both]
+                                   [--config depth|two-rate]
                                    [--only NAME,...] [--no-prepare] [--recore] [--keep] [--json FILE]
                                    [--markdown FILE]
 
@@ -55,8 +56,9 @@ EVENT_KINDS = ("central", "hypopnoea", "obstructive")
 # ----- stage 1 ---------------------------------------------------------------------------------------
 
 def _simulate(case, cache):
+    extra = {"gray": True, "light_events": case.get("light_events")} if case.get("gray") else {}
     simulate_case(case, cache, suite.LEVELS, ("seed", "seconds", "fps", "res", "placement", "blanket", "posture"),
-                  room=case.get("room") or "random")
+                  room=case.get("room") or "random", **extra)
 
 
 def breathing_settings():
@@ -68,12 +70,16 @@ def breathing_settings():
     return s
 
 
-def analyse(rec_path, settings=None, ack_after_s=ACK_AFTER_S):
-    """Run the daemon's analysis over one recording; returns {estimates, events, baseline}.
+def analyse(rec_path, settings=None, ack_after_s=ACK_AFTER_S, keyframe_fps=None):
+    """Run the daemon's analysis over one recording; returns {estimates, events, baseline, rows}.
+
+    With `keyframe_fps` (two-rate recordings) optical flow runs on every grey frame and depth is used at
+    keyframes only, as `nocturne replay --keyframe-fps` does.
 
     estimates: [{t, rate_bpm, amp_mm, quality, reason, breathing}] as the Analyzer's breathing estimator
     returned them (empty without one); events: every event dict the Analyzer raised, with t; baseline:
-    (3, N) t, valid-and-occupied, mean body height (m) of the samples the detector consumed.
+    (3, N) t, valid-and-occupied, mean body height (m) of the samples the detector consumed; rows: those
+    samples (for replaying the seizure detector over them, `bench.envelope_eval.rows_from_cache`).
     """
     from appliance.analysis import Analyzer
     from appliance.recording import open_recording
@@ -81,10 +87,11 @@ def analyse(rec_path, settings=None, ack_after_s=ACK_AFTER_S):
 
     rec = open_recording(rec_path)
     an = Analyzer(settings or breathing_settings(), rec.intrinsics)
-    estimates, base = [], []
+    estimates, base, rows = [], [], []
     frame = an.monitor.frame
 
     def consume(s):
+        rows.append(s)
         a = np.asarray(s.region_area, float)
         h = np.asarray(s.region_height, float)
         ok = bool(s.valid and s.occupied) and np.isfinite(h[a > 0]).all() and a.sum() > 0
@@ -104,7 +111,7 @@ def analyse(rec_path, settings=None, ack_after_s=ACK_AFTER_S):
 
         est.update = upd
     events, pending = [], []
-    for t, depth, field in _depth_steps(rec, keyframe_indices(rec.t, None), False, an):
+    for t, depth, field in _depth_steps(rec, keyframe_indices(rec.t, keyframe_fps), keyframe_fps is not None, an):
         while pending and pending[0] <= t:
             t_ack = pending.pop(0)
             events += [{**e, "t": float(e.get("t", t_ack))}
@@ -116,7 +123,7 @@ def analyse(rec_path, settings=None, ack_after_s=ACK_AFTER_S):
             if e.get("event") == "alarm" and ack_after_s is not None:
                 pending.append(e["t"] + ack_after_s)
     return {"estimates": estimates, "events": _jsonable(events),
-            "baseline": np.array(base, float).reshape(-1, 3).T}
+            "baseline": np.array(base, float).reshape(-1, 3).T, "rows": rows}
 
 
 def _estimate_dict(e):
@@ -130,8 +137,12 @@ def _jsonable(events):
 
 
 def _analyse_level(case, d):
-    out = analyse(d / "rec")
+    from bench.detector_eval import signals_to_arrays
+    from bench.envelope_eval import _flows
+    out = analyse(d / "rec", keyframe_fps=case.get("keyframe_fps"))
     np.save(d / "baseline.npy", out["baseline"])
+    if out["rows"]:
+        np.savez_compressed(d / "signals.npz", region_flow=_flows(out["rows"]), **signals_to_arrays(out["rows"]))
     tmp = d / "breath.tmp.json"
     tmp.write_text(json.dumps({"estimates": out["estimates"], "events": out["events"]}))
     os.replace(tmp, d / "breath.json")
@@ -382,6 +393,7 @@ def main(argv=None):
     p.add_argument("--cache", default="/work/breathing-cache")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--split", choices=("tune", "held-out", "both"), default="tune")
+    p.add_argument("--config", choices=("depth", "two-rate"), default="depth")
     p.add_argument("--only", default="")
     p.add_argument("--no-prepare", action="store_true")
     p.add_argument("--recore", action="store_true", help="re-run stage 1's analysis on kept recordings")
@@ -390,7 +402,7 @@ def main(argv=None):
     p.add_argument("--markdown", default="", help="write the tables to this file")
     a = p.parse_args(argv)
     splits = ("tune", "held-out") if a.split == "both" else (a.split,)
-    cases = suite.cases(splits)
+    cases = suite.cases(splits, a.config)
     if a.only:
         cases = [c for c in cases if c["name"] in a.only.split(",")]
     Path(a.cache).mkdir(parents=True, exist_ok=True)

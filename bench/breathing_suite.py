@@ -13,8 +13,11 @@ Groups:
   hypopnoeas and obstructive events that must not alarm (rate error and coverage are scored on their quiet
   minutes too).
 
-Depth only, at the night resolution and rates of bench/envelope_suite.py (the estimator reads the core's six
-region speeds: pixel count matters little, render cost does). Every placement, posture (supine, left, right,
+Two configurations of the same cases (same seeds, bedrooms and breathing): ``depth`` (depth only, at the night
+resolution and rates of bench/envelope_suite.py: the estimator reads the core's six region speeds, pixel count
+matters little, render cost does) and ``two-rate`` (the daemon's recommended setting: grey/IR frames at
+20-25 fps and 160x120 with light events, optical flow on every frame, depth keyframes at 3 fps; names carry
+``-tr-``). The two-rate configuration was added 2026-12-25, after the depth one had been scored. Every placement, posture (supine, left, right,
 prone), children (1.05-1.35 m) and adults (in beds: no cots), no duvet / the drawn duvet / a duvet over
 the chest are cycled so that each appears in every split. Each case is a dict of `simulate` arguments plus
 ``name``, ``split``, ``group``, ``child`` and ``duvet``.
@@ -60,8 +63,23 @@ def _case(split, name, group, scenario, seed, i, seconds=None):
     return case
 
 
-def cases(splits=("tune", "held-out")):
-    """Every case of the requested splits, in a fixed order."""
+TWO_RATE_FPS = (20.0, 25.0)
+TWO_RATE_RES = (160, 120)
+
+
+def two_rate(case, i):
+    """The two-rate variant of a depth case (index `i` in its split): same seed, bedroom and breathing."""
+    from bench.envelope_suite import LIGHTS
+    return {**case, "name": case["name"].replace(f"{case['split']}-", f"{case['split']}-tr-", 1), "config": "two-rate", "fps": TWO_RATE_FPS[i % 2],
+            "res": TWO_RATE_RES, "gray": True, "keyframe_fps": 3.0, "light_events": list(LIGHTS[i % len(LIGHTS)])}
+
+
+def cases(splits=("tune", "held-out"), config="depth"):
+    """Every case of the requested splits in one configuration (``depth`` or ``two-rate``), in a fixed order."""
+    if config == "two-rate":
+        return [two_rate(c, i) for i, c in enumerate(cases(splits, "depth"))]
+    if config != "depth":
+        raise ValueError(f"config must be depth or two-rate, got {config!r}")
     out = []
     for split in ("tune", "held-out"):
         if split not in splits:

@@ -162,3 +162,29 @@ def test_analyse_runs_the_daemons_analyzer_and_the_baseline_reads_the_rendered_b
     ref = be.reference_rates(truth)
     errs = [abs(e["rate_bpm"] - ref[int(e["t"])]) for e in be.baseline_estimates(base) if int(e["t"]) in ref]
     assert len(errs) > 60 and np.median(errs) < 1.5
+
+
+def test_the_two_rate_suite_is_the_same_cases_seen_at_camera_rate():
+    depth, tr = suite.cases(("tune", "held-out")), suite.cases(("tune", "held-out"), "two-rate")
+    assert len(tr) == len(depth)
+    for d, c in zip(depth, tr):
+        # Same seed, bedroom, sleeper and breathing; only the camera changes.
+        assert {k: c[k] for k in ("seed", "scenario", "placement", "posture", "room", "split")} == \
+            {k: d[k] for k in ("seed", "scenario", "placement", "posture", "room", "split")}
+        assert c["name"] == d["name"].replace(f"{d['split']}-", f"{d['split']}-tr-", 1) != d["name"]
+        assert c["gray"] and c["keyframe_fps"] == 3.0 and c["fps"] in suite.TWO_RATE_FPS and c["light_events"]
+    assert len({c["name"] for c in tr} | {c["name"] for c in depth}) == 2 * len(depth)
+    with pytest.raises(ValueError, match="two-rate"):
+        suite.cases(("tune",), "stereo")
+
+
+def test_analyse_two_rate_takes_a_sample_per_camera_frame_and_depth_at_keyframes(tmp_path):
+    from appliance.sim import simulate
+    out = simulate("quiet-breathing", tmp_path / "rec", seed=5, seconds=20, fps=20, res=(160, 120), placement="foot",
+                   posture="supine", blanket=False, room={"height_m": 1.7}, noise_level=0.0, gray=True)
+    res = be.analyse(out, keyframe_fps=3.0)
+    rows = res["rows"]
+    # Every grey frame after the first calibration gives the detector a camera-rate sample from the flow.
+    flow_rows = [r for r in rows if r.region_flow is not None]
+    assert len(flow_rows) > 0.8 * 20 * 20 * 0.6
+    assert len(res["estimates"]) >= 15
