@@ -48,7 +48,7 @@ from .structure import structure_mask
 MAX_ROLL_DEG = 60.0          # image roll allowed: ±45° mount tolerance plus pitch/roll coupling and noise
 STRAIGHT_DOWN_DEG = 8.0      # below this tilt the image roll of gravity is undefined and not tested
 STEEP_DEG = 40.0             # a camera this close to looking straight down may be rotated any way (ceiling)
-MIN_REGION_SHARE = 0.25     # a calibration's flat mattress region holds at least this share of min_bed_area_m2
+MIN_REGION_SHARE = 0.25      # a calibration's flat mattress region holds at least this share of min_bed_area_m2
 PARALLEL_DEG = 12.0          # planes within this angle belong to one orientation family
 DISTANCE_PRIOR_TOL = 0.25    # relative tolerance on the technician distance
 
@@ -323,7 +323,9 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003,
 
     Returns
     -------
-    BedCalibration, or FailedFit (reason) when no plane qualifies as the bed.
+    BedCalibration, or FailedFit (reason) when no plane qualifies as the bed. A chosen plane whose flat
+    mattress region is under `MIN_REGION_SHARE` x `min_bed_area_m2` is not the bed: the choice is made again
+    without it (up to three planes tried).
     """
     _check_intrinsics(intrinsics)
     depth = _check_depth(depth, intrinsics)
