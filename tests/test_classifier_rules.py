@@ -9,7 +9,6 @@ Feature windows are written by hand (named like `features.window_features`'s out
 import dataclasses
 import math
 
-import numpy as np
 import pytest
 
 from appliance.detect import synthetic
@@ -230,47 +229,3 @@ def test_band_power_counts_a_rhythm_that_goes_on_not_a_burst_that_ended():
     assert not conditions(dict(base, n_power=1), CFG)["power"]
     assert not conditions(dict(base, power_ratio=2.0), CFG)["power"]
 
-
-
-def _two_rate(seconds, flow_regions, held_sigma, flow_sigma, rhythm=None, seed=3, fps=25.0, keyframe_fps=3.0):
-    """Camera-rate samples as the motion channel makes them: the `flow_regions` carry the flow's speed
-    (white noise of `flow_sigma(t)` m/s, plus `rhythm` = (start_s, hz, amplitude m/s) there), the others hold
-    their depth keyframe's speed between keyframes; `held_sigma(t)` is the keyframes' flicker (m/s)."""
-    from appliance.core.signals import FrameSignals
-    rng = np.random.default_rng(seed)
-    flow = np.zeros(6, bool)
-    flow[list(flow_regions)] = True
-    held, next_key, out = np.zeros(6), 0.0, []
-    for i in range(int(seconds * fps)):
-        t = i / fps
-        if t >= next_key:
-            held = rng.normal(0.0, held_sigma(t), 6)
-            next_key += 1.0 / keyframe_fps
-        vz = np.where(flow, rng.normal(0.0, flow_sigma(t), 6), held)
-        if rhythm is not None and t >= rhythm[0]:
-            vz = vz + np.where(flow, rhythm[2] * np.sin(2 * np.pi * rhythm[1] * t), 0.0)
-        out.append(FrameSignals(t=t, valid=True, occupied=True, body_height_m=0.2, motion_mps=float(np.abs(vz).mean()),
-                                body_area_m2=0.5, region_vz=vz, region_height=np.full(6, 0.15),
-                                region_area=np.full(6, 0.08), plane_residual_m=0.005, valid_fraction=1.0,
-                                scale_correction=1.0, region_flow=flow.copy()))
-    return out
-
-
-def test_band_power_ignores_regions_that_hold_their_depth_keyframes_speed():
-    # Two-rate: regions the flow cannot see hold the 3 fps keyframe's depth-difference speed. Depth flicker
-    # rising (noisier keyframes: the body mask over a noisier depth) steps those held speeds harder; their power
-    # above 1.5 Hz is the hold's steps, not motion. Found in a quiet child's two-rate recording at level 1 (two
-    # false 'clonic' alarms through the band-power path), where the flow's noise rose less.
-    def held(t):
-        return 0.006 if t < 90 else 0.03
-
-    def flow(t):
-        return 0.004 if t < 90 else 0.008
-
-    quiet = _two_rate(240, (0, 1, 2), held, flow)
-    ev = _events(quiet)
-    assert _first(ev, "alarm") is None, [e for e in ev if e["event"] in ("alarm", "warning")]
-    # The same flicker with a clonic rhythm where the flow sees: alarms.
-    seizure = _two_rate(240, (0, 1, 2, 3), held, flow, rhythm=(150.0, 3.0, 0.03))
-    alarm = _first(_events(seizure), "alarm")
-    assert alarm is not None and 150.0 <= alarm["t"] <= 175.0

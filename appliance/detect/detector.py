@@ -325,13 +325,9 @@ class Detector:
         self._hist_n += 1
         f["motion_floor_mps"] = motion_floor
         pfloor = self._power_floor
-        # Only regions whose samples carry the band count for band power: in two-rate, a region the flow
-        # cannot see holds its depth keyframe's speed (3 fps, sample-and-hold); its power above the
-        # keyframes' Nyquist rate is the hold's steps (depth flicker), not motion at that frequency.
-        keep = np.ones(N_REGIONS, bool) if self._rhythm_regions is None else self._rhythm_regions
-        if power is not None and pfloor is not None and keep.any():
-            ratio = np.where(keep, power / pfloor, 0.0)
-            f["power_ratio"] = float(power[keep].sum() / pfloor[keep].sum())
+        if power is not None and pfloor is not None:
+            ratio = power / pfloor
+            f["power_ratio"] = float(power.sum() / pfloor.sum())
             f["power_balance"] = balance
             f["n_power"] = int(np.count_nonzero(ratio >= r.power_ratio_min))
         else:
