@@ -17,10 +17,11 @@ Two configurations of the same cases (same seeds, bedrooms and breathing): ``dep
 resolution and rates of bench/envelope_suite.py: the estimator reads the core's six region speeds, pixel count
 matters little, render cost does) and ``two-rate`` (the daemon's recommended setting: grey/IR frames at
 20-25 fps and 160x120 with light events, optical flow on every frame, depth keyframes at 3 fps; names carry
-``-tr-``). The two-rate configuration was added 2026-12-25, after the depth one had been scored. Every placement, posture (supine, left, right,
-prone), children (1.05-1.35 m) and adults (in beds: no cots), no duvet / the drawn duvet / a duvet over
-the chest are cycled so that each appears in every split. Each case is a dict of `simulate` arguments plus
-``name``, ``split``, ``group``, ``child`` and ``duvet``.
+``-tr-``). The two-rate configuration was added 2026-12-25, after the depth one had been scored.
+
+Every placement, posture (supine, left, right, prone), children (1.05-1.35 m) and adults (in beds: no cots),
+no duvet / the drawn duvet / a duvet over the chest are cycled so that each appears in every split. Each case
+is a dict of `simulate` arguments plus ``name``, ``split``, ``group``, ``child`` and ``duvet``.
 """
 
 LEVELS = (0.0, 0.5, 1.0)
