@@ -153,6 +153,13 @@ def footprint_coef(normal, intrinsics, rays=None):
     return (1.0 / (intrinsics.fx * intrinsics.fy * np.maximum(nr, 1e-3))).astype(np.float32)
 
 
+def region_area_m2(z, region, normal, intrinsics, rays=None, scale=1.0):
+    """Area (m²) on the plane of normal `normal` of the pixels of `region` (H, W bool) seen at depth `z`
+    (metres, times `scale`)."""
+    zr = z[region] * np.float32(scale)
+    return float(np.sum(zr * zr * footprint_coef(normal, intrinsics, rays)[region]))
+
+
 def _family(planes, i):
     return [j for j in range(len(planes)) if angle_between_deg(planes[i].normal, planes[j].normal) < PARALLEL_DEG]
 
@@ -360,8 +367,7 @@ def calibrate(depth, intrinsics, plane_threshold_m=0.02, min_inlier_ratio=0.003,
                               camera_to_mattress_m, min_bed_area_m2, size)
         if not cal:
             return cal
-        zs = np.where(cal.mattress_mask, z, np.float32(0)) * np.float32(cal.depth_scale)
-        area = float(np.sum((zs ** 2) * footprint_coef(cal.normal, intrinsics)))
+        area = region_area_m2(z, cal.mattress_mask, cal.normal, intrinsics, scale=cal.depth_scale)
         if area >= MIN_REGION_SHARE * min_bed_area_m2:
             return cal
         # The chosen plane's flat region is smaller than any visible mattress: it was not the bed (under
@@ -505,7 +511,7 @@ def _bed_from_floor(planes, bed_i, floor_j, pts, flat, zz, rays, thr, pts_full, 
     if intrinsics is not None and min_area_m2 > 0:
         # Above a plane first taken for the bed, the level must be mattress-sized (its visible flat part),
         # so a night-stand or shelf top above a mistaken "floor" is not taken for the bed.
-        area = float(np.sum((zz[region] ** 2) * footprint_coef(n, intrinsics, rays)[region]))
+        area = region_area_m2(zz, region, n, intrinsics, rays)
         if area < min_area_m2:
             return FailedFit(f"the flat level above the floor is only {area:.2f} m²")
     return n, float(d), region
